@@ -1,0 +1,277 @@
+"""Scripted Adroit experts and Minari dataset writing (``rnrdp-demos adroit``).
+
+The D4RL human demonstrations cannot be downloaded here, so the project makes
+its own: a scripted feedback expert (IK + gravity-compensated joint targets,
+see ``adroit_relocate`` and ``adroit_door``) runs seed after seed, and only
+the successful episodes are written, with Minari's own writer
+(``minari.create_dataset_from_buffers``), in the layout of
+``D4RL/relocate/human-v2``::
+
+    <out>/<namespace>/<task>/<name>-v<k>/data/main_data.hdf5
+        episode_<k>/observations   (T+1, obs_dim)  float64
+        episode_<k>/actions        (T, act_dim)    float32
+        episode_<k>/rewards        (T,)
+        episode_<k>/terminations   (T,)
+        episode_<k>/truncations    (T,)
+        episode_<k>/infos/success  (T+1,)   (the reset entry is False)
+        episode_<k>/infos/state/*  (T+1, .) env.get_env_state() at every step
+        episode attrs: id, seed, total_steps
+    <out>/<namespace>/<task>/<name>-v<k>/data/metadata.json   (env_spec etc.)
+
+With ``MINARI_DATASETS_PATH=<out>``, ``minari.load_dataset(dataset_id)``
+loads it and ``dataset.recover_environment()`` rebuilds the env (the env
+spec, with its id and ``max_episode_steps``, is in the metadata).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import shutil
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+TASKS = {
+    "Relocate": dict(
+        env_id="AdroitHandRelocate-v1",
+        max_steps=400,
+        dataset_id="rnrdp/relocate/expert-v0",
+        expert="rnrdp_sim.demos.adroit_relocate:RelocateExpert",
+    ),
+    "Door": dict(
+        env_id="AdroitHandDoor-v1",
+        max_steps=300,
+        dataset_id="rnrdp/door/expert-v0",
+        expert="rnrdp_sim.demos.adroit_door:DoorExpert",
+    ),
+}
+
+
+def _load_expert_class(spec: str):
+    import importlib
+
+    mod, cls = spec.split(":")
+    return getattr(importlib.import_module(mod), cls)
+
+
+def make_task_env(task: str):
+    from .adroit_common import make_env
+
+    cfg = TASKS[task]
+    return make_env(cfg["env_id"], cfg["max_steps"])
+
+
+# ----------------------------------------------------------------------------
+# One episode
+# ----------------------------------------------------------------------------
+@dataclass
+class Episode:
+    seed: int
+    success: bool
+    first_success: Optional[int]
+    observations: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    rewards: list = field(default_factory=list)
+    terminations: list = field(default_factory=list)
+    truncations: list = field(default_factory=list)
+    successes: list = field(default_factory=list)
+    states: list = field(default_factory=list)
+
+    def to_buffer(self):
+        """Minari ``EpisodeBuffer`` (infos with the reset entry, T+1 long)."""
+        from minari.data_collector.episode_buffer import EpisodeBuffer
+
+        state = {k: np.stack([s[k] for s in self.states]) for k in self.states[0]}
+        return EpisodeBuffer(
+            seed=int(self.seed),
+            observations=np.stack(self.observations),
+            actions=np.stack(self.actions).astype(np.float32),
+            rewards=np.asarray(self.rewards, dtype=np.float64),
+            terminations=np.asarray(self.terminations, dtype=bool),
+            truncations=np.asarray(self.truncations, dtype=bool),
+            infos={"success": np.asarray(self.successes, dtype=bool), "state": state},
+        )
+
+
+def rollout(env, expert, seed: int, record: bool = True) -> Episode:
+    """Run ``expert`` for one full episode from ``env.reset(seed=seed)``."""
+    u = env.unwrapped
+    obs, _ = env.reset(seed=int(seed))
+    expert.reset(obs)
+    ep = Episode(seed=int(seed), success=False, first_success=None)
+    if record:
+        ep.observations.append(obs.copy())
+        ep.successes.append(False)
+        ep.states.append(u.get_env_state())
+    t = 0
+    while True:
+        a = expert.act(obs)
+        obs, r, term, trunc, info = env.step(a)
+        ok = bool(info.get("success", False))
+        if ok and not ep.success:
+            ep.success, ep.first_success = True, t
+        if record:
+            ep.observations.append(obs.copy())
+            ep.actions.append(np.asarray(a, dtype=np.float32).copy())
+            ep.rewards.append(float(r))
+            ep.terminations.append(bool(term))
+            ep.truncations.append(bool(trunc))
+            ep.successes.append(ok)
+            ep.states.append(u.get_env_state())
+        t += 1
+        if term or trunc:
+            return ep
+
+
+# ----------------------------------------------------------------------------
+# Writing
+# ----------------------------------------------------------------------------
+@contextlib.contextmanager
+def _datasets_path(out: Optional[str]):
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    if out is not None:
+        os.environ["MINARI_DATASETS_PATH"] = str(Path(out).resolve())
+    try:
+        yield
+    finally:
+        if out is not None:
+            if old is None:
+                os.environ.pop("MINARI_DATASETS_PATH", None)
+            else:
+                os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
+                  overwrite: bool = False, description: Optional[str] = None) -> Path:
+    """Write successful ``episodes`` as a Minari dataset; return its directory."""
+    import minari
+    from minari.storage import get_dataset_path
+
+    assert all(ep.success for ep in episodes), "only successful episodes are written"
+    with _datasets_path(out):
+        path = Path(get_dataset_path(dataset_id))
+        if path.exists():
+            if not overwrite:
+                raise FileExistsError(f"{path} exists (pass --overwrite to replace it)")
+            shutil.rmtree(path)
+        cfg = TASKS[task]
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*author_email.*")
+            minari.create_dataset_from_buffers(
+                dataset_id=dataset_id,
+                buffer=[ep.to_buffer() for ep in episodes],
+                env=env,  # its spec (id, max_episode_steps) goes into the metadata
+                eval_env=env.spec,
+                algorithm_name="rnrdp scripted IK expert (successful episodes only)",
+                author="rnrdp",
+                code_permalink="rnrdp: sim_clients/demos/adroit.py (rnrdp_sim.demos.adroit)",
+                description=description
+                or (f"Scripted expert demonstrations for {cfg['env_id']} "
+                    f"({cfg['max_steps']} steps each); only successful episodes are kept. "
+                    "infos/state holds env.get_env_state() at every step (reset included)."),
+                requirements=["gymnasium-robotics>=1.4", "mujoco>=3.1"],
+            )
+    return path
+
+
+# ----------------------------------------------------------------------------
+# Driver
+# ----------------------------------------------------------------------------
+def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = False,
+            expert_factory: Optional[Callable] = None, progress: bool = True):
+    """Run seeds ``seed, seed+1, ...``.
+
+    ``eval_only``: exactly ``n`` seeds, nothing recorded.  Otherwise: until
+    ``n`` successes or ``max_attempts`` seeds.  Returns (kept episodes, stats).
+    """
+    from tqdm import tqdm
+
+    env = make_task_env(task)
+    if expert_factory is None:
+        cls = _load_expert_class(TASKS[task]["expert"])
+        expert_factory = lambda env, s: cls(env)  # noqa: E731
+    limit = n if eval_only else max_attempts
+    kept, attempts, succ = [], 0, 0
+    t0 = time.perf_counter()
+    bar = tqdm(total=n, desc=f"{task} {'eval' if eval_only else 'demos'}", unit="ep",
+               disable=not progress, file=sys.stderr)
+    try:
+        while attempts < limit and (eval_only or len(kept) < n):
+            s = seed + attempts
+            ep = rollout(env, expert_factory(env, s), s, record=not eval_only)
+            attempts += 1
+            if ep.success:
+                succ += 1
+                if not eval_only:
+                    kept.append(ep)
+            bar.set_postfix(success=f"{succ}/{attempts}", rate=f"{succ / attempts:.0%}",
+                            refresh=False)
+            bar.update(1 if (eval_only or ep.success) else 0)
+    finally:
+        bar.close()
+    dt = time.perf_counter() - t0
+    stats = dict(successes=succ, attempts=attempts, seconds=dt,
+                 sec_per_episode=dt / max(attempts, 1), env=env)
+    return kept, stats
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--env", choices=sorted(TASKS), default="Relocate",
+                        help="Adroit task (default Relocate)")
+    parser.add_argument("--n", type=int, default=100,
+                        help="successful episodes wanted (with --eval-only: seeds to evaluate)")
+    parser.add_argument("--seed", type=int, default=0, help="first seed; attempt i uses seed+i")
+    parser.add_argument("--out", default=None,
+                        help="Minari datasets root (MINARI_DATASETS_PATH); default: minari's own")
+    parser.add_argument("--max-attempts", type=int, default=None,
+                        help="give up after this many seeds (default 3*n + 10)")
+    parser.add_argument("--eval-only", action="store_true",
+                        help="only measure the success rate over n seeds; write nothing")
+    parser.add_argument("--dataset-id", default=None,
+                        help="Minari dataset id (default rnrdp/<task>/expert-v0)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing dataset with the same id")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+
+
+def run(args) -> int:
+    task = args.env
+    n = int(args.n)
+    max_attempts = args.max_attempts if args.max_attempts is not None else 3 * n + 10
+    kept, st = collect(task, n, int(args.seed), int(max_attempts), eval_only=args.eval_only,
+                       progress=not getattr(args, "no_progress", False))
+    rate = st["successes"] / max(st["attempts"], 1)
+    print(f"{TASKS[task]['env_id']}: success rate {rate:.1%} "
+          f"({st['successes']}/{st['attempts']} attempts, seeds {args.seed}.."
+          f"{int(args.seed) + st['attempts'] - 1}), "
+          f"{st['sec_per_episode']:.2f} s per episode ({st['seconds']:.1f} s total)")
+    if args.eval_only:
+        return 0
+    if not kept:
+        print("no successful episode: nothing written", file=sys.stderr)
+        return 1
+    dataset_id = args.dataset_id or TASKS[task]["dataset_id"]
+    path = write_dataset(kept, st["env"], dataset_id, args.out, task, overwrite=args.overwrite)
+    print(f"wrote {len(kept)} successful episodes to {path} (dataset id {dataset_id})")
+    if len(kept) < n:
+        print(f"only {len(kept)} of {n} requested episodes succeeded within "
+              f"{max_attempts} attempts", file=sys.stderr)
+        return 2
+    return 0
+
+
+def main(argv=None) -> int:  # standalone entry: python -m rnrdp_sim.demos.adroit
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

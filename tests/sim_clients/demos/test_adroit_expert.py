@@ -1,0 +1,100 @@
+"""The scripted Adroit Relocate expert and its Minari dataset writer.
+
+Fast (a few 400-step episodes, about 0.5 s each on one core).
+"""
+
+import argparse
+import os
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gymnasium_robotics")
+pytest.importorskip("mujoco")
+minari = pytest.importorskip("minari")
+h5py = pytest.importorskip("h5py")
+
+from rnrdp_sim.demos import adroit  # noqa: E402
+from rnrdp_sim.demos.adroit_relocate import RelocateExpert  # noqa: E402
+
+
+class IdleExpert:
+    """Holds the start pose: never succeeds (used to check the success filter)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, obs):
+        pass
+
+    def act(self, obs):
+        return np.zeros(self.env.action_space.shape, dtype=np.float32)
+
+
+def test_relocate_expert_succeeds_and_is_deterministic():
+    env = adroit.make_task_env("Relocate")
+    a = adroit.rollout(env, RelocateExpert(env), seed=3)
+    adroit.rollout(env, RelocateExpert(env), seed=4)  # other history in between
+    b = adroit.rollout(env, RelocateExpert(env), seed=3)
+    assert a.success and a.first_success is not None
+    assert len(a.actions) == 400  # the paper's episode length, not the registry's 200
+    np.testing.assert_array_equal(np.stack(a.actions), np.stack(b.actions))
+    acts = np.stack(a.actions)
+    assert np.all(np.abs(acts) <= 1.0)
+    # smooth enough to imitate: no large jumps between consecutive actions
+    assert np.abs(np.diff(acts, axis=0)).max() < 0.15
+
+
+def test_only_successful_episodes_are_written(tmp_path):
+    # Odd seeds get an idle expert that cannot succeed: they must be dropped.
+    factory = lambda env, s: RelocateExpert(env) if s % 2 == 0 else IdleExpert(env)  # noqa: E731
+    kept, st = adroit.collect("Relocate", n=2, seed=10, max_attempts=4,
+                              expert_factory=factory, progress=False)
+    assert [ep.seed for ep in kept] == [10, 12]
+    assert st["attempts"] == 3 and st["successes"] == 2
+    did = "rnrdp/relocate/test-v0"
+    path = adroit.write_dataset(kept, st["env"], did, str(tmp_path), "Relocate")
+    assert path == tmp_path / "rnrdp" / "relocate" / "test-v0"
+
+    with h5py.File(path / "data" / "main_data.hdf5", "r") as f:
+        assert sorted(f.keys()) == ["episode_0", "episode_1"]
+        for k, seed in zip(("episode_0", "episode_1"), (10, 12)):
+            ep = f[k]
+            assert int(ep.attrs["seed"]) == seed
+            assert ep["observations"].shape == (401, 39)
+            assert ep["actions"].shape == (400, 30)
+            for key in ("rewards", "terminations", "truncations"):
+                assert ep[key].shape == (400,)
+            assert ep["infos/success"].shape == (401,)
+            assert bool(ep["infos/success"][:].any())
+            assert ep["infos/state/qpos"].shape == (401, 36)
+            assert bool(ep["truncations"][-1])
+
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path)
+    try:
+        ds = minari.load_dataset(did)
+        assert ds.total_episodes == 2 and ds.total_steps == 800
+        assert ds.spec.env_spec.id == "AdroitHandRelocate-v1"
+        assert ds.spec.env_spec.max_episode_steps == 400
+        for ep in ds.iterate_episodes():
+            assert ep.observations.shape == (401, 39) and ep.actions.shape == (400, 30)
+            assert ep.infos["success"].any()
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH")
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+    with pytest.raises(FileExistsError):
+        adroit.write_dataset(kept, st["env"], did, str(tmp_path), "Relocate")
+
+
+def test_cli_hook_eval_only(capsys):
+    p = argparse.ArgumentParser()
+    adroit.add_arguments(p)
+    args = p.parse_args(["--env", "Relocate", "--n", "1", "--seed", "5", "--eval-only",
+                         "--no-progress"])
+    assert adroit.run(args) == 0
+    out = capsys.readouterr().out
+    assert "success rate 100.0% (1/1" in out and "s per episode" in out
