@@ -1,0 +1,218 @@
+"""One frozen, validated config per policy, and the paper's task presets.
+
+Paper symbols map to field names once, here:
+
+* ``f``            -- ``buffer_size``: RNR-DP relay buffer capacity = its DDPM train timesteps.
+* ``T_o``          -- ``obs_horizon``: observations the network is conditioned on.
+* ``T_p``          -- ``pred_horizon``: Diffusion Policy's predicted chunk length.
+* ``T_a``          -- ``action_horizon``: Diffusion Policy's executed actions per chunk.
+* ``C_o``, ``C_a`` -- ``obs_dim``, ``action_dim``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+POLICY_KINDS = ("rnrdp", "dp")
+PAD_MODES = ("delta", "repeat")  # how action windows are padded past an episode's end
+
+
+class ConfigError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class TaskPreset:
+    """A row of the paper's Tables 7, 10 and 12 (state policies)."""
+
+    name: str
+    env_id: str
+    control_mode: str | None
+    obs_dim: int | None
+    action_dim: int | None
+    max_episode_steps: int
+    buffer_size: int  # f
+    action_horizon: int  # DP's T_a
+    pad_mode: str
+    control_hz: float
+
+
+TASKS: dict[str, TaskPreset] = {
+    t.name.lower(): t
+    for t in [
+        TaskPreset("PushT", "PushT-v1", "pd_ee_delta_pose", 31, None, 100, 32, 1, "delta", 20.0),
+        TaskPreset("RollBall", "RollBall-v1", "pd_ee_delta_pos", 44, 4, 80, 4, 4, "delta", 20.0),
+        TaskPreset("StackCube", "StackCube-v1", "pd_ee_delta_pos", 48, 4, 200, 84, 8, "delta", 20.0),
+        TaskPreset("StackCube-v0", "StackCube-v0", "pd_ee_delta_pos", 55, 4, 200, 84, 8, "delta", 20.0),
+        TaskPreset("TurnFaucet", "TurnFaucet-v0", "pd_ee_delta_pose", 43, 7, 200, 64, 8, "delta", 20.0),
+        TaskPreset(
+            "PushChair", "PushChair-v1", "base_pd_joint_vel_arm_pd_joint_vel", 131, 20, 200, 56, 8, "repeat", 20.0
+        ),
+        TaskPreset("PickCube", "PickCube-v1", "pd_ee_delta_pos", None, 4, 100, 32, 8, "delta", 20.0),
+        TaskPreset("PushCube", "PushCube-v1", "pd_ee_delta_pos", None, 4, 100, 32, 8, "delta", 20.0),
+        TaskPreset("Door", "AdroitHandDoor-v1", None, 39, 28, 300, 74, 8, "repeat", 100.0),
+        TaskPreset("Pen", "AdroitHandPen-v1", None, 45, 24, 200, 4, 8, "repeat", 100.0),
+        TaskPreset("Hammer", "AdroitHandHammer-v1", None, 46, 26, 400, 32, 8, "repeat", 100.0),
+        TaskPreset("Relocate", "AdroitHandRelocate-v1", None, 39, 30, 400, 84, 8, "repeat", 100.0),
+    ]
+}
+
+
+def get_task(name: str) -> TaskPreset:
+    """Look a task up by short name (``Relocate``) or env id (``AdroitHandRelocate-v1``)."""
+    key = name.lower()
+    if key in TASKS:
+        return TASKS[key]
+    for t in TASKS.values():
+        if t.env_id.lower() == key:
+            return t
+    raise ConfigError(f"unknown task {name!r}; known: {', '.join(t.name for t in TASKS.values())}")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Everything needed to rebuild a policy; stored verbatim in every checkpoint."""
+
+    kind: str  # "rnrdp" | "dp"
+    obs_dim: int
+    action_dim: int
+    task: str = "custom"
+    env_id: str | None = None
+    control_mode: str | None = None
+    obs_horizon: int = 2  # T_o
+    buffer_size: int = 84  # f (rnrdp)
+    pred_horizon: int = 16  # T_p (dp)
+    action_horizon: int = 8  # T_a (dp)
+    num_train_steps_dp: int = 100  # DP's DDPM train timesteps
+    prediction_type: str = "epsilon"
+    step_embed_dim: int = 64
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 5
+    n_groups: int = 8
+    pad_mode: str = "repeat"
+    max_episode_steps: int | None = None
+    control_hz: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "down_dims", tuple(int(d) for d in self.down_dims))
+        problems = []
+        if self.kind not in POLICY_KINDS:
+            problems.append(f"kind={self.kind!r} (expected one of {POLICY_KINDS})")
+        for name in ("obs_dim", "action_dim", "obs_horizon", "buffer_size", "pred_horizon", "action_horizon"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                problems.append(f"{name}={v!r} (expected an int >= 1)")
+        if self.kind == "dp" and isinstance(self.action_horizon, int) and isinstance(self.pred_horizon, int):
+            if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
+                problems.append(
+                    f"obs_horizon - 1 + action_horizon = {self.obs_horizon - 1 + self.action_horizon} > "
+                    f"pred_horizon={self.pred_horizon} (the executed actions must fit in the chunk)"
+                )
+        if self.prediction_type not in ("epsilon", "sample"):
+            problems.append(f"prediction_type={self.prediction_type!r} (expected 'epsilon' or 'sample')")
+        if self.pad_mode not in PAD_MODES:
+            problems.append(f"pad_mode={self.pad_mode!r} (expected one of {PAD_MODES})")
+        if not self.down_dims or any(d < 1 or d % self.n_groups for d in self.down_dims):
+            problems.append(f"down_dims={self.down_dims!r} (each must be a positive multiple of n_groups={self.n_groups})")
+        if self.step_embed_dim < 2 or self.step_embed_dim % 2:
+            problems.append(f"step_embed_dim={self.step_embed_dim!r} (expected an even int >= 2)")
+        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
+            problems.append(f"kernel_size={self.kernel_size!r} (expected an odd int >= 1)")
+        if problems:
+            raise ConfigError("invalid PolicyConfig: " + "; ".join(problems))
+
+    @property
+    def horizon(self) -> int:
+        """Length ``L`` of the action sequence the network sees: ``f`` or ``T_p``."""
+        return self.buffer_size if self.kind == "rnrdp" else self.pred_horizon
+
+    @property
+    def num_train_steps(self) -> int:
+        """DDPM train timesteps: ``f`` for RNR-DP, ``num_train_steps_dp`` for DP."""
+        return self.buffer_size if self.kind == "rnrdp" else self.num_train_steps_dp
+
+    def replace(self, **changes: Any) -> "PolicyConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["down_dims"] = list(self.down_dims)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "PolicyConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown PolicyConfig fields {unknown}")
+        return cls(**d)
+
+    @classmethod
+    def for_task(cls, task: str, kind: str, obs_dim: int | None = None, action_dim: int | None = None, **overrides: Any):
+        """Preset for a paper task; dims default to the preset's and every field can be overridden."""
+        t = get_task(task)
+        obs_dim = obs_dim if obs_dim is not None else t.obs_dim
+        action_dim = action_dim if action_dim is not None else t.action_dim
+        if obs_dim is None or action_dim is None:
+            raise ConfigError(f"task {t.name} has no preset obs/action dim; pass obs_dim and action_dim")
+        base: dict[str, Any] = dict(
+            kind=kind,
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            task=t.name,
+            env_id=t.env_id,
+            control_mode=t.control_mode,
+            buffer_size=t.buffer_size,
+            action_horizon=t.action_horizon,
+            pad_mode=t.pad_mode,
+            max_episode_steps=t.max_episode_steps,
+            control_hz=t.control_hz,
+        )
+        base.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(**base)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (paper Table 9 and REFERENCE.md), validated like PolicyConfig."""
+
+    iters: int = 10_000
+    batch_size: int = 256
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    schedule: str = "mixture"  # mixture | linear | random (RNR-DP per-slot levels)
+    p_linear: float = 0.4
+    levels_per: str = "sample"  # sample (paper Algorithm 2) | batch (authors' release)
+    seed: int = 0
+    ckpt_every: int = 1000
+    log_every: int = 10
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.iters < 1:
+            problems.append(f"iters={self.iters}")
+        if self.batch_size < 1:
+            problems.append(f"batch_size={self.batch_size}")
+        if self.lr <= 0:
+            problems.append(f"lr={self.lr}")
+        if self.schedule not in ("mixture", "linear", "random"):
+            problems.append(f"schedule={self.schedule!r} (expected mixture|linear|random)")
+        if not 0.0 <= self.p_linear <= 1.0:
+            problems.append(f"p_linear={self.p_linear}")
+        if self.levels_per not in ("sample", "batch"):
+            problems.append(f"levels_per={self.levels_per!r} (expected sample|batch)")
+        if self.warmup_steps < 0:
+            problems.append(f"warmup_steps={self.warmup_steps}")
+        if problems:
+            raise ConfigError("invalid TrainConfig: " + "; ".join(problems))

@@ -1,0 +1,98 @@
+"""Diffusion Policy baseline behind the same state/step interface.
+
+One global noise level per chunk ``(B, T_p, C_a)``; the sampler is chosen at serve time:
+DDPM over all ``K`` train steps (100) or DDIM with ``n`` steps (1, 2, 4, 8, ...).  After
+the last denoising step the actions ``[T_o - 1, T_o - 1 + T_a)`` of the chunk go into the
+session's queue; the next ``T_a`` acts pop it without any forward.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from rnrdp.policy import Policy
+from rnrdp.schedule import ddim_step, ddim_timesteps, ddpm_step
+from rnrdp.state import ChunkState
+
+SAMPLERS = ("ddpm", "ddim")
+
+
+class DiffusionPolicy(Policy[ChunkState]):
+    state_cls = ChunkState
+
+    def __init__(self, *args, sampler: str = "ddpm", num_inference_steps: int | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.cfg.kind != "dp":
+            raise ValueError(f"DiffusionPolicy needs a dp config, got kind={self.cfg.kind!r}")
+        K = self.cfg.num_train_steps_dp
+        if sampler == "ddpm":
+            n = K if num_inference_steps is None else num_inference_steps
+            if n != K:
+                raise ValueError(f"DDPM samples with all {K} train steps; use sampler='ddim' for {n} steps")
+            self.timesteps = torch.arange(K - 1, -1, -1)
+            self.stride = 1
+        elif sampler == "ddim":
+            n = 8 if num_inference_steps is None else num_inference_steps
+            self.timesteps = ddim_timesteps(K, n)
+            self.stride = K // n
+        else:
+            raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+        self.sampler = sampler
+        self.timesteps = self.timesteps.to(self.device)
+        self.num_inference_steps = int(self.timesteps.shape[0])
+
+    @property
+    def name_suffix(self) -> str:
+        return "ddpm" if self.sampler == "ddpm" else f"ddim{self.num_inference_steps}"
+
+    def _kind_fields(self, batch: int, seed: Tensor, counter: Tensor) -> dict[str, Tensor]:
+        c = self.cfg
+        return dict(
+            chunk=torch.zeros(batch, c.pred_horizon, c.action_dim, device=self.device),
+            k=torch.zeros(batch, dtype=torch.long, device=self.device),
+            queue=torch.zeros(batch, c.action_horizon, c.action_dim, device=self.device),
+            queue_left=torch.zeros(batch, dtype=torch.long, device=self.device),
+        )
+
+    def needs_forward(self, state: ChunkState) -> Tensor:
+        return state.queue_left == 0
+
+    def nfe_per_action(self) -> float:
+        return self.num_inference_steps / self.cfg.action_horizon
+
+    @torch.no_grad()
+    def forward(self, state: ChunkState) -> None:
+        c = self.cfg
+        shape = (c.pred_horizon, c.action_dim)
+        starting = state.k == 0
+        if bool(starting.any()):
+            # Only the starters draw: a session's stream must not depend on its batch mates.
+            fresh = self._noise(state, shape, rows=starting)
+            state.chunk = torch.where(starting[:, None, None], fresh, state.chunk)
+        t = self.timesteps[state.k]  # (B,)
+        levels = t[:, None].expand(-1, c.pred_horizon)
+        eps = self.model(state.chunk, levels, self._obs_cond(state))
+        if self.sampler == "ddpm":
+            step_noise = self._noise(state, shape)
+            chunk = ddpm_step(self.schedule, eps, state.chunk, t[:, None], step_noise, c.prediction_type)
+        else:
+            chunk = ddim_step(self.schedule, eps, state.chunk, t[:, None], self.stride, c.prediction_type)
+        state.chunk = chunk
+        state.k = state.k + 1
+        done = state.k == self.num_inference_steps
+        start = c.obs_horizon - 1
+        state.queue = torch.where(done[:, None, None], chunk[:, start : start + c.action_horizon], state.queue)
+        state.queue_left = torch.where(done, torch.full_like(state.queue_left, c.action_horizon), state.queue_left)
+        state.k = torch.where(done, torch.zeros_like(state.k), state.k)
+
+    def _take_action(self, state: ChunkState) -> Tensor:
+        idx = self.cfg.action_horizon - state.queue_left  # (B,)
+        a = state.queue[torch.arange(state.batch_size, device=state.queue.device), idx]
+        state.queue_left = state.queue_left - 1
+        return a
+
+    def metadata(self) -> dict:
+        m = super().metadata()
+        m.update(sampler=self.sampler, num_inference_steps=self.num_inference_steps)
+        return m

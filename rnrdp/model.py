@@ -1,0 +1,159 @@
+"""Diffusion Policy's ConditionalUnet1D with RNR-DP's noise-aware conditioning.
+
+Shapes: actions ``(B, L, C_a)`` where ``L = f`` (RNR-DP buffer) or ``T_p`` (Diffusion
+Policy chunk); per-slot noise levels ``(B, L)``; flattened observation window
+``(B, T_o * C_o)``.
+
+Each slot's level goes through a sinusoidal embedding and an MLP, the observation window
+is concatenated to every slot's embedding, and the resulting conditioning *sequence*
+``(B, L, C_emb + T_o*C_o)`` modulates every residual block by per-timestep FiLM.  The
+sequence is resampled to each UNet level's length so FiLM stays aligned with the slots.
+A Diffusion Policy model is the same network fed one level repeated over the chunk.
+
+Any ``L >= 1`` works: down-sampling rounds lengths up, and up-sampled features are
+cropped to the skip connection's length.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class SinusoidalEmbedding(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        if dim % 2:
+            raise ValueError(f"embedding dim must be even, got {dim}")
+        half = dim // 2
+        freqs = torch.exp(torch.arange(half, dtype=torch.float32) * -(math.log(10000.0) / (half - 1)))
+        self.register_buffer("freqs", freqs, persistent=False)
+
+    def forward(self, levels: Tensor) -> Tensor:
+        """``levels (...)`` -> ``(..., dim)``."""
+        x = levels.to(self.freqs.dtype)[..., None] * self.freqs
+        return torch.cat([x.sin(), x.cos()], dim=-1)
+
+
+class Conv1dBlock(nn.Sequential):
+    def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int):
+        super().__init__(
+            nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
+            nn.GroupNorm(n_groups, c_out),
+            nn.Mish(),
+        )
+
+
+class FiLMResidualBlock(nn.Module):
+    """Two conv blocks; the first's output is scaled and shifted per channel *and* per timestep."""
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int):
+        super().__init__()
+        self.blocks = nn.ModuleList(
+            [Conv1dBlock(c_in, c_out, kernel_size, n_groups), Conv1dBlock(c_out, c_out, kernel_size, n_groups)]
+        )
+        self.c_out = c_out
+        self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        """``x (B, C_in, L)``, ``cond (B, L, cond_dim)`` -> ``(B, C_out, L)``."""
+        out = self.blocks[0](x)
+        film = self.cond_encoder(cond).transpose(1, 2)  # (B, 2*C_out, L)
+        scale, bias = film[:, : self.c_out], film[:, self.c_out :]
+        out = scale * out + bias
+        out = self.blocks[1](out)
+        return out + self.residual(x)
+
+
+def resample_sequence(cond: Tensor, length: int) -> Tensor:
+    """``(B, L, C)`` -> ``(B, length, C)`` by average pooling (identity when lengths agree)."""
+    if cond.shape[1] == length:
+        return cond
+    return F.adaptive_avg_pool1d(cond.transpose(1, 2), length).transpose(1, 2)
+
+
+class NoiseAwareUnet1D(nn.Module):
+    """Denoiser ``eps_theta(actions, levels, obs_window)``.
+
+    Args:
+        action_dim: ``C_a``.
+        obs_cond_dim: ``T_o * C_o``, the flattened observation window.
+        step_embed_dim: ``C_emb`` (64 in the paper).
+        down_dims: channels per UNet level (``[64, 128, 256]`` in the paper).
+    """
+
+    def __init__(
+        self,
+        action_dim: int,
+        obs_cond_dim: int,
+        step_embed_dim: int = 64,
+        down_dims: tuple[int, ...] = (64, 128, 256),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+    ):
+        super().__init__()
+        self.level_encoder = nn.Sequential(
+            SinusoidalEmbedding(step_embed_dim),
+            nn.Linear(step_embed_dim, step_embed_dim * 4),
+            nn.Mish(),
+            nn.Linear(step_embed_dim * 4, step_embed_dim),
+        )
+        cond_dim = step_embed_dim + obs_cond_dim
+        dims = [action_dim, *down_dims]
+        pairs = list(zip(dims[:-1], dims[1:]))
+
+        def block(ci: int, co: int) -> FiLMResidualBlock:
+            return FiLMResidualBlock(ci, co, cond_dim, kernel_size, n_groups)
+
+        self.down = nn.ModuleList()
+        for i, (ci, co) in enumerate(pairs):
+            last = i == len(pairs) - 1
+            self.down.append(
+                nn.ModuleList([block(ci, co), block(co, co), nn.Identity() if last else nn.Conv1d(co, co, 3, 2, 1)])
+            )
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
+        self.up = nn.ModuleList()
+        # As in Diffusion Policy, every up level upsamples and the first skip is unused.
+        for ci, co in reversed(pairs[1:]):
+            self.up.append(nn.ModuleList([block(co * 2, ci), block(ci, ci), nn.ConvTranspose1d(ci, ci, 4, 2, 1)]))
+        self.final = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), nn.Conv1d(down_dims[0], action_dim, 1)
+        )
+
+    def conditioning(self, levels: Tensor, obs_cond: Tensor) -> Tensor:
+        """``levels (B, L)``, ``obs_cond (B, T_o*C_o)`` -> conditioning sequence ``(B, L, C_emb + T_o*C_o)``."""
+        emb = self.level_encoder(levels)
+        obs = obs_cond[:, None, :].expand(-1, levels.shape[1], -1)
+        return torch.cat([emb, obs], dim=-1)
+
+    def forward(self, actions: Tensor, levels: Tensor, obs_cond: Tensor) -> Tensor:
+        """``actions (B, L, C_a)``, ``levels (B, L)`` long, ``obs_cond (B, T_o*C_o)`` -> ``(B, L, C_a)``."""
+        cond = self.conditioning(levels, obs_cond)
+        x = actions.transpose(1, 2)
+        skips = []
+        for res1, res2, downsample in self.down:
+            c = resample_sequence(cond, x.shape[-1])
+            x = res2(res1(x, c), c)
+            skips.append(x)
+            x = downsample(x)
+        skips = skips[1:]
+        c = resample_sequence(cond, x.shape[-1])
+        for res in self.mid:
+            x = res(x, c)
+        for res1, res2, upsample in self.up:
+            skip = skips.pop()
+            x = torch.cat([x[..., : skip.shape[-1]], skip], dim=1)
+            c = resample_sequence(cond, x.shape[-1])
+            x = res2(res1(x, c), c)
+            x = upsample(x)
+        x = x[..., : actions.shape[1]]
+        return self.final(x).transpose(1, 2)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -1,0 +1,186 @@
+"""The policy interface a server drives, shared by RNR-DP and Diffusion Policy.
+
+The unit of work is one network evaluation (NFE) over a stack of sessions::
+
+    policy.observe(state, obs)          # push the newest observation  (B, C_o)
+    while policy.needs_forward(state).any():
+        sub = sessions that need it     # stacked with State.stack
+        policy.forward(sub)             # exactly one NFE for every session in ``sub``
+    action = policy.pop_action(state)   # (B, C_a), raw action space
+
+so a server can batch sessions that are in different phases (laddering, relaying,
+mid-chunk) into the same forward.  :meth:`Policy.act` does the whole loop in process.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Generic, TypeVar
+
+import torch
+from torch import Tensor
+
+from rnrdp import noise
+from rnrdp.config import PolicyConfig
+from rnrdp.model import NoiseAwareUnet1D
+from rnrdp.normalizer import MinMaxNormalizer
+from rnrdp.schedule import make_schedule
+from rnrdp.state import SessionState
+
+S = TypeVar("S", bound=SessionState)
+
+
+def build_model(cfg: PolicyConfig) -> NoiseAwareUnet1D:
+    return NoiseAwareUnet1D(
+        action_dim=cfg.action_dim,
+        obs_cond_dim=cfg.obs_horizon * cfg.obs_dim,
+        step_embed_dim=cfg.step_embed_dim,
+        down_dims=cfg.down_dims,
+        kernel_size=cfg.kernel_size,
+        n_groups=cfg.n_groups,
+    )
+
+
+class Policy(ABC, Generic[S]):
+    """A trained denoiser plus its normalisers; holds no session state itself."""
+
+    state_cls: type[S]
+
+    def __init__(
+        self,
+        cfg: PolicyConfig,
+        model: NoiseAwareUnet1D,
+        obs_normalizer: MinMaxNormalizer,
+        action_normalizer: MinMaxNormalizer,
+        device: str | torch.device = "cpu",
+    ):
+        if obs_normalizer.dim != cfg.obs_dim or action_normalizer.dim != cfg.action_dim:
+            raise ValueError(
+                f"normalizer dims (obs {obs_normalizer.dim}, action {action_normalizer.dim}) do not match the "
+                f"config (obs_dim={cfg.obs_dim}, action_dim={cfg.action_dim})"
+            )
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.obs_normalizer = obs_normalizer.to(self.device)
+        self.action_normalizer = action_normalizer.to(self.device)
+        self.schedule = make_schedule(cfg.num_train_steps).to(self.device)
+
+    # -- per-kind behaviour -------------------------------------------------------------
+    @abstractmethod
+    def _kind_fields(self, batch: int, seed: Tensor, counter: Tensor) -> dict[str, Tensor]:
+        """Initial values of the kind-specific state fields."""
+
+    @abstractmethod
+    def needs_forward(self, state: S) -> Tensor:
+        """``(B,)`` bool: whether the session must run a forward before it has an action."""
+
+    @abstractmethod
+    def forward(self, state: S) -> None:
+        """Exactly one NFE for every session in ``state`` (all must need one)."""
+
+    @abstractmethod
+    def _take_action(self, state: S) -> Tensor:
+        """Remove the ready action ``(B, C_a)`` (normalised) from the state."""
+
+    @abstractmethod
+    def nfe_per_action(self) -> float:
+        """Amortised NFEs per executed action in steady state."""
+
+    # -- shared -------------------------------------------------------------------------
+    @property
+    def kind(self) -> str:
+        return self.cfg.kind
+
+    def new_state(self, seeds: list[int] | int = 0) -> S:
+        """Fresh state for ``len(seeds)`` sessions (an int means one session)."""
+        seeds = [seeds] if isinstance(seeds, int) else list(seeds)
+        b, cfg = len(seeds), self.cfg
+        seed = torch.tensor(seeds, dtype=torch.long)
+        counter = torch.zeros(b, dtype=torch.long)
+        common = dict(
+            obs=torch.zeros(b, cfg.obs_horizon, cfg.obs_dim, device=self.device),
+            has_obs=torch.zeros(b, dtype=torch.bool, device=self.device),
+            steps=torch.zeros(b, dtype=torch.long, device=self.device),
+        )
+        kind = self._kind_fields(b, seed, counter)
+        return self.state_cls(seed=seed, counter=counter, **common, **kind)
+
+    def observe(self, state: S, obs: Tensor) -> None:
+        """Push the newest raw observation ``(B, C_o)``; the first one fills the whole window."""
+        if obs.shape != (state.batch_size, self.cfg.obs_dim):
+            raise ValueError(f"obs must have shape {(state.batch_size, self.cfg.obs_dim)}, got {tuple(obs.shape)}")
+        o = self.obs_normalizer.normalize(obs.to(self.device, torch.float32))
+        first = ~state.has_obs
+        shifted = torch.cat([state.obs[:, 1:], o[:, None]], dim=1)
+        filled = o[:, None].expand_as(state.obs)
+        state.obs = torch.where(first[:, None, None], filled, shifted)
+        state.has_obs = torch.ones_like(state.has_obs)
+
+    def pop_action(self, state: S) -> Tensor:
+        """The action to execute now, ``(B, C_a)`` in the raw action space."""
+        if self.needs_forward(state).any():
+            raise RuntimeError("pop_action called on a session that still needs a forward")
+        a = self._take_action(state)
+        state.steps = state.steps + 1
+        return self.action_normalizer.unnormalize(a)
+
+    def _noise(self, state: S, shape: tuple[int, ...], rows: Tensor | None = None) -> Tensor:
+        """Draw ``(B, *shape)`` from each session's own stream and advance its counter; with
+        ``rows`` (bool ``(B,)``) only those sessions draw, the others get zeros."""
+        if rows is None:
+            out = noise.draw(state.seed, state.counter, shape)
+            state.counter = state.counter + 1
+            return out.to(self.device)
+        rows = rows.cpu()
+        out = torch.zeros((state.batch_size, *shape))
+        out[rows] = noise.draw(state.seed[rows], state.counter[rows], shape)
+        state.counter = state.counter + rows.long()
+        return out.to(self.device)
+
+    def _obs_cond(self, state: S) -> Tensor:
+        """``(B, T_o * C_o)``."""
+        return state.obs.flatten(1)
+
+    @torch.no_grad()
+    def act(self, state: S, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Observe and return ``(actions (B, C_a), nfe (B,))``; sessions needing fewer forwards
+        are dropped from later forwards, exactly as a batching server does."""
+        self.observe(state, obs)
+        nfe = torch.zeros(state.batch_size, dtype=torch.long)
+        parts = state.split()
+        while True:
+            todo = [i for i, p in enumerate(parts) if bool(self.needs_forward(p))]
+            if not todo:
+                break
+            sub = self.state_cls.stack([parts[i] for i in todo])
+            self.forward(sub)
+            for i, p in zip(todo, sub.split()):
+                parts[i] = p
+                nfe[i] += 1
+        merged = self.state_cls.stack(parts)
+        actions = self.pop_action(merged)
+        state.__dict__.update(merged.__dict__)
+        return actions, nfe
+
+    def reset(self, state: S, seeds: list[int] | None = None) -> S:
+        """A fresh state for the same sessions (same seeds unless new ones are given)."""
+        return self.new_state(state.seed.tolist() if seeds is None else seeds)
+
+    def metadata(self) -> dict:
+        c = self.cfg
+        return {
+            "kind": c.kind,
+            "task": c.task,
+            "env_id": c.env_id,
+            "control_mode": c.control_mode,
+            "obs_dim": c.obs_dim,
+            "action_dim": c.action_dim,
+            "obs_horizon": c.obs_horizon,
+            "buffer_size": c.buffer_size if c.kind == "rnrdp" else None,
+            "pred_horizon": c.pred_horizon if c.kind == "dp" else None,
+            "action_horizon": c.action_horizon if c.kind == "dp" else 1,
+            "nfe_per_action": self.nfe_per_action(),
+            "max_episode_steps": c.max_episode_steps,
+            "control_hz": c.control_hz,
+        }

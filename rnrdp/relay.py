@@ -1,0 +1,79 @@
+"""RNR-DP's noise-relaying buffer policy.
+
+The buffer ``(B, f, C_a)`` holds actions at noise levels ``[0, 1, ..., f-1]`` (slot 0 the
+least noisy).  One relay step: one forward on the whole buffer conditioned on the newest
+``T_o`` observations, every slot ``j`` stepped from level ``j`` to ``j - 1`` in one tensor
+op, the now-clean head popped, the rest shifted left, and fresh ``N(0, I)`` pushed at
+the tail.
+
+Laddering initialisation runs ``f - 1`` relay steps on the first observation, discarding
+the head each time, so a session's first act costs ``f`` NFEs and every later act 1.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from rnrdp import noise
+from rnrdp.policy import Policy
+from rnrdp.schedule import ddpm_step
+from rnrdp.state import RelayState
+
+INIT_MODES = ("ladder", "noise")
+
+
+class RelayPolicy(Policy[RelayState]):
+    state_cls = RelayState
+
+    def __init__(self, *args, init: str = "ladder", **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.cfg.kind != "rnrdp":
+            raise ValueError(f"RelayPolicy needs an rnrdp config, got kind={self.cfg.kind!r}")
+        if init not in INIT_MODES:
+            raise ValueError(f"init must be one of {INIT_MODES}, got {init!r}")
+        self.init = init
+        f = self.cfg.buffer_size
+        self.levels = torch.arange(f, device=self.device)  # (f,) fixed slot labels
+
+    def _kind_fields(self, batch: int, seed: Tensor, counter: Tensor) -> dict[str, Tensor]:
+        f, ca = self.cfg.buffer_size, self.cfg.action_dim
+        buffer = noise.draw(seed, counter, (f, ca)).to(self.device)
+        counter += 1
+        warm = f - 1 if self.init == "ladder" else 0
+        return dict(
+            buffer=buffer,
+            warmup=torch.full((batch,), warm, dtype=torch.long, device=self.device),
+            head=torch.zeros(batch, ca, device=self.device),
+            has_head=torch.zeros(batch, dtype=torch.bool, device=self.device),
+        )
+
+    def needs_forward(self, state: RelayState) -> Tensor:
+        return ~state.has_head
+
+    def nfe_per_action(self) -> float:
+        return 1.0
+
+    def relay_step(self, buffer: Tensor, obs_cond: Tensor, step_noise: Tensor) -> Tensor:
+        """One NFE: ``buffer (B, f, C_a)`` at levels ``[0..f-1]`` -> denoised ``(B, f, C_a)``
+        at levels ``[clean, 0, ..., f-2]``."""
+        b = buffer.shape[0]
+        levels = self.levels.expand(b, -1)
+        eps = self.model(buffer, levels, obs_cond)
+        return ddpm_step(self.schedule, eps, buffer, levels, step_noise, self.cfg.prediction_type)
+
+    @torch.no_grad()
+    def forward(self, state: RelayState) -> None:
+        f, ca = self.cfg.buffer_size, self.cfg.action_dim
+        step_noise = self._noise(state, (f, ca))
+        tail = self._noise(state, (1, ca))
+        out = self.relay_step(state.buffer, self._obs_cond(state), step_noise)
+        emit = state.warmup == 0
+        state.head = torch.where(emit[:, None], out[:, 0], state.head)
+        state.has_head = state.has_head | emit
+        state.warmup = (state.warmup - 1).clamp(min=0)
+        state.buffer = torch.cat([out[:, 1:], tail], dim=1)
+
+    def _take_action(self, state: RelayState) -> Tensor:
+        state.has_head = torch.zeros_like(state.has_head)
+        return state.head

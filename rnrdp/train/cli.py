@@ -1,0 +1,106 @@
+"""``rnrdp-train``: demonstrations to checkpoint.
+
+    rnrdp-train --data demos.h5 --task StackCube --policy rnrdp --out stackcube.pt \\
+        [--iters N] [--batch-size B] [--device auto|cpu|cuda] [--resume] [overrides...]
+
+Runs unchanged under ``torchrun --nproc-per-node N`` (DistributedDataParallel).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from rnrdp.config import ConfigError, PolicyConfig, TrainConfig, get_task
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="rnrdp-train", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--data", required=True, help="ManiSkill .h5 (+ .json), Minari dataset dir/.hdf5, or D4RL-style .hdf5")
+    p.add_argument("--task", required=True, help="paper task short name (Relocate, StackCube, ...) or env id")
+    p.add_argument("--policy", choices=["rnrdp", "dp"], default="rnrdp")
+    p.add_argument("--out", required=True, help="checkpoint path to write (e.g. relocate.pt)")
+    p.add_argument("--iters", type=int, default=10_000)
+    p.add_argument("--batch-size", type=int, default=256, help="global batch (split across DDP ranks)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--resume", action="store_true", help="continue from OUT.resume")
+    p.add_argument("--max-episodes", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true")
+    g = p.add_argument_group("policy overrides (default: the task preset)")
+    g.add_argument("--buffer-size", "-f", type=int, dest="buffer_size", help="RNR-DP buffer capacity f")
+    g.add_argument("--obs-horizon", type=int, help="T_o")
+    g.add_argument("--pred-horizon", type=int, help="DP T_p")
+    g.add_argument("--action-horizon", type=int, help="DP T_a")
+    g.add_argument("--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")), help="e.g. 64,128,256")
+    g.add_argument("--step-embed-dim", type=int)
+    g.add_argument("--prediction-type", choices=["epsilon", "sample"])
+    g.add_argument("--control-mode", help="override the preset's control mode")
+    t = p.add_argument_group("optimisation")
+    t.add_argument("--lr", type=float, default=1e-4)
+    t.add_argument("--warmup-steps", type=int, default=500)
+    t.add_argument("--schedule", choices=["mixture", "linear", "random"], default="mixture")
+    t.add_argument("--p-linear", type=float, default=0.4)
+    t.add_argument("--levels-per", choices=["sample", "batch"], default="sample")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--ckpt-every", type=int, default=1000)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    from rnrdp.data import DatasetError, check_task, load_demos
+    from rnrdp.train.loop import train
+
+    try:
+        task = get_task(args.task)
+        demos = load_demos(args.data, max_episodes=args.max_episodes)
+        control_mode = args.control_mode or task.control_mode
+        check_task(demos, task.env_id, control_mode)
+        cfg = PolicyConfig.for_task(
+            task.name,
+            args.policy,
+            obs_dim=demos.obs_dim,
+            action_dim=demos.act_dim,
+            control_mode=control_mode,
+            buffer_size=args.buffer_size,
+            obs_horizon=args.obs_horizon,
+            pred_horizon=args.pred_horizon,
+            action_horizon=args.action_horizon,
+            down_dims=args.down_dims,
+            step_embed_dim=args.step_embed_dim,
+            prediction_type=args.prediction_type,
+        )
+        tcfg = TrainConfig(
+            iters=args.iters,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            warmup_steps=args.warmup_steps,
+            schedule=args.schedule,
+            p_linear=args.p_linear,
+            levels_per=args.levels_per,
+            seed=args.seed,
+            ckpt_every=args.ckpt_every,
+        )
+    except (ConfigError, DatasetError) as e:
+        print(f"rnrdp-train: error: {e}", file=sys.stderr)
+        return 2
+    data_info = {"data_file": str(args.data), "data_sha256": demos.sha256, "data_env_id": demos.env_id}
+    summary = train(
+        cfg,
+        tcfg,
+        demos.episodes,
+        args.out,
+        device=args.device,
+        resume=args.resume,
+        data_info=data_info,
+        progress=not args.no_progress,
+    )
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds")}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

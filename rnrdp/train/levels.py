@@ -1,0 +1,44 @@
+"""Noise levels for a training batch, as pure tensor functions.
+
+RNR-DP levels are per slot, ``(B, f)``:
+
+* ``linear``  -- ``[0, 1, ..., f-1]``, the relay buffer's inference layout;
+* ``random``  -- every slot uniform in ``[0, f)``;
+* ``mixture`` -- linear with probability ``p_linear`` (0.4), random otherwise.
+
+``per="sample"`` draws the choice for every sample (the paper's Algorithm 2);
+``per="batch"`` draws one level vector for the whole batch (the authors' release).
+Diffusion Policy uses one level per chunk, broadcast over its ``T_p`` slots.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def rnrdp_levels(
+    batch: int, f: int, schedule: str, p_linear: float, per: str, generator: torch.Generator | None = None
+) -> Tensor:
+    """``(batch, f)`` long levels."""
+    rows = batch if per == "sample" else 1
+    linear = torch.arange(f).expand(rows, f)
+    random = torch.randint(0, f, (rows, f), generator=generator)
+    if schedule == "linear":
+        levels = linear
+    elif schedule == "random":
+        levels = random
+    elif schedule == "mixture":
+        pick_linear = torch.rand(rows, 1, generator=generator) < p_linear
+        levels = torch.where(pick_linear, linear, random)
+    else:
+        raise ValueError(f"schedule must be mixture|linear|random, got {schedule!r}")
+    if per not in ("sample", "batch"):
+        raise ValueError(f"per must be sample|batch, got {per!r}")
+    return levels.expand(batch, f).clone()
+
+
+def dp_levels(batch: int, horizon: int, num_train_steps: int, generator: torch.Generator | None = None) -> Tensor:
+    """``(batch, T_p)`` long: one level per chunk."""
+    t = torch.randint(0, num_train_steps, (batch, 1), generator=generator)
+    return t.expand(batch, horizon).clone()

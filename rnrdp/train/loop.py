@@ -1,0 +1,269 @@
+"""The training loop: AdamW, warm-up + cosine LR, EMA, periodic checkpoints, resume, DDP.
+
+Launched plainly it trains on one device; under ``torchrun --nproc-per-node N`` the same
+call runs DistributedDataParallel (gloo on CPU, nccl on CUDA).  Every rank walks the same
+seeded index stream and takes its own shard of each global batch; rank 0 alone keeps the
+EMA and writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from rnrdp.checkpoint import Checkpoint, _atomic_torch_save, save_checkpoint
+from rnrdp.config import PolicyConfig, TrainConfig
+from rnrdp.normalizer import MinMaxNormalizer
+from rnrdp.policy import build_model
+from rnrdp.schedule import add_noise, make_schedule
+from rnrdp.train.ema import EMA
+from rnrdp.train.levels import dp_levels, rnrdp_levels
+from rnrdp.train.windows import EpisodeLike, build_windows
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> DistInfo:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def resolve_device(device: str, info: DistInfo) -> torch.device:
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError("--device cuda requested but CUDA is not available")
+        torch.cuda.set_device(info.local_rank)
+        return torch.device("cuda", info.local_rank)
+    return torch.device(device)
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up to 1 over ``warmup`` steps, then cosine decay to 0 at ``total``."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return max(0.0, 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+
+
+class IndexStream:
+    """Concatenated seeded permutations of ``range(n)``; identical on every rank."""
+
+    def __init__(self, n: int, seed: int):
+        self.n, self.seed = n, seed
+        self.epoch, self.pos = 0, 0
+        self._perm = self._make()
+
+    def _make(self) -> Tensor:
+        g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+        return torch.randperm(self.n, generator=g)
+
+    def take(self, k: int) -> Tensor:
+        out = []
+        while k > 0:
+            if self.pos == self.n:
+                self.epoch, self.pos = self.epoch + 1, 0
+                self._perm = self._make()
+            m = min(k, self.n - self.pos)
+            out.append(self._perm[self.pos : self.pos + m])
+            self.pos += m
+            k -= m
+        return torch.cat(out)
+
+    def state_dict(self) -> dict:
+        return {"epoch": self.epoch, "pos": self.pos}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.epoch, self.pos = int(d["epoch"]), int(d["pos"])
+        self._perm = self._make()
+
+
+def diffusion_loss(
+    model: nn.Module, cfg: PolicyConfig, tcfg: TrainConfig, schedule, obs: Tensor, actions: Tensor, gen: torch.Generator
+) -> Tensor:
+    """``obs (B, T_o, C_o)``, ``actions (B, L, C_a)``, both normalised -> scalar MSE loss."""
+    b, L = actions.shape[:2]
+    if cfg.kind == "rnrdp":
+        levels = rnrdp_levels(b, L, tcfg.schedule, tcfg.p_linear, tcfg.levels_per, gen)
+    else:
+        levels = dp_levels(b, L, cfg.num_train_steps, gen)
+    levels = levels.to(actions.device)
+    noise = torch.randn(actions.shape, generator=gen).to(actions.device)
+    noisy = add_noise(schedule, actions, noise, levels)
+    pred = model(noisy, levels, obs.flatten(1))
+    target = noise if cfg.prediction_type == "epsilon" else actions
+    return F.mse_loss(pred, target)
+
+
+def file_digest(path: str | Path | None) -> str | None:
+    if path is None or not Path(path).is_file():
+        return None
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def weights_digest(model: nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def resume_path(out: Path) -> Path:
+    return out.with_name(out.name + ".resume")
+
+
+def train(
+    cfg: PolicyConfig,
+    tcfg: TrainConfig,
+    episodes: Sequence[EpisodeLike],
+    out: str | Path,
+    *,
+    device: str = "auto",
+    resume: bool = False,
+    data_info: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train and write the EMA checkpoint to ``out``; returns a summary dict."""
+    out = Path(out)
+    info = init_distributed(device if device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = resolve_device(device, info)
+    torch.manual_seed(tcfg.seed)
+
+    win = build_windows(episodes, cfg)
+    obs_n = MinMaxNormalizer.fit(win.obs)
+    act_n = MinMaxNormalizer.fit(win.actions)
+    # Normalise the flat data once; windows are then pure gathers.
+    win.obs, win.actions = obs_n.normalize(win.obs), act_n.normalize(win.actions)
+
+    model = build_model(cfg).to(dev)
+    schedule = make_schedule(cfg.num_train_steps).to(dev)
+    opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, tcfg.warmup_steps, tcfg.iters))
+    ema = EMA(model, tcfg.ema_power, tcfg.ema_max_decay) if info.is_main else None
+    stream = IndexStream(len(win), tcfg.seed)
+    gen = torch.Generator().manual_seed(tcfg.seed * 1_000 + info.rank)
+    start, loss_avg, t_spent = 0, None, 0.0
+
+    rpath = resume_path(out)
+    if resume:
+        if not rpath.is_file():
+            raise FileNotFoundError(f"--resume: no training state at {rpath}")
+        st = torch.load(rpath, map_location="cpu", weights_only=True)
+        saved_cfg = PolicyConfig.from_dict(json.loads(st["config"]))
+        if saved_cfg != cfg:
+            raise ValueError(f"--resume: {rpath} was trained with a different config:\n{saved_cfg}\nvs\n{cfg}")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["lr_scheduler"])
+        stream.load_state_dict(st["stream"])
+        gen.set_state(st["generator"])
+        if ema is not None:
+            ema.load_state_dict(st["ema"])
+        start, loss_avg, t_spent = int(st["iter"]), st["loss_avg"], float(st["seconds"])
+
+    ddp_model: nn.Module = model
+    if info.world > 1:
+        ddp_model = nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+
+    if tcfg.batch_size % info.world:
+        raise ValueError(f"batch_size={tcfg.batch_size} must be divisible by the world size {info.world}")
+    local_batch = tcfg.batch_size // info.world
+
+    def provenance(it: int) -> dict[str, Any]:
+        return {
+            **(data_info or {}),
+            "iterations": it,
+            "final_loss": loss_avg,
+            "train_config": {k: v for k, v in asdict(tcfg).items() if k != "extra"},
+            "num_samples": len(win),
+            "num_episodes": len(episodes),
+            "world_size": info.world,
+            "train_seconds": round(t_spent, 1),
+            "torch": torch.__version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+
+    def save(it: int) -> None:
+        if not info.is_main:
+            return
+        save_checkpoint(out, Checkpoint(cfg, dict(ema.shadow), obs_n, act_n, provenance(it)))
+        _atomic_torch_save(
+            {
+                "config": cfg.to_json(),
+                "iter": it,
+                "loss_avg": loss_avg,
+                "seconds": t_spent,
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "lr_scheduler": sched.state_dict(),
+                "stream": stream.state_dict(),
+                "generator": gen.get_state(),
+                "ema": ema.state_dict(),
+            },
+            rpath,
+        )
+
+    bar = tqdm(
+        total=tcfg.iters, initial=start, disable=not (progress and info.is_main), desc=f"train {cfg.kind}", unit="it"
+    )
+    model.train()
+    t0 = time.perf_counter()
+    for it in range(start, tcfg.iters):
+        idx = stream.take(tcfg.batch_size)[info.rank :: info.world]
+        obs, actions = win.gather(idx[:local_batch])
+        loss = diffusion_loss(ddp_model, cfg, tcfg, schedule, obs.to(dev), actions.to(dev), gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if ema is not None:
+            ema.update(model)
+        lv = float(loss.detach())
+        loss_avg = lv if loss_avg is None else 0.98 * loss_avg + 0.02 * lv
+        if (it + 1) % tcfg.log_every == 0 or it + 1 == tcfg.iters:
+            bar.set_postfix(loss=f"{loss_avg:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
+        bar.update(1)
+        if tcfg.ckpt_every and (it + 1) % tcfg.ckpt_every == 0 and it + 1 < tcfg.iters:
+            t_spent += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            save(it + 1)
+    bar.close()
+    t_spent += time.perf_counter() - t0
+    save(tcfg.iters)
+    digest = weights_digest(model)
+    if info.world > 1:
+        print(f"[rank {info.rank}] final weights digest: {digest}", flush=True)
+        dist.barrier()
+        dist.destroy_process_group()
+    return {"out": str(out), "final_loss": loss_avg, "iterations": tcfg.iters, "seconds": t_spent, "digest": digest}
