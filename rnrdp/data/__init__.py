@@ -1,0 +1,74 @@
+"""Demonstration loaders: ManiSkill3 trajectories, Minari datasets, D4RL flat HDF5.
+
+``load_demos(path)`` looks at what the path holds and picks the loader:
+
+- a directory holding ``data/main_data.hdf5`` (or ``main_data.hdf5``): Minari;
+- an HDF5 file whose top-level groups are ``traj_N`` (or that has a ManiSkill
+  ``.json`` beside it): ManiSkill, with the sibling ``.json``;
+- an HDF5 file whose top-level groups are ``episode_N``: Minari;
+- an HDF5 file with top-level ``observations`` and ``actions``: D4RL flat.
+
+Anything else raises :class:`DatasetError` naming the file and the key it lacks.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .d4rl import is_d4rl_file, load_d4rl
+from .episodes import DatasetError, DemoSet, Episode, check_task, open_hdf5
+from .maniskill import json_path_for, load_maniskill
+from .minari import MAIN_DATA, is_minari_dir, load_minari
+
+__all__ = [
+    "DatasetError",
+    "DemoSet",
+    "Episode",
+    "check_task",
+    "detect_format",
+    "load_demos",
+    "load_d4rl",
+    "load_maniskill",
+    "load_minari",
+]
+
+
+def detect_format(path: str | Path) -> str:
+    """``"maniskill"``, ``"minari"`` or ``"d4rl"`` for what ``path`` holds; else DatasetError."""
+    p = Path(path)
+    if not p.exists():
+        raise DatasetError(f"{p}: no such file or directory")
+    if p.is_dir():
+        if is_minari_dir(p):
+            return "minari"
+        raise DatasetError(
+            f"{p}: key 'data/{MAIN_DATA}' is missing: a directory must be a Minari dataset; "
+            "pass a ManiSkill .h5 or a D4RL .hdf5 file directly"
+        )
+    with open_hdf5(p) as h5:
+        keys = list(h5.keys())
+        if any(k.startswith("traj_") for k in keys):
+            return "maniskill"
+        if any(k.startswith("episode_") for k in keys):
+            return "minari"
+        if is_d4rl_file(h5):
+            return "d4rl"
+    if json_path_for(p).is_file():
+        return "maniskill"  # e.g. a ManiSkill file with no episodes: its loader says so
+    if p.name == MAIN_DATA:
+        return "minari"
+    shown = ", ".join(keys[:8]) or "none"
+    raise DatasetError(
+        f"{p}: key 'traj_0' / 'episode_0' / 'observations' is missing: not a ManiSkill, "
+        f"Minari or D4RL file (top-level keys: {shown})"
+    )
+
+
+_LOADERS = {"maniskill": load_maniskill, "minari": load_minari, "d4rl": load_d4rl}
+
+
+def load_demos(path: str | Path, *, max_episodes: int | None = None) -> DemoSet:
+    """Load the demonstrations at ``path`` (format detected from the content)."""
+    if max_episodes is not None and max_episodes < 1:
+        raise ValueError(f"max_episodes must be >= 1 or None, got {max_episodes}")
+    return _LOADERS[detect_format(path)](path, max_episodes=max_episodes)

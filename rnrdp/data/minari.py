@@ -1,0 +1,141 @@
+"""Minari datasets (e.g. ``D4RL/relocate/human-v2``), read with h5py alone.
+
+What minari 0.5.4's HDF5 storage writes for a dataset ``NS/NAME-vK`` under
+``$MINARI_DATASETS_PATH``::
+
+    NS/NAME-vK/data/main_data.hdf5   groups episode_0, episode_1, ... each with
+                                     observations (T+1, C_o), actions (T, C_a),
+                                     rewards, terminations, truncations (T,),
+                                     optional infos/; attrs id, seed, total_steps
+    NS/NAME-vK/data/metadata.json    dataset metadata; "env_spec" is the env's
+                                     gymnasium EnvSpec as a JSON *string*
+                                     ("eval_env_spec" likewise)
+
+Minari before 0.5 kept the same metadata as attributes on ``main_data.hdf5``; both
+places are read.  Dict or tuple observation spaces are stored as groups and are
+refused: the policy needs one flat state vector.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import h5py
+
+from .episodes import DatasetError, DemoSet, Episode, open_hdf5, sha256_files, validate_array
+
+__all__ = ["MAIN_DATA", "METADATA", "resolve_minari_path", "is_minari_dir", "load_minari"]
+
+MAIN_DATA = "main_data.hdf5"
+METADATA = "metadata.json"
+_EPISODE_RE = re.compile(r"^episode_(\d+)$")
+
+
+def resolve_minari_path(path: str | Path) -> Path | None:
+    """The ``main_data.hdf5`` a dataset directory (or its ``data/``) holds, else None."""
+    p = Path(path)
+    for cand in (p / "data" / MAIN_DATA, p / MAIN_DATA):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def is_minari_dir(path: str | Path) -> bool:
+    return Path(path).is_dir() and resolve_minari_path(path) is not None
+
+
+def _env_id_from_spec(spec, where: str) -> str | None:
+    if spec is None:
+        return None
+    if isinstance(spec, bytes):
+        spec = spec.decode()
+    if isinstance(spec, str):
+        try:
+            spec = json.loads(spec)
+        except json.JSONDecodeError as exc:
+            raise DatasetError(f"{where}: key 'env_spec' is not valid JSON: {exc}") from exc
+    if spec is None:
+        return None
+    if not isinstance(spec, dict) or not isinstance(spec.get("id"), str):
+        raise DatasetError(f"{where}: key 'env_spec.id' is missing or not a string")
+    return spec["id"]
+
+
+def _read_env_id(h5_path: Path, h5: h5py.File) -> tuple[str | None, Path | None]:
+    """Env id from metadata.json beside the hdf5 (minari >= 0.5) or from file attrs."""
+    meta_path = h5_path.parent / METADATA
+    if meta_path.is_file():
+        try:
+            with open(meta_path) as f:
+                meta = json.load(f)
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DatasetError(f"{meta_path}: not valid JSON: {exc}") from exc
+        if not isinstance(meta, dict):
+            raise DatasetError(f"{meta_path}: top level must be an object with key 'env_spec'")
+        env_id = _env_id_from_spec(meta.get("env_spec"), str(meta_path))
+        if env_id is None:
+            env_id = _env_id_from_spec(meta.get("eval_env_spec"), str(meta_path))
+        return env_id, meta_path
+    env_id = _env_id_from_spec(h5.attrs.get("env_spec"), str(h5_path))
+    if env_id is None:
+        env_id = _env_id_from_spec(h5.attrs.get("eval_env_spec"), str(h5_path))
+    return env_id, None
+
+
+def load_minari(path: str | Path, *, max_episodes: int | None = None) -> DemoSet:
+    """Load a Minari dataset: its directory, its ``data/`` directory or ``main_data.hdf5``."""
+    p = Path(path)
+    if p.is_dir():
+        h5_path = resolve_minari_path(p)
+        if h5_path is None:
+            raise DatasetError(f"{p}: key 'data/{MAIN_DATA}' is missing: not a Minari dataset directory")
+    else:
+        h5_path = p
+    with open_hdf5(h5_path) as h5:
+        env_id, meta_path = _read_env_id(h5_path, h5)
+        numbered = []
+        for key in h5.keys():
+            m = _EPISODE_RE.match(key)
+            if m:
+                numbered.append((int(m.group(1)), key))
+        if not numbered:
+            raise DatasetError(f"{h5_path}: key 'episode_0' is missing: the file holds no episodes")
+        numbered.sort()
+        if max_episodes is not None:
+            numbered = numbered[: max(0, max_episodes)]
+        episodes = []
+        for _, key in numbered:
+            group = h5[key]
+            if not isinstance(group, h5py.Group):
+                raise DatasetError(f"{h5_path}: key {key!r} is not a group")
+            for sub in ("observations", "actions"):
+                if sub not in group:
+                    raise DatasetError(f"{h5_path}: key '{key}/{sub}' is missing")
+                if isinstance(group[sub], h5py.Group):
+                    raise DatasetError(
+                        f"{h5_path}: key '{key}/{sub}' is a group (dict/tuple space); a flat "
+                        "Box array is required"
+                    )
+            actions = validate_array(group["actions"], file=h5_path, key=f"{key}/actions")
+            obs = validate_array(
+                group["observations"], file=h5_path, key=f"{key}/observations",
+                rows=len(actions) + 1,
+            )
+            episodes.append(Episode(obs=obs, actions=actions))
+    if not episodes:
+        raise DatasetError(f"{h5_path}: key 'episode_*': no episodes to load (max_episodes={max_episodes})")
+    dims = {(e.obs.shape[1], e.actions.shape[1]) for e in episodes}
+    if len(dims) != 1:
+        raise DatasetError(
+            f"{h5_path}: key 'episode_*/observations|actions' dims differ between episodes: {sorted(dims)}"
+        )
+    files = [h5_path] + ([meta_path] if meta_path is not None else [])
+    return DemoSet(
+        episodes=tuple(episodes),
+        env_id=env_id,
+        control_mode=None,
+        source=str(h5_path),
+        sha256=sha256_files(files),
+    )

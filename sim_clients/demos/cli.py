@@ -1,0 +1,69 @@
+"""``rnrdp-demos``: make demonstration files for training.
+
+    rnrdp-demos maniskill --env StackCube --n 1000 --out data/stackcube
+    rnrdp-demos adroit ...
+
+Each subcommand lives in its own module with ``add_arguments(parser)`` and
+``run(args) -> int``; the adroit one is imported only when asked for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand -> (module, one-line help)
+SUBCOMMANDS = {
+    "maniskill": ("rnrdp_sim.demos.maniskill", "ManiSkill3 demos from ManiSkill's motion planner"),
+    "adroit": ("rnrdp_sim.demos.adroit", "Adroit hand demos"),
+}
+
+
+def _load(name: str):
+    module, _ = SUBCOMMANDS[name]
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name == module:
+            return None
+        raise
+
+
+def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, object | None]:
+    parser = argparse.ArgumentParser(prog="rnrdp-demos", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", metavar="{" + ",".join(SUBCOMMANDS) + "}")
+    # The subcommand is the first argument that is not an option (the top level has only -h).
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    module = None
+    for name, (_, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text)
+        # Only the chosen subcommand's module is imported, so a missing or heavy
+        # module for another subcommand costs nothing.
+        if name == chosen:
+            module = _load(name)
+            if module is not None:
+                module.add_arguments(p)
+    return parser, module
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, module = build_parser(argv)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    if chosen in SUBCOMMANDS and module is None:
+        print(
+            f"rnrdp-demos {chosen}: module {SUBCOMMANDS[chosen][0]} is not available "
+            f"(sim_clients/demos/{chosen}.py is missing from this install)",
+            file=sys.stderr,
+        )
+        return 2
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
