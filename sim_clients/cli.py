@@ -1,0 +1,270 @@
+"""``rnrdp-client``: run simulator episodes against a running ``rnrdp-serve``.
+
+    rnrdp-client --env Relocate --server http://127.0.0.1:8000 --episodes 100 --seed 0
+    rnrdp-client --env StackCube --server zenoh --realtime --rate 5 10 20 --out runs/sc
+    rnrdp-client --compare runs/a/report.json runs/b/report.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Sequence
+
+EXIT_USAGE = 2
+EXIT_UNAVAILABLE = 3  # simulator / assets / Vulkan / client library missing
+EXIT_MISMATCH = 4  # the served model does not fit the env
+EXIT_SERVER = 5  # server unreachable or failed mid-run
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rnrdp-client",
+        description="Run simulator episodes against a running rnrdp-serve, one action per observation, "
+        "and report success, latency and deadline misses.",
+    )
+    p.add_argument("--env", help="task short name (Relocate, Door, Pen, Hammer, PushT, RollBall, StackCube, "
+                   "StackCube-v0, TurnFaucet, PushChair) or a full env id")
+    p.add_argument("--server", default="http://127.0.0.1:8000",
+                   help="http://HOST:PORT, or zenoh / zenoh:ENDPOINT (e.g. zenoh:tcp/127.0.0.1:7447)")
+    p.add_argument("--model", default=None, help="served model name (default: the one that fits the env)")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i for the env and its policy session")
+    p.add_argument("--sessions", type=int, default=1, help="episodes run concurrently, one server session each")
+    p.add_argument("--realtime", action="store_true",
+                   help="step the env on the wall clock; a late action means the previous one is held")
+    p.add_argument("--rate", type=float, nargs="+", metavar="HZ",
+                   help="control rate(s) for --realtime (default: the env's, Adroit 100, ManiSkill 20)")
+    p.add_argument("--max-steps", type=int, default=None, help="override the episode length (quick runs)")
+    p.add_argument("--control-mode", default=None, help="override the env's control mode (ManiSkill)")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
+    p.add_argument("--out", default=None, help="output folder (default runs/client/ENV-MODEL-TRANSPORT-MODE-TIME)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--list-models", action="store_true", help="print the server's models and exit")
+    p.add_argument("--compare", nargs="+", metavar="REPORT", help="print reports (or run folders) side by side")
+    return p
+
+
+def _err(msg: str) -> None:
+    print(f"rnrdp-client: {msg}", file=sys.stderr, flush=True)
+
+
+def _server_error_message(server: str, e: BaseException) -> str:
+    s = f"{type(e).__name__}: {e}".strip()
+    hint = ""
+    if server.lower().startswith("http"):
+        hint = f"\nIs rnrdp-serve running with --http {re.sub(r'^https?://', '', server).rstrip('/')}?"
+    else:
+        hint = "\nIs rnrdp-serve running with --zenoh (and a --zenoh-listen endpoint this client can reach)?"
+    return f"cannot use the policy server at {server}: {s}{hint}"
+
+
+def _is_server_error(e: BaseException) -> bool:
+    mod = type(e).__module__ or ""
+    return (
+        isinstance(e, (ConnectionError, TimeoutError, OSError))
+        or mod.startswith(("rnrdp_client", "httpx", "httpcore", "zenoh"))
+    )
+
+
+def _slug(s: Any) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", str(s)).strip("-") or "x"
+
+
+def _progress(total: int, desc: str, disable: bool):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a declared dependency
+        return None
+    return tqdm(total=total, desc=desc, unit="ep", disable=disable, file=sys.stderr, dynamic_ncols=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    warnings.filterwarnings("ignore", message=r".*reward functions were updated.*")
+
+    if args.compare:
+        from rnrdp_sim.report import compare
+
+        try:
+            print(compare(args.compare))
+        except (OSError, ValueError, KeyError) as e:
+            _err(f"cannot compare: {e}")
+            return EXIT_USAGE
+        return 0
+
+    if args.list_models:
+        try:
+            from rnrdp_client import list_models
+        except ImportError as e:
+            _err(f"the client library is missing ({e}); install it with pip install -e '.[client]'")
+            return EXIT_UNAVAILABLE
+        try:
+            for m in list_models(args.server):
+                print({k: m.get(k) for k in ("name", "kind", "env_id", "control_mode", "obs_dim", "action_dim",
+                                             "nfe_per_action", "sampler")})
+        except Exception as e:  # noqa: BLE001
+            if not _is_server_error(e):
+                raise
+            _err(_server_error_message(args.server, e))
+            return EXIT_SERVER
+        return 0
+
+    if not args.env:
+        _err("--env is required (or --compare / --list-models)")
+        return EXIT_USAGE
+    for name in ("episodes", "sessions"):
+        if getattr(args, name) < 1:
+            _err(f"--{name} must be >= 1")
+            return EXIT_USAGE
+    if args.max_steps is not None and args.max_steps < 1:
+        _err("--max-steps must be >= 1")
+        return EXIT_USAGE
+    if args.rate and not args.realtime:
+        _err("--rate needs --realtime (lock-step runs judge replies against the env's own control rate)")
+        return EXIT_USAGE
+    if args.rate and any(r <= 0 for r in args.rate):
+        _err("--rate values must be > 0")
+        return EXIT_USAGE
+
+    from rnrdp_sim.check import ModelMismatch, choose_model, env_problems, mismatch_message
+    from rnrdp_sim.envs import EnvSpec, EnvUnavailable, make_env, resolve_env
+
+    try:
+        spec = resolve_env(args.env, control_mode=args.control_mode, max_episode_steps=args.max_steps)
+    except EnvUnavailable as e:
+        _err(str(e))
+        return EXIT_UNAVAILABLE
+
+    try:
+        from rnrdp_client import PolicyClient, list_models
+    except ImportError as e:
+        _err(f"the client library rnrdp_client is missing ({e}); install it with pip install -e '.[client]'")
+        return EXIT_UNAVAILABLE
+
+    # 1. Which model, and does its declared env fit?
+    try:
+        models = list_models(args.server)
+    except Exception as e:  # noqa: BLE001
+        if not _is_server_error(e):
+            raise
+        _err(_server_error_message(args.server, e))
+        return EXIT_SERVER
+    try:
+        meta = dict(choose_model(models, spec, args.model))
+    except ModelMismatch as e:
+        _err(str(e))
+        return EXIT_MISMATCH
+    if spec.control_mode is None and spec.family != "adroit" and meta.get("control_mode"):
+        spec = EnvSpec(**{**spec.__dict__, "control_mode": meta["control_mode"]})
+
+    # 2. Build the envs (one per concurrent session) and check the live dims.
+    n_workers = min(args.sessions, args.episodes)
+    envs: list = []
+    try:
+        try:
+            envs.append(make_env(spec))
+        except EnvUnavailable as e:
+            _err(str(e))
+            return EXIT_UNAVAILABLE
+        probs = env_problems(meta, envs[0])
+        if probs:
+            _err(mismatch_message(meta, envs[0].spec.env_id, probs))
+            return EXIT_MISMATCH
+        try:
+            while len(envs) < n_workers:
+                envs.append(make_env(spec))
+        except EnvUnavailable as e:
+            _err(str(e))
+            return EXIT_UNAVAILABLE
+        return _run(args, spec, meta, envs, PolicyClient, argv)
+    finally:
+        for env in envs:
+            try:
+                env.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> int:
+    from rnrdp_sim.report import RateRun, build_report, compare_rows, format_table, transport_of, write_outputs
+    from rnrdp_sim.runner import RunAborted, RunSpec, run_episodes
+
+    env0 = envs[0]
+    max_steps = args.max_steps or env0.max_episode_steps
+    rates = list(args.rate) if (args.realtime and args.rate) else [env0.control_hz]
+    model_name = meta.get("name")
+    seen_meta: dict[str, Any] = {}
+    meta_lock = threading.Lock()
+
+    def make_client(session: int, seed: int):
+        c = PolicyClient(args.server, model=model_name, seed=seed, timeout_s=args.timeout)
+        with meta_lock:
+            if not seen_meta:
+                try:
+                    seen_meta.update(dict(c.metadata))
+                except Exception:  # noqa: BLE001 - the /models entry is enough
+                    pass
+        return c
+
+    runs: list[RateRun] = []
+    for rate in rates:
+        deadline_ms = 1000.0 / rate
+        rs = RunSpec(episodes=args.episodes, seed=args.seed, max_steps=max_steps, sessions=args.sessions,
+                     realtime=args.realtime, rate_hz=rate, deadline_ms=deadline_ms, timeout_s=args.timeout)
+        mode = f"rt {rate:g}Hz" if args.realtime else "lock-step"
+        bar = _progress(args.episodes, f"{spec.name} {mode}", args.no_progress)
+        lock = threading.Lock()
+        tally = {"ok": 0, "n": 0}
+
+        def on_episode(r, bar=bar, lock=lock, tally=tally):
+            with lock:
+                tally["n"] += 1
+                tally["ok"] += int(r.success)
+                if bar is not None:
+                    bar.set_postfix(success=f"{tally['ok']}/{tally['n']}", refresh=False)
+                    bar.update(1)
+
+        t0 = time.perf_counter()
+        try:
+            eps = run_episodes(lambda: None, make_client, rs, envs=envs[: max(1, min(args.sessions, args.episodes))],
+                               on_episode=on_episode)
+        except RunAborted as e:
+            cause = e.__cause__ or e
+            _err(_server_error_message(args.server, cause) if _is_server_error(cause) else f"run aborted: {e}")
+            return EXIT_SERVER
+        except Exception as e:  # noqa: BLE001
+            if not _is_server_error(e):
+                raise
+            _err(_server_error_message(args.server, e))
+            return EXIT_SERVER
+        finally:
+            if bar is not None:
+                bar.close()
+        runs.append(RateRun(rate_hz=rate, deadline_ms=deadline_ms, episodes=eps, wall_s=time.perf_counter() - t0))
+
+    model_info = {**meta, **seen_meta}
+    env_info = env0.describe()
+    mode = "realtime" if args.realtime else "sync"
+    settings = {"episodes": args.episodes, "seed": args.seed, "sessions": args.sessions, "max_steps": max_steps,
+                "rates_hz": rates, "timeout_s": args.timeout, "realtime": args.realtime}
+    report = build_report(env=env_info, model=model_info, server=args.server, mode=mode, runs=runs,
+                          settings=settings, argv=list(argv) if argv is not None else sys.argv[1:])
+    out = Path(args.out) if args.out else Path("runs") / "client" / (
+        f"{_slug(spec.name)}-{_slug(model_name)}-{transport_of(args.server)}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}"
+    )
+    write_outputs(report, runs, out, plots=not args.no_plots)
+    header, rows = compare_rows([(out.name, report)])
+    print(format_table(header, rows))
+    print(f"report: {out / 'report.json'}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,432 @@
+"""Simulator adapters: the paper's short task names mapped to real envs, one small interface.
+
+Every adapter gives the runner the same thing: ``reset(seed) -> obs``, ``step(action) ->
+StepOut``, the obs/action dims, the control rate of the simulated robot, and the episode
+length from the paper's Table 7 (not the registry default).
+
+Three families:
+
+* ``adroit``      -- gymnasium-robotics (MuJoCo); needs only pip.
+* ``maniskill3``  -- mani-skill 3 / sapien 3; needs a Vulkan device even for state
+                     observations (Mesa 25 lavapipe on a GPU-less machine).
+* ``maniskill2``  -- mani-skill2 / sapien 2; sapien 2 and 3 cannot share one Python
+                     environment, and PushChair / TurnFaucet need PartNet-Mobility assets.
+
+When a simulator, its assets or its rendering device is missing, :class:`EnvUnavailable`
+carries a message saying what is missing and how to get it.  Nothing here imports torch:
+ManiSkill returns torch tensors, which are converted through the array protocol.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rnrdp.config import TASKS, TaskPreset
+
+
+class EnvUnavailable(RuntimeError):
+    """The simulator, its assets or its rendering device is missing; the message says what to do."""
+
+
+# ---------------------------------------------------------------------------- resolution
+
+ADROIT_IDS = {"AdroitHandRelocate-v1", "AdroitHandDoor-v1", "AdroitHandPen-v1", "AdroitHandHammer-v1"}
+MANISKILL2_IDS = {"StackCube-v0", "TurnFaucet-v0", "PushChair-v1"}
+# ManiSkill2 tasks whose models come from PartNet-Mobility, and the asset id of its downloader.
+MANISKILL2_ASSETS = {"TurnFaucet-v0": "partnet_mobility_faucet", "PushChair-v1": "partnet_mobility_chair"}
+
+ADROIT_HZ = 100.0  # frame_skip 5 x 2 ms
+MANISKILL_HZ = 20.0
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """Where a task lives and how it is run; resolved from a short name or a full env id."""
+
+    name: str  # short name (``Relocate``) or the env id when no preset exists
+    env_id: str
+    family: str  # adroit | maniskill3 | maniskill2
+    control_mode: str | None
+    max_episode_steps: int
+    control_hz: float
+    obs_dim: int | None = None  # expected (preset); the live env is authoritative
+    action_dim: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "env_id": self.env_id,
+            "family": self.family,
+            "control_mode": self.control_mode,
+            "max_episode_steps": self.max_episode_steps,
+            "control_hz": self.control_hz,
+        }
+
+
+def _family_of(env_id: str) -> str:
+    if env_id in ADROIT_IDS or env_id.startswith("AdroitHand"):
+        return "adroit"
+    if env_id in MANISKILL2_IDS or env_id.endswith("-v0"):
+        return "maniskill2"
+    return "maniskill3"
+
+
+def _from_preset(t: TaskPreset) -> EnvSpec:
+    fam = _family_of(t.env_id)
+    return EnvSpec(
+        name=t.name,
+        env_id=t.env_id,
+        family=fam,
+        control_mode=t.control_mode,
+        max_episode_steps=t.max_episode_steps,
+        control_hz=t.control_hz,
+        obs_dim=t.obs_dim,
+        action_dim=t.action_dim,
+    )
+
+
+def known_names() -> list[str]:
+    return [t.name for t in TASKS.values()]
+
+
+def resolve_env(name: str, control_mode: str | None = None, max_episode_steps: int | None = None) -> EnvSpec:
+    """``Relocate`` / ``AdroitHandRelocate-v1`` / ``StackCube`` / ``StackCube-v0`` / any ManiSkill3 id.
+
+    Short names and env ids of the paper's tasks get the paper's episode length and
+    control mode.  Other env ids are accepted: ``AdroitHand*`` runs on gymnasium-robotics,
+    ``*-v0`` on ManiSkill2, the rest on ManiSkill3 (episode length then comes from
+    ``max_episode_steps`` or, failing that, the registry).
+    """
+    key = name.strip().lower()
+    preset = TASKS.get(key)
+    if preset is None:
+        for t in TASKS.values():
+            if t.env_id.lower() == key:
+                preset = t
+                break
+    if preset is not None:
+        spec = _from_preset(preset)
+    else:
+        if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_\-]*-v\d+", name.strip()):
+            raise EnvUnavailable(
+                f"unknown environment {name!r}: use a short name ({', '.join(known_names())}) "
+                "or a full env id such as AdroitHandRelocate-v1 or PickCube-v1"
+            )
+        env_id = name.strip()
+        fam = _family_of(env_id)
+        spec = EnvSpec(
+            name=env_id,
+            env_id=env_id,
+            family=fam,
+            control_mode=None,  # the env's default; read back from the live env
+            max_episode_steps=0,  # 0: take the registry's, filled in when the env is made
+            control_hz=ADROIT_HZ if fam == "adroit" else MANISKILL_HZ,
+        )
+    changes: dict[str, Any] = {}
+    if control_mode is not None:
+        if spec.family == "adroit":
+            raise EnvUnavailable("Adroit envs have a single control mode (absolute joint positions); drop --control-mode")
+        changes["control_mode"] = control_mode
+    if max_episode_steps is not None:
+        changes["max_episode_steps"] = int(max_episode_steps)
+    if changes:
+        spec = EnvSpec(**{**spec.__dict__, **changes})
+    return spec
+
+
+# ---------------------------------------------------------------------------- adapters
+
+
+@dataclass
+class StepOut:
+    obs: np.ndarray
+    reward: float
+    terminated: bool
+    truncated: bool
+    success: bool
+
+
+def _to_numpy(x: Any) -> np.ndarray:
+    """numpy array from a numpy array or a (possibly CUDA) torch tensor, without importing torch."""
+    if hasattr(x, "detach"):
+        x = x.detach()
+    if hasattr(x, "cpu"):
+        x = x.cpu()
+    return np.asarray(x)
+
+
+def _scalar(x: Any) -> float:
+    return float(_to_numpy(x).reshape(-1)[0])
+
+
+def _flag(x: Any) -> bool:
+    return bool(_to_numpy(x).reshape(-1)[0])
+
+
+class SimEnv:
+    """Common interface of the adapters."""
+
+    spec: EnvSpec
+    obs_dim: int
+    action_dim: int
+    control_hz: float
+    max_episode_steps: int
+    action_low: np.ndarray
+    action_high: np.ndarray
+    control_mode: str | None = None  # as the live env reports it
+    success_key = "success"
+
+    def reset(self, seed: int) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def step(self, action: np.ndarray) -> StepOut:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:  # pragma: no cover - interface
+        pass
+
+    def clip(self, action: np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(action, dtype=np.float32).reshape(self.action_dim), self.action_low, self.action_high)
+
+    def describe(self) -> dict[str, Any]:
+        d = self.spec.to_dict()
+        d.update(
+            obs_dim=self.obs_dim,
+            action_dim=self.action_dim,
+            control_mode=self.control_mode,
+            control_hz=self.control_hz,
+            max_episode_steps=self.max_episode_steps,
+            success_key=self.success_key,
+        )
+        return d
+
+
+def _missing_module(mod: str) -> bool:
+    try:
+        return importlib.util.find_spec(mod) is None
+    except (ImportError, ValueError):
+        return True
+
+
+class AdroitEnv(SimEnv):
+    def __init__(self, spec: EnvSpec):
+        missing = [m for m in ("gymnasium", "gymnasium_robotics", "mujoco") if _missing_module(m)]
+        if missing:
+            raise EnvUnavailable(
+                f"{spec.name} ({spec.env_id}) runs on gymnasium-robotics, but {', '.join(missing)} "
+                "is not installed. Install the Adroit extra: pip install -e '.[adroit]' "
+                "(gymnasium, gymnasium-robotics, mujoco; pip only, no system packages)."
+            )
+        import gymnasium as gym
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        self.spec = spec
+        kwargs: dict[str, Any] = {}
+        if spec.max_episode_steps > 0:
+            # gymnasium-robotics registers 200 for every Adroit task; the paper's lengths differ.
+            kwargs["max_episode_steps"] = spec.max_episode_steps
+        try:
+            self._env = gym.make(spec.env_id, **kwargs)
+        except gym.error.Error as e:
+            raise EnvUnavailable(f"gymnasium-robotics cannot make {spec.env_id!r}: {e}") from None
+        u = self._env.unwrapped
+        self.control_hz = 1.0 / (float(u.frame_skip) * float(u.model.opt.timestep))
+        self.max_episode_steps = spec.max_episode_steps or int(self._env.spec.max_episode_steps or 200)
+        self.obs_dim = int(np.prod(self._env.observation_space.shape))
+        self.action_dim = int(np.prod(self._env.action_space.shape))
+        self.action_low = np.asarray(self._env.action_space.low, np.float32)
+        self.action_high = np.asarray(self._env.action_space.high, np.float32)
+
+    def reset(self, seed: int) -> np.ndarray:
+        obs, _ = self._env.reset(seed=int(seed))
+        return np.asarray(obs, np.float32).reshape(-1)
+
+    def step(self, action: np.ndarray) -> StepOut:
+        obs, r, term, trunc, info = self._env.step(self.clip(action).astype(np.float64))
+        return StepOut(
+            np.asarray(obs, np.float32).reshape(-1), float(r), bool(term), bool(trunc), bool(info.get("success", False))
+        )
+
+    def close(self) -> None:
+        self._env.close()
+
+
+_VULKAN_HINT = (
+    "ManiSkill3 (sapien 3) needs a Vulkan device even for state observations, and none was usable{why}. "
+    "On a machine without a GPU install Mesa 25 lavapipe: run scripts/setup.sh as root, or "
+    "apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1 vulkan-tools "
+    "(Debian bookworm's own Mesa 22 lacks VK_KHR_external_semaphore_fd). "
+    "Check with: vulkaninfo --summary (it should list 'llvmpipe'). "
+    "With a GPU, install its vendor's Vulkan driver instead."
+)
+
+
+def _looks_like_vulkan_error(e: BaseException) -> bool:
+    s = f"{type(e).__name__}: {e}".lower()
+    return any(k in s for k in ("vk::", "vulkan", "rendering device", "errorincompatibledriver", "errorinitializationfailed"))
+
+
+class ManiSkill3Env(SimEnv):
+    def __init__(self, spec: EnvSpec):
+        missing = [m for m in ("mani_skill", "sapien") if _missing_module(m)]
+        if missing:
+            raise EnvUnavailable(
+                f"{spec.name} ({spec.env_id}) runs on ManiSkill3, but {', '.join(missing)} is not installed. "
+                "Install the ManiSkill extra: pip install -e '.[maniskill]' (mani-skill==3.0.1, sapien 3), "
+                "and a Vulkan driver (scripts/setup.sh installs Mesa 25 lavapipe)."
+            )
+        import gymnasium as gym
+
+        try:
+            import mani_skill.envs  # noqa: F401 - registers the envs
+        except Exception as e:  # noqa: BLE001 - report, never a traceback
+            if _looks_like_vulkan_error(e):
+                raise EnvUnavailable(_VULKAN_HINT.format(why=f" ({e})")) from None
+            raise EnvUnavailable(f"importing ManiSkill3 failed: {type(e).__name__}: {e}") from None
+        self.spec = spec
+        if spec.env_id not in gym.registry:
+            raise EnvUnavailable(
+                f"ManiSkill3 {_installed_version('mani_skill')} has no env {spec.env_id!r}"
+                + (". ManiSkill2 ids end in -v0" if spec.env_id.endswith("-v0") else "")
+            )
+        kwargs: dict[str, Any] = dict(obs_mode="state", num_envs=1, sim_backend="cpu", render_mode=None)
+        if spec.control_mode:
+            kwargs["control_mode"] = spec.control_mode
+        if spec.max_episode_steps > 0:
+            kwargs["max_episode_steps"] = spec.max_episode_steps
+        try:
+            self._env = gym.make(spec.env_id, **kwargs)
+            self._env.reset(seed=0)
+        except Exception as e:  # noqa: BLE001
+            if _looks_like_vulkan_error(e):
+                raise EnvUnavailable(_VULKAN_HINT.format(why=f" ({type(e).__name__}: {e})")) from None
+            raise EnvUnavailable(f"ManiSkill3 cannot make {spec.env_id!r} with {kwargs}: {type(e).__name__}: {e}") from None
+        u = self._env.unwrapped
+        self.control_hz = float(getattr(u, "control_freq", None) or MANISKILL_HZ)
+        self.control_mode = getattr(u, "control_mode", None) or spec.control_mode
+        reg_steps = getattr(self._env.spec, "max_episode_steps", None) or getattr(u, "max_episode_steps", None)
+        self.max_episode_steps = spec.max_episode_steps or int(reg_steps or 100)
+        obs_shape = self._env.observation_space.shape
+        act_space = getattr(u, "single_action_space", None) or self._env.action_space
+        self.obs_dim = int(obs_shape[-1])
+        self.action_dim = int(np.prod(act_space.shape))
+        self.action_low = np.asarray(act_space.low, np.float32).reshape(-1)
+        self.action_high = np.asarray(act_space.high, np.float32).reshape(-1)
+
+    def reset(self, seed: int) -> np.ndarray:
+        obs, _ = self._env.reset(seed=int(seed))
+        return _to_numpy(obs).astype(np.float32).reshape(-1)
+
+    def step(self, action: np.ndarray) -> StepOut:
+        obs, r, term, trunc, info = self._env.step(self.clip(action).reshape(1, -1))
+        succ = info.get("success", False)
+        return StepOut(
+            _to_numpy(obs).astype(np.float32).reshape(-1), _scalar(r), _flag(term), _flag(trunc), _flag(succ)
+        )
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def _installed_version(dist: str) -> str:
+    try:
+        from importlib.metadata import version
+
+        return version(dist)
+    except Exception:  # noqa: BLE001
+        return "(installed)"
+
+
+def maniskill2_missing_message(spec: EnvSpec, what: str) -> str:
+    assets = MANISKILL2_ASSETS.get(spec.env_id)
+    lines = [
+        f"{spec.name} ({spec.env_id}) runs on ManiSkill2, and {what}.",
+        "ManiSkill2 needs sapien 2, which cannot share a Python environment with ManiSkill3's sapien 3, "
+        "so it lives in its own environment and extra:",
+        "  python3 -m venv .venv-ms2 && .venv-ms2/bin/pip install torch==2.13.0 && "
+        ".venv-ms2/bin/pip install -e '.[maniskill2]'",
+        "  .venv-ms2/bin/rnrdp-client --env " + spec.name + " ...",
+    ]
+    if assets:
+        lines.append(
+            f"{spec.env_id} also needs the PartNet-Mobility assets: "
+            f".venv-ms2/bin/python -m mani_skill2.utils.download_asset {assets} "
+            "(stored under $MS2_ASSET_DIR, default ./data)."
+        )
+    lines.append(
+        "sapien 2 renders through Vulkan too; Mesa 25 lavapipe is not enough for it "
+        "(ErrorExtensionNotPresent), so ManiSkill2 needs a machine with a GPU driver."
+    )
+    return "\n".join(lines)
+
+
+class ManiSkill2Env(SimEnv):
+    def __init__(self, spec: EnvSpec):
+        if _missing_module("mani_skill2"):
+            raise EnvUnavailable(maniskill2_missing_message(spec, "mani_skill2 is not installed in this environment"))
+        import gymnasium as gym
+
+        try:
+            import mani_skill2.envs  # noqa: F401 - registers the envs
+        except Exception as e:  # noqa: BLE001
+            raise EnvUnavailable(maniskill2_missing_message(spec, f"importing it failed ({type(e).__name__}: {e})")) from None
+        assets = MANISKILL2_ASSETS.get(spec.env_id)
+        if assets:
+            try:
+                from mani_skill2 import ASSET_DIR as _ad  # honours $MS2_ASSET_DIR
+
+                asset_dir = str(_ad)
+            except Exception:  # noqa: BLE001
+                asset_dir = os.environ.get("MS2_ASSET_DIR", "data")
+            if not os.path.isdir(os.path.join(asset_dir, "partnet_mobility")):
+                raise EnvUnavailable(
+                    maniskill2_missing_message(spec, f"its PartNet-Mobility assets are missing (no {asset_dir}/partnet_mobility)")
+                )
+        self.spec = spec
+        kwargs: dict[str, Any] = dict(obs_mode="state")
+        if spec.control_mode:
+            kwargs["control_mode"] = spec.control_mode
+        if spec.max_episode_steps > 0:
+            kwargs["max_episode_steps"] = spec.max_episode_steps
+        try:
+            self._env = gym.make(spec.env_id, **kwargs)
+            self._env.reset(seed=0)
+        except Exception as e:  # noqa: BLE001
+            hint = " Its renderer needs a Vulkan GPU driver." if _looks_like_vulkan_error(e) or "Extension" in str(e) else ""
+            raise EnvUnavailable(f"ManiSkill2 cannot make {spec.env_id!r}: {type(e).__name__}: {e}.{hint}") from None
+        u = self._env.unwrapped
+        self.control_hz = float(getattr(u, "control_freq", None) or MANISKILL_HZ)
+        self.control_mode = getattr(u, "control_mode", None) or spec.control_mode
+        self.max_episode_steps = spec.max_episode_steps or int(getattr(self._env.spec, "max_episode_steps", None) or 200)
+        self.obs_dim = int(np.prod(self._env.observation_space.shape))
+        self.action_dim = int(np.prod(self._env.action_space.shape))
+        self.action_low = np.asarray(self._env.action_space.low, np.float32).reshape(-1)
+        self.action_high = np.asarray(self._env.action_space.high, np.float32).reshape(-1)
+
+    def reset(self, seed: int) -> np.ndarray:
+        obs, _ = self._env.reset(seed=int(seed))
+        return _to_numpy(obs).astype(np.float32).reshape(-1)
+
+    def step(self, action: np.ndarray) -> StepOut:
+        obs, r, term, trunc, info = self._env.step(self.clip(action))
+        return StepOut(
+            _to_numpy(obs).astype(np.float32).reshape(-1), _scalar(r), _flag(term), _flag(trunc), bool(info.get("success", False))
+        )
+
+    def close(self) -> None:
+        self._env.close()
+
+
+_FAMILIES = {"adroit": AdroitEnv, "maniskill3": ManiSkill3Env, "maniskill2": ManiSkill2Env}
+
+
+def make_env(spec: EnvSpec) -> SimEnv:
+    """A live env for ``spec``; raises :class:`EnvUnavailable` with instructions when it cannot be made."""
+    return _FAMILIES[spec.family](spec)

@@ -1,0 +1,234 @@
+"""The JSON report, the per-step CSV, the plots, and ``--compare``'s side-by-side table."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from rnrdp_sim.metrics import EpisodeResult, summarize
+
+FORMAT = "rnrdp-client-report"
+VERSION = 1
+
+
+@dataclass
+class RateRun:
+    """The episodes of one control rate (lock-step runs have exactly one)."""
+
+    rate_hz: float
+    deadline_ms: float
+    episodes: list[EpisodeResult]
+    wall_s: float
+
+
+def transport_of(server: str) -> str:
+    return "zenoh" if server.strip().lower().startswith("zenoh") else "http"
+
+
+def build_report(
+    *,
+    env: dict[str, Any],
+    model: dict[str, Any],
+    server: str,
+    mode: str,
+    runs: Sequence[RateRun],
+    settings: dict[str, Any],
+    argv: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    out_runs = []
+    for r in runs:
+        s = summarize(r.episodes, r.deadline_ms)
+        s["wall_s"] = r.wall_s
+        out_runs.append(
+            {
+                "rate_hz": r.rate_hz,
+                "deadline_ms": r.deadline_ms,
+                "summary": s,
+                "episodes": [e.summary() for e in r.episodes],
+                "timeline_episode": r.episodes[0].index if r.episodes else None,
+                "timeline": r.episodes[0].timeline() if r.episodes else None,
+            }
+        )
+    head = out_runs[0]["summary"] if out_runs else {}
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "argv": list(argv) if argv is not None else None,
+        "env": env,
+        "model": model,
+        "policy_kind": model.get("kind"),
+        "server": server,
+        "transport": transport_of(server),
+        "mode": mode,
+        "settings": settings,
+        # The first (or only) rate's headline numbers, for a quick look.
+        "success_rate": head.get("success_rate"),
+        "success_ci95": head.get("success_ci95"),
+        "return_mean": head.get("return_mean"),
+        "latency_ms": head.get("latency_ms"),
+        "deadline_miss_rate": head.get("deadline_miss_rate"),
+        "nfe_per_action": head.get("nfe_per_action"),
+        "runs": out_runs,
+        "plots": {},
+    }
+
+
+def write_steps_csv(runs: Sequence[RateRun], path: Path) -> int:
+    cols = ["rate_hz", "episode", "seed", "session", "t", "rtt_ms", "queue_ms", "compute_ms", "nfe",
+            "deadline_met", "held", "warmup", "stale_ticks", "reward", "success"]
+    n = 0
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(cols)
+        for r in runs:
+            for e in r.episodes:
+                for s in e.steps:
+                    w.writerow([r.rate_hz, e.index, e.seed, e.session, s.t,
+                                "" if s.rtt_ms is None else f"{s.rtt_ms:.4f}",
+                                "" if s.queue_ms is None else f"{s.queue_ms:.4f}",
+                                "" if s.compute_ms is None else f"{s.compute_ms:.4f}",
+                                "" if s.nfe is None else f"{s.nfe:g}",
+                                int(s.deadline_met), int(s.held), int(s.warmup), s.stale_ticks,
+                                f"{s.reward:.6g}", int(s.success)])
+                    n += 1
+    return n
+
+
+def _json_default(o: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    return str(o)
+
+
+def _clean(o: Any) -> Any:
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    return o
+
+
+def write_outputs(report: dict[str, Any], runs: Sequence[RateRun], out_dir: Path, *, plots: bool = True) -> dict[str, Any]:
+    """Write report.json, steps.csv and the PNGs into ``out_dir``; returns the report."""
+    from rnrdp_sim import plots as P
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report["steps_csv"] = {"path": str(out_dir / "steps.csv"), "rows": write_steps_csv(runs, out_dir / "steps.csv")}
+    if plots and runs:
+        kind = report["model"].get("kind", "?")
+        name = report["model"].get("name", "?")
+        env = report["env"].get("name", report["env"].get("env_id"))
+        tr = report["transport"]
+        r0 = report["runs"][0]
+        if r0["timeline"] is not None:
+            mode = f"real-time {r0['rate_hz']:g} Hz" if report["mode"] == "realtime" else "lock-step"
+            report["plots"]["timeline"] = P.plot_timeline(
+                r0["timeline"], out_dir / "latency_timeline.png", deadline_ms=r0["deadline_ms"],
+                title=f"{env} / {name} ({kind}) over {tr}, {mode}: episode {r0['timeline_episode']} per-tick latency",
+            )
+            report["plots"]["timeline"]["episode"] = r0["timeline_episode"]
+        series = [(f"{r.rate_hz:g} Hz" if report["mode"] == "realtime" else f"{kind} / {tr}", [x for e in r.episodes for x in e.rtts])
+                  for r in runs]
+        report["plots"]["cdf"] = P.plot_cdf(
+            series, out_dir / "latency_cdf.png", deadlines_ms=[r.deadline_ms for r in runs],
+            title=f"{env} / {name} ({kind}) over {tr}: round-trip CDF",
+        )
+        if report["mode"] == "realtime" and len(runs) > 1:
+            rows = [{"rate_hz": r["rate_hz"], **r["summary"]} for r in report["runs"]]
+            report["plots"]["success_vs_rate"] = P.plot_success_vs_rate(
+                rows, out_dir / "success_vs_rate.png", title=f"{env} / {name} ({kind}) over {tr}: success vs control rate",
+            )
+    with open(out_dir / "report.json", "w") as fh:
+        json.dump(_clean(report), fh, indent=1, default=_json_default)
+        fh.write("\n")
+    return report
+
+
+# ---------------------------------------------------------------------------- compare
+
+
+def _fmt(v: Any, spec: str = ".2f") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return format(v, spec)
+    return str(v)
+
+
+def compare_rows(reports: Sequence[tuple[str, dict[str, Any]]]) -> tuple[list[str], list[list[str]]]:
+    """One column per (report, rate); one row per quantity."""
+    cols: list[str] = []
+    data: list[dict[str, str]] = []
+    for label, rep in reports:
+        for run in rep.get("runs", []):
+            s = run["summary"]
+            lat = s.get("latency_ms") or {}
+            lo, hi = s.get("success_ci95") or (None, None)
+            rate = f" @{run['rate_hz']:g}Hz" if rep.get("mode") == "realtime" else ""
+            cols.append(label + rate)
+            data.append(
+                {
+                    "env": str(rep.get("env", {}).get("name")),
+                    "model": str(rep.get("model", {}).get("name")),
+                    "policy kind": str(rep.get("policy_kind")),
+                    "transport": str(rep.get("transport")),
+                    "mode": str(rep.get("mode")) + rate,
+                    "episodes": _fmt(s.get("episodes")),
+                    "success rate": f"{_fmt(s.get('success_rate'), '.3f')} [{_fmt(lo, '.3f')}, {_fmt(hi, '.3f')}]",
+                    "return": f"{_fmt(s.get('return_mean'))} ± {_fmt(s.get('return_std'))}",
+                    "latency p50 ms": _fmt(lat.get("p50")),
+                    "latency p95 ms": _fmt(lat.get("p95")),
+                    "latency p99 ms": _fmt(lat.get("p99")),
+                    "latency max ms": _fmt(lat.get("max")),
+                    "deadline ms": _fmt(s.get("deadline_ms"), "g"),
+                    "deadline-miss rate": _fmt(s.get("deadline_miss_rate"), ".4f"),
+                    "NFEs / action": _fmt(s.get("nfe_per_action"), ".3g"),
+                    "first action ms": _fmt((s.get("first_action_ms") or {}).get("p50")),
+                }
+            )
+    rows = list(data[0].keys()) if data else []
+    table = [[r] + [d[r] for d in data] for r in rows]
+    return ["", *cols], table
+
+
+def format_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows)]
+    line = lambda cells: "  ".join(str(c).ljust(w) for c, w in zip(cells, widths)).rstrip()  # noqa: E731
+    out = [line(header), line(["-" * w for w in widths])]
+    out += [line(r) for r in rows]
+    return "\n".join(out)
+
+
+def load_report(path: str | Path) -> dict[str, Any]:
+    with open(path) as fh:
+        rep = json.load(fh)
+    if rep.get("format") != FORMAT:
+        raise ValueError(f"{path}: not an rnrdp-client report (no format={FORMAT!r})")
+    return rep
+
+
+def compare(paths: Sequence[str | Path]) -> str:
+    reps = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            p = p / "report.json"
+        label = p.parent.name if p.name == "report.json" else p.stem
+        reps.append((label, load_report(p)))
+    header, rows = compare_rows(reps)
+    return format_table(header, rows)

@@ -1,0 +1,387 @@
+"""Episode loops: lock-step (the sim waits for the policy) and real-time (it does not).
+
+Both loops take an env (:class:`rnrdp_sim.envs.SimEnv`) and a policy client with the
+``rnrdp_client.PolicyClient`` shape: ``act(obs) -> action``, ``last_timing`` and
+``close()``.  The first reply of an episode (RNR-DP's laddering warm-up, DP's first chunk)
+is taken before the control clock starts, as a robot waits for its policy before it
+moves; it is reported as ``first_action_ms`` and is not judged against the deadline.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from rnrdp_sim.envs import SimEnv
+from rnrdp_sim.metrics import EpisodeResult, StepRecord
+
+
+class Client(Protocol):  # the part of rnrdp_client.PolicyClient the loops use
+    last_timing: dict
+
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+    def close(self) -> None: ...
+
+
+ClientFactory = Callable[[int, int], Client]  # (session index, episode seed) -> a fresh session
+
+
+class RunAborted(RuntimeError):
+    """An episode could not go on (server gone, timeout, bad reply); the message says why."""
+
+
+def _timing(client: Client) -> dict[str, Any]:
+    t = getattr(client, "last_timing", None)
+    return t if isinstance(t, dict) else {}
+
+
+def _f(x: Any) -> float | None:
+    try:
+        return None if x is None else float(x)
+    except (TypeError, ValueError):
+        return None
+
+
+def _check_action(a: Any, dim: int) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float32).reshape(-1)
+    if a.shape != (dim,):
+        raise RunAborted(f"the server returned an action of shape {a.shape}, the env takes ({dim},)")
+    if not np.all(np.isfinite(a)):
+        raise RunAborted("the server returned a non-finite action")
+    return a
+
+
+def _timed_act(client: Client, obs: np.ndarray) -> tuple[np.ndarray, float, dict[str, Any]]:
+    t0 = time.perf_counter()
+    a = client.act(obs)
+    rtt = (time.perf_counter() - t0) * 1e3
+    return a, rtt, dict(_timing(client))
+
+
+# ---------------------------------------------------------------------------- lock-step
+
+
+def run_episode_sync(
+    env: SimEnv,
+    client: Client,
+    *,
+    index: int,
+    seed: int,
+    session: int,
+    max_steps: int,
+    deadline_ms: float,
+    stop: threading.Event | None = None,
+) -> EpisodeResult:
+    """Send the newest obs, wait for its action, apply it; the sim waits for the policy."""
+    obs = env.reset(seed)
+    res = EpisodeResult(index=index, seed=seed, session=session, success=False, ret=0.0, length=0, terminated=False)
+    res.session_id = getattr(client, "session_id", None)
+    for t in range(max_steps):
+        if stop is not None and stop.is_set():
+            break
+        a, rtt, tm = _timed_act(client, obs)
+        a = _check_action(a, env.action_dim)
+        res.requests += 1
+        warm = t == 0
+        if warm:
+            res.first_action_ms = rtt
+        out = env.step(a)
+        res.ret += out.reward
+        res.success = res.success or out.success
+        res.steps.append(
+            StepRecord(
+                t=t,
+                rtt_ms=rtt,
+                queue_ms=_f(tm.get("queue_ms")),
+                compute_ms=_f(tm.get("compute_ms")),
+                nfe=_f(tm.get("nfe")),
+                deadline_met=warm or rtt <= deadline_ms,
+                reward=out.reward,
+                success=out.success,
+                warmup=warm,
+            )
+        )
+        res.length = t + 1
+        obs = out.obs
+        if out.terminated or out.truncated:
+            res.terminated = out.terminated
+            break
+    return res
+
+
+# ---------------------------------------------------------------------------- real-time
+
+
+@dataclass
+class _Reply:
+    tick: int  # the tick whose obs this answers
+    action: np.ndarray | None
+    rtt_ms: float
+    timing: dict[str, Any]
+    arrived: float  # perf_counter
+    error: BaseException | None = None
+
+
+class _InFlight:
+    """One background thread holding at most one request in flight to the server."""
+
+    def __init__(self, client: Client):
+        self.client = client
+        self._req: queue.Queue = queue.Queue(maxsize=1)
+        self._rep: queue.Queue = queue.Queue(maxsize=1)
+        self.busy = False
+        self._thread = threading.Thread(target=self._loop, name="rnrdp-inflight", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            item = self._req.get()
+            if item is None:
+                return
+            tick, obs = item
+            try:
+                a, rtt, tm = _timed_act(self.client, obs)
+                self._rep.put(_Reply(tick, a, rtt, tm, time.perf_counter()))
+            except BaseException as e:  # noqa: BLE001 - handed to the control loop
+                self._rep.put(_Reply(tick, None, 0.0, {}, time.perf_counter(), e))
+
+    def submit(self, tick: int, obs: np.ndarray) -> None:
+        assert not self.busy
+        self.busy = True
+        self._req.put((tick, obs))
+
+    def poll(self, timeout: float | None = 0.0) -> _Reply | None:
+        if not self.busy:
+            return None
+        try:
+            r = self._rep.get(timeout=timeout) if timeout else self._rep.get_nowait()
+        except queue.Empty:
+            return None
+        self.busy = False
+        return r
+
+    def close(self, wait_s: float) -> None:
+        if self.busy:  # let the last reply land so the client is idle before it is closed
+            self.poll(timeout=wait_s)
+        self._req.put(None)
+        self._thread.join(timeout=wait_s)
+
+
+def _sleep_until(deadline: float) -> None:
+    # Coarse sleep, then a short spin: time.sleep alone overshoots by up to a millisecond.
+    while True:
+        left = deadline - time.perf_counter()
+        if left <= 0:
+            return
+        if left > 0.0015:
+            time.sleep(left - 0.001)
+        else:
+            time.sleep(0)
+
+
+def run_episode_realtime(
+    env: SimEnv,
+    client: Client,
+    *,
+    index: int,
+    seed: int,
+    session: int,
+    max_steps: int,
+    rate_hz: float,
+    timeout_s: float = 10.0,
+    stop: threading.Event | None = None,
+) -> EpisodeResult:
+    """The world does not wait: the env is stepped every ``1/rate_hz`` s of wall clock.
+
+    At each tick, if the reply to the request in flight has arrived its action is applied
+    (and the newest obs is sent); otherwise the previous action is applied again and the
+    tick counts as a deadline miss.  One request is in flight at a time, always carrying
+    the newest observation.
+    """
+    period = 1.0 / float(rate_hz)
+    obs = env.reset(seed)
+    res = EpisodeResult(index=index, seed=seed, session=session, success=False, ret=0.0, length=0, terminated=False)
+    res.session_id = getattr(client, "session_id", None)
+    fl = _InFlight(client)
+    try:
+        # Warm-up: the robot waits for its first action before the clock starts.
+        fl.submit(0, obs)
+        first = fl.poll(timeout=timeout_s)
+        if first is None:
+            raise RunAborted(f"no first action within {timeout_s:g} s")
+        if first.error is not None:
+            raise first.error
+        action = _check_action(first.action, env.action_dim)
+        res.requests += 1
+        res.first_action_ms = first.rtt_ms
+        pending: _Reply | None = first
+        next_tick = time.perf_counter()
+        last_sent = time.perf_counter()
+        for t in range(max_steps):
+            if stop is not None and stop.is_set():
+                break
+            if t > 0:
+                next_tick += period
+                now = time.perf_counter()
+                if now > next_tick + 0.2 * period:
+                    res.tick_overruns += 1  # the client could not keep the clock; re-anchor it
+                    next_tick = now
+                else:
+                    _sleep_until(next_tick)
+                pending = fl.poll()
+                if pending is None and fl.busy and time.perf_counter() - last_sent > timeout_s:
+                    raise RunAborted(f"no reply from the server within {timeout_s:g} s")
+            held = pending is None
+            stale = 0
+            if pending is not None:
+                if pending.error is not None:
+                    raise pending.error
+                action = _check_action(pending.action, env.action_dim)
+                stale = t - pending.tick  # 0: answered the obs of the tick just before
+                if stale > 0:
+                    res.late_replies += 1
+            out = env.step(action)
+            res.ret += out.reward
+            res.success = res.success or out.success
+            res.steps.append(
+                StepRecord(
+                    t=t,
+                    rtt_ms=None if held else pending.rtt_ms,
+                    queue_ms=None if held else _f(pending.timing.get("queue_ms")),
+                    compute_ms=None if held else _f(pending.timing.get("compute_ms")),
+                    nfe=None if held else _f(pending.timing.get("nfe")),
+                    deadline_met=not held,
+                    held=held,
+                    reward=out.reward,
+                    success=out.success,
+                    stale_ticks=max(stale, 0),
+                    warmup=t == 0,
+                )
+            )
+            res.length = t + 1
+            obs = out.obs
+            if out.terminated or out.truncated:
+                res.terminated = out.terminated
+                break
+            if not fl.busy:
+                fl.submit(t + 1, obs)  # answers the obs the next tick's action should act on
+                res.requests += 1
+                last_sent = time.perf_counter()
+    finally:
+        fl.close(wait_s=min(timeout_s, 5.0))
+    return res
+
+
+# ---------------------------------------------------------------------------- many episodes
+
+
+@dataclass
+class RunSpec:
+    episodes: int
+    seed: int
+    max_steps: int
+    sessions: int = 1
+    realtime: bool = False
+    rate_hz: float = 100.0
+    deadline_ms: float = 10.0
+    timeout_s: float = 10.0
+
+
+def run_episodes(
+    make_env: Callable[[], SimEnv],
+    make_client: ClientFactory,
+    spec: RunSpec,
+    *,
+    envs: Sequence[SimEnv] | None = None,
+    on_episode: Callable[[EpisodeResult], None] | None = None,
+) -> list[EpisodeResult]:
+    """``spec.episodes`` episodes over ``spec.sessions`` concurrent sessions (one thread,
+    one env and one server session each).  Episode ``i`` uses seed ``spec.seed + i`` for
+    both the env and its policy session, so a run is reproducible whatever the
+    concurrency.  Results come back in episode order.
+    """
+    n_workers = max(1, min(spec.sessions, spec.episodes))
+    own = envs is None
+    # Envs are made up front, one after the other: simulators are not all safe to build
+    # concurrently, and the build time should not eat into the first episode.
+    pool = list(envs) if envs is not None else [make_env() for _ in range(n_workers)]
+    if len(pool) < n_workers:
+        raise ValueError(f"need {n_workers} envs, got {len(pool)}")
+    todo: queue.Queue = queue.Queue()
+    for i in range(spec.episodes):
+        todo.put(i)
+    results: dict[int, EpisodeResult] = {}
+    errors: list[BaseException] = []
+    stop = threading.Event()
+    lock = threading.Lock()
+
+    def worker(w: int) -> None:
+        env = pool[w]
+        while not stop.is_set():
+            try:
+                i = todo.get_nowait()
+            except queue.Empty:
+                return
+            seed = spec.seed + i
+            client = None
+            try:
+                client = make_client(w, seed)
+                if spec.realtime:
+                    r = run_episode_realtime(
+                        env, client, index=i, seed=seed, session=w, max_steps=spec.max_steps,
+                        rate_hz=spec.rate_hz, timeout_s=spec.timeout_s, stop=stop,
+                    )
+                else:
+                    r = run_episode_sync(
+                        env, client, index=i, seed=seed, session=w, max_steps=spec.max_steps,
+                        deadline_ms=spec.deadline_ms, stop=stop,
+                    )
+            except BaseException as e:  # noqa: BLE001 - stop the run, report in the main thread
+                with lock:
+                    errors.append(e)
+                stop.set()
+                return
+            finally:
+                if client is not None:
+                    try:
+                        client.close()
+                    except Exception:  # noqa: BLE001
+                        pass
+            with lock:
+                results[i] = r
+            if on_episode is not None:
+                on_episode(r)
+
+    try:
+        if n_workers == 1:
+            worker(0)
+        else:
+            threads = [threading.Thread(target=worker, args=(w,), name=f"rnrdp-session-{w}") for w in range(n_workers)]
+            for th in threads:
+                th.start()
+            try:
+                for th in threads:
+                    while th.is_alive():
+                        th.join(timeout=0.2)
+            except KeyboardInterrupt:
+                stop.set()
+                raise
+    finally:
+        if own:
+            for env in pool:
+                try:
+                    env.close()
+                except Exception:  # noqa: BLE001
+                    pass
+    if errors:
+        e = errors[0]
+        if isinstance(e, (RunAborted, KeyboardInterrupt)):
+            raise e
+        raise RunAborted(f"{type(e).__name__}: {e}") from e
+    return [results[i] for i in sorted(results)]
