@@ -134,10 +134,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
 
     from rnrdp_sim.check import ModelMismatch, choose_model, env_problems, mismatch_message
-    from rnrdp_sim.envs import EnvSpec, EnvUnavailable, make_env, resolve_env
+    from rnrdp_sim.envs import EnvSpec, EnvUnavailable, check_available, make_env, resolve_env
 
     try:
         spec = resolve_env(args.env, control_mode=args.control_mode, max_episode_steps=args.max_steps)
+        check_available(spec)  # before the server is asked anything
     except EnvUnavailable as e:
         _err(str(e))
         return EXIT_UNAVAILABLE

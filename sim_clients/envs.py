@@ -216,13 +216,7 @@ def _missing_module(mod: str) -> bool:
 
 class AdroitEnv(SimEnv):
     def __init__(self, spec: EnvSpec):
-        missing = [m for m in ("gymnasium", "gymnasium_robotics", "mujoco") if _missing_module(m)]
-        if missing:
-            raise EnvUnavailable(
-                f"{spec.name} ({spec.env_id}) runs on gymnasium-robotics, but {', '.join(missing)} "
-                "is not installed. Install the Adroit extra: pip install -e '.[adroit]' "
-                "(gymnasium, gymnasium-robotics, mujoco; pip only, no system packages)."
-            )
+        _check_adroit(spec)
         import gymnasium as gym
         import gymnasium_robotics
 
@@ -275,13 +269,7 @@ def _looks_like_vulkan_error(e: BaseException) -> bool:
 
 class ManiSkill3Env(SimEnv):
     def __init__(self, spec: EnvSpec):
-        missing = [m for m in ("mani_skill", "sapien") if _missing_module(m)]
-        if missing:
-            raise EnvUnavailable(
-                f"{spec.name} ({spec.env_id}) runs on ManiSkill3, but {', '.join(missing)} is not installed. "
-                "Install the ManiSkill extra: pip install -e '.[maniskill]' (mani-skill==3.0.1, sapien 3), "
-                "and a Vulkan driver (scripts/setup.sh installs Mesa 25 lavapipe)."
-            )
+        _check_maniskill3(spec)
         import gymnasium as gym
 
         try:
@@ -350,8 +338,7 @@ def maniskill2_missing_message(spec: EnvSpec, what: str) -> str:
         f"{spec.name} ({spec.env_id}) runs on ManiSkill2, and {what}.",
         "ManiSkill2 needs sapien 2, which cannot share a Python environment with ManiSkill3's sapien 3, "
         "so it lives in its own environment and extra:",
-        "  python3 -m venv .venv-ms2 && .venv-ms2/bin/pip install torch==2.13.0 && "
-        ".venv-ms2/bin/pip install -e '.[maniskill2]'",
+        "  python3 -m venv .venv-ms2 && .venv-ms2/bin/pip install -e '.[maniskill2]'",
         "  .venv-ms2/bin/rnrdp-client --env " + spec.name + " ...",
     ]
     if assets:
@@ -369,8 +356,7 @@ def maniskill2_missing_message(spec: EnvSpec, what: str) -> str:
 
 class ManiSkill2Env(SimEnv):
     def __init__(self, spec: EnvSpec):
-        if _missing_module("mani_skill2"):
-            raise EnvUnavailable(maniskill2_missing_message(spec, "mani_skill2 is not installed in this environment"))
+        _check_maniskill2(spec)
         import gymnasium as gym
 
         try:
@@ -425,6 +411,39 @@ class ManiSkill2Env(SimEnv):
 
 
 _FAMILIES = {"adroit": AdroitEnv, "maniskill3": ManiSkill3Env, "maniskill2": ManiSkill2Env}
+
+
+def _check_adroit(spec: EnvSpec) -> None:
+    missing = [m for m in ("gymnasium", "gymnasium_robotics", "mujoco") if _missing_module(m)]
+    if missing:
+        raise EnvUnavailable(
+            f"{spec.name} ({spec.env_id}) runs on gymnasium-robotics, but {', '.join(missing)} "
+            "is not installed. Install the Adroit extra: pip install -e '.[adroit]' "
+            "(gymnasium, gymnasium-robotics, mujoco; pip only, no system packages)."
+        )
+
+
+def _check_maniskill3(spec: EnvSpec) -> None:
+    missing = [m for m in ("mani_skill", "sapien") if _missing_module(m)]
+    if missing:
+        raise EnvUnavailable(
+            f"{spec.name} ({spec.env_id}) runs on ManiSkill3, but {', '.join(missing)} is not installed. "
+            "Install the ManiSkill extra: pip install -e '.[maniskill]' (mani-skill==3.0.1, sapien 3), "
+            "and a Vulkan driver (scripts/setup.sh installs Mesa 25 lavapipe)."
+        )
+
+
+def _check_maniskill2(spec: EnvSpec) -> None:
+    if _missing_module("mani_skill2"):
+        raise EnvUnavailable(maniskill2_missing_message(spec, "mani_skill2 is not installed in this environment"))
+
+
+def check_available(spec: EnvSpec) -> None:
+    """Cheap check (no simulator built) that the env's simulator is installed.
+
+    Missing rendering devices and assets are found when the env is made.
+    """
+    {"adroit": _check_adroit, "maniskill3": _check_maniskill3, "maniskill2": _check_maniskill2}[spec.family](spec)
 
 
 def make_env(spec: EnvSpec) -> SimEnv:
