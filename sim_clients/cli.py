@@ -149,31 +149,42 @@ def main(argv: Sequence[str] | None = None) -> int:
         _err(f"the client library rnrdp_client is missing ({e}); install it with pip install -e '.[client]'")
         return EXIT_UNAVAILABLE
 
-    # 1. Which model, and does its declared env fit?
-    try:
-        models = list_models(args.server)
-    except Exception as e:  # noqa: BLE001
-        if not _is_server_error(e):
-            raise
-        _err(_server_error_message(args.server, e))
-        return EXIT_SERVER
-    try:
-        meta = dict(choose_model(models, spec, args.model))
-    except ModelMismatch as e:
-        _err(str(e))
-        return EXIT_MISMATCH
-    if spec.control_mode is None and spec.family != "adroit" and meta.get("control_mode"):
-        spec = EnvSpec(**{**spec.__dict__, "control_mode": meta["control_mode"]})
-
-    # 2. Build the envs (one per concurrent session) and check the live dims.
     n_workers = min(args.sessions, args.episodes)
     envs: list = []
     try:
+        # 1. The simulator first (a missing Vulkan device or asset is reported whatever the
+        #    server's state), unless the env's control mode is to come from the model.
+        early = spec.family == "adroit" or spec.control_mode is not None
+        if early:
+            try:
+                envs.append(make_env(spec))
+            except EnvUnavailable as e:
+                _err(str(e))
+                return EXIT_UNAVAILABLE
+
+        # 2. Which model, and does its declared env fit?
         try:
-            envs.append(make_env(spec))
-        except EnvUnavailable as e:
+            models = list_models(args.server)
+        except Exception as e:  # noqa: BLE001
+            if not _is_server_error(e):
+                raise
+            _err(_server_error_message(args.server, e))
+            return EXIT_SERVER
+        try:
+            meta = dict(choose_model(models, spec, args.model))
+        except ModelMismatch as e:
             _err(str(e))
-            return EXIT_UNAVAILABLE
+            return EXIT_MISMATCH
+        if not early:
+            if meta.get("control_mode"):
+                spec = EnvSpec(**{**spec.__dict__, "control_mode": meta["control_mode"]})
+            try:
+                envs.append(make_env(spec))
+            except EnvUnavailable as e:
+                _err(str(e))
+                return EXIT_UNAVAILABLE
+
+        # 3. The live env's dims against the model's, then one env per concurrent session.
         probs = env_problems(meta, envs[0])
         if probs:
             _err(mismatch_message(meta, envs[0].spec.env_id, probs))

@@ -145,6 +145,7 @@ def summarize(episodes: Sequence[EpisodeResult], deadline_ms: float) -> dict[str
     misses = sum(1 for s in steps if not s.deadline_met)
     held = sum(1 for s in steps if s.held)
     nfes = [s.nfe for s in steps if s.nfe is not None]
+    all_nfes = [s.nfe for s in all_steps if s.nfe is not None]
     sessions: dict[int, list[float]] = {}
     for e in episodes:
         sessions.setdefault(e.session, []).extend(e.rtts)
@@ -165,7 +166,10 @@ def summarize(episodes: Sequence[EpisodeResult], deadline_ms: float) -> dict[str
         "held_actions": held,
         "late_replies": sum(e.late_replies for e in episodes),
         "tick_overruns": sum(e.tick_overruns for e in episodes),
+        # Steady state (the warm-up reply excluded: RNR-DP's laddering is a one-off) ...
         "nfe_per_action": float(np.mean(nfes)) if nfes else None,
+        # ... and counting every network evaluation the episodes cost.
+        "nfe_per_action_incl_warmup": (float(np.mean(all_nfes)) if all_nfes else None),
         "latency_ms": latency_stats(r for e in episodes for r in e.rtts),
         "queue_ms": latency_stats(s.queue_ms for s in steps if s.queue_ms is not None),
         "compute_ms": latency_stats(s.compute_ms for s in steps if s.compute_ms is not None),
