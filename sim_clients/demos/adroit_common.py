@@ -61,7 +61,7 @@ class KinematicIK:
     """
 
     def __init__(self, model, site: str, body: str, dofs, q_nominal=None,
-                 w_rot: float = 0.3, w_null: float = 0.02, damping: float = 1e-3):
+                 w_rot: float = 0.3, w_null=0.02, damping: float = 1e-3):
         self.m = model
         self.d = mujoco.MjData(model)
         self.site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
@@ -103,8 +103,9 @@ class KinematicIK:
                 e = ep
             # Null-space pull toward the nominal posture as extra weighted rows.
             qd = q[self.dofs]
-            J = np.vstack([J, self.w_null * np.eye(n)])
-            e = np.concatenate([e, self.w_null * (self.q_nom - qd)])
+            w_null = np.broadcast_to(np.asarray(self.w_null, dtype=float), (n,))
+            J = np.vstack([J, np.diag(w_null)])
+            e = np.concatenate([e, w_null * (self.q_nom - qd)])
             # Joints pinned at a limit and pushed outward are dropped and the
             # step re-solved with the rest (a small active-set loop).
             free = np.ones(n, dtype=bool)

@@ -1,6 +1,6 @@
-"""The scripted Adroit Relocate expert and its Minari dataset writer.
+"""The scripted Adroit experts (Relocate, Door) and their Minari dataset writer.
 
-Fast (a few 400-step episodes, about 0.5 s each on one core).
+Fast (a few 300/400-step episodes, about 0.3-0.5 s each on one core).
 """
 
 import argparse
@@ -43,6 +43,16 @@ def test_relocate_expert_succeeds_and_is_deterministic():
     assert np.all(np.abs(acts) <= 1.0)
     # smooth enough to imitate: no large jumps between consecutive actions
     assert np.abs(np.diff(acts, axis=0)).max() < 0.15
+
+
+def test_door_expert_one_episode():
+    from rnrdp_sim.demos.adroit_door import DoorExpert
+
+    env = adroit.make_task_env("Door")
+    ep = adroit.rollout(env, DoorExpert(env), seed=1)
+    assert ep.success and len(ep.actions) == 300
+    assert np.stack(ep.observations).shape == (301, 39)
+    assert np.stack(ep.actions).shape == (300, 28)
 
 
 def test_only_successful_episodes_are_written(tmp_path):
