@@ -61,6 +61,11 @@ TASKS: dict[str, TaskPreset] = {
 }
 
 
+def custom_task(name: str, env_id: str, control_mode: str | None = None, pad_mode: str = "repeat") -> TaskPreset:
+    """A task outside the paper's tables: your own env, with mid-range defaults (f = 32)."""
+    return TaskPreset(name, env_id, control_mode, None, None, 200, 32, 8, pad_mode, 20.0)
+
+
 def get_task(name: str) -> TaskPreset:
     """Look a task up by short name (``Relocate``) or env id (``AdroitHandRelocate-v1``)."""
     key = name.lower()
@@ -154,9 +159,12 @@ class PolicyConfig:
         return cls(**d)
 
     @classmethod
-    def for_task(cls, task: str, kind: str, obs_dim: int | None = None, action_dim: int | None = None, **overrides: Any):
-        """Preset for a paper task; dims default to the preset's and every field can be overridden."""
-        t = get_task(task)
+    def for_task(
+        cls, task: "str | TaskPreset", kind: str, obs_dim: int | None = None, action_dim: int | None = None, **overrides: Any
+    ):
+        """Preset for a paper task (or a :func:`custom_task`); dims default to the preset's and
+        every field can be overridden."""
+        t = task if isinstance(task, TaskPreset) else get_task(task)
         obs_dim = obs_dim if obs_dim is not None else t.obs_dim
         action_dim = action_dim if action_dim is not None else t.action_dim
         if obs_dim is None or action_dim is None:

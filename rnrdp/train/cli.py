@@ -13,13 +13,14 @@ import json
 import os
 import sys
 
-from rnrdp.config import ConfigError, PolicyConfig, TrainConfig, get_task
+from rnrdp.config import ConfigError, PolicyConfig, TrainConfig, custom_task, get_task
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="rnrdp-train", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--data", required=True, help="ManiSkill .h5 (+ .json), Minari dataset dir/.hdf5, or D4RL-style .hdf5")
     p.add_argument("--task", required=True, help="paper task short name (Relocate, StackCube, ...) or env id")
+    p.add_argument("--env-id", help="for a task outside the paper's tables: its env id (the task name is then free)")
     p.add_argument("--policy", choices=["rnrdp", "dp"], default="rnrdp")
     p.add_argument("--out", required=True, help="checkpoint path to write (e.g. relocate.pt)")
     p.add_argument("--iters", type=int, default=10_000)
@@ -54,12 +55,12 @@ def main(argv: list[str] | None = None) -> int:
     from rnrdp.train.loop import train
 
     try:
-        task = get_task(args.task)
+        task = custom_task(args.task, args.env_id) if args.env_id else get_task(args.task)
         demos = load_demos(args.data, max_episodes=args.max_episodes)
         control_mode = args.control_mode or task.control_mode
         check_task(demos, task.env_id, control_mode)
         cfg = PolicyConfig.for_task(
-            task.name,
+            task,
             args.policy,
             obs_dim=demos.obs_dim,
             action_dim=demos.act_dim,

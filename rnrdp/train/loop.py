@@ -174,6 +174,7 @@ def train(
     stream = IndexStream(len(win), tcfg.seed)
     gen = torch.Generator().manual_seed(tcfg.seed * 1_000 + info.rank)
     start, loss_avg, t_spent = 0, None, 0.0
+    losses: list[float] = []
 
     rpath = resume_path(out)
     if resume:
@@ -250,6 +251,7 @@ def train(
         if ema is not None:
             ema.update(model)
         lv = float(loss.detach())
+        losses.append(lv)
         loss_avg = lv if loss_avg is None else 0.98 * loss_avg + 0.02 * lv
         if (it + 1) % tcfg.log_every == 0 or it + 1 == tcfg.iters:
             bar.set_postfix(loss=f"{loss_avg:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
@@ -266,4 +268,11 @@ def train(
         print(f"[rank {info.rank}] final weights digest: {digest}", flush=True)
         dist.barrier()
         dist.destroy_process_group()
-    return {"out": str(out), "final_loss": loss_avg, "iterations": tcfg.iters, "seconds": t_spent, "digest": digest}
+    return {
+        "out": str(out),
+        "final_loss": loss_avg,
+        "iterations": tcfg.iters,
+        "seconds": t_spent,
+        "digest": digest,
+        "losses": losses,
+    }
