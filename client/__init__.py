@@ -1,0 +1,31 @@
+"""rnrdp_client: a thin client of the rnrdp policy server (numpy + msgpack; zenoh for Zenoh).
+
+Never imports torch.  See :mod:`rnrdp_client.client` for usage, :mod:`rnrdp_client.wire`
+for the wire format and :mod:`rnrdp_client.protocol` for routes, key expressions and
+error codes.
+"""
+
+from rnrdp_client.client import PolicyClient, list_models
+from rnrdp_client.errors import (
+    BadRequest,
+    ModelNotFound,
+    RnrdpError,
+    ServerError,
+    ServerReplyError,
+    ServerUnavailable,
+    SessionBusy,
+    SessionLost,
+)
+
+__all__ = [
+    "PolicyClient",
+    "list_models",
+    "RnrdpError",
+    "ServerUnavailable",
+    "ServerReplyError",
+    "BadRequest",
+    "ModelNotFound",
+    "SessionBusy",
+    "SessionLost",
+    "ServerError",
+]

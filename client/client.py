@@ -1,0 +1,530 @@
+"""``PolicyClient``: one control session on an rnrdp policy server, over HTTP or Zenoh.
+
+Needs numpy and msgpack (plus zenoh for Zenoh servers) -- never torch.  HTTP uses the
+standard library's ``http.client`` with a kept-alive connection: on loopback it costs
+about a third of a generic HTTP client per request.
+
+::
+
+    from rnrdp_client import PolicyClient
+    with PolicyClient("http://127.0.0.1:8000", model="relocate-rnrdp", seed=0) as pc:
+        pc.create(first_obs=obs)          # optional: ladder before the loop starts
+        while not done:
+            action = pc.act(obs)          # (action_dim,) float32
+            print(pc.last_timing)         # rtt_ms, queue_ms, compute_ms, nfe, step, ...
+        pc.reset()                        # next episode
+
+Server strings: ``http://HOST:PORT`` (or https), ``zenoh`` (Zenoh defaults: peer mode,
+multicast scouting) and ``zenoh:ENDPOINT[,ENDPOINT...]`` (connect there, scouting off),
+e.g. ``zenoh:tcp/127.0.0.1:7447``; ``zenoh_mode="client"`` talks through a router.
+"""
+
+from __future__ import annotations
+
+import http.client
+import socket
+import threading
+import time
+import uuid
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from rnrdp_client import wire
+from rnrdp_client.errors import (
+    BadRequest,
+    ModelNotFound,
+    RnrdpError,
+    ServerReplyError,
+    ServerUnavailable,
+    SessionLost,
+    from_reply,
+)
+from rnrdp_client.protocol import DEFAULT_PREFIX, key_create, key_healthz, key_models, key_session, valid_id
+
+__all__ = ["PolicyClient", "list_models", "connect"]
+
+
+# -- transports ----------------------------------------------------------------------------
+def _error_of(status: int, data: bytes, ctype: str | None, url: str) -> ServerReplyError:
+    body: Any = None
+    try:
+        if ctype and "json" in ctype:
+            body = wire.decode_json(data)
+        elif data:
+            body = wire.decode(data)
+    except wire.WireError:
+        body = None
+    err = body.get("error") if isinstance(body, dict) else None
+    if isinstance(err, dict):
+        return from_reply(int(err.get("status", status)), err.get("code"), str(err.get("message", "")), url)
+    text = data[:200].decode("utf-8", "replace") if data else ""
+    return from_reply(status, None, f"HTTP {status}: {text}", url)
+
+
+class HttpTransport:
+    """Requests over one kept-alive HTTP/1.1 connection (reconnects when it drops)."""
+
+    _HEADERS = {"Content-Type": wire.MSGPACK, "Accept": wire.MSGPACK}
+
+    def __init__(self, url: str, timeout_s: float):
+        u = urlsplit(url)
+        if u.scheme not in ("http", "https") or not u.hostname:
+            raise ValueError(f"not an HTTP server URL: {url!r}")
+        self.url = url.rstrip("/")
+        self.https = u.scheme == "https"
+        self.host = u.hostname
+        self.port = u.port or (443 if self.https else 80)
+        self.base = u.path.rstrip("/")
+        self.timeout_s = timeout_s
+        self._conn: http.client.HTTPConnection | None = None
+
+    def _new_conn(self) -> http.client.HTTPConnection:
+        cls = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
+        conn = cls(self.host, self.port, timeout=self.timeout_s)
+        conn.connect()
+        try:
+            conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError:
+            pass
+        return conn
+
+    def _drop(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except OSError:
+                pass
+            self._conn = None
+
+    def request(self, method: str, path: str, msg: Any = None) -> Any:
+        body = wire.encode(msg) if msg is not None else None
+        status, data, ctype = self._roundtrip(method, path, body)
+        if status >= 400:
+            raise _error_of(status, data, ctype, self.url)
+        if not data:
+            return None
+        try:
+            return wire.decode_json(data) if ctype and "json" in ctype else wire.decode(data)
+        except wire.WireError as e:
+            raise RnrdpError(f"{self.url}{path}: undecodable reply: {e}") from None
+
+    def _roundtrip(self, method: str, path: str, body: bytes | None) -> tuple[int, bytes, str | None]:
+        for attempt in (0, 1):
+            reused = self._conn is not None
+            try:
+                if self._conn is None:
+                    self._conn = self._new_conn()
+                conn = self._conn
+                conn.request(method, self.base + path, body=body, headers=self._HEADERS)
+                resp = conn.getresponse()
+                data = resp.read()
+                if resp.will_close:
+                    self._drop()
+                return resp.status, data, resp.getheader("content-type")
+            except ConnectionRefusedError:
+                self._drop()
+                raise ServerUnavailable(self.url, "connection refused") from None
+            except socket.timeout:
+                self._drop()
+                raise ServerUnavailable(self.url, f"no reply within {self.timeout_s:g} s") from None
+            except (http.client.RemoteDisconnected, BrokenPipeError, ConnectionResetError, ConnectionAbortedError) as e:
+                # a kept-alive connection the server closed meanwhile: one retry on a new one
+                self._drop()
+                if reused and attempt == 0:
+                    continue
+                raise ServerUnavailable(self.url, f"connection lost ({type(e).__name__})") from None
+            except (OSError, http.client.HTTPException) as e:
+                self._drop()
+                raise ServerUnavailable(self.url, f"{type(e).__name__}: {e}") from None
+        raise ServerUnavailable(self.url, "connection lost")  # pragma: no cover
+
+    # API
+    def models(self) -> list[dict]:
+        return self.request("GET", "/models")["models"]
+
+    def health(self) -> dict:
+        return self.request("GET", "/healthz")
+
+    def act(self, model: str, sid: str, msg: dict) -> dict:
+        return self.request("POST", f"/session/{sid}/act", msg)
+
+    def create(self, model: str, msg: dict) -> dict:
+        return self.request("POST", "/session", msg)
+
+    def reset(self, model: str, sid: str, msg: dict) -> dict:
+        return self.request("POST", f"/session/{sid}/reset", msg)
+
+    def get(self, model: str, sid: str) -> dict:
+        return self.request("GET", f"/session/{sid}")
+
+    def delete(self, model: str, sid: str) -> dict:
+        return self.request("DELETE", f"/session/{sid}")
+
+    def close(self) -> None:
+        self._drop()
+
+
+class ZenohTransport:
+    """Queries to the server's queryables (see :mod:`rnrdp_client.protocol`)."""
+
+    def __init__(
+        self,
+        endpoints: list[str],
+        timeout_s: float,
+        mode: str = "peer",
+        prefix: str = DEFAULT_PREFIX,
+        multicast_scouting: bool | None = None,
+        config_file: str | None = None,
+    ):
+        import json
+
+        import zenoh
+
+        self._zenoh = zenoh
+        self.timeout_s = timeout_s
+        self.prefix = prefix.strip("/")
+        self.url = "zenoh:" + ",".join(endpoints) if endpoints else "zenoh"
+        conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        if endpoints:
+            conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+        if multicast_scouting is None:
+            multicast_scouting = not endpoints
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        try:
+            self.session = zenoh.open(conf)
+        except Exception as e:  # noqa: BLE001 - zenoh raises its own error type
+            raise ServerUnavailable(self.url, f"cannot open a Zenoh session: {e}") from None
+        self._queriers: dict[str, Any] = {}
+
+    def _first_reply(self, replies, key: str) -> Any:
+        for r in replies:
+            ok = r.ok
+            if ok is not None:
+                try:
+                    return wire.decode(ok.payload.to_bytes())
+                except wire.WireError as e:
+                    raise RnrdpError(f"{self.url} {key}: undecodable reply: {e}") from None
+            err = r.err
+            data = err.payload.to_bytes() if err is not None else b""
+            try:
+                body = wire.decode(data)
+            except wire.WireError:
+                body = None
+            e = body.get("error") if isinstance(body, dict) else None
+            if isinstance(e, dict):
+                raise from_reply(int(e.get("status", 500)), e.get("code"), str(e.get("message", "")), self.url)
+            raise ServerUnavailable(self.url, f"{key}: {data[:200].decode('utf-8', 'replace') or 'query failed'}")
+        raise ServerUnavailable(self.url, f"no queryable answered {key!r} within {self.timeout_s:g} s")
+
+    def query(self, key: str, msg: Any = None, cache: bool = False) -> Any:
+        payload = wire.encode(msg) if msg is not None else None
+        try:
+            if cache:
+                q = self._queriers.get(key)
+                if q is None:
+                    if len(self._queriers) > 64:
+                        self._close_queriers()
+                    q = self._queriers[key] = self.session.declare_querier(key, timeout=self.timeout_s)
+                replies = q.get(payload=payload)
+            else:
+                replies = self.session.get(key, payload=payload, timeout=self.timeout_s)
+        except Exception as e:  # noqa: BLE001
+            raise ServerUnavailable(self.url, f"{key}: {e}") from None
+        return self._first_reply(replies, key)
+
+    def _close_queriers(self) -> None:
+        for q in self._queriers.values():
+            try:
+                q.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._queriers.clear()
+
+    # API
+    def models(self) -> list[dict]:
+        """Every answering server's models (waits for the routes to settle)."""
+        z = self._zenoh
+        key = key_models(self.prefix)
+        deadline = time.monotonic() + self.timeout_s
+        delay = 0.02
+        while True:
+            out: list[dict] = []
+            replies = self.session.get(key, timeout=min(self.timeout_s, 2.0), consolidation=z.ConsolidationMode.NONE)
+            for r in replies:
+                if r.ok is not None:
+                    try:
+                        out.extend(wire.decode(r.ok.payload.to_bytes()).get("models", []))
+                    except (wire.WireError, AttributeError):
+                        pass
+            if out:
+                return out
+            if time.monotonic() + delay > deadline:
+                raise ServerUnavailable(self.url, f"no rnrdp server answered {key!r} within {self.timeout_s:g} s")
+            time.sleep(delay)
+            delay = min(delay * 2, 0.5)
+
+    def health(self) -> dict:
+        return self.query(key_healthz(self.prefix))
+
+    def act(self, model: str, sid: str, msg: dict) -> dict:
+        return self.query(key_session(model, sid, "act", self.prefix), msg, cache=True)
+
+    def create(self, model: str, msg: dict) -> dict:
+        return self.query(key_create(model, self.prefix), msg)
+
+    def reset(self, model: str, sid: str, msg: dict) -> dict:
+        return self.query(key_session(model, sid, "reset", self.prefix), msg)
+
+    def get(self, model: str, sid: str) -> dict:
+        return self.query(key_session(model, sid, "get", self.prefix))
+
+    def delete(self, model: str, sid: str) -> dict:
+        return self.query(key_session(model, sid, "delete", self.prefix))
+
+    def close(self) -> None:
+        self._close_queriers()
+        try:
+            self.session.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def connect(server: str, timeout_s: float = 10.0, **zenoh_kw: Any):
+    """The transport for a server string (see the module docstring)."""
+    if server.startswith(("http://", "https://")):
+        return HttpTransport(server, timeout_s)
+    if server == "zenoh" or server.startswith("zenoh:"):
+        endpoints = [e for e in server[6:].split(",") if e] if server.startswith("zenoh:") else []
+        return ZenohTransport(endpoints, timeout_s, **zenoh_kw)
+    raise ValueError(f"server must be http://HOST:PORT, zenoh or zenoh:ENDPOINT, got {server!r}")
+
+
+def _zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast) -> dict:
+    kw: dict[str, Any] = {}
+    if zenoh_mode is not None:
+        kw["mode"] = zenoh_mode
+    if zenoh_prefix is not None:
+        kw["prefix"] = zenoh_prefix
+    if zenoh_config is not None:
+        kw["config_file"] = zenoh_config
+    if zenoh_multicast is not None:
+        kw["multicast_scouting"] = zenoh_multicast
+    return kw
+
+
+def list_models(
+    server: str,
+    timeout_s: float = 10.0,
+    *,
+    zenoh_mode: str | None = None,
+    zenoh_prefix: str | None = None,
+    zenoh_config: str | None = None,
+    zenoh_multicast: bool | None = None,
+) -> list[dict]:
+    """Every model the server (or, over Zenoh, every answering server) serves."""
+    t = connect(server, timeout_s, **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast))
+    try:
+        return t.models()
+    finally:
+        t.close()
+
+
+# -- the client ----------------------------------------------------------------------------
+def _obs_payload(obs: Any) -> Any:
+    if isinstance(obs, dict):
+        return {str(k): _array(v) for k, v in obs.items()}
+    return _array(obs)
+
+
+def _array(x: Any) -> np.ndarray:
+    a = np.asarray(x)
+    if a.dtype == np.float64:
+        a = a.astype(np.float32)  # the server computes in float32 anyway
+    elif a.dtype.kind not in "biuf":
+        raise TypeError(f"observation arrays must be numeric, got dtype {a.dtype}")
+    return a
+
+
+class PolicyClient:
+    """One control session.  Not for concurrent use from several threads (calls are
+    serialised by a lock).
+
+    ``metadata`` is the model's ``/models`` entry, fetched when the client is made.
+    ``last_timing`` after every act: ``rtt_ms`` (client round trip), ``queue_ms`` and
+    ``compute_ms`` (server), ``server_ms``, ``nfe``, ``step``, ``batch``.
+    With ``auto_recover=True`` a lost session (evicted, or the server restarted) is
+    created again and re-laddered on the current observation; ``recoveries`` counts it.
+    """
+
+    def __init__(
+        self,
+        server: str,
+        model: str | None = None,
+        session_id: str | None = None,
+        seed: int = 0,
+        timeout_s: float = 10.0,
+        auto_recover: bool = False,
+        *,
+        delete_on_close: bool = True,
+        zenoh_mode: str | None = None,
+        zenoh_prefix: str | None = None,
+        zenoh_config: str | None = None,
+        zenoh_multicast: bool | None = None,
+    ):
+        if session_id is not None and not valid_id(session_id):
+            raise ValueError(f"session_id {session_id!r} must match [A-Za-z0-9_.-]{{1,128}}")
+        if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
+            raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+        self.server = server
+        self.seed = int(seed)
+        self.timeout_s = timeout_s
+        self.auto_recover = auto_recover
+        self.delete_on_close = delete_on_close
+        self.session_id = session_id or uuid.uuid4().hex
+        self.recoveries = 0
+        self.last_timing: dict[str, Any] = {}
+        self._lock = threading.RLock()
+        self._live = False  # the server is known to hold this session
+        self._closed = False
+        self._t = connect(server, timeout_s, **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast))
+        try:
+            models = self._t.models()
+            self.metadata: dict = self._pick(models, model)
+        except BaseException:
+            self._t.close()
+            raise
+        self.model: str = self.metadata["name"]
+
+    @staticmethod
+    def _pick(models: list[dict], model: str | None) -> dict:
+        names = [m.get("name") for m in models]
+        if model is None:
+            if len(models) == 1:
+                return models[0]
+            raise ModelNotFound(400, "model_required", f"the server serves several models {names}; pass model=")
+        for m in models:
+            if m.get("name") == model:
+                return m
+        raise ModelNotFound(404, "unknown_model", f"model {model!r} is not served; served: {names}")
+
+    # -- session ops ------------------------------------------------------------------------
+    def create(self, first_obs: Any = None) -> dict:
+        """Create the session on the server now; with ``first_obs`` it ladders on it, so
+        the first :meth:`act` costs one NFE.  An existing session of this id is reset."""
+        with self._lock:
+            msg: dict[str, Any] = {"session_id": self.session_id, "model": self.model, "seed": self.seed}
+            if first_obs is not None:
+                msg["obs"] = _obs_payload(first_obs)
+            try:
+                info = self._t.create(self.model, msg)
+            except BadRequest as e:
+                if e.code != "session_conflict":
+                    raise
+                info = self._t.reset(self.model, self.session_id, self._reset_msg(first_obs, self.seed))
+            self._live = True
+            return info
+
+    @staticmethod
+    def _reset_msg(obs: Any, seed: int | None) -> dict:
+        msg: dict[str, Any] = {}
+        if seed is not None:
+            msg["seed"] = seed
+        if obs is not None:
+            msg["obs"] = _obs_payload(obs)
+        return msg
+
+    def act(self, obs: Any) -> np.ndarray:
+        """The action (``(action_dim,)`` float32) for the newest observation ``obs``: a state
+        vector, or a dict of arrays holding ``"state"``."""
+        with self._lock:
+            payload = _obs_payload(obs)
+            t0 = time.perf_counter()
+            recovered, extra_nfe = False, 0
+            try:
+                reply = self._act(payload)
+            except SessionLost:
+                if not self.auto_recover:
+                    self._live = False
+                    raise
+                self.recoveries += 1
+                self._live = False
+                info = self.create(first_obs=obs)
+                extra_nfe = int(info.get("nfe", 0))
+                reply = self._act(payload)
+                recovered = True
+            rtt = (time.perf_counter() - t0) * 1e3
+            timing = reply.get("timing") or {}
+            self.last_timing = {
+                "rtt_ms": rtt,
+                "queue_ms": timing.get("queue_ms"),
+                "compute_ms": timing.get("compute_ms"),
+                "server_ms": timing.get("server_ms"),
+                "batch": timing.get("batch"),
+                "nfe": int(reply.get("nfe", 0)) + extra_nfe,
+                "step": int(reply.get("step", -1)),
+                "recovered": recovered,
+            }
+            return np.array(reply["action"], dtype=np.float32)
+
+    def _act(self, payload: Any) -> dict:
+        msg: dict[str, Any] = {"obs": payload, "model": self.model}
+        if not self._live:
+            msg["seed"] = self.seed
+        else:
+            msg["create"] = False
+        reply = self._t.act(self.model, self.session_id, msg)
+        self._live = True
+        return reply
+
+    def reset(self, seed: int | None = None, first_obs: Any = None) -> dict | None:
+        """Start a new episode: fresh buffer and history (same seed unless given).  With
+        ``first_obs`` it ladders at once."""
+        with self._lock:
+            if seed is not None:
+                self.seed = int(seed)
+            if not self._live:
+                if first_obs is not None:
+                    return self.create(first_obs)
+                return None
+            try:
+                return self._t.reset(self.model, self.session_id, self._reset_msg(first_obs, seed))
+            except SessionLost:
+                self._live = False
+                if first_obs is not None:
+                    return self.create(first_obs)
+                return None
+
+    def info(self) -> dict:
+        """The server's summary of this session (``GET /session/{id}``)."""
+        with self._lock:
+            return self._t.get(self.model, self.session_id)
+
+    def health(self) -> dict:
+        with self._lock:
+            return self._t.health()
+
+    def close(self) -> None:
+        """Delete the session on the server (best effort) and close the connection."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            if self._live and self.delete_on_close:
+                try:
+                    self._t.delete(self.model, self.session_id)
+                except RnrdpError:
+                    pass
+            self._live = False
+            self._t.close()
+
+    def __enter__(self) -> "PolicyClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"PolicyClient({self.server!r}, model={self.model!r}, session_id={self.session_id!r}, seed={self.seed})"

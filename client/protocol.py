@@ -1,0 +1,117 @@
+"""Names shared by the server and the client: routes, Zenoh key expressions, error codes.
+
+HTTP routes
+===========
+
+=========================  =====================================================
+``POST   /session``        create a session (optionally laddering on a first obs)
+``POST   /session/{id}/act``    one observation in, one action out
+``POST   /session/{id}/reset``  restart the session's episode (same seed by default)
+``GET    /session/{id}``        state summary
+``DELETE /session/{id}``        drop the session
+``GET    /models``              every served model's metadata
+``GET    /models/{name}``       one model's metadata
+``GET    /healthz``             liveness + a few counters
+``GET    /metrics``             Prometheus text exposition
+=========================  =====================================================
+
+Zenoh key expressions (``<p>`` is the prefix, ``rnrdp`` unless configured)
+=========================================================================
+
+========================================  =======================================
+``<p>/models``                            the server's models (every server answers)
+``<p>/healthz``                           health
+``<p>/<model>/metadata``                  one model's metadata
+``<p>/<model>/session/create``            create (payload as ``POST /session``)
+``<p>/<model>/session/<id>/act``          act (payload as ``POST .../act``)
+``<p>/<model>/session/<id>/reset``        reset
+``<p>/<model>/session/<id>/get``          state summary
+``<p>/<model>/session/<id>/delete``       delete
+========================================  =======================================
+
+Query payloads and replies are the same msgpack messages as the HTTP bodies.  A
+failure is sent with ``query.reply_err`` and carries the same error body as HTTP.
+
+Errors
+======
+
+Every error reply, on both transports, is ``{"error": {"status": int, "code": str,
+"message": str}}``; ``status`` is the HTTP status (also used on Zenoh) and ``code`` one of
+:data:`ERROR_CODES`.
+"""
+
+from __future__ import annotations
+
+import re
+
+DEFAULT_PREFIX = "rnrdp"
+
+# Session ids and model names travel in URLs and key expressions: keep them to a safe set.
+ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
+NAME_PATTERN = r"^[A-Za-z0-9_.\-]{1,64}$"
+_ID_RE = re.compile(ID_PATTERN)
+_NAME_RE = re.compile(NAME_PATTERN)
+
+MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+JSON_TYPES = ("application/json",)
+
+# code -> (HTTP status, meaning)
+ERROR_CODES: dict[str, tuple[int, str]] = {
+    "malformed_body": (400, "the body is not a valid msgpack/JSON message or not a map"),
+    "invalid_request": (422, "a field is missing, unknown, or has the wrong type"),
+    "invalid_obs": (422, "the observation has the wrong shape or dtype, or holds NaN/Inf"),
+    "invalid_id": (422, "a session id or model name outside [A-Za-z0-9_.-]"),
+    "model_required": (400, "several models are served: the request must name one"),
+    "unknown_model": (404, "no model of that name is served"),
+    "unknown_session": (404, "the server holds no session of that id (never created, deleted, or the server restarted)"),
+    "session_evicted": (410, "the session was evicted after being idle longer than the TTL"),
+    "session_busy": (409, "another request of the same session is in flight"),
+    "session_conflict": (409, "the session exists with another model or seed, or already exists on create"),
+    "body_too_large": (413, "the body is larger than the server's limit"),
+    "unsupported_media_type": (415, "Content-Type is neither msgpack nor JSON"),
+    "too_many_sessions": (429, "the server holds its maximum number of sessions"),
+    "not_found": (404, "no such route"),
+    "method_not_allowed": (405, "the route does not take this method"),
+    "internal_error": (500, "the model failed on this request"),
+    "shutting_down": (503, "the server is stopping"),
+}
+
+# Codes after which the session is gone and must be re-created (SessionLost in the client).
+LOST_CODES = ("unknown_session", "session_evicted")
+
+
+def valid_id(s: object) -> bool:
+    return isinstance(s, str) and _ID_RE.match(s) is not None
+
+
+def valid_name(s: object) -> bool:
+    return isinstance(s, str) and _NAME_RE.match(s) is not None
+
+
+def error_body(code: str, message: str, status: int | None = None) -> dict:
+    return {"error": {"status": status if status is not None else ERROR_CODES[code][0], "code": code, "message": message}}
+
+
+# -- Zenoh keys ----------------------------------------------------------------------------
+def key_models(prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/models"
+
+
+def key_healthz(prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/healthz"
+
+
+def key_metadata(model: str, prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/{model}/metadata"
+
+
+def key_create(model: str, prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/{model}/session/create"
+
+
+def key_session(model: str, session_id: str, op: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """``op`` is one of ``act``, ``reset``, ``get``, ``delete``."""
+    return f"{prefix}/{model}/session/{session_id}/{op}"
+
+
+SESSION_OPS = ("act", "reset", "get", "delete")

@@ -1,0 +1,253 @@
+"""``rnrdp-serve``: the long-lived policy server.
+
+::
+
+    rnrdp-serve --ckpt relocate.pt [--ckpt door.pt ...] [--ckpt NAME=PATH[:SAMPLER] ...]
+                [--dp-samplers ddpm,ddim8]
+                [--http HOST:PORT | --no-http] [--zenoh] [--zenoh-mode peer|client]
+                [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
+                [--zenoh-no-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
+                [--device auto|cpu|cuda[:N]] [--init ladder|noise]
+                [--max-batch 32] [--max-wait-ms 2] [--max-sessions 10000]
+                [--session-ttl-s 600] [--max-body-bytes 4194304]
+                [--debug-forward-delay-ms 0]
+
+Model specs (``--ckpt``) are described in :mod:`rnrdp_server.config`.  Once everything
+listens the server prints one line to stdout::
+
+    rnrdp-serve ready http=http://127.0.0.1:8000 zenoh=rnrdp models=relocate-rnrdp,...
+
+``--http HOST:0`` picks a free port (the ready line names it).
+``--debug-forward-delay-ms MS`` is a **test hook**: every forward sleeps MS milliseconds
+more, to exercise real-time clients against a slow policy.  Never use it in production.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import socket
+import sys
+import threading
+
+from rnrdp_server.config import CkptSpec, ServeConfig, SpecError, default_name, parse_ckpt_spec, parse_samplers
+
+log = logging.getLogger("rnrdp_server")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rnrdp-serve",
+        description="Serve RNR-DP / Diffusion Policy checkpoints: one session per control loop, one action per observation.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(
+            "model specs: --ckpt [NAME=]PATH[:SAMPLER]; SAMPLER = ddpm | ddimN (DP only).\n"
+            "  --ckpt dp.pt --dp-samplers ddpm,ddim8   serves <task>-dp-ddpm and <task>-dp-ddim8 from one file\n"
+            "  --ckpt fast=dp.pt:ddim8                 serves 'fast' with DDIM-8"
+        ),
+    )
+    p.add_argument("--ckpt", action="append", required=True, metavar="[NAME=]PATH[:SAMPLER]", help="checkpoint to serve (repeatable)")
+    p.add_argument("--dp-samplers", default="ddpm", help="samplers for DP checkpoints given without one (default: ddpm)")
+    p.add_argument("--init", choices=("ladder", "noise"), default="ladder", help="RNR-DP buffer initialisation (default ladder)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
+    p.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads (default: torch's choice)")
+    g = p.add_argument_group("HTTP")
+    g.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT", help="listen address (default 127.0.0.1:8000; port 0 = any free)")
+    g.add_argument("--no-http", action="store_true", help="do not serve HTTP")
+    g.add_argument("--access-log", action="store_true", help="log every HTTP request")
+    g.add_argument("--no-fast-path", action="store_true", help="serve acts through FastAPI's router too (slower; same behaviour)")
+    z = p.add_argument_group("Zenoh")
+    z.add_argument("--zenoh", action="store_true", help="serve the API as Zenoh queryables")
+    z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer", help="peer (default) or client of a router")
+    z.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
+    z.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
+    z.add_argument("--zenoh-no-multicast", action="store_true", help="turn multicast scouting off")
+    z.add_argument("--zenoh-prefix", default="rnrdp", help="key-expression prefix (default rnrdp)")
+    z.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file to start from")
+    b = p.add_argument_group("batching and limits")
+    d = ServeConfig()
+    b.add_argument("--max-batch", type=int, default=d.max_batch, help=f"sessions per forward (default {d.max_batch})")
+    b.add_argument("--max-wait-ms", type=float, default=d.max_wait_ms, help=f"wait for a fuller batch (default {d.max_wait_ms})")
+    b.add_argument("--max-sessions", type=int, default=d.max_sessions, help=f"default {d.max_sessions}")
+    b.add_argument("--session-ttl-s", type=float, default=d.session_ttl_s, help=f"evict sessions idle this long (default {d.session_ttl_s:g})")
+    b.add_argument("--max-body-bytes", type=int, default=d.max_body_bytes, help=f"default {d.max_body_bytes}")
+    b.add_argument("--switch-interval-ms", type=float, default=1.0, help="Python thread switch interval (default 1 ms)")
+    b.add_argument(
+        "--debug-forward-delay-ms", type=float, default=0.0, help="TEST HOOK: sleep this long inside every forward (default 0)"
+    )
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    return p
+
+
+def _host_port(s: str) -> tuple[str, int]:
+    host, sep, port = s.rpartition(":")
+    if not sep or not port.isdigit():
+        raise SpecError(f"--http expects HOST:PORT, got {s!r}")
+    return (host.strip("[]") or "127.0.0.1"), int(port)
+
+
+def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str):
+    """Load every checkpoint once and build the served models."""
+    from rnrdp.checkpoint import build_policy, load_checkpoint
+    from rnrdp.dp import DiffusionPolicy
+
+    from rnrdp_server.engine import ServedModel
+
+    samplers = parse_samplers(samplers_arg)
+    loaded: dict[str, object] = {}
+    shared_net: dict[str, object] = {}
+    out: list[ServedModel] = []
+    for spec in specs:
+        ckpt = loaded.get(spec.path)
+        if ckpt is None:
+            ckpt = loaded[spec.path] = load_checkpoint(spec.path)
+        cfg = ckpt.config
+        if cfg.kind == "rnrdp":
+            if spec.sampler is not None:
+                raise SpecError(f"{spec.path}: an RNR-DP checkpoint takes no sampler (got :{spec.sampler.suffix})")
+            pol = build_policy(ckpt, device=device, init=init)
+            name = spec.name or default_name(cfg.task, "rnrdp", None)
+            out.append(ServedModel(name, pol, checkpoint=spec.path, init=init))
+            continue
+        chosen = [spec.sampler] if spec.sampler is not None else samplers
+        if spec.name is not None and len(chosen) > 1:
+            raise SpecError(
+                f"--ckpt {spec.name}={spec.path} names one model but --dp-samplers lists {len(chosen)}; "
+                f"write one --ckpt NAME=PATH:SAMPLER per sampler"
+            )
+        for smp in chosen:
+            kw = smp.policy_kwargs()
+            net = shared_net.get(spec.path)
+            if net is None:
+                pol = build_policy(ckpt, device=device, **kw)
+                shared_net[spec.path] = pol.model
+            else:  # same file, another sampler: share the network
+                pol = DiffusionPolicy(cfg, net, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **kw)
+            name = spec.name or default_name(cfg.task, "dp", smp)
+            out.append(ServedModel(name, pol, checkpoint=spec.path))
+    names = [m.name for m in out]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise SpecError(f"several models would be named {dup}; give them names with --ckpt NAME=PATH")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return _serve(args)
+    except (SpecError, ValueError) as e:
+        print(f"rnrdp-serve: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _serve(args) -> int:
+    import torch
+
+    from rnrdp.checkpoint import CheckpointError
+
+    from rnrdp_server.engine import Engine
+
+    sys.setswitchinterval(max(args.switch_interval_ms, 0.05) / 1000.0)
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
+    device = args.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    specs = [parse_ckpt_spec(s) for s in args.ckpt]
+    cfg = ServeConfig(
+        max_batch=args.max_batch,
+        max_wait_ms=args.max_wait_ms,
+        max_sessions=args.max_sessions,
+        session_ttl_s=args.session_ttl_s,
+        max_body_bytes=args.max_body_bytes,
+        debug_forward_delay_ms=args.debug_forward_delay_ms,
+        fast_path=not args.no_fast_path,
+    )
+    if args.no_http and not args.zenoh:
+        raise SpecError("nothing to serve on: --no-http without --zenoh")
+    try:
+        models = load_models(specs, args.dp_samplers, device, args.init)
+    except CheckpointError as e:
+        raise SpecError(str(e)) from None
+    if cfg.debug_forward_delay_ms:
+        log.warning("TEST HOOK ACTIVE: every forward sleeps %.1f ms more (--debug-forward-delay-ms)", cfg.debug_forward_delay_ms)
+    engine = Engine(models, cfg)
+    engine.start()
+    zfront = None
+    try:
+        if args.zenoh:
+            from rnrdp_server.zenoh_transport import ZenohFrontend, make_config
+
+            zconf = make_config(
+                mode=args.zenoh_mode,
+                connect=args.zenoh_connect,
+                listen=args.zenoh_listen,
+                multicast_scouting=not args.zenoh_no_multicast,
+                config_file=args.zenoh_config,
+            )
+            zfront = ZenohFrontend(engine, zconf, prefix=args.zenoh_prefix)
+            zfront.start()
+        names = ",".join(engine.runners)
+        if args.no_http:
+            _ready(None, zfront, names, device)
+            stop = threading.Event()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+            stop.wait()
+        else:
+            import uvicorn
+
+            from rnrdp_server.http_app import build_app
+
+            host, port = _host_port(args.http)
+            family = socket.AF_INET6 if ":" in host else socket.AF_INET
+            sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)  # proto set: asyncio then sets TCP_NODELAY
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((host, port))
+            sock.listen(2048)
+            sock.set_inheritable(True)
+            port = sock.getsockname()[1]
+            app = build_app(engine)
+            config = uvicorn.Config(
+                app,
+                log_level=args.log_level if args.log_level != "info" else "warning",
+                access_log=args.access_log,
+                timeout_keep_alive=75,
+                lifespan="off",
+            )
+            server = uvicorn.Server(config)
+            url_host = f"[{host}]" if family == socket.AF_INET6 else host
+            server_started = threading.Thread(target=_announce_when_started, args=(server, f"http://{url_host}:{port}", zfront, names, device), daemon=True)
+            server_started.start()
+            server.run(sockets=[sock])
+    finally:
+        if zfront is not None:
+            zfront.stop()
+        engine.stop()
+    return 0
+
+
+def _announce_when_started(server, url: str, zfront, names: str, device: str) -> None:
+    import time
+
+    while not server.started:
+        if server.should_exit:
+            return
+        time.sleep(0.01)
+    _ready(url, zfront, names, device)
+
+
+def _ready(url, zfront, names: str, device: str) -> None:
+    parts = ["rnrdp-serve ready"]
+    parts.append(f"http={url}" if url else "http=off")
+    parts.append(f"zenoh={zfront.prefix}" if zfront is not None else "zenoh=off")
+    parts.append(f"models={names}")
+    parts.append(f"device={device}")
+    print(" ".join(parts), flush=True)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,683 @@
+"""Sessions and cross-session batching, independent of any transport.
+
+Every served model has a :class:`ModelRunner` with one worker thread.  A session holds
+one ``B = 1`` policy state (relay buffer or chunk queue, observation window, noise
+counter, step count).  Requests are :class:`Job` objects queued on the session's
+model; each worker iteration
+
+1. admits the queued jobs (at most one per session: a session with a job in flight
+   refuses a second one with 409), pushing each job's observation into its session;
+2. picks up to ``max_batch`` sessions that need a network evaluation -- one-NFE acts
+   first, then laddering / DDPM sessions, oldest first -- stacks their states, runs
+   exactly one ``policy.forward`` and splits the result back;
+3. answers every job whose session no longer needs a forward (its action is popped)
+   right away; laddering sessions stay in flight for the next iterations.
+
+When the worker is idle and a job arrives it may wait up to ``max_wait_ms`` for the
+other recently active sessions of the model to send theirs, so closed-loop clients are
+batched together; a lone session never waits.  A session's actions depend only on its
+seed and observations (counter-based noise), so batching never changes results.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from rnrdp_client.protocol import valid_id, valid_name
+from rnrdp_server.config import ServeConfig
+from rnrdp_server.errors import ApiError
+from rnrdp_server.metrics import Metrics
+from rnrdp_server.validate import check_obs, parse_act, parse_create, parse_reset
+
+log = logging.getLogger("rnrdp_server")
+
+Done = Callable[[int, dict], None]  # (HTTP status, reply body), called exactly once
+
+
+@dataclass
+class ServedModel:
+    """A policy under a served name (several names may share one network)."""
+
+    name: str
+    policy: Any  # rnrdp.policy.Policy
+    checkpoint: str | None = None
+    init: str | None = None
+
+    def metadata(self) -> dict:
+        m = dict(self.policy.metadata())
+        p = self.policy
+        m["name"] = self.name
+        m.setdefault("sampler", None)
+        m.setdefault("num_inference_steps", None)
+        if m["kind"] == "rnrdp":
+            m["init"] = getattr(p, "init", None)
+            m["first_act_nfe"] = p.cfg.buffer_size if m["init"] == "ladder" else 1
+        else:
+            m["first_act_nfe"] = int(m["num_inference_steps"])
+        m["obs_keys"] = ["state"]
+        m["device"] = str(p.device)
+        m["checkpoint"] = self.checkpoint
+        return m
+
+
+class Session:
+    __slots__ = (
+        "id",
+        "runner",
+        "seed",
+        "state",
+        "busy",
+        "created_at",
+        "last_used",
+        "step",
+        "nfe_total",
+    )
+
+    def __init__(self, sid: str, runner: "ModelRunner", seed: int):
+        self.id = sid
+        self.runner = runner
+        self.seed = seed
+        self.state = None  # created lazily by the worker (torch work stays off the transports)
+        self.busy = False
+        self.created_at = time.time()
+        self.last_used = time.monotonic()
+        self.step = 0  # actions returned since creation / reset
+        self.nfe_total = 0
+
+    def summary(self) -> dict:
+        st, pol = self.state, self.runner.model.policy
+        phase, extra = "fresh", {}
+        if st is not None and bool(st.has_obs[0]):
+            if hasattr(st, "warmup"):
+                w = int(st.warmup[0])
+                phase = "laddering" if w > 0 and not bool(st.has_head[0]) else "relaying"
+                extra["warmup_left"] = w
+            else:
+                extra["queue_left"] = int(st.queue_left[0])
+                extra["denoise_step"] = int(st.k[0])
+                phase = "chunk"
+        return {
+            "session_id": self.id,
+            "model": self.runner.name,
+            "seed": self.seed,
+            "step": self.step,
+            "nfe_total": self.nfe_total,
+            "phase": phase,
+            "busy": self.busy,
+            "created_at": self.created_at,
+            "idle_s": round(time.monotonic() - self.last_used, 6),
+            "state_bytes": int(st.nbytes()) if st is not None else 0,
+            "obs_horizon": pol.cfg.obs_horizon,
+            **extra,
+        }
+
+
+@dataclass(eq=False)
+class Job:
+    kind: str  # "act" | "prime"
+    session: Session
+    obs: np.ndarray  # (C_o,) float32
+    done: Done
+    fresh: bool = False  # replace the session's state by a fresh one first (reset)
+    t_submit: float = field(default_factory=time.perf_counter)
+    t_start: float | None = None
+    nfe: int = 0
+    remaining: int = 1  # estimated forwards left (scheduling only)
+    batch: int = 0  # largest forward this job rode in
+    seq: int = 0
+
+
+def _warming(state) -> list[bool]:
+    """Per row: an RNR-DP session still laddering (its heads are discarded)."""
+    w = getattr(state, "warmup", None)
+    if w is None:
+        return [False] * state.batch_size
+    return ((w > 0) & ~state.has_head).tolist()
+
+
+class ModelRunner:
+    """One served model: its worker thread, its queue, its batching."""
+
+    def __init__(self, model: ServedModel, cfg: ServeConfig, metrics: Metrics):
+        self.model = model
+        self.name = model.name
+        self.policy = model.policy
+        self.cfg = cfg
+        self.metrics = metrics
+        self.obs_dim = int(model.policy.cfg.obs_dim)
+        self._meta = model.metadata()
+        self._cond = threading.Condition(threading.Lock())
+        self._pending: collections.deque[Job] = collections.deque()
+        self._recent: dict[str, float] = {}  # session id -> when its last job finished
+        self._stopping = False
+        self._seq = 0
+        self._delay = cfg.debug_forward_delay_ms / 1000.0
+        self._thread = threading.Thread(target=self._run, name=f"rnrdp-worker-{self.name}", daemon=True)
+        self._m_batch = metrics.child(metrics.batch, self.name)
+        self._m_forward = metrics.child(metrics.forward, self.name)
+        self._m_queue = metrics.child(metrics.queue, self.name)
+        self._m_compute = metrics.child(metrics.compute, self.name)
+        self._m_nfe = metrics.child(metrics.nfe, self.name)
+        self.forwards = 0
+
+    @property
+    def metadata(self) -> dict:
+        return self._meta
+
+    def start(self, warmup: bool = True) -> None:
+        self._warm = threading.Event()
+        self._do_warmup = warmup
+        self._thread.start()
+
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        return self._warm.wait(timeout)
+
+    def _warmup(self) -> None:
+        """One throwaway forward: the first call into torch is slow (allocator, kernels)."""
+        try:
+            pol = self.policy
+            st = pol.new_state(0)
+            pol.observe(st, torch.zeros(1, self.obs_dim))
+            for _ in range(2):
+                pol.forward(st)
+        except Exception:  # noqa: BLE001 - a broken model reports on its first request
+            log.exception("warm-up forward failed on model %s", self.name)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+    def submit(self, job: Job) -> None:
+        with self._cond:
+            if self._stopping:
+                raise ApiError("shutting_down", "the server is stopping")
+            self._seq += 1
+            job.seq = self._seq
+            self._pending.append(job)
+            self._cond.notify()
+
+    # -- worker ---------------------------------------------------------------------------
+    def _expected(self, now: float) -> int:
+        """Sessions that finished a job recently: a closed-loop client will be back soon."""
+        window = max(0.25, 20 * self.cfg.max_wait_ms / 1000.0)
+        stale = [k for k, t in self._recent.items() if now - t > window]
+        for k in stale:
+            del self._recent[k]
+        return len(self._recent)
+
+    def _take(self, have_inflight: bool) -> list[Job] | None:
+        """Block for work; ``None`` means stop."""
+        cfg = self.cfg
+        with self._cond:
+            if not have_inflight:
+                while not self._pending and not self._stopping:
+                    self._cond.wait()
+                if self._stopping:
+                    return None
+                if cfg.max_wait_ms > 0:
+                    deadline = self._pending[0].t_submit + cfg.max_wait_ms / 1000.0
+                    while not self._stopping:
+                        now = time.perf_counter()
+                        target = min(cfg.max_batch, max(1, self._expected(time.monotonic())))
+                        if len(self._pending) >= target or now >= deadline:
+                            break
+                        self._cond.wait(deadline - now)
+            elif self._stopping:
+                return None
+            cap = 4 * cfg.max_batch
+            new = []
+            while self._pending and len(new) < cap:
+                new.append(self._pending.popleft())
+            return new
+
+    def _run(self) -> None:
+        with torch.inference_mode():
+            if self._do_warmup:
+                self._warmup()
+            self._warm.set()
+            inflight: list[Job] = []
+            while True:
+                new = self._take(bool(inflight))
+                if new is None:
+                    break
+                if new:
+                    inflight.extend(self._admit(new))
+                if inflight:
+                    inflight = self._step(inflight)
+            for j in inflight:
+                self._finish_error(j, ApiError("shutting_down", "the server stopped before this request finished"))
+            with self._cond:
+                rest, self._pending = list(self._pending), collections.deque()
+            for j in rest:
+                self._finish_error(j, ApiError("shutting_down", "the server stopped before this request finished"))
+
+    def _admit(self, jobs: list[Job]) -> list[Job]:
+        """Push each job's observation; answer the ones that need no forward."""
+        pol = self.policy
+        need: list[Job] = []
+        try:
+            for j in jobs:
+                s = j.session
+                if s.state is None or j.fresh:
+                    s.state = pol.new_state(s.seed)
+            states = [j.session.state for j in jobs]
+            batch = type(states[0]).stack(states) if len(jobs) > 1 else states[0]
+            obs = torch.from_numpy(np.stack([j.obs for j in jobs]))
+            pol.observe(batch, obs)
+            nf = pol.needs_forward(batch).tolist()
+            warm = _warming(batch)
+            parts = batch.split() if len(jobs) > 1 else [batch]
+        except Exception as e:  # noqa: BLE001 - keep serving everyone else
+            log.exception("observe failed on model %s", self.name)
+            for j in jobs:
+                j.session.state = None
+                self._finish_error(j, ApiError("internal_error", f"observe failed: {type(e).__name__}: {e}"))
+            return []
+        now = time.perf_counter()
+        for j, part, f, w in zip(jobs, parts, nf, warm):
+            j.session.state = part
+            if (j.kind == "act" and f) or (j.kind == "prime" and w):
+                j.remaining = self._estimate(part, j.kind)
+                need.append(j)
+            else:
+                j.t_start = now
+                if j.kind == "act":
+                    self._finish_act([j], part)
+                else:
+                    self._finish_prime(j)
+        return need
+
+    def _estimate(self, st, kind: str) -> int:
+        if hasattr(st, "warmup"):
+            w = int(st.warmup[0])
+            return w if kind == "prime" else w + 1
+        if hasattr(st, "k"):
+            return max(1, int(self.policy.num_inference_steps) - int(st.k[0]))
+        return 1
+
+    def _step(self, inflight: list[Job]) -> list[Job]:
+        """One forward over up to ``max_batch`` sessions; returns the jobs still in flight."""
+        if len(inflight) > self.cfg.max_batch:
+            inflight.sort(key=lambda j: (j.remaining > 1, j.seq))
+            todo, wait = inflight[: self.cfg.max_batch], inflight[self.cfg.max_batch :]
+        else:
+            todo, wait = inflight, []
+        pol = self.policy
+        n = len(todo)
+        t0 = time.perf_counter()
+        for j in todo:
+            if j.t_start is None:
+                j.t_start = t0
+        try:
+            states = [j.session.state for j in todo]
+            batch = type(states[0]).stack(states) if n > 1 else states[0]
+            pol.forward(batch)
+            if self._delay:
+                time.sleep(self._delay)
+            t1 = time.perf_counter()
+            nf = pol.needs_forward(batch).tolist()
+            warm = _warming(batch)
+        except Exception as e:  # noqa: BLE001
+            log.exception("forward failed on model %s (batch %d)", self.name, n)
+            for j in todo:
+                j.session.state = None  # possibly half-updated: the session starts over
+                self._finish_error(j, ApiError("internal_error", f"forward failed: {type(e).__name__}: {e}"))
+            return wait
+        self.forwards += 1
+        self._m_batch.observe(n)
+        self._m_forward.observe(t1 - t0)
+        self._m_nfe.inc(n)
+        done_flags = [(not f) if j.kind == "act" else (not w) for j, f, w in zip(todo, nf, warm)]
+        for j in todo:
+            j.nfe += 1
+            j.remaining = max(1, j.remaining - 1)
+            if n > j.batch:
+                j.batch = n
+        still = [j for j, d in zip(todo, done_flags) if not d]
+        if n > 1 and all(done_flags) and all(j.kind == "act" for j in todo):
+            # the steady state: every session relays once and gets its action -- pop batched
+            self._finish_act(todo, batch)
+            return wait
+        parts = batch.split() if n > 1 else [batch]
+        acts = []
+        for j, part, d in zip(todo, parts, done_flags):
+            j.session.state = part
+            if d:
+                if j.kind == "act":
+                    acts.append((j, part))
+                else:
+                    self._finish_prime(j)
+        for j, part in acts:
+            self._finish_act([j], part)
+        return still + wait
+
+    # -- completions ----------------------------------------------------------------------
+    def _release(self, j: Job, now_mono: float) -> None:
+        s = j.session
+        s.nfe_total += j.nfe
+        s.last_used = now_mono
+        self._recent[s.id] = now_mono
+        s.busy = False  # before replying: the client may send its next act at once
+
+    def _finish_act(self, jobs: list[Job], state) -> None:
+        """Pop the action of every job's session; ``state`` stacks them in order."""
+        try:
+            actions = self.policy.pop_action(state).detach().to("cpu", torch.float32).numpy()
+        except Exception as e:  # noqa: BLE001
+            log.exception("pop_action failed on model %s", self.name)
+            for j in jobs:
+                j.session.state = None
+                self._finish_error(j, ApiError("internal_error", f"pop_action failed: {type(e).__name__}: {e}"))
+            return
+        if len(jobs) > 1:
+            for j, part in zip(jobs, state.split()):
+                j.session.state = part
+        t = time.perf_counter()
+        now_mono = time.monotonic()
+        replies = []
+        for i, j in enumerate(jobs):
+            s = j.session
+            step = s.step
+            s.step += 1
+            q, c = j.t_start - j.t_submit, t - j.t_start
+            self._m_queue.observe(q)
+            self._m_compute.observe(c)
+            body = {
+                "session_id": s.id,
+                "model": self.name,
+                "action": actions[i].copy(),
+                "step": step,
+                "nfe": j.nfe,
+                "timing": {"queue_ms": q * 1e3, "compute_ms": c * 1e3, "batch": j.batch},
+            }
+            self._release(j, now_mono)
+            replies.append((j, body))
+        for j, body in replies:
+            self._reply(j, 200, body)
+
+    def _finish_prime(self, j: Job) -> None:
+        t = time.perf_counter()
+        s = j.session
+        self._release(j, time.monotonic())
+        body = s.summary()
+        body.update(nfe=j.nfe, timing={"queue_ms": (j.t_start - j.t_submit) * 1e3, "compute_ms": (t - j.t_start) * 1e3, "batch": j.batch})
+        self._reply(j, 200, body)
+
+    def _finish_error(self, j: Job, err: ApiError) -> None:
+        s = j.session
+        s.last_used = time.monotonic()
+        s.busy = False
+        self._reply(j, err.status, err.body())
+
+    def _reply(self, j: Job, status: int, body: dict) -> None:
+        try:
+            j.done(status, body)
+        except Exception:  # noqa: BLE001 - a broken transport callback must not kill the worker
+            log.exception("reply callback failed")
+
+
+class Engine:
+    """All served models and the session table; the transport-neutral API.
+
+    Methods that may need the model (``act``, ``create``, ``reset`` with an obs) take a
+    ``done(status, body)`` callback that is called exactly once, possibly from a worker
+    thread; the others return the reply body.  Refusals raise :class:`ApiError` at once
+    and change no state.
+    """
+
+    def __init__(self, models: list[ServedModel], cfg: ServeConfig | None = None, metrics: Metrics | None = None):
+        if not models:
+            raise ValueError("at least one model must be served")
+        self.cfg = cfg or ServeConfig()
+        self.metrics = metrics or Metrics()
+        self.runners: dict[str, ModelRunner] = {}
+        for m in models:
+            if m.name in self.runners:
+                raise ValueError(f"two models are named {m.name!r}")
+            if not valid_name(m.name):
+                raise ValueError(f"model name {m.name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+            self.runners[m.name] = ModelRunner(m, self.cfg, self.metrics)
+        self.default_model = next(iter(self.runners)) if len(self.runners) == 1 else None
+        self.instance = uuid.uuid4().hex[:12]
+        self.started_at = time.time()
+        self._lock = threading.Lock()
+        self._sessions: dict[str, Session] = {}
+        self._tombstones: collections.OrderedDict[str, tuple[str, float]] = collections.OrderedDict()
+        self._janitor_stop = threading.Event()
+        self._janitor = threading.Thread(target=self._janitor_loop, name="rnrdp-janitor", daemon=True)
+        self._g_sessions = {n: self.metrics.child(self.metrics.sessions, n) for n in self.runners}
+        self._c_evicted = {n: self.metrics.child(self.metrics.evicted, n) for n in self.runners}
+        self._running = False
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def start(self, warmup: bool = True, timeout: float = 120.0) -> None:
+        for r in self.runners.values():
+            r.start(warmup)
+        for r in self.runners.values():
+            r.wait_ready(timeout)
+        self._janitor.start()
+        self._running = True
+
+    def stop(self) -> None:
+        self._running = False
+        self._janitor_stop.set()
+        for r in self.runners.values():
+            r.stop()
+
+    # -- helpers --------------------------------------------------------------------------
+    def _runner(self, model: Any) -> ModelRunner:
+        if model is None:
+            if self.default_model is None:
+                raise ApiError(
+                    "model_required", f"this server serves several models ({', '.join(self.runners)}): name one with 'model'"
+                )
+            return self.runners[self.default_model]
+        if not isinstance(model, str):
+            raise ApiError("invalid_request", f"'model' must be a string, got {type(model).__name__}")
+        r = self.runners.get(model)
+        if r is None:
+            raise ApiError("unknown_model", f"unknown model {model!r}; served: {', '.join(self.runners)}")
+        return r
+
+    def _lookup(self, sid: str) -> Session:
+        """Caller holds the lock."""
+        s = self._sessions.get(sid)
+        if s is not None:
+            return s
+        if sid in self._tombstones:
+            model, t = self._tombstones[sid]
+            raise ApiError(
+                "session_evicted",
+                f"session {sid!r} (model {model}) was evicted after being idle more than {self.cfg.session_ttl_s:g} s; "
+                "create it again",
+            )
+        raise ApiError("unknown_session", f"no session {sid!r} on this server (never created, deleted, or the server restarted)")
+
+    def _check_id(self, sid: Any) -> str:
+        if not valid_id(sid):
+            raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
+        return sid
+
+    def _new_session(self, sid: str, runner: ModelRunner, seed: int) -> Session:
+        """Caller holds the lock."""
+        if len(self._sessions) >= self.cfg.max_sessions:
+            raise ApiError(
+                "too_many_sessions",
+                f"the server holds {len(self._sessions)} sessions, its limit (--max-sessions {self.cfg.max_sessions}); "
+                "delete idle sessions or retry later",
+            )
+        s = Session(sid, runner, seed)
+        self._sessions[sid] = s
+        self._tombstones.pop(sid, None)
+        self._g_sessions[runner.name].inc()
+        return s
+
+    def _drop(self, s: Session) -> None:
+        """Caller holds the lock."""
+        if self._sessions.pop(s.id, None) is not None:
+            self._g_sessions[s.runner.name].dec()
+
+    # -- API ------------------------------------------------------------------------------
+    def act(self, sid: str, msg: Any, done: Done) -> None:
+        self._check_id(sid)
+        req = parse_act(msg)
+        with self._lock:
+            s = self._sessions.get(sid)
+            if s is None:
+                if sid in self._tombstones or not req.create:
+                    self._lookup(sid)  # raises evicted / unknown
+                runner = self._runner(req.model)
+                obs = runner_obs(runner, req.obs)
+                s = self._new_session(sid, runner, 0 if req.seed is None else req.seed)
+            else:
+                self._check_same(s, req.model, req.seed)
+                obs = runner_obs(s.runner, req.obs)
+                if s.busy:
+                    raise ApiError("session_busy", f"session {sid!r} already has a request in flight; acts are not interleaved")
+            s.busy = True
+            s.last_used = time.monotonic()
+        self._submit(s, Job("act", s, obs, done))
+
+    def create(self, msg: Any, done: Done) -> None:
+        req = parse_create(msg)
+        sid = self._check_id(req.session_id) if req.session_id is not None else uuid.uuid4().hex
+        with self._lock:
+            if sid in self._sessions:
+                raise ApiError("session_conflict", f"session {sid!r} already exists; reset it or pick another id")
+            runner = self._runner(req.model)
+            obs = runner_obs(runner, req.obs) if req.obs is not None else None
+            s = self._new_session(sid, runner, 0 if req.seed is None else req.seed)
+            if obs is not None:
+                s.busy = True
+        if obs is None:
+            body = s.summary()
+            body.update(nfe=0, timing={"queue_ms": 0.0, "compute_ms": 0.0, "batch": 0})
+            done(201, body)
+            return
+        self._submit(s, Job("prime", s, obs, _with_status(done, 201)))
+
+    def reset(self, sid: str, msg: Any, done: Done) -> None:
+        self._check_id(sid)
+        req = parse_reset(msg)
+        with self._lock:
+            s = self._lookup(sid)
+            if s.busy:
+                raise ApiError("session_busy", f"session {sid!r} has a request in flight; reset it after the reply")
+            obs = runner_obs(s.runner, req.obs) if req.obs is not None else None
+            if req.seed is not None:
+                s.seed = req.seed
+            s.step = 0
+            s.last_used = time.monotonic()
+            if obs is None:
+                s.state = None
+            else:
+                s.busy = True
+        if obs is None:
+            body = s.summary()
+            body.update(nfe=0, timing={"queue_ms": 0.0, "compute_ms": 0.0, "batch": 0})
+            done(200, body)
+            return
+        self._submit(s, Job("prime", s, obs, done, fresh=True))
+
+    def get(self, sid: str) -> dict:
+        self._check_id(sid)
+        with self._lock:
+            s = self._lookup(sid)
+            return s.summary()
+
+    def delete(self, sid: str) -> dict:
+        self._check_id(sid)
+        with self._lock:
+            s = self._lookup(sid)
+            if s.busy:
+                raise ApiError("session_busy", f"session {sid!r} has a request in flight; delete it after the reply")
+            self._drop(s)
+        return {"session_id": sid, "model": s.runner.name, "deleted": True, "step": s.step}
+
+    def models(self) -> dict:
+        return {"models": [r.metadata for r in self.runners.values()], "default": self.default_model}
+
+    def model(self, name: str) -> dict:
+        if not valid_name(name):
+            raise ApiError("invalid_id", f"model name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+        return self._runner(name).metadata
+
+    def health(self) -> dict:
+        with self._lock:
+            n = len(self._sessions)
+            busy = sum(1 for s in self._sessions.values() if s.busy)
+        return {
+            "status": "ok" if self._running else "stopping",
+            "instance": self.instance,
+            "uptime_s": round(time.time() - self.started_at, 3),
+            "models": list(self.runners),
+            "sessions": n,
+            "busy_sessions": busy,
+            "max_sessions": self.cfg.max_sessions,
+            "forwards": {name: r.forwards for name, r in self.runners.items()},
+        }
+
+    def session_count(self) -> int:
+        return len(self._sessions)
+
+    # -- internals ------------------------------------------------------------------------
+    def _check_same(self, s: Session, model: Any, seed: int | None) -> None:
+        if model is not None and model != s.runner.name:
+            if not isinstance(model, str):
+                raise ApiError("invalid_request", f"'model' must be a string, got {type(model).__name__}")
+            raise ApiError("session_conflict", f"session {s.id!r} belongs to model {s.runner.name!r}, not {model!r}")
+        if seed is not None and seed != s.seed:
+            raise ApiError("session_conflict", f"session {s.id!r} has seed {s.seed}, not {seed}; reset it to change the seed")
+
+    def _submit(self, s: Session, job: Job) -> None:
+        try:
+            s.runner.submit(job)
+        except ApiError:
+            s.busy = False
+            raise
+
+    def _janitor_loop(self) -> None:
+        ttl = self.cfg.session_ttl_s
+        period = min(max(ttl / 4.0, 0.02), 1.0)
+        while not self._janitor_stop.wait(period):
+            self.evict_idle()
+
+    def evict_idle(self) -> int:
+        ttl = self.cfg.session_ttl_s
+        now = time.monotonic()
+        n = 0
+        with self._lock:
+            victims = [s for s in self._sessions.values() if not s.busy and now - s.last_used > ttl]
+            for s in victims:
+                self._drop(s)
+                self._tombstones[s.id] = (s.runner.name, time.time())
+                self._c_evicted[s.runner.name].inc()
+                n += 1
+            while len(self._tombstones) > self.cfg.max_tombstones:
+                self._tombstones.popitem(last=False)
+        if n:
+            log.info("evicted %d idle session(s)", n)
+        return n
+
+
+def _with_status(done: Done, ok_status: int) -> Done:
+    def wrapped(status: int, body: dict) -> None:
+        done(ok_status if status == 200 else status, body)
+
+    return wrapped
+
+
+def runner_obs(runner: ModelRunner, obs: Any) -> np.ndarray:
+    return check_obs(obs, runner.obs_dim)

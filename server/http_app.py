@@ -1,0 +1,457 @@
+"""The HTTP API: FastAPI for the schema and the cold routes, a lean ASGI path for acts.
+
+``POST /session/{id}/act`` is answered by :class:`ActFastPath`, a few lines of ASGI in
+front of FastAPI that read the raw body, decode it once and hand it to the engine: no
+dependency injection, no pydantic on the hot path.  The FastAPI route of the same path
+exists for the OpenAPI schema and serves the identical handler when the fast path is off
+(``ServeConfig.fast_path=False``).
+
+Content negotiation: bodies are msgpack (``application/msgpack``, the default) or JSON
+(``application/json``).  A reply uses the format named by ``Accept`` if it names one of
+the two, else the request's format; bodiless GET/DELETE replies default to JSON.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from typing import Any
+
+from fastapi import FastAPI, Path, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from rnrdp_client import wire
+from rnrdp_client.protocol import ERROR_CODES, ID_PATTERN, JSON_TYPES, MSGPACK_TYPES, NAME_PATTERN, error_body, valid_id
+from rnrdp_server import schemas
+from rnrdp_server.engine import Engine
+from rnrdp_server.errors import ApiError
+
+log = logging.getLogger("rnrdp_server.http")
+
+MSGPACK, JSON = "msgpack", "json"
+_MEDIA = {MSGPACK: wire.MSGPACK, JSON: wire.JSON}
+
+
+# -- content negotiation ---------------------------------------------------------------
+def _media_of(value: str | None) -> str | None:
+    """``msgpack`` / ``json`` for a Content-Type value, ``None`` for anything else."""
+    if not value:
+        return None
+    t = value.split(";", 1)[0].strip().lower()
+    if t in MSGPACK_TYPES:
+        return MSGPACK
+    if t in JSON_TYPES or (t.startswith("application/") and t.endswith("+json")):
+        return JSON
+    return None
+
+
+def request_format(content_type: str | None) -> str:
+    """Format of a request body; a missing Content-Type means msgpack."""
+    if not content_type:
+        return MSGPACK
+    f = _media_of(content_type)
+    if f is None:
+        raise ApiError(
+            "unsupported_media_type",
+            f"Content-Type {content_type!r} is not supported; send application/msgpack or application/json",
+        )
+    return f
+
+
+def reply_format(accept: str | None, default: str) -> str:
+    if accept:
+        for part in accept.split(","):
+            f = _media_of(part)
+            if f is not None:
+                return f
+    return default
+
+
+def encode(body: Any, fmt: str) -> bytes:
+    return wire.encode(body) if fmt == MSGPACK else wire.encode_json(body)
+
+
+def decode(data: bytes, fmt: str) -> Any:
+    try:
+        return wire.decode(data) if fmt == MSGPACK else wire.decode_json(data)
+    except wire.WireError as e:
+        raise ApiError("malformed_body", str(e)) from None
+
+
+def _too_large(n: int, limit: int) -> ApiError:
+    return ApiError("body_too_large", f"body of {n} bytes exceeds the limit of {limit} bytes (--max-body-bytes)")
+
+
+def _content_length(value: str | None, limit: int) -> int | None:
+    if value is None:
+        return None
+    v = value.strip()
+    if not v.isdigit():
+        raise ApiError("malformed_body", f"bad Content-Length {value!r}")
+    n = int(v)
+    if n > limit:
+        raise _too_large(n, limit)
+    return n
+
+
+def _future_done(loop: asyncio.AbstractEventLoop):
+    fut = loop.create_future()
+
+    def set_result(status: int, body: dict) -> None:
+        loop.call_soon_threadsafe(_resolve, fut, (status, body))
+
+    return fut, set_result
+
+
+def _resolve(fut: asyncio.Future, value) -> None:
+    if not fut.done():
+        fut.set_result(value)
+
+
+class Api:
+    """Route logic shared by the FastAPI routes and the ASGI fast path."""
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self.limit = engine.cfg.max_body_bytes
+        self.metrics = engine.metrics
+
+    async def call_async(self, op: str, fn, *args) -> tuple[int, dict]:
+        """Run an engine method that answers through a ``done`` callback."""
+        fut, done = _future_done(asyncio.get_running_loop())
+        fn(*args, done)
+        return await fut
+
+    async def handle(self, op: str, fmt: str, coro_or_fn, t0: float) -> tuple[int, bytes, str]:
+        """Run ``coro_or_fn`` (an awaitable or a callable returning a body) and encode the
+        reply or the ApiError it raised; records metrics."""
+        try:
+            if asyncio.iscoroutine(coro_or_fn):
+                status, body = await coro_or_fn
+            else:
+                status, body = 200, coro_or_fn()
+        except ApiError as e:
+            status, body = e.status, e.body()
+        except Exception as e:  # noqa: BLE001 - never let one request take the server down
+            log.exception("%s failed", op)
+            status, body = 500, error_body("internal_error", f"{type(e).__name__}: {e}")
+        t1 = time.perf_counter()
+        timing = body.get("timing") if status < 400 else None
+        if isinstance(timing, dict):
+            timing["server_ms"] = (t1 - t0) * 1e3
+        try:
+            data = encode(body, fmt)
+        except wire.WireError as e:
+            log.exception("could not encode %s reply", op)
+            status, data = 500, encode(error_body("internal_error", f"reply encoding failed: {e}"), fmt)
+        self.metrics.observe_request("http", op, status, t1 - t0)
+        return status, data, _MEDIA[fmt]
+
+    async def act_body(self, sid: str, body: bytes, fmt_in: str) -> tuple[int, dict]:
+        msg = decode(body, fmt_in)
+        return await self.call_async("act", self.engine.act, sid, msg)
+
+
+def error_response(err: ApiError, fmt: str, close: bool = False) -> Response:
+    headers = {"connection": "close"} if close else None
+    return Response(encode(err.body(), fmt), status_code=err.status, media_type=_MEDIA[fmt], headers=headers)
+
+
+class ActFastPath:
+    """ASGI wrapper answering ``POST /session/{id}/act`` without going through FastAPI."""
+
+    def __init__(self, app, api: Api):
+        self.app = app
+        self.api = api
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["method"] == "POST":
+            path: str = scope["path"]
+            if path.startswith("/session/") and path.endswith("/act") and path.count("/") == 3:
+                await self._act(scope, receive, send, path[9:-4])
+                return
+        await self.app(scope, receive, send)
+
+    async def _act(self, scope, receive, send, sid: str) -> None:
+        t0 = time.perf_counter()
+        api = self.api
+        ctype = accept = clen = None
+        for k, v in scope["headers"]:
+            if k == b"content-type":
+                ctype = v.decode("latin-1")
+            elif k == b"accept":
+                accept = v.decode("latin-1")
+            elif k == b"content-length":
+                clen = v.decode("latin-1")
+        close = False
+        try:
+            fmt_in = request_format(ctype)
+        except ApiError:
+            fmt_in = MSGPACK
+        fmt_out = reply_format(accept, fmt_in)
+
+        async def run():
+            nonlocal close
+            try:
+                _content_length(clen, api.limit)
+            except ApiError:
+                close = True  # the body stays unread
+                raise
+            chunks, n = [], 0
+            while True:
+                msg = await receive()
+                if msg["type"] == "http.disconnect":
+                    raise ApiError("malformed_body", "client disconnected before sending the whole body")
+                chunk = msg.get("body", b"")
+                n += len(chunk)
+                if n > api.limit:
+                    close = True
+                    raise _too_large(n, api.limit)
+                chunks.append(chunk)
+                if not msg.get("more_body", False):
+                    break
+            request_format(ctype)
+            if not valid_id(sid):
+                raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
+            body = chunks[0] if len(chunks) == 1 else b"".join(chunks)
+            return await api.act_body(sid, body, fmt_in)
+
+        status, data, media = await api.handle("act", fmt_out, run(), t0)
+        headers = [(b"content-type", media.encode()), (b"content-length", str(len(data)).encode())]
+        if close:
+            headers.append((b"connection", b"close"))
+        await send({"type": "http.response.start", "status": status, "headers": headers})
+        await send({"type": "http.response.body", "body": data})
+
+
+# -- FastAPI app ---------------------------------------------------------------------------
+def _both(schema_name: str, description: str) -> dict:
+    ref = schemas.ref(schema_name)
+    return {"description": description, "content": {wire.MSGPACK: {"schema": ref}, wire.JSON: {"schema": ref}}}
+
+
+def _errors(*codes: int) -> dict:
+    out = {}
+    for c in codes:
+        names = sorted(k for k, (s, _) in ERROR_CODES.items() if s == c)
+        out[c] = _both("ErrorResponse", "Error: " + ", ".join(names))
+    return out
+
+
+def _body(schema_name: str, required: bool) -> dict:
+    ref = schemas.ref(schema_name)
+    return {"requestBody": {"required": required, "content": {wire.MSGPACK: {"schema": ref}, wire.JSON: {"schema": ref}}}}
+
+
+_SID = Path(pattern=ID_PATTERN, description="Session id ([A-Za-z0-9_.-], at most 128 chars)")
+_NAME = Path(pattern=NAME_PATTERN, description="Model name")
+
+
+def build_app(engine: Engine) -> Any:
+    """The ASGI application (FastAPI wrapped by the act fast path unless disabled)."""
+    api = Api(engine)
+    app = FastAPI(
+        title="rnrdp policy server",
+        version="1",
+        description=(
+            "Responsive Noise-Relaying Diffusion Policy server: one noise-relaying buffer (or DP chunk queue) per "
+            "control session, one action per observation.  Bodies are msgpack (default) or JSON."
+        ),
+    )
+    app.state.engine = engine
+
+    async def body_of(request: Request) -> bytes:
+        _content_length(request.headers.get("content-length"), api.limit)
+        chunks, n = [], 0
+        async for chunk in request.stream():
+            n += len(chunk)
+            if n > api.limit:
+                raise _too_large(n, api.limit)
+            chunks.append(chunk)
+        return b"".join(chunks)
+
+    def formats(request: Request, default: str = JSON) -> tuple[str, str]:
+        ctype = request.headers.get("content-type")
+        try:
+            fin = request_format(ctype) if ctype else default
+        except ApiError:
+            fin = default
+        return fin, reply_format(request.headers.get("accept"), fin)
+
+    def respond(status: int, data: bytes, media: str) -> Response:
+        return Response(data, status_code=status, media_type=media)
+
+    async def optional_msg(request: Request, fin: str) -> Any:
+        body = await body_of(request)
+        if not body:
+            return None
+        request_format(request.headers.get("content-type"))
+        return decode(body, fin)
+
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError):
+        return error_response(exc, formats(request)[1], close=exc.code == "body_too_large")
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        errs = exc.errors()
+        where = ".".join(str(x) for x in errs[0].get("loc", ())) if errs else "request"
+        code = "invalid_id" if errs and errs[0].get("loc", ("",))[0] == "path" else "invalid_request"
+        msg = f"{where}: {errs[0].get('msg', 'invalid')}" if errs else "invalid request"
+        return error_response(ApiError(code, msg, 422), formats(request)[1])
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "invalid_request")
+        return error_response(ApiError(code, str(exc.detail), exc.status_code), formats(request)[1])
+
+    @app.exception_handler(Exception)
+    async def _crash(request: Request, exc: Exception):
+        log.exception("unhandled error")
+        return error_response(ApiError("internal_error", f"{type(exc).__name__}: {exc}"), formats(request)[1])
+
+    @app.post(
+        "/session/{session_id}/act",
+        summary="One observation in, one action out",
+        description=(
+            "Push the newest observation into the session and return its next action.  An unknown id creates the "
+            "session (unless create=false) and ladders on this first observation: an RNR-DP session's first act costs "
+            "f NFEs, later acts 1; a DP session's act costs K NFEs once per T_a acts, 0 otherwise."
+        ),
+        response_model=schemas.ActReply,
+        responses={200: _both("ActReply", "The action"), **_errors(400, 404, 409, 410, 413, 415, 422, 429, 500, 503)},
+        openapi_extra=_body("ActRequest", True),
+        tags=["sessions"],
+    )
+    async def act(request: Request, session_id: str = _SID):
+        t0 = time.perf_counter()
+        fin, fout = formats(request, MSGPACK)
+
+        async def run():
+            body = await body_of(request)
+            request_format(request.headers.get("content-type"))
+            return await api.act_body(session_id, body, fin)
+
+        return respond(*await api.handle("act", fout, run(), t0))
+
+    @app.post(
+        "/session",
+        status_code=201,
+        summary="Create a session (optionally laddering on a first observation)",
+        response_model=schemas.SessionSummary,
+        responses={201: _both("SessionSummary", "The new session"), **_errors(400, 404, 409, 413, 415, 422, 429, 500, 503)},
+        openapi_extra=_body("CreateRequest", False),
+        tags=["sessions"],
+    )
+    async def create(request: Request):
+        t0 = time.perf_counter()
+        fin, fout = formats(request, MSGPACK)
+
+        async def run():
+            msg = await optional_msg(request, fin)
+            return await api.call_async("create", engine.create, msg)
+
+        return respond(*await api.handle("create", fout, run(), t0))
+
+    @app.post(
+        "/session/{session_id}/reset",
+        summary="Start a new episode in the session",
+        description="Fresh relay buffer / chunk queue and observation history; same seed unless given.  With obs it ladders at once.",
+        response_model=schemas.SessionSummary,
+        responses={200: _both("SessionSummary", "The reset session"), **_errors(400, 404, 409, 410, 413, 415, 422, 500, 503)},
+        openapi_extra=_body("ResetRequest", False),
+        tags=["sessions"],
+    )
+    async def reset(request: Request, session_id: str = _SID):
+        t0 = time.perf_counter()
+        fin, fout = formats(request, MSGPACK)
+
+        async def run():
+            msg = await optional_msg(request, fin)
+            return await api.call_async("reset", engine.reset, session_id, msg)
+
+        return respond(*await api.handle("reset", fout, run(), t0))
+
+    @app.get(
+        "/session/{session_id}",
+        summary="Session state summary",
+        response_model=schemas.SessionSummary,
+        responses={200: _both("SessionSummary", "The session"), **_errors(404, 410, 422)},
+        tags=["sessions"],
+    )
+    async def get_session(request: Request, session_id: str = _SID):
+        t0 = time.perf_counter()
+        return respond(*await api.handle("get", formats(request)[1], lambda: engine.get(session_id), t0))
+
+    @app.delete(
+        "/session/{session_id}",
+        summary="Drop a session",
+        response_model=schemas.DeleteReply,
+        responses={200: _both("DeleteReply", "The session is gone"), **_errors(404, 409, 410, 422)},
+        tags=["sessions"],
+    )
+    async def delete_session(request: Request, session_id: str = _SID):
+        t0 = time.perf_counter()
+        return respond(*await api.handle("delete", formats(request)[1], lambda: engine.delete(session_id), t0))
+
+    @app.get(
+        "/models",
+        summary="Every served model's metadata (fetch this first)",
+        response_model=schemas.ModelList,
+        responses={200: _both("ModelList", "The models")},
+        tags=["models"],
+    )
+    async def models(request: Request):
+        t0 = time.perf_counter()
+        return respond(*await api.handle("models", formats(request)[1], engine.models, t0))
+
+    @app.get(
+        "/models/{name}",
+        summary="One model's metadata",
+        response_model=schemas.ModelInfo,
+        responses={200: _both("ModelInfo", "The model"), **_errors(404, 422)},
+        tags=["models"],
+    )
+    async def model(request: Request, name: str = _NAME):
+        t0 = time.perf_counter()
+        return respond(*await api.handle("model", formats(request)[1], lambda: engine.model(name), t0))
+
+    @app.get(
+        "/healthz",
+        summary="Liveness",
+        response_model=schemas.Health,
+        responses={200: _both("Health", "The server is up")},
+        tags=["server"],
+    )
+    async def healthz(request: Request):
+        t0 = time.perf_counter()
+        return respond(*await api.handle("healthz", formats(request)[1], engine.health, t0))
+
+    @app.get(
+        "/metrics",
+        summary="Prometheus metrics",
+        response_class=Response,
+        responses={200: {"description": "Prometheus text exposition", "content": {"text/plain": {"schema": {"type": "string"}}}}},
+        tags=["server"],
+    )
+    async def metrics():
+        return Response(engine.metrics.render(), media_type=engine.metrics.content_type)
+
+    def openapi() -> dict:
+        if app.openapi_schema:
+            return app.openapi_schema
+        doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        comps = doc.setdefault("components", {}).setdefault("schemas", {})
+        for name, sch in schemas.component_schemas().items():
+            comps.setdefault(name, sch)
+        for name in ("HTTPValidationError", "ValidationError"):
+            comps.pop(name, None)
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return ActFastPath(app, api) if engine.cfg.fast_path else app

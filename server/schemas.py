@@ -1,0 +1,192 @@
+"""Pydantic models that *document* the API in the OpenAPI schema.
+
+The hot path never builds them: requests are checked by :mod:`rnrdp_server.validate`
+on the decoded message, replies are plain dicts encoded once.  These models only give
+``/openapi.json`` an exact description of both media types (msgpack and JSON), which is
+what a schema fuzzer checks the server against.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic.json_schema import models_json_schema
+
+from rnrdp_client.protocol import ERROR_CODES, ID_PATTERN, NAME_PATTERN
+from rnrdp_client.wire import ALLOWED_DTYPES
+
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+
+Seed = Optional[int]
+_seed_field = dict(ge=INT64_MIN, le=INT64_MAX, description="Noise-stream seed of the session (default 0)")
+
+DTypeName = Literal[tuple(ALLOWED_DTYPES)]  # type: ignore[valid-type]
+
+
+class NdArray(BaseModel):
+    """An explicitly encoded ndarray (see the wire spec).  In msgpack ``data`` is a bin;
+    in JSON it is base64 text."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    ndarray: Literal[True] = Field(alias="__ndarray__")
+    dtype: DTypeName  # type: ignore[valid-type]
+    shape: list[int] = Field(max_length=32, json_schema_extra={"items": {"type": "integer", "minimum": 0}})
+    data: str = Field(description="raw little-endian C-order element bytes (msgpack bin; base64 in JSON)")
+
+
+Vector = Union[list[float], NdArray]
+
+
+class ObsMap(BaseModel):
+    """Named observation arrays; state policies read ``state`` (other keys, e.g. camera
+    images, are accepted and ignored)."""
+
+    model_config = ConfigDict(extra="allow")
+    state: Vector
+
+
+Obs = Union[list[float], NdArray, ObsMap]
+
+
+class ActRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    obs: Obs = Field(description="The newest observation only: a (obs_dim,) vector or a map holding 'state'")
+    model: Optional[str] = Field(None, description="Model name; needed when a new session is created on a multi-model server")
+    seed: Seed = Field(None, **_seed_field)
+    create: bool = Field(True, description="Create the session if the id is unknown (false: reply 404 unknown_session instead)")
+
+
+class CreateRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    session_id: Optional[str] = Field(None, pattern=ID_PATTERN, description="Id to use (a random one when absent)")
+    model: Optional[str] = None
+    seed: Seed = Field(None, **_seed_field)
+    obs: Optional[Obs] = Field(None, description="First observation: ladder (RNR-DP) before the control loop starts")
+
+
+class ResetRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    seed: Seed = Field(None, **_seed_field)
+    obs: Optional[Obs] = Field(None, description="First observation of the new episode (ladder now)")
+
+
+class Timing(BaseModel):
+    queue_ms: float = Field(description="Server: request handed to the model until its first forward")
+    compute_ms: float = Field(description="Server: first forward until the action was ready")
+    batch: int = Field(description="Largest number of sessions in a forward this request rode in")
+    server_ms: Optional[float] = Field(None, description="Server: body received until the reply was ready")
+
+
+class ActReply(BaseModel):
+    session_id: str
+    model: str
+    action: Vector = Field(description="(action_dim,) float32 raw action: ndarray in msgpack, list in JSON")
+    step: int = Field(description="Index of this action in the session's episode (0 for the first act)")
+    nfe: int = Field(description="Network evaluations this request cost (RNR-DP: f first, then 1)")
+    timing: Timing
+
+
+class SessionSummary(BaseModel):
+    session_id: str
+    model: str
+    seed: int
+    step: int = Field(description="Actions returned since creation or reset")
+    nfe_total: int
+    phase: Literal["fresh", "laddering", "relaying", "chunk"]
+    busy: bool
+    created_at: float
+    idle_s: float
+    state_bytes: int
+    obs_horizon: int
+    warmup_left: Optional[int] = None
+    queue_left: Optional[int] = None
+    denoise_step: Optional[int] = None
+    nfe: Optional[int] = Field(None, description="create/reset: NFEs spent laddering on the given obs")
+    timing: Optional[Timing] = None
+
+
+class DeleteReply(BaseModel):
+    session_id: str
+    model: str
+    deleted: bool
+    step: int
+
+
+class ModelInfo(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    name: str = Field(pattern=NAME_PATTERN)
+    kind: Literal["rnrdp", "dp"]
+    task: Optional[str] = None
+    env_id: Optional[str] = None
+    control_mode: Optional[str] = None
+    obs_dim: int
+    action_dim: int
+    obs_horizon: int
+    buffer_size: Optional[int] = Field(None, description="f (RNR-DP)")
+    pred_horizon: Optional[int] = Field(None, description="T_p (DP)")
+    action_horizon: int = Field(description="T_a (DP; 1 for RNR-DP)")
+    nfe_per_action: float
+    sampler: Optional[str] = None
+    num_inference_steps: Optional[int] = None
+    init: Optional[str] = None
+    first_act_nfe: int
+    max_episode_steps: Optional[int] = None
+    control_hz: Optional[float] = None
+    obs_keys: list[str]
+    device: str
+    checkpoint: Optional[str] = None
+
+
+class ModelList(BaseModel):
+    models: list[ModelInfo]
+    default: Optional[str] = Field(None, description="The model used when a request names none (only with one model)")
+
+
+class Health(BaseModel):
+    status: Literal["ok", "stopping"]
+    instance: str
+    uptime_s: float
+    models: list[str]
+    sessions: int
+    busy_sessions: int
+    max_sessions: int
+    forwards: dict[str, int]
+
+
+class ErrorInfo(BaseModel):
+    status: int
+    code: Literal[tuple(ERROR_CODES)]  # type: ignore[valid-type]
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorInfo
+
+
+COMPONENTS = [
+    NdArray,
+    ObsMap,
+    ActRequest,
+    CreateRequest,
+    ResetRequest,
+    Timing,
+    ActReply,
+    SessionSummary,
+    DeleteReply,
+    ModelInfo,
+    ModelList,
+    Health,
+    ErrorInfo,
+    ErrorResponse,
+]
+
+
+def component_schemas() -> dict:
+    """JSON schemas of :data:`COMPONENTS` for ``#/components/schemas``."""
+    _, top = models_json_schema([(m, "validation") for m in COMPONENTS], ref_template="#/components/schemas/{model}")
+    return top.get("$defs", {})
+
+
+def ref(name: str) -> dict:
+    return {"$ref": f"#/components/schemas/{name}"}

@@ -1,0 +1,150 @@
+"""Helpers for tests and benchmarks: tiny checkpoints and a real ``rnrdp-serve`` process.
+
+Not used by the server itself.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_checkpoint(
+    path: str | Path,
+    kind: str = "rnrdp",
+    obs_dim: int = 5,
+    action_dim: int = 3,
+    seed: int = 0,
+    task: str = "tiny",
+    down_dims: tuple[int, ...] = (16, 32, 64),
+    step_embed_dim: int = 16,
+    **cfg_kw,
+) -> str:
+    """A randomly initialised checkpoint made with the core library."""
+    import torch
+
+    from rnrdp.checkpoint import Checkpoint, save_checkpoint
+    from rnrdp.config import PolicyConfig
+    from rnrdp.normalizer import MinMaxNormalizer
+    from rnrdp.policy import build_model
+
+    cfg_kw.setdefault("buffer_size", 8)
+    cfg = PolicyConfig(
+        kind=kind, obs_dim=obs_dim, action_dim=action_dim, task=task, down_dims=down_dims, step_embed_dim=step_embed_dim, **cfg_kw
+    )
+    g = torch.Generator().manual_seed(seed)
+    model = build_model(cfg)
+    with torch.no_grad():
+        for p in model.parameters():  # deterministic weights, independent of torch's global RNG
+            p.copy_(torch.randn(p.shape, generator=g) * 0.2)
+    on = MinMaxNormalizer(low=-2 * torch.ones(obs_dim), high=2 * torch.ones(obs_dim))
+    an = MinMaxNormalizer(low=-3 * torch.ones(action_dim), high=3 * torch.ones(action_dim))
+    weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    save_checkpoint(path, Checkpoint(cfg, weights, on, an, {"made_by": "rnrdp_server.testing", "seed": seed}))
+    return str(path)
+
+
+def serve_command() -> list[str]:
+    exe = Path(sys.executable).parent / "rnrdp-serve"
+    if exe.exists():
+        return [str(exe)]
+    found = shutil.which("rnrdp-serve")
+    return [found] if found else [sys.executable, "-m", "rnrdp_server.cli"]
+
+
+class ServerProcess:
+    """``rnrdp-serve ARGS`` as a subprocess; ``start()`` returns once it printed its ready line.
+
+    ``http`` is the base URL (``None`` without HTTP).  stderr goes to ``log_path``.
+    """
+
+    def __init__(self, args: list[str], ready_timeout: float = 90.0, env: dict | None = None):
+        self.args = list(args)
+        self.ready_timeout = ready_timeout
+        self.env = env
+        self.proc: subprocess.Popen | None = None
+        self.http: str | None = None
+        self.ready_line: str | None = None
+        self._log = tempfile.NamedTemporaryFile(prefix="rnrdp-serve-", suffix=".log", delete=False)
+        self.log_path = self._log.name
+
+    def start(self) -> "ServerProcess":
+        env = dict(os.environ if self.env is None else self.env)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        self.proc = subprocess.Popen(
+            serve_command() + self.args, stdout=subprocess.PIPE, stderr=self._log, text=True, env=env, start_new_session=True
+        )
+        line_box: list[str] = []
+
+        def reader():
+            assert self.proc is not None and self.proc.stdout is not None
+            for line in self.proc.stdout:
+                if line.startswith("rnrdp-serve ready"):
+                    line_box.append(line.strip())
+                    break
+            # keep draining so the child never blocks on a full pipe
+            for _ in self.proc.stdout:
+                pass
+
+        t = threading.Thread(target=reader, daemon=True)
+        t.start()
+        deadline = time.monotonic() + self.ready_timeout
+        while not line_box:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"rnrdp-serve exited with {self.proc.returncode}:\n{self.log_tail()}")
+            if time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"rnrdp-serve not ready after {self.ready_timeout}s:\n{self.log_tail()}")
+            time.sleep(0.02)
+        self.ready_line = line_box[0]
+        for tok in self.ready_line.split():
+            if tok.startswith("http="):
+                v = tok[5:]
+                self.http = None if v == "off" else v
+        return self
+
+    def log_tail(self, n: int = 4000) -> str:
+        try:
+            return Path(self.log_path).read_text(errors="replace")[-n:]
+        except OSError:
+            return ""
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+
+    def __enter__(self) -> "ServerProcess":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,140 @@
+"""Checks of decoded request messages; every problem becomes an :class:`ApiError` naming it.
+
+Nothing here touches a session: a refused request changes no state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rnrdp_server.errors import ApiError
+
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+_NUMERIC = set("biuf")
+
+ACT_FIELDS = {"obs", "model", "seed", "create"}
+CREATE_FIELDS = {"obs", "model", "seed", "session_id"}
+RESET_FIELDS = {"obs", "seed"}
+
+
+@dataclass(frozen=True)
+class ActRequest:
+    obs: Any
+    model: str | None = None
+    seed: int | None = None
+    create: bool = True
+
+
+@dataclass(frozen=True)
+class CreateRequest:
+    obs: Any = None
+    model: str | None = None
+    seed: int | None = None
+    session_id: str | None = None
+
+
+@dataclass(frozen=True)
+class ResetRequest:
+    obs: Any = None
+    seed: int | None = None
+
+
+def _as_map(msg: Any, allowed: set[str], what: str, empty_ok: bool) -> dict:
+    if msg is None and empty_ok:
+        return {}
+    if not isinstance(msg, dict):
+        raise ApiError("malformed_body", f"{what} body must be a map (msgpack map / JSON object), got {type(msg).__name__}")
+    bad_keys = [k for k in msg if not isinstance(k, str)]
+    if bad_keys:
+        raise ApiError("invalid_request", f"{what} body has non-string keys {bad_keys[:3]!r}")
+    unknown = sorted(set(msg) - allowed)
+    if unknown:
+        raise ApiError("invalid_request", f"{what} body has unknown field(s) {unknown}; allowed: {sorted(allowed)}")
+    return msg
+
+
+def _seed(v: Any) -> int | None:
+    if v is None:
+        return None
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise ApiError("invalid_request", f"'seed' must be an integer, got {type(v).__name__}")
+    if not _INT64_MIN <= v <= _INT64_MAX:
+        raise ApiError("invalid_request", f"'seed' {v} does not fit in a signed 64-bit integer")
+    return v
+
+
+def _model(v: Any) -> str | None:
+    if v is None or isinstance(v, str):
+        return v
+    raise ApiError("invalid_request", f"'model' must be a string, got {type(v).__name__}")
+
+
+def _sid(v: Any) -> str | None:
+    if v is None or isinstance(v, str):
+        return v
+    raise ApiError("invalid_request", f"'session_id' must be a string, got {type(v).__name__}")
+
+
+def parse_act(msg: Any) -> ActRequest:
+    m = _as_map(msg, ACT_FIELDS, "act", empty_ok=False)
+    if "obs" not in m:
+        raise ApiError("invalid_request", "act body needs 'obs' (the newest observation)")
+    create = m.get("create", True)
+    if not isinstance(create, bool):
+        raise ApiError("invalid_request", f"'create' must be a boolean, got {type(create).__name__}")
+    return ActRequest(obs=m["obs"], model=_model(m.get("model")), seed=_seed(m.get("seed")), create=create)
+
+
+def parse_create(msg: Any) -> CreateRequest:
+    m = _as_map(msg, CREATE_FIELDS, "create", empty_ok=True)
+    return CreateRequest(obs=m.get("obs"), model=_model(m.get("model")), seed=_seed(m.get("seed")), session_id=_sid(m.get("session_id")))
+
+
+def parse_reset(msg: Any) -> ResetRequest:
+    m = _as_map(msg, RESET_FIELDS, "reset", empty_ok=True)
+    return ResetRequest(obs=m.get("obs"), seed=_seed(m.get("seed")))
+
+
+def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
+    """The state vector of ``obs`` as float32 ``(obs_dim,)``.
+
+    ``obs`` is an ndarray, a list of numbers, or a map of named arrays holding ``"state"``
+    (camera images and other keys are accepted for forward compatibility and ignored
+    by state policies).
+    """
+    if isinstance(obs, dict):
+        if "state" not in obs:
+            keys = sorted(map(str, obs))
+            raise ApiError("invalid_obs", f"obs map needs a 'state' entry (got keys {keys})")
+        for k, v in obs.items():
+            if k != "state" and not isinstance(v, (np.ndarray, list)):
+                raise ApiError("invalid_obs", f"obs[{k!r}] must be an array, got {type(v).__name__}")
+        return check_obs(obs["state"], obs_dim)
+    if isinstance(obs, np.ndarray):
+        a = obs
+    elif isinstance(obs, list):
+        try:
+            a = np.asarray(obs)
+        except (ValueError, TypeError):
+            raise ApiError("invalid_obs", "obs list is ragged or not numeric") from None
+        if a.dtype == object:
+            raise ApiError("invalid_obs", "obs list is ragged or holds non-numbers")
+    else:
+        raise ApiError("invalid_obs", f"obs must be an array of {obs_dim} numbers, got {type(obs).__name__}")
+    if a.dtype.kind not in _NUMERIC:
+        raise ApiError("invalid_obs", f"obs has dtype {a.dtype} ({a.dtype.kind!r}); expected numbers")
+    if a.shape != (obs_dim,):
+        raise ApiError("invalid_obs", f"obs must have shape ({obs_dim},) (the model's obs_dim), got {tuple(a.shape)}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        a32 = a.astype(np.float32)
+    finite = np.isfinite(a32)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        raise ApiError(
+            "invalid_obs",
+            f"obs holds NaN/Inf (or values beyond float32) at index {bad[:8].tolist()}{'...' if bad.size > 8 else ''}",
+        )
+    return a32

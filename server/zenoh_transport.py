@@ -1,0 +1,192 @@
+"""The Zenoh transport: the session API as queryables (key expressions in
+:mod:`rnrdp_client.protocol`).
+
+Query payloads and replies are the msgpack messages of the HTTP API; a refusal is sent
+with ``query.reply_err`` carrying the error body.  Queryable callbacks only decode and
+hand the request to the engine; the model worker replies when the action is ready, so a
+slow forward never blocks Zenoh's threads.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from typing import Any, Iterable
+
+import zenoh
+
+from rnrdp_client import wire
+from rnrdp_client.protocol import DEFAULT_PREFIX, error_body
+from rnrdp_server.engine import Engine
+from rnrdp_server.errors import ApiError
+
+log = logging.getLogger("rnrdp_server.zenoh")
+
+
+def make_config(
+    mode: str = "peer",
+    connect: Iterable[str] = (),
+    listen: Iterable[str] = (),
+    multicast_scouting: bool = True,
+    config_file: str | None = None,
+) -> "zenoh.Config":
+    """A Zenoh config: ``mode`` peer|client|router, explicit endpoints, multicast scouting."""
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    connect, listen = list(connect), list(listen)
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    return conf
+
+
+class ZenohFrontend:
+    def __init__(self, engine: Engine, conf: "zenoh.Config", prefix: str = DEFAULT_PREFIX):
+        self.engine = engine
+        self.conf = conf
+        self.prefix = prefix.strip("/")
+        self.session = None
+        self._queryables: list = []
+        self._metrics = engine.metrics
+
+    def start(self) -> None:
+        self.session = zenoh.open(self.conf)
+        p, s = self.prefix, self.session
+        self._queryables.append(s.declare_queryable(f"{p}/models", self._static(lambda: self.engine.models(), "models")))
+        self._queryables.append(s.declare_queryable(f"{p}/healthz", self._static(self.engine.health, "healthz")))
+        for name in self.engine.runners:
+            self._queryables.append(
+                s.declare_queryable(f"{p}/{name}/metadata", self._static(lambda n=name: self.engine.model(n), "model"))
+            )
+            self._queryables.append(s.declare_queryable(f"{p}/{name}/session/**", self._session_cb(name)))
+        log.info("zenoh queryables declared under %s/", p)
+
+    def stop(self) -> None:
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        self._queryables.clear()
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self.session = None
+
+    # -- replies ----------------------------------------------------------------------------
+    def _answer(self, query, op: str, status: int, body: dict, t0: float) -> None:
+        t1 = time.perf_counter()
+        timing = body.get("timing") if status < 400 else None
+        if isinstance(timing, dict):
+            timing["server_ms"] = (t1 - t0) * 1e3
+        try:
+            try:
+                data = wire.encode(body)
+            except wire.WireError as e:
+                status, body = 500, error_body("internal_error", f"reply encoding failed: {e}")
+                data = wire.encode(body)
+            if status < 400:
+                query.reply(query.key_expr, data)
+            else:
+                query.reply_err(data)
+        except Exception:  # noqa: BLE001 - the querier may be gone
+            log.debug("zenoh reply failed", exc_info=True)
+        finally:
+            try:
+                query.drop()
+            except Exception:  # noqa: BLE001
+                pass
+        self._metrics.observe_request("zenoh", op, status, t1 - t0)
+
+    def _static(self, fn, op: str):
+        def cb(query) -> None:
+            t0 = time.perf_counter()
+            try:
+                status, body = 200, fn()
+            except ApiError as e:
+                status, body = e.status, e.body()
+            except Exception as e:  # noqa: BLE001
+                log.exception("zenoh %s failed", op)
+                status, body = 500, error_body("internal_error", f"{type(e).__name__}: {e}")
+            self._answer(query, op, status, body, t0)
+
+        return cb
+
+    def _session_cb(self, model: str):
+        base = f"{self.prefix}/{model}/session/"
+        engine = self.engine
+
+        def cb(query) -> None:
+            t0 = time.perf_counter()
+            op = "session"
+            try:
+                key = str(query.key_expr)
+                rest = key[len(base) :] if key.startswith(base) else ""
+                parts = rest.split("/")
+                payload = query.payload
+                data = payload.to_bytes() if payload is not None else b""
+                msg = _decode(data) if data else None
+                if parts == ["create"]:
+                    op = "create"
+                    msg = _with_model(msg, model)
+                    engine.create(msg, lambda st, b: self._answer(query, "create", st, b, t0))
+                    return
+                if len(parts) != 2:
+                    raise ApiError("not_found", f"no operation at key {key!r}; expected {base}<id>/(act|reset|get|delete)")
+                sid, op = parts
+                if op == "act":
+                    engine.act(sid, _with_model(msg, model), lambda st, b: self._answer(query, "act", st, b, t0))
+                    return
+                # the session must belong to the key's model
+                if op == "reset":
+                    self._check_model(sid, model)
+                    engine.reset(sid, msg, lambda st, b: self._answer(query, "reset", st, b, t0))
+                    return
+                if op == "get":
+                    self._check_model(sid, model)
+                    self._answer(query, op, 200, engine.get(sid), t0)
+                    return
+                if op == "delete":
+                    self._check_model(sid, model)
+                    self._answer(query, op, 200, engine.delete(sid), t0)
+                    return
+                raise ApiError("not_found", f"unknown operation {op!r}; expected act, reset, get or delete")
+            except ApiError as e:
+                self._answer(query, op, e.status, e.body(), t0)
+            except Exception as e:  # noqa: BLE001
+                log.exception("zenoh %s failed", op)
+                self._answer(query, op, 500, error_body("internal_error", f"{type(e).__name__}: {e}"), t0)
+
+        return cb
+
+    def _check_model(self, sid: str, model: str) -> None:
+        info = self.engine.get(sid)  # raises unknown / evicted / invalid id
+        if info["model"] != model:
+            raise ApiError("session_conflict", f"session {sid!r} belongs to model {info['model']!r}, not {model!r}")
+
+
+def _decode(data: bytes) -> Any:
+    try:
+        return wire.decode(data)
+    except wire.WireError as e:
+        raise ApiError("malformed_body", str(e)) from None
+
+
+def _with_model(msg: Any, model: str) -> Any:
+    """The key names the model; a payload may repeat it but not contradict it."""
+    if msg is None:
+        return {"model": model}
+    if isinstance(msg, dict):
+        given = msg.get("model")
+        if given is not None and given != model:
+            raise ApiError("invalid_request", f"payload names model {given!r} but the key names {model!r}")
+        msg = dict(msg)
+        msg["model"] = model
+    return msg
