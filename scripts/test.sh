@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Sets everything up (system Vulkan driver, .venv, .venv-demos) and runs the test suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+bash scripts/setup-demos.sh
+# The machine has 2 cores; torch's default of one thread per core oversubscribes them as soon
+# as a test runs a server and a client side by side.
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+exec .venv/bin/python -m pytest -q -ra "$@"
