@@ -52,7 +52,8 @@ class StepRecord:
     reward: float = 0.0
     success: bool = False
     stale_ticks: int = 0  # real-time: ticks between the obs a reply answered and its use
-    warmup: bool = False  # the reply to the episode's first obs: before the control clock starts
+    batch: float | None = None  # sessions in the server's forward that answered this act
+    warmup: bool = False  # the first act when the clock starts on its reply: not judged against the deadline
 
 
 @dataclass
@@ -65,7 +66,9 @@ class EpisodeResult:
     length: int
     terminated: bool
     steps: list[StepRecord] = field(default_factory=list)
-    first_action_ms: float | None = None  # reply to the episode's first obs (RNR-DP: laddering warm-up)
+    warmup_ms: float | None = None  # session reset + laddering on the first obs, before the clock starts
+    warmup_nfe: float | None = None
+    first_action_ms: float | None = None  # round trip of the episode's first act
     requests: int = 0
     late_replies: int = 0  # real-time: replies that arrived after their tick
     tick_overruns: int = 0  # real-time: ticks the client itself could not keep (env step too slow)
@@ -91,7 +94,7 @@ class EpisodeResult:
         return sum(1 for s in self.steps if s.held)
 
     def summary(self) -> dict[str, Any]:
-        nfes = [s.nfe for s in self.steps if s.nfe is not None and not s.warmup]
+        nfes = [s.nfe for s in self.steps if s.nfe is not None]
         return {
             "index": self.index,
             "seed": self.seed,
@@ -107,6 +110,8 @@ class EpisodeResult:
             "held_actions": self.held,
             "late_replies": self.late_replies,
             "tick_overruns": self.tick_overruns,
+            "warmup_ms": self.warmup_ms,
+            "warmup_nfe": self.warmup_nfe,
             "first_action_ms": self.first_action_ms,
             "nfe_per_action": float(np.mean(nfes)) if nfes else None,
             "latency_ms": latency_stats(self.rtts),
@@ -121,6 +126,7 @@ class EpisodeResult:
             "queue_ms": [s.queue_ms for s in self.steps],
             "compute_ms": [s.compute_ms for s in self.steps],
             "nfe": [s.nfe for s in self.steps],
+            "batch": [s.batch for s in self.steps],
             "held": [s.held for s in self.steps],
             "deadline_met": [s.deadline_met for s in self.steps],
             "warmup": [s.warmup for s in self.steps],
@@ -144,8 +150,9 @@ def summarize(episodes: Sequence[EpisodeResult], deadline_ms: float) -> dict[str
     ticks = len(steps)
     misses = sum(1 for s in steps if not s.deadline_met)
     held = sum(1 for s in steps if s.held)
-    nfes = [s.nfe for s in steps if s.nfe is not None]
     all_nfes = [s.nfe for s in all_steps if s.nfe is not None]
+    batches = [s.batch for s in all_steps if s.batch]
+    warm_nfe = sum(e.warmup_nfe or 0 for e in episodes)
     sessions: dict[int, list[float]] = {}
     for e in episodes:
         sessions.setdefault(e.session, []).extend(e.rtts)
@@ -166,13 +173,17 @@ def summarize(episodes: Sequence[EpisodeResult], deadline_ms: float) -> dict[str
         "held_actions": held,
         "late_replies": sum(e.late_replies for e in episodes),
         "tick_overruns": sum(e.tick_overruns for e in episodes),
-        # Steady state (the warm-up reply excluded: RNR-DP's laddering is a one-off) ...
-        "nfe_per_action": float(np.mean(nfes)) if nfes else None,
+        # NFEs of the acts (RNR-DP's one-off laddering, done by the warm-up reset, excluded) ...
+        "nfe_per_action": float(np.mean(all_nfes)) if all_nfes else None,
         # ... and counting every network evaluation the episodes cost.
-        "nfe_per_action_incl_warmup": (float(np.mean(all_nfes)) if all_nfes else None),
+        "nfe_per_action_incl_warmup": (float((sum(all_nfes) + warm_nfe) / len(all_nfes)) if all_nfes else None),
         "latency_ms": latency_stats(r for e in episodes for r in e.rtts),
+        # Server batch sizes of the acts that ran a forward (> 1: sessions shared one).
+        "batch_mean": float(np.mean(batches)) if batches else None,
+        "batch_max": float(max(batches)) if batches else None,
         "queue_ms": latency_stats(s.queue_ms for s in steps if s.queue_ms is not None),
         "compute_ms": latency_stats(s.compute_ms for s in steps if s.compute_ms is not None),
+        "warmup_ms": latency_stats(e.warmup_ms for e in episodes if e.warmup_ms is not None),
         "first_action_ms": latency_stats(e.first_action_ms for e in episodes if e.first_action_ms is not None),
         "per_session_latency_ms": {str(s): latency_stats(v) for s, v in sorted(sessions.items())},
         "errors": [e.error for e in episodes if e.error],

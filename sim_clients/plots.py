@@ -17,7 +17,8 @@ def _plt():
     return plt
 
 
-def plot_timeline(timeline: dict[str, list], path: str | Path, *, deadline_ms: float, title: str) -> dict[str, Any]:
+def plot_timeline(timeline: dict[str, list], path: str | Path, *, deadline_ms: float, title: str,
+                  warmup_ms: float | None = None) -> dict[str, Any]:
     """Per-tick round trip of one episode; held ticks (no fresh action) marked at the bottom.
 
     Returns ``{"path", "points", "held"}``: ``points`` is the number of ticks plotted.
@@ -37,6 +38,8 @@ def plot_timeline(timeline: dict[str, list], path: str | Path, *, deadline_ms: f
         ax.scatter(t[held], np.zeros(held.sum()), color="tab:orange", marker="|", s=40, zorder=3,
                    label=f"held previous action ({int(held.sum())})")
     ax.axhline(deadline_ms, color="k", ls="--", lw=0.8, label=f"deadline {deadline_ms:g} ms")
+    if warmup_ms is not None:
+        ax.plot([], [], " ", label=f"warm-up before tick 0: {warmup_ms:.0f} ms")
     finite = rtt[clock & np.isfinite(rtt)]
     top = max(deadline_ms, float(finite.max()) if finite.size else deadline_ms) * 1.15
     ax.set_ylim(0, top)

@@ -80,7 +80,7 @@ def build_report(
 
 
 def write_steps_csv(runs: Sequence[RateRun], path: Path) -> int:
-    cols = ["rate_hz", "episode", "seed", "session", "t", "rtt_ms", "queue_ms", "compute_ms", "nfe",
+    cols = ["rate_hz", "episode", "seed", "session", "t", "rtt_ms", "queue_ms", "compute_ms", "nfe", "batch",
             "deadline_met", "held", "warmup", "stale_ticks", "reward", "success"]
     n = 0
     with open(path, "w", newline="") as fh:
@@ -94,6 +94,7 @@ def write_steps_csv(runs: Sequence[RateRun], path: Path) -> int:
                                 "" if s.queue_ms is None else f"{s.queue_ms:.4f}",
                                 "" if s.compute_ms is None else f"{s.compute_ms:.4f}",
                                 "" if s.nfe is None else f"{s.nfe:g}",
+                                "" if s.batch is None else f"{s.batch:g}",
                                 int(s.deadline_met), int(s.held), int(s.warmup), s.stale_ticks,
                                 f"{s.reward:.6g}", int(s.success)])
                     n += 1
@@ -140,6 +141,7 @@ def write_outputs(report: dict[str, Any], runs: Sequence[RateRun], out_dir: Path
             report["plots"]["timeline"] = P.plot_timeline(
                 r0["timeline"], out_dir / "latency_timeline.png", deadline_ms=r0["deadline_ms"],
                 title=f"{env} / {name} ({kind}) over {tr}, {mode}: episode {r0['timeline_episode']} per-tick latency",
+                warmup_ms=r0["episodes"][0].get("warmup_ms"),
             )
             report["plots"]["timeline"]["episode"] = r0["timeline_episode"]
         series = [(f"{r.rate_hz:g} Hz" if report["mode"] == "realtime" else f"{kind} / {tr}", [x for e in r.episodes for x in e.rtts])
@@ -198,6 +200,8 @@ def compare_rows(reports: Sequence[tuple[str, dict[str, Any]]]) -> tuple[list[st
                     "deadline ms": _fmt(s.get("deadline_ms"), "g"),
                     "deadline-miss rate": _fmt(s.get("deadline_miss_rate"), ".4f"),
                     "NFEs / action": _fmt(s.get("nfe_per_action"), ".3g"),
+                    "server batch mean/max": f"{_fmt(s.get('batch_mean'), '.2f')} / {_fmt(s.get('batch_max'), 'g')}",
+                    "warm-up ms (p50)": _fmt((s.get("warmup_ms") or {}).get("p50")),
                     "first action ms": _fmt((s.get("first_action_ms") or {}).get("p50")),
                 }
             )

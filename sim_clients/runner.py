@@ -1,10 +1,17 @@
 """Episode loops: lock-step (the sim waits for the policy) and real-time (it does not).
 
 Both loops take an env (:class:`rnrdp_sim.envs.SimEnv`) and a policy client with the
-``rnrdp_client.PolicyClient`` shape: ``act(obs) -> action``, ``last_timing`` and
-``close()``.  The first reply of an episode (RNR-DP's laddering warm-up, DP's first chunk)
-is taken before the control clock starts, as a robot waits for its policy before it
-moves; it is reported as ``first_action_ms`` and is not judged against the deadline.
+``rnrdp_client.PolicyClient`` shape: ``act(obs) -> action``, ``last_timing``,
+``reset(seed=, first_obs=)`` and ``close()``.
+
+Each episode starts with a warm-up before the control clock runs, as a robot waits for
+its policy before it moves: ``reset(seed=episode seed, first_obs=obs0)`` gives the
+session a fresh buffer and, for RNR-DP, ladders it on the first observation (``f - 1``
+NFEs, reported as ``warmup_ms`` / ``warmup_nfe``).  Every act after that is judged
+against the deadline -- Diffusion Policy's first chunk included, since it is the same
+cost as every later re-plan.  In real-time mode the clock starts when the first act's
+reply arrives, so that one act is not judged.  A client without ``reset`` falls back to
+treating the first act as the warm-up.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ class Client(Protocol):  # the part of rnrdp_client.PolicyClient the loops use
     def close(self) -> None: ...
 
 
-ClientFactory = Callable[[int, int], Client]  # (session index, episode seed) -> a fresh session
+ClientFactory = Callable[[int, int], Client]  # (session index, first episode's seed) -> a session
 
 
 class RunAborted(RuntimeError):
@@ -64,6 +71,22 @@ def _timed_act(client: Client, obs: np.ndarray) -> tuple[np.ndarray, float, dict
     return a, rtt, dict(_timing(client))
 
 
+def _warm_up(client: Client, res: EpisodeResult, obs: np.ndarray) -> bool:
+    """Reset the session to the episode's seed and ladder it on ``obs``; False if the client cannot."""
+    reset = getattr(client, "reset", None)
+    if reset is None:
+        return False
+    t0 = time.perf_counter()
+    try:
+        info = reset(seed=res.seed, first_obs=obs)
+    except TypeError:  # a reset() without these arguments
+        return False
+    res.warmup_ms = (time.perf_counter() - t0) * 1e3
+    if isinstance(info, dict):
+        res.warmup_nfe = _f(info.get("nfe"))
+    return True
+
+
 # ---------------------------------------------------------------------------- lock-step
 
 
@@ -82,14 +105,15 @@ def run_episode_sync(
     obs = env.reset(seed)
     res = EpisodeResult(index=index, seed=seed, session=session, success=False, ret=0.0, length=0, terminated=False)
     res.session_id = getattr(client, "session_id", None)
+    warmed = _warm_up(client, res, obs)
     for t in range(max_steps):
         if stop is not None and stop.is_set():
             break
         a, rtt, tm = _timed_act(client, obs)
         a = _check_action(a, env.action_dim)
         res.requests += 1
-        warm = t == 0
-        if warm:
+        warm = t == 0 and not warmed
+        if t == 0:
             res.first_action_ms = rtt
         out = env.step(a)
         res.ret += out.reward
@@ -101,6 +125,7 @@ def run_episode_sync(
                 queue_ms=_f(tm.get("queue_ms")),
                 compute_ms=_f(tm.get("compute_ms")),
                 nfe=_f(tm.get("nfe")),
+                batch=_f(tm.get("batch")),
                 deadline_met=warm or rtt <= deadline_ms,
                 reward=out.reward,
                 success=out.success,
@@ -208,9 +233,10 @@ def run_episode_realtime(
     obs = env.reset(seed)
     res = EpisodeResult(index=index, seed=seed, session=session, success=False, ret=0.0, length=0, terminated=False)
     res.session_id = getattr(client, "session_id", None)
+    _warm_up(client, res, obs)
     fl = _InFlight(client)
     try:
-        # Warm-up: the robot waits for its first action before the clock starts.
+        # The robot waits for its first action before the clock starts.
         fl.submit(0, obs)
         first = fl.poll(timeout=timeout_s)
         if first is None:
@@ -256,6 +282,7 @@ def run_episode_realtime(
                     queue_ms=None if held else _f(pending.timing.get("queue_ms")),
                     compute_ms=None if held else _f(pending.timing.get("compute_ms")),
                     nfe=None if held else _f(pending.timing.get("nfe")),
+                    batch=None if held else _f(pending.timing.get("batch")),
                     deadline_met=not held,
                     held=held,
                     reward=out.reward,
@@ -302,9 +329,9 @@ def run_episodes(
     on_episode: Callable[[EpisodeResult], None] | None = None,
 ) -> list[EpisodeResult]:
     """``spec.episodes`` episodes over ``spec.sessions`` concurrent sessions (one thread,
-    one env and one server session each).  Episode ``i`` uses seed ``spec.seed + i`` for
-    both the env and its policy session, so a run is reproducible whatever the
-    concurrency.  Results come back in episode order.
+    one env and one server session each; a session is reset between its episodes).
+    Episode ``i`` uses seed ``spec.seed + i`` for both the env and its policy session, so
+    a run is reproducible whatever the concurrency.  Results come back in episode order.
     """
     n_workers = max(1, min(spec.sessions, spec.episodes))
     own = envs is None
@@ -323,15 +350,19 @@ def run_episodes(
 
     def worker(w: int) -> None:
         env = pool[w]
-        while not stop.is_set():
-            try:
-                i = todo.get_nowait()
-            except queue.Empty:
-                return
-            seed = spec.seed + i
-            client = None
-            try:
-                client = make_client(w, seed)
+        client = None
+        try:
+            while not stop.is_set():
+                try:
+                    i = todo.get_nowait()
+                except queue.Empty:
+                    return
+                seed = spec.seed + i
+                if client is not None and getattr(client, "reset", None) is None:
+                    client.close()  # cannot be re-seeded: one session per episode instead
+                    client = None
+                if client is None:
+                    client = make_client(w, seed)
                 if spec.realtime:
                     r = run_episode_realtime(
                         env, client, index=i, seed=seed, session=w, max_steps=spec.max_steps,
@@ -342,21 +373,20 @@ def run_episodes(
                         env, client, index=i, seed=seed, session=w, max_steps=spec.max_steps,
                         deadline_ms=spec.deadline_ms, stop=stop,
                     )
-            except BaseException as e:  # noqa: BLE001 - stop the run, report in the main thread
                 with lock:
-                    errors.append(e)
-                stop.set()
-                return
-            finally:
-                if client is not None:
-                    try:
-                        client.close()
-                    except Exception:  # noqa: BLE001
-                        pass
+                    results[i] = r
+                if on_episode is not None:
+                    on_episode(r)
+        except BaseException as e:  # noqa: BLE001 - stop the run, report in the main thread
             with lock:
-                results[i] = r
-            if on_episode is not None:
-                on_episode(r)
+                errors.append(e)
+            stop.set()
+        finally:
+            if client is not None:
+                try:
+                    client.close()
+                except Exception:  # noqa: BLE001
+                    pass
 
     try:
         if n_workers == 1:

@@ -23,6 +23,7 @@ class FakeClient:
         self.obs_seen: list[np.ndarray] = []
         self.last_timing: dict = {}
         self.closed = False
+        self.resets: list = []
         self.session_id = f"fake-{next(self._ids)}"
         self.metadata = {"name": "fake", "kind": "rnrdp", "nfe_per_action": 1.0}
 
@@ -37,5 +38,15 @@ class FakeClient:
         self.calls += 1
         return np.full(self.action_dim, self.value + self.calls, np.float32)
 
+    def reset(self, seed=None, first_obs=None):
+        self.resets.append((seed, None if first_obs is None else np.asarray(first_obs).copy()))
+        return {"nfe": 7, "seed": seed}
+
     def close(self):
         self.closed = True
+
+
+class ResetlessClient(FakeClient):
+    """A client that cannot be re-seeded: the loops treat its first act as the warm-up."""
+
+    reset = None

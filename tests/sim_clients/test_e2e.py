@@ -53,9 +53,10 @@ def check_consistent(rep: dict, *, episodes: int, steps: int, seed: int) -> None
     assert [e["seed"] for e in eps] == [seed + i for i in range(episodes)]
     assert all(e["length"] == steps for e in eps)  # Relocate never terminates early
     assert s["steps"] == episodes * steps == sum(e["length"] for e in eps)
-    assert s["judged_steps"] == episodes * (steps - 1)
+    assert s["judged_steps"] == episodes * steps  # laddered by the warm-up reset: every act is judged
     assert s["requests"] == episodes * steps  # lock-step: one request per step
-    assert s["latency_ms"]["n"] == episodes * (steps - 1)
+    assert s["latency_ms"]["n"] == episodes * steps
+    assert all(e["warmup_nfe"] == rep["model"]["buffer_size"] - 1 for e in eps)  # laddering: f - 1 NFEs
     lat = s["latency_ms"]
     assert 0 < lat["p50"] <= lat["p95"] <= lat["p99"] <= lat["max"]
     assert 0.0 <= s["deadline_miss_rate"] <= 1.0
@@ -239,5 +240,6 @@ def test_four_concurrent_sessions(server, tmp_path):
     ids = [e["session_id"] for e in eps]
     assert None in ids or len(set(ids)) == 4
     per = run["summary"]["per_session_latency_ms"]
-    assert len(per) == 4 and all(v["n"] == 9 for v in per.values())
+    assert len(per) == 4 and all(v["n"] == 10 for v in per.values())
     assert run["summary"]["steps"] == 40
+    assert run["summary"]["batch_max"] >= 1

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from fakes import FakeClient  # noqa: E402
+from fakes import FakeClient, ResetlessClient  # noqa: E402
 
 from rnrdp_sim.check import ModelMismatch, choose_model, env_problems  # noqa: E402
 from rnrdp_sim.envs import EnvUnavailable, check_available, make_env, resolve_env  # noqa: E402
@@ -116,10 +116,19 @@ def test_sync_loop_records_every_step(relocate):
     c = FakeClient(relocate.action_dim)
     r = run_episode_sync(relocate, c, index=0, seed=1, session=0, max_steps=12, deadline_ms=10.0)
     assert r.length == 12 == len(r.steps) == c.calls == r.requests
-    assert r.steps[0].warmup and not any(s.warmup for s in r.steps[1:])
-    assert len(r.rtts) == 11 and r.first_action_ms is not None
+    # Warm-up by reset(seed, first_obs) before the loop: every act is then judged.
+    assert len(c.resets) == 1 and c.resets[0][0] == 1 and r.warmup_nfe == 7 and r.warmup_ms is not None
+    assert np.array_equal(c.resets[0][1], c.obs_seen[0])
+    assert not any(s.warmup for s in r.steps) and len(r.rtts) == 12
     assert r.misses == 0 and r.held == 0
     assert all(s.nfe == 1 for s in r.steps)
+
+
+def test_sync_loop_without_reset_treats_first_act_as_warmup(relocate):
+    c = ResetlessClient(relocate.action_dim)
+    r = run_episode_sync(relocate, c, index=0, seed=1, session=0, max_steps=5, deadline_ms=10.0)
+    assert r.steps[0].warmup and not any(s.warmup for s in r.steps[1:])
+    assert len(r.rtts) == 4 and r.first_action_ms is not None and r.warmup_ms is None
 
 
 def test_realtime_holds_last_action_when_late(relocate):
@@ -155,17 +164,32 @@ def test_realtime_fast_policy_meets_every_tick(relocate):
 
 def test_run_episodes_concurrent_deterministic_seeds():
     spec = RunSpec(episodes=5, seed=10, max_steps=4, sessions=3, deadline_ms=10.0)
-    seeds = []
+    clients = []
 
     def mk(session, seed):
-        seeds.append(seed)
-        return FakeClient(30)
+        clients.append(FakeClient(30))
+        return clients[-1]
 
     out = run_episodes(lambda: make_env(resolve_env("Relocate")), mk, spec)
     assert [e.index for e in out] == list(range(5))
     assert [e.seed for e in out] == [10, 11, 12, 13, 14]
-    assert sorted(seeds) == [10, 11, 12, 13, 14]
-    assert {e.session for e in out} <= {0, 1, 2} and len({e.session for e in out}) > 1
+    # One session per worker, re-seeded for each of its episodes, closed at the end.
+    assert len(clients) == 3 and all(c.closed for c in clients)
+    assert sorted(seed for c in clients for seed, _ in c.resets) == [10, 11, 12, 13, 14]
+    assert {e.session for e in out} == {0, 1, 2}
+    for e in out:
+        assert e.session_id == clients[e.session].session_id
+
+
+def test_run_episodes_resetless_client_gets_one_session_per_episode():
+    seeds = []
+
+    def mk(session, seed):
+        seeds.append(seed)
+        return ResetlessClient(30)
+
+    run_episodes(lambda: make_env(resolve_env("Relocate")), mk, RunSpec(episodes=3, seed=0, max_steps=3))
+    assert seeds == [0, 1, 2]
 
 
 def _fake_runs(relocate, n=3, steps=9):
@@ -185,7 +209,7 @@ def test_report_plots_and_compare(tmp_path, relocate, capsys):
     got = json.loads((tmp_path / "report.json").read_text())
     s = got["runs"][0]["summary"]
     assert s["episodes"] == 3 and s["successes"] == 1 and got["success_rate"] == pytest.approx(1 / 3)
-    assert s["steps"] == 27 and s["judged_steps"] == 24 and s["latency_ms"]["n"] == 24
+    assert s["steps"] == 27 and s["judged_steps"] == 27 and s["latency_ms"]["n"] == 27
     lo, hi = got["success_ci95"]
     assert lo < 1 / 3 < hi
     assert got["plots"]["timeline"]["points"] == got["runs"][0]["episodes"][0]["length"] == 9
