@@ -218,7 +218,9 @@ def _serve(args) -> int:
                 timeout_keep_alive=75,
                 lifespan="off",
             )
-            server = uvicorn.Server(config)
+            server = _UvicornServer(config)
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: server.request_exit())
             url_host = f"[{host}]" if family == socket.AF_INET6 else host
             server_started = threading.Thread(target=_announce_when_started, args=(server, f"http://{url_host}:{port}", zfront, names, device), daemon=True)
             server_started.start()
@@ -228,6 +230,34 @@ def _serve(args) -> int:
             zfront.stop()
         engine.stop()
     return 0
+
+
+def _uvicorn_server_class():
+    import contextlib
+
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        """uvicorn re-raises SIGTERM after its graceful shutdown, which skips our own cleanup
+        and exits with -15; we handle the signals ourselves and exit 0."""
+
+        @contextlib.contextmanager
+        def capture_signals(self):
+            yield
+
+        def install_signal_handlers(self) -> None:  # older uvicorn
+            pass
+
+        def request_exit(self) -> None:
+            if self.should_exit:
+                self.force_exit = True
+            self.should_exit = True
+
+    return Server
+
+
+def _UvicornServer(config):
+    return _uvicorn_server_class()(config)
 
 
 def _announce_when_started(server, url: str, zfront, names: str, device: str) -> None:

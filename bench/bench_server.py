@@ -1,0 +1,370 @@
+"""Policy-server benchmark: transport overhead, cross-session batching, memory per session.
+
+Everything is measured side by side in one run on this machine, against a real
+``rnrdp-serve`` process, with a Relocate-sized RNR-DP model (f = 84, C_a = 30, obs 39,
+down dims 64-128-256, random weights)::
+
+    .venv/bin/python bench/bench_server.py            # ~1-2 minutes on 2 cores
+    .venv/bin/python bench/bench_server.py --quick    # fewer samples
+
+1. **Transport overhead** = median client-measured act latency (``PolicyClient``) minus
+   the median in-process relay step (``policy.act`` on a B = 1 state, same process
+   layout, same thread count).  Measured in interleaved rounds so background load hits
+   both sides alike.  Targets: <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh (loopback).
+2. **Batching**: aggregate actions/s of 32 concurrent closed-loop sessions vs one session
+   alone, same load generator (asyncio in one process: raw HTTP/1.1 keep-alive
+   connections, Zenoh callbacks), so the generator stays cheap.  Target >= 2.5x.
+3. **Memory per idle session** at f = 84: the server's per-session state bytes and its
+   RSS growth over 500 sessions (a second server with ``--init noise`` so that creating
+   them costs 1 NFE each; the state is the same size).  Target <= 64 KB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rnrdp_client import PolicyClient, wire
+from rnrdp_client.protocol import key_session
+from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint
+
+RELOCATE = dict(obs_dim=39, action_dim=30, buffer_size=84, down_dims=(64, 128, 256), step_embed_dim=64, task="Relocate")
+
+
+def med(xs) -> float:
+    return float(statistics.median(xs)) if xs else float("nan")
+
+
+def rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return -1
+
+
+# -- 1. latency ----------------------------------------------------------------------------
+def inprocess_steps(policy, n: int, obs_pool) -> list[float]:
+    import torch
+
+    st = policy.new_state(12345)
+    with torch.inference_mode():
+        policy.act(st, torch.from_numpy(obs_pool[0][None]))  # ladder
+        out = []
+        for i in range(n):
+            o = torch.from_numpy(obs_pool[i % len(obs_pool)][None])
+            t = time.perf_counter()
+            policy.act(st, o)
+            out.append((time.perf_counter() - t) * 1e3)
+    return out
+
+
+def client_steps(pc: PolicyClient, n: int, obs_pool) -> tuple[list[float], list[float]]:
+    rtt, comp = [], []
+    for i in range(n):
+        pc.act(obs_pool[i % len(obs_pool)])
+        rtt.append(pc.last_timing["rtt_ms"])
+        comp.append(pc.last_timing["compute_ms"])
+    return rtt, comp
+
+
+# -- 2. batching load generators -------------------------------------------------------------
+async def _http_session(host: str, port: int, sid: str, obs: np.ndarray, model: str, n: int, ready: asyncio.Event, counts: list):
+    reader, writer = await asyncio.open_connection(host, port)
+
+    def request(create: bool) -> bytes:
+        body = wire.encode({"obs": obs, "model": model, "create": create})
+        head = (
+            f"POST /session/{sid}/act HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/msgpack\r\n"
+            f"Accept: application/msgpack\r\nContent-Length: {len(body)}\r\n\r\n"
+        ).encode()
+        return head + body
+
+    async def roundtrip(req: bytes) -> None:
+        writer.write(req)
+        head = await reader.readuntil(b"\r\n\r\n")
+        if not head.startswith(b"HTTP/1.1 200"):
+            raise RuntimeError(f"act failed: {head[:200]!r}")
+        i = head.lower().index(b"content-length:")
+        length = int(head[i + 15 : head.index(b"\r\n", i)])
+        await reader.readexactly(length)
+
+    await roundtrip(request(True))  # creates the session and ladders (f NFEs)
+    counts.append(0)
+    await ready.wait()
+    req = request(False)
+    for _ in range(n):
+        await roundtrip(req)
+    writer.close()
+
+
+async def http_load(url: str, model: str, sessions: int, n: int, obs_pool, tag: str) -> dict:
+    host, port = url.split("//")[1].split(":")
+    port = int(port)
+    ready = asyncio.Event()
+    counts: list = []
+    tasks = [
+        asyncio.create_task(_http_session(host, port, f"{tag}-{i}", obs_pool[i % len(obs_pool)], model, n, ready, counts))
+        for i in range(sessions)
+    ]
+    while len(counts) < sessions:
+        await asyncio.sleep(0.01)
+    t0 = time.perf_counter()
+    ready.set()
+    await asyncio.gather(*tasks)
+    dt = time.perf_counter() - t0
+    return {"sessions": sessions, "acts": sessions * n, "seconds": dt, "actions_per_s": sessions * n / dt}
+
+
+async def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, obs_pool, tag: str) -> dict:
+    loop = asyncio.get_running_loop()
+
+    def get(key: str, payload: bytes) -> asyncio.Future:
+        fut = loop.create_future()
+
+        def cb(reply, fut=fut):
+            ok = reply.ok
+            val = ok.payload.to_bytes() if ok is not None else None
+            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(val))
+
+        zsession.get(key, cb, payload=payload, timeout=30.0)
+        return fut
+
+    async def one(i: int, ready: asyncio.Event, counts: list):
+        sid = f"{tag}-{i}"
+        key = key_session(model, sid, "act", prefix)
+        obs = obs_pool[i % len(obs_pool)]
+        if await get(key, wire.encode({"obs": obs, "create": True})) is None:
+            raise RuntimeError("zenoh act failed")
+        counts.append(0)
+        await ready.wait()
+        payload = wire.encode({"obs": obs, "create": False})
+        for _ in range(n):
+            if await get(key, payload) is None:
+                raise RuntimeError("zenoh act failed")
+
+    ready = asyncio.Event()
+    counts: list = []
+    tasks = [asyncio.create_task(one(i, ready, counts)) for i in range(sessions)]
+    while len(counts) < sessions:
+        await asyncio.sleep(0.01)
+    t0 = time.perf_counter()
+    ready.set()
+    await asyncio.gather(*tasks)
+    dt = time.perf_counter() - t0
+    return {"sessions": sessions, "acts": sessions * n, "seconds": dt, "actions_per_s": sessions * n / dt}
+
+
+# -- 3. memory -----------------------------------------------------------------------------
+async def _create_many(url: str, model: str, n: int, obs: np.ndarray, concurrency: int = 32) -> None:
+    host, port = url.split("//")[1].split(":")
+    sem = asyncio.Semaphore(concurrency)
+
+    async def worker(ids):
+        reader, writer = await asyncio.open_connection(host, int(port))
+        for sid in ids:
+            body = wire.encode({"obs": obs, "model": model})
+            writer.write(
+                f"POST /session/{sid}/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/msgpack\r\n"
+                f"Content-Length: {len(body)}\r\n\r\n".encode()
+                + body
+            )
+            head = await reader.readuntil(b"\r\n\r\n")
+            if not head.startswith(b"HTTP/1.1 200"):
+                raise RuntimeError(head[:200])
+            i = head.lower().index(b"content-length:")
+            await reader.readexactly(int(head[i + 15 : head.index(b"\r\n", i)]))
+        writer.close()
+
+    ids = [f"mem-{i}" for i in range(n)]
+    async with sem:
+        await asyncio.gather(*(worker(ids[k::concurrency]) for k in range(concurrency)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer samples")
+    ap.add_argument("--sessions", type=int, default=32)
+    ap.add_argument("--rounds", type=int, default=None, help="interleaved latency rounds")
+    ap.add_argument("--per-round", type=int, default=None, help="acts per latency round and side")
+    ap.add_argument("--batch-acts", type=int, default=None, help="acts per session in the batching runs")
+    ap.add_argument("--mem-sessions", type=int, default=500)
+    ap.add_argument("--max-wait-ms", type=float, default=None, help="server --max-wait-ms (default: the server's)")
+    ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    args = ap.parse_args(argv)
+    rounds = args.rounds or (4 if args.quick else 8)
+    per_round = args.per_round or (40 if args.quick else 60)
+    batch_acts = args.batch_acts or (15 if args.quick else 30)
+    skip = set(filter(None, args.skip.split(",")))
+
+    import torch
+
+    from rnrdp.checkpoint import load_policy
+
+    tmp = Path(tempfile.mkdtemp(prefix="rnrdp-bench-"))
+    ckpt = make_checkpoint(tmp / "relocate.pt", "rnrdp", **RELOCATE)
+    rng = np.random.default_rng(0)
+    obs_pool = [rng.uniform(-1, 1, 39).astype(np.float32) for _ in range(64)]
+    results: dict = {
+        "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__},
+        "model": {"f": 84, "action_dim": 30, "obs_dim": 39, "down_dims": [64, 128, 256]},
+    }
+    zport = free_port()
+    extra = ["--max-wait-ms", str(args.max_wait_ms)] if args.max_wait_ms is not None else []
+    srv = ServerProcess(
+        ["--ckpt", f"relocate={ckpt}", "--http", "127.0.0.1:0", "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+         "--max-batch", str(max(32, args.sessions)), "--log-level", "warning", *extra]
+    ).start()
+    zurl = f"zenoh:tcp/127.0.0.1:{zport}"
+    print(f"# server: {srv.ready_line}", flush=True)
+    try:
+        if "latency" not in skip:
+            policy = load_policy(ckpt)
+            ph = PolicyClient(srv.http, model="relocate", seed=1)
+            pz = PolicyClient(zurl, model="relocate", seed=2)
+            ph.act(obs_pool[0])
+            pz.act(obs_pool[0])
+            inproc_steps(policy, 10, obs_pool)
+            client_steps(ph, 10, obs_pool)
+            client_steps(pz, 10, obs_pool)
+            ip_all, h_all, z_all, hc_all, zc_all, oh_h, oh_z = [], [], [], [], [], [], []
+            for r in range(rounds):
+                ip = inproc_steps(policy, per_round, obs_pool)
+                h, hc = client_steps(ph, per_round, obs_pool)
+                z, zc = client_steps(pz, per_round, obs_pool)
+                ip_all += ip
+                h_all += h
+                z_all += z
+                hc_all += hc
+                zc_all += zc
+                oh_h.append(med(h) - med(ip))
+                oh_z.append(med(z) - med(ip))
+            ph.close()
+            pz.close()
+            lat = {
+                "inprocess_step_ms": med(ip_all),
+                "http_rtt_ms": med(h_all),
+                "zenoh_rtt_ms": med(z_all),
+                "http_server_compute_ms": med(hc_all),
+                "zenoh_server_compute_ms": med(zc_all),
+                "http_overhead_ms": med(oh_h),
+                "zenoh_overhead_ms": med(oh_z),
+                "http_p90_ms": float(np.percentile(h_all, 90)),
+                "zenoh_p90_ms": float(np.percentile(z_all, 90)),
+                "rounds": rounds,
+                "acts_per_round": per_round,
+            }
+            results["latency"] = lat
+            print("\n## 1. transport overhead (median over %d interleaved rounds of %d acts)" % (rounds, per_round))
+            print(f"  in-process relay step (policy.act, B=1) : {lat['inprocess_step_ms']:7.3f} ms")
+            print(f"  HTTP  act round trip (PolicyClient)      : {lat['http_rtt_ms']:7.3f} ms  (p90 {lat['http_p90_ms']:.3f}; server compute {lat['http_server_compute_ms']:.3f})")
+            print(f"  Zenoh act round trip (PolicyClient)      : {lat['zenoh_rtt_ms']:7.3f} ms  (p90 {lat['zenoh_p90_ms']:.3f}; server compute {lat['zenoh_server_compute_ms']:.3f})")
+            print(f"  HTTP  overhead = rtt - in-process        : {lat['http_overhead_ms']:7.3f} ms   target <= 1.0  {'OK' if lat['http_overhead_ms'] <= 1.0 else 'MISSED'}")
+            print(f"  Zenoh overhead = rtt - in-process        : {lat['zenoh_overhead_ms']:7.3f} ms   target <= 0.5  {'OK' if lat['zenoh_overhead_ms'] <= 0.5 else 'MISSED'}")
+            del policy
+            sys.stdout.flush()
+
+        if "batching" not in skip:
+            import zenoh
+
+            from rnrdp_server.zenoh_transport import make_config
+
+            zs = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{zport}"], multicast_scouting=False))
+            PolicyClient(zurl, model="relocate", timeout_s=10).close()  # routes settled
+            n1 = batch_acts * 6
+            nb = batch_acts
+            S = args.sessions
+            out = {}
+            for tr in ("http", "zenoh"):
+                if tr == "http":
+                    one = asyncio.run(http_load(srv.http, "relocate", 1, n1, obs_pool, "h1"))
+                    many = asyncio.run(http_load(srv.http, "relocate", S, nb, obs_pool, f"h{S}"))
+                else:
+                    one = asyncio.run(zenoh_load(zs, "rnrdp", "relocate", 1, n1, obs_pool, "z1"))
+                    many = asyncio.run(zenoh_load(zs, "rnrdp", "relocate", S, nb, obs_pool, f"z{S}"))
+                out[tr] = {"one": one, "many": many, "ratio": many["actions_per_s"] / one["actions_per_s"]}
+            zs.close()
+            results["batching"] = out
+            print(f"\n## 2. batching: {S} concurrent closed-loop sessions vs 1 alone (asyncio load generator, one process)")
+            for tr, o in out.items():
+                print(
+                    f"  {tr:5s}: 1 session {o['one']['actions_per_s']:7.1f} act/s ({o['one']['acts']} acts) | "
+                    f"{S} sessions {o['many']['actions_per_s']:7.1f} act/s ({o['many']['acts']} acts) | "
+                    f"ratio {o['ratio']:.2f}x  target >= 2.5  {'OK' if o['ratio'] >= 2.5 else 'MISSED'}"
+                )
+            sys.stdout.flush()
+    finally:
+        hist = _metrics_batch(srv.http) if srv.http else None
+        srv.stop()
+    if hist:
+        results["batch_histogram"] = hist
+        print(f"  server batch-size histogram (rnrdp_batch_size buckets, cumulative): {hist}")
+
+    if "memory" not in skip:
+        msrv = ServerProcess(["--ckpt", f"relocate={ckpt}", "--http", "127.0.0.1:0", "--init", "noise", "--log-level", "warning"]).start()
+        try:
+            pid = msrv.proc.pid
+            asyncio.run(_create_many(msrv.http, "relocate", 32, obs_pool[0]))
+            time.sleep(0.3)
+            before = rss_kb(pid)
+            t0 = time.perf_counter()
+            asyncio.run(_create_many(msrv.http, "relocate", args.mem_sessions, obs_pool[1]))
+            dt = time.perf_counter() - t0
+            time.sleep(0.3)
+            after = rss_kb(pid)
+            with PolicyClient(msrv.http, model="relocate", session_id="mem-0") as pc:
+                info = pc.info()
+                pc.delete_on_close = False
+            per = (after - before) * 1024 / args.mem_sessions
+            mem = {
+                "sessions": args.mem_sessions,
+                "state_bytes": info["state_bytes"],
+                "rss_before_kb": before,
+                "rss_after_kb": after,
+                "rss_growth_per_session_bytes": per,
+                "create_seconds": dt,
+            }
+            results["memory"] = mem
+            print(f"\n## 3. memory per idle session (f=84, C_a=30; {args.mem_sessions} sessions)")
+            print(f"  per-session state tensors (GET /session state_bytes): {mem['state_bytes'] / 1024:6.1f} KB")
+            print(
+                f"  server RSS growth per session                     : {per / 1024:6.1f} KB   target <= 64  "
+                f"{'OK' if per <= 64 * 1024 else 'MISSED'}  (RSS {before} -> {after} kB)"
+            )
+        finally:
+            msrv.stop()
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+def inproc_steps(policy, n, obs_pool):
+    return inprocess_steps(policy, n, obs_pool)
+
+
+def _metrics_batch(url: str) -> dict | None:
+    import urllib.request
+
+    try:
+        text = urllib.request.urlopen(f"{url}/metrics", timeout=5).read().decode()
+    except OSError:
+        return None
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("rnrdp_batch_size_bucket"):
+            le = line.split('le="')[1].split('"')[0]
+            out[le] = float(line.rsplit(" ", 1)[1])
+    return out
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,154 @@
+"""Fixtures: tiny checkpoints and real ``rnrdp-serve`` processes on free loopback ports."""
+
+from __future__ import annotations
+
+import http.client
+import json
+from urllib.parse import urlsplit
+
+import numpy as np
+import pytest
+import torch
+
+from rnrdp_client import wire
+from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint
+
+OBS_DIM, ACT_DIM, F = 5, 3, 8
+
+# Tiny models gain nothing from intra-op threads, and on a shared 2-core machine two
+# processes with two spinning OpenMP threads each are many times slower than one each.
+torch.set_num_threads(1)
+SERVER_THREADS = ["--torch-threads", "1"]
+
+
+@pytest.fixture(scope="session")
+def ckpts(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpts")
+    return {
+        "rnrdp": make_checkpoint(d / "tiny.pt", "rnrdp", obs_dim=OBS_DIM, action_dim=ACT_DIM, buffer_size=F, seed=0),
+        "dp": make_checkpoint(d / "tinydp.pt", "dp", obs_dim=OBS_DIM, action_dim=ACT_DIM, seed=1, task="tinydp"),
+    }
+
+
+@pytest.fixture(scope="session")
+def server(ckpts):
+    """The main server: RNR-DP 'tiny-rnrdp', DP 'tinydp-dp-ddpm' + 'tinydp-dp-ddim8' from one file."""
+    zport = free_port()
+    srv = ServerProcess(
+        [
+            "--ckpt", ckpts["rnrdp"],
+            "--ckpt", ckpts["dp"],
+            "--dp-samplers", "ddpm,ddim8",
+            "--http", "127.0.0.1:0",
+            "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+            "--max-sessions", "500",
+            *SERVER_THREADS,
+        ]
+    ).start()
+    srv.zenoh = f"zenoh:tcp/127.0.0.1:{zport}"
+    yield srv
+    rc = srv.stop()
+    assert rc == 0, srv.log_tail()
+
+
+@pytest.fixture(scope="session")
+def policies(ckpts):
+    """In-process reference policies, keyed like the served models."""
+    from rnrdp.checkpoint import load_policy
+
+    return {
+        "tiny-rnrdp": load_policy(ckpts["rnrdp"]),
+        "tinydp-dp-ddpm": load_policy(ckpts["dp"], sampler="ddpm"),
+        "tinydp-dp-ddim8": load_policy(ckpts["dp"], sampler="ddim", num_inference_steps=8),
+    }
+
+
+@pytest.fixture(scope="session")
+def reference(policies):
+    """``reference(model, seed, obs_seq) -> (actions (N, C_a), nfes)`` with ``policy.act``."""
+
+    def run(model: str, seed: int, obs_seq, first_obs=None):
+        p = policies[model]
+        st = p.new_state(seed)
+        acts, nfes = [], []
+        with torch.no_grad():
+            for o in obs_seq:
+                a, n = p.act(st, torch.as_tensor(np.asarray(o, np.float32))[None])
+                acts.append(a[0].numpy())
+                nfes.append(int(n[0]))
+        return np.stack(acts), nfes
+
+    return run
+
+
+class Raw:
+    """Bare HTTP requests (any body, any headers) on one connection."""
+
+    def __init__(self, base: str):
+        u = urlsplit(base)
+        self.host, self.port = u.hostname, u.port
+        self.conn = http.client.HTTPConnection(self.host, self.port, timeout=30)
+
+    def request(self, method: str, path: str, body: bytes | None = None, headers: dict | None = None):
+        h = {"Content-Type": wire.MSGPACK, "Accept": wire.MSGPACK}
+        h.update(headers or {})
+        h = {k: v for k, v in h.items() if v is not None}
+        try:
+            self.conn.request(method, path, body=body, headers=h)
+            r = self.conn.getresponse()
+            data = r.read()
+        except (http.client.HTTPException, OSError):
+            self.conn.close()
+            self.conn = http.client.HTTPConnection(self.host, self.port, timeout=30)
+            raise
+        if r.will_close:
+            self.conn.close()
+            self.conn = http.client.HTTPConnection(self.host, self.port, timeout=30)
+        ctype = r.getheader("content-type") or ""
+        if "json" in ctype:
+            out = json.loads(data) if data else None
+        elif "msgpack" in ctype:
+            out = wire.decode(data) if data else None
+        else:
+            out = data
+        return r.status, out, ctype
+
+    def msg(self, method: str, path: str, msg=None, **kw):
+        return self.request(method, path, wire.encode(msg) if msg is not None else None, **kw)
+
+    def json(self, method: str, path: str, obj=None):
+        body = json.dumps(obj).encode() if obj is not None else None
+        return self.request(method, path, body, {"Content-Type": "application/json", "Accept": None})
+
+    def close(self):
+        self.conn.close()
+
+
+@pytest.fixture
+def raw(server):
+    r = Raw(server.http)
+    yield r
+    r.close()
+
+
+@pytest.fixture(scope="session")
+def obs_seq():
+    """``obs_seq(n, seed)``: a reproducible list of observations."""
+
+    def make(n: int, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        return [rng.uniform(-2, 2, OBS_DIM).astype(np.float32) for _ in range(n)]
+
+    return make
+
+
+def error_code(body) -> str:
+    assert isinstance(body, dict) and "error" in body, body
+    e = body["error"]
+    assert isinstance(e["message"], str) and e["message"], body
+    return e["code"]
+
+
+@pytest.fixture(scope="session")
+def code_of():
+    return error_code
