@@ -48,21 +48,37 @@ class Conv1dBlock(nn.Sequential):
 
 
 class FiLMResidualBlock(nn.Module):
-    """Two conv blocks; the first's output is scaled and shifted per channel *and* per timestep."""
+    """Two conv blocks; the first's output is scaled and shifted per channel *and* per timestep.
 
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int):
+    The FiLM layer is ``Linear(Mish(cond))`` on the conditioning sequence
+    ``cond = [level embedding ; observation window]``.  Because Mish is elementwise and the
+    observation part is the same on every slot, it is computed as
+    ``W_e Mish(emb) + (W_o Mish(obs) + b)`` broadcast over slots: the same function, without
+    repeating the observation projection ``L`` times (and with ``emb`` shared across the batch
+    when every session has the same levels, as in a relay buffer).
+    """
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int, embed_dim: int):
         super().__init__()
         self.blocks = nn.ModuleList(
             [Conv1dBlock(c_in, c_out, kernel_size, n_groups), Conv1dBlock(c_out, c_out, kernel_size, n_groups)]
         )
-        self.c_out = c_out
+        self.c_out, self.embed_dim = c_out, embed_dim
         self.cond_encoder = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
-        """``x (B, C_in, L)``, ``cond (B, L, cond_dim)`` -> ``(B, C_out, L)``."""
+    def film(self, emb: Tensor, obs: Tensor) -> Tensor:
+        """``emb (B or 1, L, C_emb)``, ``obs (B, T_o*C_o)`` -> ``(B, 2*C_out, L)``."""
+        lin = self.cond_encoder[1]
+        w_e, w_o = lin.weight[:, : self.embed_dim], lin.weight[:, self.embed_dim :]
+        per_slot = F.linear(F.mish(emb), w_e)  # (B|1, L, 2C)
+        per_sample = F.linear(F.mish(obs), w_o, lin.bias)  # (B, 2C)
+        return (per_slot + per_sample[:, None]).transpose(1, 2)
+
+    def forward(self, x: Tensor, emb: Tensor, obs: Tensor) -> Tensor:
+        """``x (B, C_in, L)``, ``emb (B or 1, L, C_emb)``, ``obs (B, T_o*C_o)`` -> ``(B, C_out, L)``."""
         out = self.blocks[0](x)
-        film = self.cond_encoder(cond).transpose(1, 2)  # (B, 2*C_out, L)
+        film = self.film(emb, obs)
         scale, bias = film[:, : self.c_out], film[:, self.c_out :]
         out = scale * out + bias
         out = self.blocks[1](out)
@@ -107,7 +123,7 @@ class NoiseAwareUnet1D(nn.Module):
         pairs = list(zip(dims[:-1], dims[1:]))
 
         def block(ci: int, co: int) -> FiLMResidualBlock:
-            return FiLMResidualBlock(ci, co, cond_dim, kernel_size, n_groups)
+            return FiLMResidualBlock(ci, co, cond_dim, kernel_size, n_groups, step_embed_dim)
 
         self.down = nn.ModuleList()
         for i, (ci, co) in enumerate(pairs):
@@ -132,24 +148,25 @@ class NoiseAwareUnet1D(nn.Module):
         return torch.cat([emb, obs], dim=-1)
 
     def forward(self, actions: Tensor, levels: Tensor, obs_cond: Tensor) -> Tensor:
-        """``actions (B, L, C_a)``, ``levels (B, L)`` long, ``obs_cond (B, T_o*C_o)`` -> ``(B, L, C_a)``."""
-        cond = self.conditioning(levels, obs_cond)
+        """``actions (B, L, C_a)``, ``levels (B, L)`` long (or ``(1, L)``, shared by the whole
+        batch), ``obs_cond (B, T_o*C_o)`` -> ``(B, L, C_a)``."""
+        emb = self.level_encoder(levels)  # (B|1, L, C_emb): the per-slot half of the conditioning
         x = actions.transpose(1, 2)
         skips = []
         for res1, res2, downsample in self.down:
-            c = resample_sequence(cond, x.shape[-1])
-            x = res2(res1(x, c), c)
+            e = resample_sequence(emb, x.shape[-1])
+            x = res2(res1(x, e, obs_cond), e, obs_cond)
             skips.append(x)
             x = downsample(x)
         skips = skips[1:]
-        c = resample_sequence(cond, x.shape[-1])
+        e = resample_sequence(emb, x.shape[-1])
         for res in self.mid:
-            x = res(x, c)
+            x = res(x, e, obs_cond)
         for res1, res2, upsample in self.up:
             skip = skips.pop()
             x = torch.cat([x[..., : skip.shape[-1]], skip], dim=1)
-            c = resample_sequence(cond, x.shape[-1])
-            x = res2(res1(x, c), c)
+            e = resample_sequence(emb, x.shape[-1])
+            x = res2(res1(x, e, obs_cond), e, obs_cond)
             x = upsample(x)
         x = x[..., : actions.shape[1]]
         return self.final(x).transpose(1, 2)

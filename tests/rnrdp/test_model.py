@@ -48,3 +48,22 @@ def test_gradients_flow_to_every_parameter():
     m(torch.randn(4, 9, 3), torch.randint(0, 9, (4, 9)), torch.randn(4, 4)).pow(2).mean().backward()
     dead = [n for n, p in m.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not dead, dead
+
+
+def test_split_film_equals_film_on_the_concatenated_sequence():
+    """The factorised FiLM is the paper's Linear(Mish([emb ; obs])) on every slot."""
+    torch.manual_seed(1)
+    m = NoiseAwareUnet1D(action_dim=3, obs_cond_dim=8, down_dims=(16, 32, 64), step_embed_dim=16)
+    lv, obs = torch.randint(0, 12, (2, 12)), torch.randn(2, 8)
+    cond = m.conditioning(lv, obs)  # (B, L, C_emb + T_o*C_o)
+    block = m.down[0][0]
+    explicit = block.cond_encoder(cond).transpose(1, 2)
+    torch.testing.assert_close(block.film(m.level_encoder(lv), obs), explicit, atol=1e-5, rtol=1e-5)
+
+
+def test_shared_levels_broadcast_over_the_batch():
+    torch.manual_seed(2)
+    m = NoiseAwareUnet1D(action_dim=3, obs_cond_dim=4, down_dims=(16, 32, 64), step_embed_dim=16).eval()
+    x, obs = torch.randn(3, 10, 3), torch.randn(3, 4)
+    lv = torch.arange(10)[None]
+    torch.testing.assert_close(m(x, lv, obs), m(x, lv.expand(3, -1), obs), atol=1e-5, rtol=1e-5)
