@@ -136,20 +136,26 @@ def main(argv: list[str] | None = None) -> int:
     mode = "real-time 100 Hz" if args.realtime else "lock-step, judged against the 10 ms deadline of 100 Hz"
     print(f"Relocate-sized {args.kind} (f=84, obs 39, act 30, UNet 64-128-256, {n_params / 1e6:.2f} M params, random "
           f"weights), {args.episodes} ep x {args.max_steps} steps, {args.sessions} session(s), server torch threads "
-          f"{args.threads}, {mode}; first reply of each episode (warm-up) excluded:")
-    cols = ["transport", "p50 ms", "p95 ms", "p99 ms", "max ms", "miss@100Hz", "server compute p50", "queue p50",
-            "NFE/act", "first action ms"]
+          f"{args.threads}, {mode}; every act counted (laddering happens in the warm-up reset, reported apart):")
+    cols = ["transport", "p50 ms", "p95 ms", "p99 ms", "max ms", "miss@100Hz", "server compute p50",
+            "transport p50", "transport p99", "NFE/act", "warm-up ms"]
     rows = []
     for name, rep in reports.items():
         s = rep["runs"][0]["summary"]
-        lat, comp, q = s["latency_ms"], s["compute_ms"], s["queue_ms"]
+        lat, comp, tr = s["latency_ms"], s["compute_ms"], s["transport_ms"]
         f = lambda v, spec=".2f": "-" if v is None else format(v, spec)  # noqa: E731
         rows.append([name, f(lat["p50"]), f(lat["p95"]), f(lat["p99"]), f(lat["max"]),
-                     f"{100 * s['deadline_miss_rate']:.2f}%", f(comp["p50"]), f(q["p50"]), f(s["nfe_per_action"], ".3g"),
-                     f((s["first_action_ms"] or {}).get("p50"), ".0f")])
+                     f"{100 * s['deadline_miss_rate']:.2f}%", f(comp["p50"]), f(tr["p50"]), f(tr["p99"]),
+                     f(s["nfe_per_action"], ".3g"), f((s["warmup_ms"] or {}).get("p50"), ".0f")])
     widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows)]
     for line in [cols, ["-" * w for w in widths], *rows]:
         print("  ".join(str(c).rjust(w) if i else str(c).ljust(w) for i, (c, w) in enumerate(zip(line, widths))))
+    print("transport = round trip minus the server's own time (receive to reply): what HTTP or Zenoh adds.")
+    try:
+        load = os.getloadavg()[0]
+        print(f"load average at the end: {load:.1f} on {os.cpu_count()} cores (numbers are only as quiet as the machine)")
+    except OSError:
+        pass
     if args.keep:
         print(f"reports and plots: {out_root}")
     return 0

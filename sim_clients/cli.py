@@ -12,7 +12,6 @@ import re
 import sys
 import threading
 import time
-import warnings
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -87,7 +86,6 @@ def _progress(total: int, desc: str, disable: bool):
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    warnings.filterwarnings("ignore", message=r".*reward functions were updated.*")
 
     if args.compare:
         from rnrdp_sim.report import compare

@@ -217,8 +217,15 @@ def _missing_module(mod: str) -> bool:
 class AdroitEnv(SimEnv):
     def __init__(self, spec: EnvSpec):
         _check_adroit(spec)
+        import contextlib
+        import io
+
         import gymnasium as gym
-        import gymnasium_robotics
+
+        # gymnasium-robotics prints a notice about its *Dense* variants' rewards on import;
+        # the sparse v1 tasks used here are unaffected, so keep it off the terminal.
+        with contextlib.redirect_stderr(io.StringIO()):
+            import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
         self.spec = spec

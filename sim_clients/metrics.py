@@ -52,6 +52,7 @@ class StepRecord:
     reward: float = 0.0
     success: bool = False
     stale_ticks: int = 0  # real-time: ticks between the obs a reply answered and its use
+    server_ms: float | None = None  # the server's own time for the request (receive to reply)
     batch: float | None = None  # sessions in the server's forward that answered this act
     warmup: bool = False  # the first act when the clock starts on its reply: not judged against the deadline
 
@@ -182,6 +183,11 @@ def summarize(episodes: Sequence[EpisodeResult], deadline_ms: float) -> dict[str
         "batch_mean": float(np.mean(batches)) if batches else None,
         "batch_max": float(max(batches)) if batches else None,
         "queue_ms": latency_stats(s.queue_ms for s in steps if s.queue_ms is not None),
+        "server_ms": latency_stats(s.server_ms for s in steps if s.server_ms is not None),
+        # Round trip minus the server's own time: what the transport and client add.
+        "transport_ms": latency_stats(
+            s.rtt_ms - s.server_ms for s in steps if s.rtt_ms is not None and s.server_ms is not None
+        ),
         "compute_ms": latency_stats(s.compute_ms for s in steps if s.compute_ms is not None),
         "warmup_ms": latency_stats(e.warmup_ms for e in episodes if e.warmup_ms is not None),
         "first_action_ms": latency_stats(e.first_action_ms for e in episodes if e.first_action_ms is not None),

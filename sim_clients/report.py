@@ -197,6 +197,9 @@ def compare_rows(reports: Sequence[tuple[str, dict[str, Any]]]) -> tuple[list[st
                     "latency p95 ms": _fmt(lat.get("p95")),
                     "latency p99 ms": _fmt(lat.get("p99")),
                     "latency max ms": _fmt(lat.get("max")),
+                    "transport ms p50/p99": f"{_fmt((s.get('transport_ms') or {}).get('p50'))} / "
+                    f"{_fmt((s.get('transport_ms') or {}).get('p99'))}",
+                    "server compute ms p50": _fmt((s.get("compute_ms") or {}).get("p50")),
                     "deadline ms": _fmt(s.get("deadline_ms"), "g"),
                     "deadline-miss rate": _fmt(s.get("deadline_miss_rate"), ".4f"),
                     "NFEs / action": _fmt(s.get("nfe_per_action"), ".3g"),
