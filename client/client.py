@@ -117,7 +117,14 @@ class HttpTransport:
                 if self._conn is None:
                     self._conn = self._new_conn()
                 conn = self._conn
-                conn.request(method, self.base + path, body=body, headers=self._HEADERS)
+                try:
+                    conn.request(method, self.base + path, body=body, headers=self._HEADERS)
+                except (BrokenPipeError, ConnectionResetError):
+                    # the server may have refused the body early (413) and closed: read its reply
+                    early = self._early_reply(conn, method)
+                    if early is None:
+                        raise
+                    return early
                 resp = conn.getresponse()
                 data = resp.read()
                 if resp.will_close:
@@ -139,6 +146,19 @@ class HttpTransport:
                 self._drop()
                 raise ServerUnavailable(self.url, f"{type(e).__name__}: {e}") from None
         raise ServerUnavailable(self.url, "connection lost")  # pragma: no cover
+
+    def _early_reply(self, conn, method: str):
+        try:
+            if conn.sock is None:
+                return None
+            resp = http.client.HTTPResponse(conn.sock, method=method)
+            resp.begin()
+            data = resp.read()
+        except (OSError, http.client.HTTPException):
+            return None
+        finally:
+            self._drop()
+        return resp.status, data, resp.getheader("content-type")
 
     # API
     def models(self) -> list[dict]:

@@ -86,16 +86,65 @@ def _too_large(n: int, limit: int) -> ApiError:
     return ApiError("body_too_large", f"body of {n} bytes exceeds the limit of {limit} bytes (--max-body-bytes)")
 
 
-def _content_length(value: str | None, limit: int) -> int | None:
+def _content_length(value: str | None) -> int | None:
     if value is None:
         return None
     v = value.strip()
     if not v.isdigit():
         raise ApiError("malformed_body", f"bad Content-Length {value!r}")
-    n = int(v)
-    if n > limit:
-        raise _too_large(n, limit)
-    return n
+    return int(v)
+
+
+DRAIN_FACTOR = 4  # a body up to 4x the limit is read and discarded so the 413 reaches the client
+DRAIN_SECONDS = 5.0
+
+
+async def read_limited(chunks, content_length: str | None, limit: int) -> bytes:
+    """The body from the async iterator ``chunks``, at most ``limit`` bytes.
+
+    Too large: ``ApiError(body_too_large)``.  A declared Content-Length over the limit is
+    refused before the body is read.  A moderately oversized body (up to
+    ``DRAIN_FACTOR x limit``) is drained, never stored, so the client gets the 413 on a
+    connection that stays usable; anything larger closes the connection
+    (``err.close = True``).
+    """
+    declared = _content_length(content_length)
+    cap = DRAIN_FACTOR * limit
+    if declared is not None and declared > limit:
+        err = _too_large(declared, limit)
+        err.close = declared > cap or not await _drain(chunks, cap)
+        raise err
+    parts, n = [], 0
+    async for chunk in chunks:
+        n += len(chunk)
+        if n > limit:
+            err = _too_large(n if declared is None else declared, limit)
+            err.close = not await _drain(chunks, cap - n)
+            raise err
+        parts.append(chunk)
+    return parts[0] if len(parts) == 1 else b"".join(parts)
+
+
+async def _drain(chunks, budget: int) -> bool:
+    """Read and drop the rest of the body; False when over ``budget`` bytes or time."""
+    deadline = time.monotonic() + DRAIN_SECONDS
+    async for chunk in chunks:
+        budget -= len(chunk)
+        if budget < 0 or time.monotonic() > deadline:
+            return False
+    return True
+
+
+async def _asgi_chunks(receive):
+    while True:
+        msg = await receive()
+        if msg["type"] == "http.disconnect":
+            raise ApiError("malformed_body", "client disconnected before sending the whole body")
+        chunk = msg.get("body", b"")
+        if chunk:
+            yield chunk
+        if not msg.get("more_body", False):
+            return
 
 
 def _future_done(loop: asyncio.AbstractEventLoop):
@@ -197,27 +246,13 @@ class ActFastPath:
         async def run():
             nonlocal close
             try:
-                _content_length(clen, api.limit)
-            except ApiError:
-                close = True  # the body stays unread
+                body = await read_limited(_asgi_chunks(receive), clen, api.limit)
+            except ApiError as e:
+                close = getattr(e, "close", False)
                 raise
-            chunks, n = [], 0
-            while True:
-                msg = await receive()
-                if msg["type"] == "http.disconnect":
-                    raise ApiError("malformed_body", "client disconnected before sending the whole body")
-                chunk = msg.get("body", b"")
-                n += len(chunk)
-                if n > api.limit:
-                    close = True
-                    raise _too_large(n, api.limit)
-                chunks.append(chunk)
-                if not msg.get("more_body", False):
-                    break
             request_format(ctype)
             if not valid_id(sid):
                 raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
-            body = chunks[0] if len(chunks) == 1 else b"".join(chunks)
             return await api.act_body(sid, body, fmt_in)
 
         status, data, media = await api.handle("act", fmt_out, run(), t0)
@@ -265,14 +300,7 @@ def build_app(engine: Engine) -> Any:
     app.state.engine = engine
 
     async def body_of(request: Request) -> bytes:
-        _content_length(request.headers.get("content-length"), api.limit)
-        chunks, n = [], 0
-        async for chunk in request.stream():
-            n += len(chunk)
-            if n > api.limit:
-                raise _too_large(n, api.limit)
-            chunks.append(chunk)
-        return b"".join(chunks)
+        return await read_limited(request.stream(), request.headers.get("content-length"), api.limit)
 
     def formats(request: Request, default: str = JSON) -> tuple[str, str]:
         ctype = request.headers.get("content-type")
@@ -294,7 +322,7 @@ def build_app(engine: Engine) -> Any:
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError):
-        return error_response(exc, formats(request)[1], close=exc.code == "body_too_large")
+        return error_response(exc, formats(request)[1], close=getattr(exc, "close", False))
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
