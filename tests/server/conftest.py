@@ -124,6 +124,12 @@ class Raw:
         self.conn.close()
 
 
+@pytest.fixture(scope="session")
+def raw_for():
+    """``raw_for(base_url)`` -> a :class:`Raw` client (close it when done)."""
+    return Raw
+
+
 @pytest.fixture
 def raw(server):
     r = Raw(server.http)
