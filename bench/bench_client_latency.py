@@ -85,8 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kind", choices=("rnrdp", "dp"), default="rnrdp")
     ap.add_argument("--realtime", action="store_true", help="real-time mode at 100 Hz instead of lock-step")
     ap.add_argument("--sessions", type=int, default=1)
-    ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")),
-                    help="torch threads of the server (OMP_NUM_THREADS)")
+    ap.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 2) // 2),
+                    help="torch threads of the server (default: half the cores, so the client and the sim keep "
+                    "the rest; on 2 cores, 2 threads contend with them and double the forward time)")
     ap.add_argument("--keep", default=None, help="keep the reports and plots in this folder")
     args = ap.parse_args(argv)
 
@@ -106,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
         with open(log, "w") as fh:
             proc = subprocess.Popen(
-                [_exe("rnrdp-serve"), "--ckpt", f"relocate={ckpt}", "--http", f"127.0.0.1:{hport}",
+                [_exe("rnrdp-serve"), "--ckpt", f"relocate={ckpt}", "--torch-threads", str(args.threads),
+                 "--http", f"127.0.0.1:{hport}",
                  "--zenoh", "--zenoh-listen", f"tcp/127.0.0.1:{zport}"],
                 stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
             )
