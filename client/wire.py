@@ -139,7 +139,7 @@ def pack_ndarray(a: np.ndarray) -> dict[str, Any]:
     dt = _wire_dtype(a.dtype)
     if a.ndim > MAX_NDIM:
         raise WireError(f"ndarray has {a.ndim} dimensions; at most {MAX_NDIM} are allowed")
-    a = np.ascontiguousarray(a, dtype=dt)
+    a = np.asarray(a, dtype=dt, order="C")  # (ascontiguousarray would make 0-d arrays 1-d)
     return {NDARRAY_KEY: True, "dtype": dt.str, "shape": list(a.shape), "data": a.tobytes()}
 
 
@@ -178,7 +178,7 @@ def unpack_ndarray(m: dict[Any, Any], *, data_b64: bool = False) -> np.ndarray:
             f"ndarray data has {len(data)} bytes but shape {list(shape)} x itemsize {dt.itemsize} "
             f"needs {n * dt.itemsize}"
         )
-    return np.frombuffer(data, dtype=dt).reshape(shape)
+    return np.frombuffer(data, dtype=dt).reshape(tuple(shape))
 
 
 # -- msgpack -------------------------------------------------------------------------------

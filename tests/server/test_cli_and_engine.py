@@ -1,0 +1,210 @@
+"""In-process pieces: ``--ckpt`` spec syntax, model loading, and the batching engine."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from rnrdp_server.cli import build_parser, load_models, main
+from rnrdp_server.config import ServeConfig, SpecError, default_name, parse_ckpt_spec, parse_sampler, parse_samplers
+from rnrdp_server.engine import ApiError, Engine, ServedModel
+
+TOL = dict(rtol=1e-5, atol=1e-5)
+
+
+# -- spec syntax ---------------------------------------------------------------------------
+def test_ckpt_spec_syntax():
+    s = parse_ckpt_spec("relocate.pt")
+    assert (s.path, s.name, s.sampler) == ("relocate.pt", None, None)
+    s = parse_ckpt_spec("fast=/a/b/dp.pt:ddim8")
+    assert (s.path, s.name, s.sampler.suffix) == ("/a/b/dp.pt", "fast", "ddim8")
+    s = parse_ckpt_spec("dp.pt:DDPM")
+    assert s.sampler.kind == "ddpm" and s.sampler.policy_kwargs() == {"sampler": "ddpm"}
+    assert parse_sampler("ddim4").policy_kwargs() == {"sampler": "ddim", "num_inference_steps": 4}
+    s = parse_ckpt_spec("/weird:path/x.pt")  # a colon not followed by a sampler stays in the path
+    assert s.path == "/weird:path/x.pt" and s.sampler is None
+    assert [x.suffix for x in parse_samplers("ddpm, ddim8,ddim2")] == ["ddpm", "ddim8", "ddim2"]
+    for bad in ("", "bad name=x.pt", "=x.pt", "n=:ddim8"):
+        with pytest.raises(SpecError):
+            parse_ckpt_spec(bad)
+    for bad in ("ddim0", "euler", "ddim"):
+        with pytest.raises(SpecError):
+            parse_sampler(bad)
+    with pytest.raises(SpecError):
+        parse_samplers("ddpm,ddpm")
+    assert default_name("Relocate", "rnrdp", None) == "relocate-rnrdp"
+    assert default_name("PushT", "dp", parse_sampler("ddim8")) == "pusht-dp-ddim8"
+
+
+def test_load_models_names_and_shared_network(ckpts):
+    ms = load_models([parse_ckpt_spec(ckpts["rnrdp"]), parse_ckpt_spec(ckpts["dp"])], "ddpm,ddim8", "cpu", "ladder")
+    by = {m.name: m for m in ms}
+    assert set(by) == {"tiny-rnrdp", "tinydp-dp-ddpm", "tinydp-dp-ddim8"}
+    assert by["tinydp-dp-ddpm"].policy.model is by["tinydp-dp-ddim8"].policy.model  # loaded once
+    assert by["tinydp-dp-ddim8"].metadata()["num_inference_steps"] == 8
+    ms = load_models([parse_ckpt_spec(f"a={ckpts['dp']}:ddim2"), parse_ckpt_spec(f"b={ckpts['dp']}:ddpm")], "ddpm", "cpu", "ladder")
+    assert [m.name for m in ms] == ["a", "b"] and ms[0].policy.num_inference_steps == 2
+    ms = load_models([parse_ckpt_spec(ckpts["rnrdp"])], "ddpm", "cpu", "noise")
+    assert ms[0].metadata()["first_act_nfe"] == 1 and ms[0].metadata()["init"] == "noise"
+    with pytest.raises(SpecError, match="no sampler"):
+        load_models([parse_ckpt_spec(f"{ckpts['rnrdp']}:ddim8")], "ddpm", "cpu", "ladder")
+    with pytest.raises(SpecError, match="one model"):
+        load_models([parse_ckpt_spec(f"x={ckpts['dp']}")], "ddpm,ddim8", "cpu", "ladder")
+    with pytest.raises(SpecError, match="named"):
+        load_models([parse_ckpt_spec(ckpts["rnrdp"]), parse_ckpt_spec(ckpts["rnrdp"])], "ddpm", "cpu", "ladder")
+
+
+def test_cli_reports_bad_arguments(tmp_path, capsys):
+    assert main(["--ckpt", str(tmp_path / "missing.pt"), "--http", "127.0.0.1:0"]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    assert main(["--ckpt", "x.pt", "--no-http"]) == 2
+    assert main(["--ckpt", "x.pt", "--http", "nonsense"]) == 2
+    help_text = build_parser().format_help()
+    for flag in ("--debug-forward-delay-ms", "--dp-samplers", "--zenoh-connect", "--zenoh-listen", "--session-ttl-s",
+                 "--max-sessions", "--max-body-bytes", "--max-batch", "--max-wait-ms"):
+        assert flag in help_text
+
+
+# -- engine --------------------------------------------------------------------------------
+class Waiter:
+    def __init__(self):
+        self.ev = threading.Event()
+        self.value = None
+
+    def __call__(self, status, body):
+        self.value = (status, body)
+        self.ev.set()
+
+    def get(self, timeout=30):
+        assert self.ev.wait(timeout), "no reply"
+        return self.value
+
+
+@pytest.fixture(scope="module")
+def engine(policies):
+    eng = Engine(
+        [ServedModel("r", policies["tiny-rnrdp"]), ServedModel("d", policies["tinydp-dp-ddim8"])],
+        ServeConfig(max_batch=4, max_wait_ms=0),
+    )
+    eng.start()
+    yield eng
+    eng.stop()
+
+
+def _act(eng, sid, obs, **kw):
+    w = Waiter()
+    eng.act(sid, {"obs": obs, **kw}, w)
+    return w
+
+
+def test_engine_batches_sessions_in_different_phases(engine, obs_seq, reference):
+    """Sessions that are laddering, relaying and new share forwards; results unchanged.
+    With max_batch=4 and 7 sessions, the scheduler must split and prioritise."""
+    obs = {i: obs_seq(5, seed=200 + i) for i in range(7)}
+    # sessions 0-2 start first and reach the relaying phase
+    for i in range(3):
+        _act(engine, f"e{i}", obs[i][0], model="r", seed=i).get()
+    got = {i: [] for i in range(7)}
+    for k in range(1, 5):
+        ws = {i: _act(engine, f"e{i}", obs[i][k], model="r", seed=i) for i in range(3)}
+        if k == 1:  # four new sessions ladder while the first three relay
+            for i in range(3, 7):
+                ws[i] = _act(engine, f"e{i}", obs[i][0], model="r", seed=i)
+        elif k > 1:
+            for i in range(3, 7):
+                ws[i] = _act(engine, f"e{i}", obs[i][k - 1], model="r", seed=i)
+        for i, w in ws.items():
+            st, body = w.get()
+            assert st == 200, body
+            assert body["timing"]["batch"] <= 4
+            got[i].append(body["action"])
+    for i in range(3):
+        want, _ = reference("tiny-rnrdp", i, obs[i])
+        np.testing.assert_allclose(np.stack(got[i]), want[1:], **TOL)
+    for i in range(3, 7):
+        want, _ = reference("tiny-rnrdp", i, obs[i][:4])
+        np.testing.assert_allclose(np.stack(got[i]), want, **TOL)
+
+
+def test_engine_refusals_change_nothing(engine, obs_seq, reference):
+    obs = obs_seq(3, seed=300)
+    st, body = _act(engine, "keep", obs[0], model="r", seed=5).get()
+    assert st == 200
+    for bad in ({"obs": [1.0]}, {"obs": obs[1], "seed": 6}, {"obs": obs[1], "model": "d"}, {"ob": 1}, [1, 2]):
+        with pytest.raises(ApiError):
+            engine.act("keep", bad, Waiter())
+    with pytest.raises(ApiError) as ei:
+        engine.act("bad id!", {"obs": obs[0]}, Waiter())
+    assert ei.value.code == "invalid_id"
+    st, body = _act(engine, "keep", obs[1]).get()
+    st2, body2 = _act(engine, "keep", obs[2]).get()
+    want, _ = reference("tiny-rnrdp", 5, obs)
+    np.testing.assert_allclose(np.stack([body["action"], body2["action"]]), want[1:], **TOL)
+    assert engine.get("keep")["step"] == 3
+
+
+def test_engine_eviction(policies):
+    eng = Engine([ServedModel("r", policies["tiny-rnrdp"])], ServeConfig(session_ttl_s=0.05, max_wait_ms=0))
+    eng.start(warmup=False)
+    try:
+        st, body = _act(eng, "old", np.zeros(5, np.float32)).get()
+        assert st == 200
+        import time
+
+        deadline = time.monotonic() + 5
+        while eng.session_count() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert eng.session_count() == 0
+        with pytest.raises(ApiError) as ei:
+            eng.act("old", {"obs": np.zeros(5, np.float32)}, Waiter())
+        assert ei.value.code == "session_evicted" and ei.value.status == 410
+        w = Waiter()
+        eng.create({"session_id": "old"}, w)
+        assert w.get()[0] == 201  # an explicit create revives the id
+    finally:
+        eng.stop()
+
+
+def test_engine_forward_failure_is_contained(policies):
+    """A forward that raises answers 500 to its batch and the worker keeps serving."""
+    pol = policies["tiny-rnrdp"]
+
+    class Flaky:
+        def __init__(self, inner):
+            self.inner, self.fail = inner, True
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def forward(self, state):
+            if self.fail:
+                self.fail = False
+                raise RuntimeError("boom")
+            return self.inner.forward(state)
+
+    eng = Engine([ServedModel("r", Flaky(pol))], ServeConfig(max_wait_ms=0))
+    eng.start(warmup=False)
+    try:
+        st, body = _act(eng, "f", np.zeros(5, np.float32)).get()
+        assert st == 500 and body["error"]["code"] == "internal_error" and "boom" in body["error"]["message"]
+        st, body = _act(eng, "f", np.zeros(5, np.float32)).get()
+        assert st == 200 and body["nfe"] == 8 and body["step"] == 0  # the session started over
+    finally:
+        eng.stop()
+
+
+def test_state_is_off_the_shared_batch(engine, obs_seq):
+    """Each idle session holds only its own B=1 tensors (no view into a batch)."""
+    for i in range(4):
+        _act(engine, f"m{i}", obs_seq(1, seed=i)[0], model="r", seed=i)
+    import time
+
+    time.sleep(0.5)
+    s = engine._sessions["m0"]
+    for name in ("buffer", "obs", "head"):
+        t = getattr(s.state, name)
+        assert t.shape[0] == 1 and t.untyped_storage().nbytes() == t.nbytes, name
+    assert torch.is_tensor(s.state.buffer)
