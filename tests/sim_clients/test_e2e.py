@@ -243,3 +243,10 @@ def test_four_concurrent_sessions(server, tmp_path):
     assert len(per) == 4 and all(v["n"] == 10 for v in per.values())
     assert run["summary"]["steps"] == 40
     assert run["summary"]["batch_max"] >= 1
+
+
+def test_list_models_over_zenoh(server):
+    r = run_cli(["--list-models", "--server", server.zenoh])
+    assert r.returncode == 0, r.stderr
+    for name in ("relocate", "relocate_dp", "door", "stackcube", "pusht"):
+        assert f"'name': '{name}'" in r.stdout

@@ -14,7 +14,7 @@ from fakes import FakeClient, ResetlessClient  # noqa: E402
 
 from rnrdp_sim.check import ModelMismatch, choose_model, env_problems  # noqa: E402
 from rnrdp_sim.envs import EnvUnavailable, check_available, make_env, resolve_env  # noqa: E402
-from rnrdp_sim.metrics import EpisodeResult, StepRecord, latency_stats, summarize, wilson_interval  # noqa: E402
+from rnrdp_sim.metrics import latency_stats, wilson_interval  # noqa: E402
 from rnrdp_sim.report import RateRun, build_report, compare, write_outputs  # noqa: E402
 from rnrdp_sim.runner import RunSpec, run_episode_realtime, run_episode_sync, run_episodes  # noqa: E402
 
