@@ -80,6 +80,8 @@ class Session:
         "last_used",
         "step",
         "nfe_total",
+        "t_done",
+        "think",
     )
 
     def __init__(self, sid: str, runner: "ModelRunner", seed: int):
@@ -92,6 +94,8 @@ class Session:
         self.last_used = time.monotonic()
         self.step = 0  # actions returned since creation / reset
         self.nfe_total = 0
+        self.t_done: float | None = None  # perf_counter of the last reply (batching heuristic)
+        self.think: float | None = None  # EMA of reply -> next request
 
     def summary(self) -> dict:
         st, pol = self.state, self.runner.model.policy
@@ -157,7 +161,7 @@ class ModelRunner:
         self._meta = model.metadata()
         self._cond = threading.Condition(threading.Lock())
         self._pending: collections.deque[Job] = collections.deque()
-        self._recent: dict[str, float] = {}  # session id -> when its last job finished
+        self._recent: dict[str, Session] = {}  # sessions answered lately and not back yet
         self._stopping = False
         self._seq = 0
         self._delay = cfg.debug_forward_delay_ms / 1000.0
@@ -200,22 +204,38 @@ class ModelRunner:
             self._thread.join(timeout)
 
     def submit(self, job: Job) -> None:
+        s = job.session
+        if s.t_done is not None:  # think time of this closed loop: reply -> next request
+            sample = min(job.t_submit - s.t_done, 1.0)
+            s.think = sample if s.think is None else 0.7 * s.think + 0.3 * sample
         with self._cond:
             if self._stopping:
                 raise ApiError("shutting_down", "the server is stopping")
+            self._recent.pop(s.id, None)
             self._seq += 1
             job.seq = self._seq
             self._pending.append(job)
             self._cond.notify()
 
     # -- worker ---------------------------------------------------------------------------
-    def _expected(self, now: float) -> int:
-        """Sessions that finished a job recently: a closed-loop client will be back soon."""
-        window = max(0.25, 20 * self.cfg.max_wait_ms / 1000.0)
-        stale = [k for k, t in self._recent.items() if now - t > window]
-        for k in stale:
-            del self._recent[k]
-        return len(self._recent)
+    def _coming_soon(self, now: float, deadline: float) -> bool:
+        """Whether a recently answered session is predicted back before ``deadline``.
+
+        Each session's "think time" (reply sent -> its next request) is tracked; a
+        closed-loop client is expected at ``t_done + think``.  Sessions overdue by more
+        than their usual think time (plus the wait) count as idle and are forgotten, so a
+        lone session or one that went quiet never makes the others wait."""
+        slack = self.cfg.max_wait_ms / 1000.0
+        soon, stale = False, []
+        for sid, s in self._recent.items():
+            think = s.think if s.think is not None else slack
+            if now - s.t_done > 2 * think + slack:
+                stale.append(sid)
+            elif s.t_done + think <= deadline:
+                soon = True
+        for sid in stale:
+            del self._recent[sid]
+        return soon
 
     def _take(self, have_inflight: bool) -> list[Job] | None:
         """Block for work; ``None`` means stop."""
@@ -228,10 +248,9 @@ class ModelRunner:
                     return None
                 if cfg.max_wait_ms > 0:
                     deadline = self._pending[0].t_submit + cfg.max_wait_ms / 1000.0
-                    while not self._stopping:
+                    while not self._stopping and len(self._pending) < cfg.max_batch:
                         now = time.perf_counter()
-                        target = min(cfg.max_batch, max(1, self._expected(time.monotonic())))
-                        if len(self._pending) >= target or now >= deadline:
+                        if now >= deadline or not self._coming_soon(now, deadline):
                             break
                         self._cond.wait(deadline - now)
             elif self._stopping:
@@ -368,7 +387,8 @@ class ModelRunner:
         s = j.session
         s.nfe_total += j.nfe
         s.last_used = now_mono
-        self._recent[s.id] = now_mono
+        s.t_done = time.perf_counter()
+        self._recent[s.id] = s
         s.busy = False  # before replying: the client may send its next act at once
 
     def _finish_act(self, jobs: list[Job], state) -> None:
