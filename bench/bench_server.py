@@ -106,7 +106,7 @@ async def _http_session(host: str, port: int, sid: str, obs: np.ndarray, model: 
     writer.close()
 
 
-async def http_load(url: str, model: str, sessions: int, n: int, obs_pool, tag: str) -> dict:
+async def http_load(url: str, model: str, sessions: int, n: int, obs_pool, tag: str, on_ready=None) -> dict:
     host, port = url.split("//")[1].split(":")
     port = int(port)
     ready = asyncio.Event()
@@ -117,6 +117,8 @@ async def http_load(url: str, model: str, sessions: int, n: int, obs_pool, tag: 
     ]
     while len(counts) < sessions:
         await asyncio.sleep(0.01)
+    if on_ready is not None:
+        on_ready()
     t0 = time.perf_counter()
     ready.set()
     await asyncio.gather(*tasks)
@@ -124,7 +126,7 @@ async def http_load(url: str, model: str, sessions: int, n: int, obs_pool, tag: 
     return {"sessions": sessions, "acts": sessions * n, "seconds": dt, "actions_per_s": sessions * n / dt}
 
 
-async def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, obs_pool, tag: str) -> dict:
+async def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, obs_pool, tag: str, on_ready=None) -> dict:
     loop = asyncio.get_running_loop()
 
     def get(key: str, payload: bytes) -> asyncio.Future:
@@ -156,6 +158,8 @@ async def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, o
     tasks = [asyncio.create_task(one(i, ready, counts)) for i in range(sessions)]
     while len(counts) < sessions:
         await asyncio.sleep(0.01)
+    if on_ready is not None:
+        on_ready()
     t0 = time.perf_counter()
     ready.set()
     await asyncio.gather(*tasks)
@@ -164,7 +168,7 @@ async def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, o
 
 
 # -- 3. memory -----------------------------------------------------------------------------
-async def _create_many(url: str, model: str, n: int, obs: np.ndarray, concurrency: int = 32) -> None:
+async def _create_many(url: str, model: str, n: int, obs: np.ndarray, concurrency: int = 32, prefix: str = "mem") -> None:
     host, port = url.split("//")[1].split(":")
     sem = asyncio.Semaphore(concurrency)
 
@@ -184,7 +188,7 @@ async def _create_many(url: str, model: str, n: int, obs: np.ndarray, concurrenc
             await reader.readexactly(int(head[i + 15 : head.index(b"\r\n", i)]))
         writer.close()
 
-    ids = [f"mem-{i}" for i in range(n)]
+    ids = [f"{prefix}-{i}" for i in range(n)]
     async with sem:
         await asyncio.gather(*(worker(ids[k::concurrency]) for k in range(concurrency)))
 
@@ -285,12 +289,18 @@ def main(argv=None) -> int:
             S = args.sessions
             out = {}
             for tr in ("http", "zenoh"):
+                snap = {}
+                mark = lambda: snap.setdefault("m0", _batch_stats(srv.http))  # noqa: E731 - after laddering
                 if tr == "http":
                     one = asyncio.run(http_load(srv.http, "relocate", 1, n1, obs_pool, "h1"))
-                    many = asyncio.run(http_load(srv.http, "relocate", S, nb, obs_pool, f"h{S}"))
+                    many = asyncio.run(http_load(srv.http, "relocate", S, nb, obs_pool, f"h{S}", on_ready=mark))
                 else:
                     one = asyncio.run(zenoh_load(zs, "rnrdp", "relocate", 1, n1, obs_pool, "z1"))
-                    many = asyncio.run(zenoh_load(zs, "rnrdp", "relocate", S, nb, obs_pool, f"z{S}"))
+                    many = asyncio.run(zenoh_load(zs, "rnrdp", "relocate", S, nb, obs_pool, f"z{S}", on_ready=mark))
+                m0, m1 = snap["m0"], _batch_stats(srv.http)
+                fw = m1["count"] - m0["count"]
+                many["forwards"] = fw
+                many["mean_batch"] = (m1["sum"] - m0["sum"]) / fw if fw else float("nan")
                 out[tr] = {"one": one, "many": many, "ratio": many["actions_per_s"] / one["actions_per_s"]}
             zs.close()
             results["batching"] = out
@@ -299,7 +309,8 @@ def main(argv=None) -> int:
                 print(
                     f"  {tr:5s}: 1 session {o['one']['actions_per_s']:7.1f} act/s ({o['one']['acts']} acts) | "
                     f"{S} sessions {o['many']['actions_per_s']:7.1f} act/s ({o['many']['acts']} acts) | "
-                    f"ratio {o['ratio']:.2f}x  target >= 2.5  {'OK' if o['ratio'] >= 2.5 else 'MISSED'}"
+                    f"ratio {o['ratio']:.2f}x  target >= 2.5  {'OK' if o['ratio'] >= 2.5 else 'MISSED'}  "
+                    f"(mean batch {o['many']['mean_batch']:.1f})"
                 )
             sys.stdout.flush()
     finally:
@@ -313,33 +324,46 @@ def main(argv=None) -> int:
         msrv = ServerProcess(["--ckpt", f"relocate={ckpt}", "--http", "127.0.0.1:0", "--init", "noise", "--log-level", "warning"]).start()
         try:
             pid = msrv.proc.pid
-            asyncio.run(_create_many(msrv.http, "relocate", 32, obs_pool[0]))
-            time.sleep(0.3)
-            before = rss_kb(pid)
+            n = args.mem_sessions
+            # Warm-up: forwards at every batch size 1..32 first.  The CPU conv backend caches
+            # kernels per input shape, so RSS climbs to a plateau as batch sizes vary; that is
+            # a per-server cost, not a per-session one.
+            for k in range(1, 33):
+                for rep in range(3):
+                    asyncio.run(_create_many(msrv.http, "relocate", k, obs_pool[0], concurrency=k, prefix=f"warm{k}-{rep}"))
+            settle = 3.0  # idle: the server's janitor trims the allocator every 2 s after churn
+            time.sleep(settle)
+            r0 = rss_kb(pid)
             t0 = time.perf_counter()
-            asyncio.run(_create_many(msrv.http, "relocate", args.mem_sessions, obs_pool[1]))
+            asyncio.run(_create_many(msrv.http, "relocate", n, obs_pool[1], prefix="a"))
             dt = time.perf_counter() - t0
-            time.sleep(0.3)
-            after = rss_kb(pid)
-            with PolicyClient(msrv.http, model="relocate", session_id="mem-0") as pc:
+            time.sleep(settle)
+            r1 = rss_kb(pid)
+            asyncio.run(_create_many(msrv.http, "relocate", n, obs_pool[2], prefix="b"))
+            time.sleep(settle)
+            r2 = rss_kb(pid)
+            with PolicyClient(msrv.http, model="relocate", session_id="a-0") as pc:
                 info = pc.info()
                 pc.delete_on_close = False
-            per = (after - before) * 1024 / args.mem_sessions
+            per = (r1 - r0) * 1024 / n
+            per2 = (r2 - r1) * 1024 / n
             mem = {
-                "sessions": args.mem_sessions,
+                "sessions": n,
                 "state_bytes": info["state_bytes"],
-                "rss_before_kb": before,
-                "rss_after_kb": after,
+                "rss_kb": [r0, r1, r2],
                 "rss_growth_per_session_bytes": per,
+                "rss_growth_per_session_next_bytes": per2,
                 "create_seconds": dt,
             }
+            before, after = r0, r1
             results["memory"] = mem
             print(f"\n## 3. memory per idle session (f=84, C_a=30; {args.mem_sessions} sessions)")
             print(f"  per-session state tensors (GET /session state_bytes): {mem['state_bytes'] / 1024:6.1f} KB")
             print(
-                f"  server RSS growth per session                     : {per / 1024:6.1f} KB   target <= 64  "
+                f"  server RSS growth per session, first {n}          : {per / 1024:6.1f} KB   target <= 64  "
                 f"{'OK' if per <= 64 * 1024 else 'MISSED'}  (RSS {before} -> {after} kB)"
             )
+            print(f"  server RSS growth per session, next {n}           : {per2 / 1024:6.1f} KB   (RSS -> {r2} kB)")
         finally:
             msrv.stop()
     if args.json:
@@ -349,6 +373,19 @@ def main(argv=None) -> int:
 
 def inproc_steps(policy, n, obs_pool):
     return inprocess_steps(policy, n, obs_pool)
+
+
+def _batch_stats(url: str) -> dict:
+    import urllib.request
+
+    text = urllib.request.urlopen(f"{url}/metrics", timeout=5).read().decode()
+    out = {"sum": 0.0, "count": 0.0}
+    for line in text.splitlines():
+        if line.startswith("rnrdp_batch_size_sum"):
+            out["sum"] = float(line.rsplit(" ", 1)[1])
+        elif line.startswith("rnrdp_batch_size_count"):
+            out["count"] = float(line.rsplit(" ", 1)[1])
+    return out
 
 
 def _metrics_batch(url: str) -> dict | None:

@@ -247,7 +247,8 @@ class ModelRunner:
                 if self._stopping:
                     return None
                 if cfg.max_wait_ms > 0:
-                    deadline = self._pending[0].t_submit + cfg.max_wait_ms / 1000.0
+                    # the idle worker waits at most max_wait, and only for sessions predicted back by then
+                    deadline = max(self._pending[0].t_submit, time.perf_counter()) + cfg.max_wait_ms / 1000.0
                     while not self._stopping and len(self._pending) < cfg.max_batch:
                         now = time.perf_counter()
                         if now >= deadline or not self._coming_soon(now, deadline):
@@ -480,6 +481,7 @@ class Engine:
         self._g_sessions = {n: self.metrics.child(self.metrics.sessions, n) for n in self.runners}
         self._c_evicted = {n: self.metrics.child(self.metrics.evicted, n) for n in self.runners}
         self._running = False
+        self._churn = 0  # sessions created + dropped (for the allocator trim)
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self, warmup: bool = True, timeout: float = 120.0) -> None:
@@ -539,6 +541,7 @@ class Engine:
                 "delete idle sessions or retry later",
             )
         s = Session(sid, runner, seed)
+        self._churn += 1
         self._sessions[sid] = s
         self._tombstones.pop(sid, None)
         self._g_sessions[runner.name].inc()
@@ -547,6 +550,7 @@ class Engine:
     def _drop(self, s: Session) -> None:
         """Caller holds the lock."""
         if self._sessions.pop(s.id, None) is not None:
+            self._churn += 1
             self._g_sessions[s.runner.name].dec()
 
     # -- API ------------------------------------------------------------------------------
@@ -671,8 +675,15 @@ class Engine:
     def _janitor_loop(self) -> None:
         ttl = self.cfg.session_ttl_s
         period = min(max(ttl / 4.0, 0.02), 1.0)
+        last_trim, seen = time.monotonic(), self._churn
         while not self._janitor_stop.wait(period):
             self.evict_idle()
+            now = time.monotonic()
+            if self._churn != seen and now - last_trim >= TRIM_EVERY_S:
+                # sessions came or went: hand the allocator's freed pages back to the OS, so
+                # RSS follows the live session state instead of the batch temporaries' high tide
+                seen, last_trim = self._churn, now
+                _malloc_trim()
 
     def evict_idle(self) -> int:
         ttl = self.cfg.session_ttl_s
@@ -690,6 +701,24 @@ class Engine:
         if n:
             log.info("evicted %d idle session(s)", n)
         return n
+
+
+TRIM_EVERY_S = 2.0
+_trim_fn: Any = None
+
+
+def _malloc_trim() -> None:
+    """glibc's ``malloc_trim(0)`` (a no-op elsewhere); about a millisecond."""
+    global _trim_fn
+    if _trim_fn is None:
+        try:
+            import ctypes
+
+            _trim_fn = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _trim_fn = False
+    if _trim_fn:
+        _trim_fn(0)
 
 
 def _with_status(done: Done, ok_status: int) -> Done:
