@@ -97,6 +97,7 @@ class PolicyConfig:
     down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
     n_groups: int = 8
+    full_res_skip: bool = False  # see rnrdp.model: off = Diffusion Policy's exact UNet
     pad_mode: str = "repeat"
     max_episode_steps: int | None = None
     control_hz: float | None = None

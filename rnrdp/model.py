@@ -110,6 +110,7 @@ class NoiseAwareUnet1D(nn.Module):
         down_dims: tuple[int, ...] = (64, 128, 256),
         kernel_size: int = 5,
         n_groups: int = 8,
+        full_res_skip: bool = False,
     ):
         super().__init__()
         self.level_encoder = nn.Sequential(
@@ -134,9 +135,16 @@ class NoiseAwareUnet1D(nn.Module):
         mid = down_dims[-1]
         self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
         self.up = nn.ModuleList()
-        # As in Diffusion Policy, every up level upsamples and the first skip is unused.
+        # As in Diffusion Policy, every up level upsamples and the full-resolution skip is unused.
+        # That squeezes the noisy input through the half-resolution features, which starves
+        # high-dimensional actions (C_a = 30) of capacity in small models; ``full_res_skip``
+        # adds one more up level that concatenates it.
         for ci, co in reversed(pairs[1:]):
             self.up.append(nn.ModuleList([block(co * 2, ci), block(ci, ci), nn.ConvTranspose1d(ci, ci, 4, 2, 1)]))
+        self.full_res_skip = full_res_skip
+        if full_res_skip:
+            c0 = down_dims[0]
+            self.up.append(nn.ModuleList([block(c0 * 2, c0), block(c0, c0), nn.Identity()]))
         self.final = nn.Sequential(
             Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), nn.Conv1d(down_dims[0], action_dim, 1)
         )
@@ -158,7 +166,8 @@ class NoiseAwareUnet1D(nn.Module):
             x = res2(res1(x, e, obs_cond), e, obs_cond)
             skips.append(x)
             x = downsample(x)
-        skips = skips[1:]
+        if not self.full_res_skip:
+            skips = skips[1:]
         e = resample_sequence(emb, x.shape[-1])
         for res in self.mid:
             x = res(x, e, obs_cond)

@@ -38,6 +38,7 @@ def build_model(cfg: PolicyConfig) -> NoiseAwareUnet1D:
         down_dims=cfg.down_dims,
         kernel_size=cfg.kernel_size,
         n_groups=cfg.n_groups,
+        full_res_skip=cfg.full_res_skip,
     )
 
 

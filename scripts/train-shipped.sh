@@ -6,6 +6,8 @@
 # Settings (reduced from the paper to fit a CPU budget; recorded in each checkpoint):
 #   UNet down dims 32-64-128, step embedding 64, RNR-DP f = 32, DP T_p = 16 / T_a = 8,
 #   batch 64, lr 5e-4 (500 warm-up steps, cosine), EMA, ITERS iterations.
+#   Relocate (30-dim actions) also uses sample prediction and the full-resolution UNet skip:
+#   with epsilon prediction this small model's loss stalled at 0.51 after 6000 iterations.
 # Pass --resume to continue interrupted runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,8 +23,15 @@ train() {  # name data task policy [extra...]
     "${COMMON[@]}" "$@" > "checkpoints/logs/$name.log" 2>&1
   echo "[train-shipped] $name done: $(tail -n 1 "checkpoints/logs/$name.log")"
 }
-( train relocate-rnrdp "$RELOCATE" Relocate rnrdp --buffer-size 32
-  train stackcube-dp "$STACKCUBE" StackCube dp ) &
-( train stackcube-rnrdp "$STACKCUBE" StackCube rnrdp --buffer-size 32
-  train relocate-dp "$RELOCATE" Relocate dp ) &
-wait
+WIDE=(--prediction-type sample --full-res-skip --iters "${RELOCATE_ITERS:-4000}")
+LANE=${LANE:-all}
+if [ "$LANE" = all ] || [ "$LANE" = stackcube ]; then
+  ( train stackcube-rnrdp "$STACKCUBE" StackCube rnrdp --buffer-size 32 ) &
+  ( train stackcube-dp "$STACKCUBE" StackCube dp ) &
+  wait
+fi
+if [ "$LANE" = all ] || [ "$LANE" = relocate ]; then
+  ( train relocate-rnrdp "$RELOCATE" Relocate rnrdp --buffer-size 32 "${WIDE[@]}" ) &
+  ( train relocate-dp "$RELOCATE" Relocate dp "${WIDE[@]}" ) &
+  wait
+fi

@@ -37,6 +37,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     g.add_argument("--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")), help="e.g. 64,128,256")
     g.add_argument("--step-embed-dim", type=int)
     g.add_argument("--prediction-type", choices=["epsilon", "sample"])
+    g.add_argument(
+        "--full-res-skip", action="store_true", default=None,
+        help="add the UNet's full-resolution skip (off = Diffusion Policy's exact UNet); helps small models with wide actions",
+    )
     g.add_argument("--control-mode", help="override the preset's control mode")
     t = p.add_argument_group("optimisation")
     t.add_argument("--lr", type=float, default=1e-4)
@@ -72,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
             down_dims=args.down_dims,
             step_embed_dim=args.step_embed_dim,
             prediction_type=args.prediction_type,
+            full_res_skip=args.full_res_skip,
         )
         tcfg = TrainConfig(
             iters=args.iters,

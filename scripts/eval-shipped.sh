@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Measures the shipped checkpoints with rnrdp-client: for each task, RNR-DP, DP-DDPM and
+# DP-DDIM-8 (one DP checkpoint served with two samplers), EPISODES episodes with fixed seeds,
+# in lock-step and in --realtime mode, then prints the table the README shows.
+#   TASKS="stackcube relocate" EPISODES=100 SESSIONS=4 bash scripts/eval-shipped.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+TASKS=${TASKS:-"stackcube relocate"}
+EPISODES=${EPISODES:-100}
+SESSIONS=${SESSIONS:-4}
+MODES=${MODES:-"sync realtime"}
+OUT=${OUT:-runs/eval}
+PY=.venv/bin/python
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+mkdir -p "$OUT"
+
+for task in $TASKS; do
+  case $task in
+    stackcube) ENV_NAME=StackCube ;;
+    relocate) ENV_NAME=Relocate ;;
+    *) echo "unknown task $task" >&2; exit 2 ;;
+  esac
+  PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+  .venv/bin/rnrdp-serve --ckpt "checkpoints/$task-rnrdp.pt" --ckpt "checkpoints/$task-dp.pt" \
+    --dp-samplers ddpm,ddim8 --http "127.0.0.1:$PORT" > "$OUT/$task-server.log" 2>&1 &
+  SERVER=$!
+  trap 'kill "$SERVER" 2>/dev/null || true' EXIT
+  for _ in $(seq 1 120); do
+    grep -q "rnrdp-serve ready" "$OUT/$task-server.log" 2>/dev/null && break
+    kill -0 "$SERVER" 2>/dev/null || { cat "$OUT/$task-server.log" >&2; exit 1; }
+    sleep 0.5
+  done
+  for model in "$task-rnrdp" "$task-dp-ddim8" "$task-dp-ddpm"; do
+    for mode in $MODES; do
+      flag=(); [ "$mode" = realtime ] && flag=(--realtime)
+      echo "[eval] $model $mode"
+      .venv/bin/rnrdp-client --env "$ENV_NAME" --server "http://127.0.0.1:$PORT" --model "$model" \
+        --episodes "$EPISODES" --seed 1000 --sessions "$SESSIONS" "${flag[@]}" --no-progress \
+        --out "$OUT/$model-$mode" > "$OUT/$model-$mode.log" 2>&1 || echo "[eval] $model $mode failed: see $OUT/$model-$mode.log"
+    done
+  done
+  kill "$SERVER"; wait "$SERVER" 2>/dev/null || true
+  trap - EXIT
+done
+$PY bench/results_table.py "$OUT"
