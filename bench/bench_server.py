@@ -52,28 +52,49 @@ def rss_kb(pid: int) -> int:
 
 
 # -- 1. latency ----------------------------------------------------------------------------
-def inprocess_steps(policy, n: int, obs_pool) -> list[float]:
+def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, n: int, obs_pool) -> dict:
+    """One in-process act, one HTTP act, one Zenoh act, repeated: all three see the same load."""
     import torch
 
+    from rnrdp.checkpoint import load_policy
+
+    policy = load_policy(ckpt_path)
     st = policy.new_state(12345)
+    ph = PolicyClient(http_url, model=model, seed=1)
+    pz = PolicyClient(zenoh_url, model=model, seed=2)
+    rec: dict[str, list] = {k: [] for k in ("ip", "http", "zenoh", "http_c", "zenoh_c", "http_q", "zenoh_q")}
     with torch.inference_mode():
         policy.act(st, torch.from_numpy(obs_pool[0][None]))  # ladder
-        out = []
-        for i in range(n):
-            o = torch.from_numpy(obs_pool[i % len(obs_pool)][None])
+        ph.act(obs_pool[0])
+        pz.act(obs_pool[0])
+        for i in range(n + 20):
+            o = obs_pool[i % len(obs_pool)]
+            ot = torch.from_numpy(o[None])
             t = time.perf_counter()
-            policy.act(st, o)
-            out.append((time.perf_counter() - t) * 1e3)
+            policy.act(st, ot)
+            ip = (time.perf_counter() - t) * 1e3
+            ph.act(o)
+            th = ph.last_timing
+            pz.act(o)
+            tz = pz.last_timing
+            if i < 20:
+                continue  # warm-up
+            rec["ip"].append(ip)
+            for tr, tm in (("http", th), ("zenoh", tz)):
+                rec[tr].append(tm["rtt_ms"])
+                rec[tr + "_c"].append(tm["compute_ms"])
+                rec[tr + "_q"].append(tm["queue_ms"])
+    ph.close()
+    pz.close()
+    out = {"inprocess_step_ms": med(rec["ip"]), "acts": n}
+    for tr in ("http", "zenoh"):
+        out[tr + "_rtt_ms"] = med(rec[tr])
+        out[tr + "_p90_ms"] = float(np.percentile(rec[tr], 90))
+        out[tr + "_compute_ms"] = med(rec[tr + "_c"])
+        out[tr + "_queue_ms"] = med(rec[tr + "_q"])
+        out[tr + "_overhead_ms"] = med(rec[tr]) - med(rec["ip"])
+        out[tr + "_serving_overhead_ms"] = med([a - b for a, b in zip(rec[tr], rec[tr + "_c"])])
     return out
-
-
-def client_steps(pc: PolicyClient, n: int, obs_pool) -> tuple[list[float], list[float]]:
-    rtt, comp = [], []
-    for i in range(n):
-        pc.act(obs_pool[i % len(obs_pool)])
-        rtt.append(pc.last_timing["rtt_ms"])
-        comp.append(pc.last_timing["compute_ms"])
-    return rtt, comp
 
 
 # -- 2. batching load generators -------------------------------------------------------------
@@ -206,7 +227,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
     rounds = args.rounds or (4 if args.quick else 8)
-    per_round = args.per_round or (40 if args.quick else 60)
+    per_round = args.per_round or (40 if args.quick else 50)
     batch_acts = args.batch_acts or (15 if args.quick else 30)
     skip = set(filter(None, args.skip.split(",")))
 
@@ -216,8 +237,10 @@ def main(argv=None) -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="rnrdp-bench-"))
     ckpt = make_checkpoint(tmp / "relocate.pt", "rnrdp", **RELOCATE)
+    tiny = make_checkpoint(tmp / "tiny.pt", "rnrdp", obs_dim=5, action_dim=3, buffer_size=8)
     rng = np.random.default_rng(0)
     obs_pool = [rng.uniform(-1, 1, 39).astype(np.float32) for _ in range(64)]
+    tiny_pool = [rng.uniform(-1, 1, 5).astype(np.float32) for _ in range(64)]
     results: dict = {
         "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__},
         "model": {"f": 84, "action_dim": 30, "obs_dim": 39, "down_dims": [64, 128, 256]},
@@ -225,56 +248,31 @@ def main(argv=None) -> int:
     zport = free_port()
     extra = ["--max-wait-ms", str(args.max_wait_ms)] if args.max_wait_ms is not None else []
     srv = ServerProcess(
-        ["--ckpt", f"relocate={ckpt}", "--http", "127.0.0.1:0", "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+        ["--ckpt", f"relocate={ckpt}", "--ckpt", f"tiny={tiny}", "--http", "127.0.0.1:0", "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
          "--max-batch", str(max(32, args.sessions)), "--log-level", "warning", *extra]
     ).start()
     zurl = f"zenoh:tcp/127.0.0.1:{zport}"
     print(f"# server: {srv.ready_line}", flush=True)
     try:
         if "latency" not in skip:
-            policy = load_policy(ckpt)
-            ph = PolicyClient(srv.http, model="relocate", seed=1)
-            pz = PolicyClient(zurl, model="relocate", seed=2)
-            ph.act(obs_pool[0])
-            pz.act(obs_pool[0])
-            inproc_steps(policy, 10, obs_pool)
-            client_steps(ph, 10, obs_pool)
-            client_steps(pz, 10, obs_pool)
-            ip_all, h_all, z_all, hc_all, zc_all, oh_h, oh_z = [], [], [], [], [], [], []
-            for r in range(rounds):
-                ip = inproc_steps(policy, per_round, obs_pool)
-                h, hc = client_steps(ph, per_round, obs_pool)
-                z, zc = client_steps(pz, per_round, obs_pool)
-                ip_all += ip
-                h_all += h
-                z_all += z
-                hc_all += hc
-                zc_all += zc
-                oh_h.append(med(h) - med(ip))
-                oh_z.append(med(z) - med(ip))
-            ph.close()
-            pz.close()
-            lat = {
-                "inprocess_step_ms": med(ip_all),
-                "http_rtt_ms": med(h_all),
-                "zenoh_rtt_ms": med(z_all),
-                "http_server_compute_ms": med(hc_all),
-                "zenoh_server_compute_ms": med(zc_all),
-                "http_overhead_ms": med(oh_h),
-                "zenoh_overhead_ms": med(oh_z),
-                "http_p90_ms": float(np.percentile(h_all, 90)),
-                "zenoh_p90_ms": float(np.percentile(z_all, 90)),
-                "rounds": rounds,
-                "acts_per_round": per_round,
-            }
-            results["latency"] = lat
-            print("\n## 1. transport overhead (median over %d interleaved rounds of %d acts)" % (rounds, per_round))
-            print(f"  in-process relay step (policy.act, B=1) : {lat['inprocess_step_ms']:7.3f} ms")
-            print(f"  HTTP  act round trip (PolicyClient)      : {lat['http_rtt_ms']:7.3f} ms  (p90 {lat['http_p90_ms']:.3f}; server compute {lat['http_server_compute_ms']:.3f})")
-            print(f"  Zenoh act round trip (PolicyClient)      : {lat['zenoh_rtt_ms']:7.3f} ms  (p90 {lat['zenoh_p90_ms']:.3f}; server compute {lat['zenoh_server_compute_ms']:.3f})")
-            print(f"  HTTP  overhead = rtt - in-process        : {lat['http_overhead_ms']:7.3f} ms   target <= 1.0  {'OK' if lat['http_overhead_ms'] <= 1.0 else 'MISSED'}")
-            print(f"  Zenoh overhead = rtt - in-process        : {lat['zenoh_overhead_ms']:7.3f} ms   target <= 0.5  {'OK' if lat['zenoh_overhead_ms'] <= 0.5 else 'MISSED'}")
-            del policy
+            results["latency"] = lat = {}
+            print(f"\n## 1. transport overhead (medians of {rounds * per_round} acts per side, interleaved act by act)")
+            for label, mname, path in (("relocate", "relocate", ckpt), ("tiny", "tiny", tiny)):
+                lat[label] = m = measure_latency(path, srv.http, zurl, mname, rounds * per_round, obs_pool if label == "relocate" else tiny_pool)
+                tag = "Relocate-sized (f=84, 64-128-256)" if label == "relocate" else "tiny model (f=8, 16-32-64): compute-noise-free view"
+                print(f"  [{tag}]")
+                print(f"    in-process relay step (policy.act, B=1) : {m['inprocess_step_ms']:7.3f} ms")
+                for tr in ("http", "zenoh"):
+                    print(
+                        f"    {tr:5s} act round trip (PolicyClient)    : {m[tr + '_rtt_ms']:7.3f} ms  (p90 {m[tr + '_p90_ms']:.3f}; "
+                        f"server queue {m[tr + '_queue_ms']:.3f}, compute {m[tr + '_compute_ms']:.3f})"
+                    )
+                for tr, target in (("http", 1.0), ("zenoh", 0.5)):
+                    o, o2 = m[tr + "_overhead_ms"], m[tr + "_serving_overhead_ms"]
+                    print(
+                        f"    {tr:5s} overhead = rtt - in-process step : {o:7.3f} ms   target <= {target}  {'OK' if o <= target else 'MISSED'}"
+                        f"   | rtt - server compute: {o2:.3f} ms"
+                    )
             sys.stdout.flush()
 
         if "batching" not in skip:
@@ -371,16 +369,14 @@ def main(argv=None) -> int:
     return 0
 
 
-def inproc_steps(policy, n, obs_pool):
-    return inprocess_steps(policy, n, obs_pool)
-
-
 def _batch_stats(url: str) -> dict:
     import urllib.request
 
     text = urllib.request.urlopen(f"{url}/metrics", timeout=5).read().decode()
     out = {"sum": 0.0, "count": 0.0}
     for line in text.splitlines():
+        if 'model="relocate"' not in line:
+            continue
         if line.startswith("rnrdp_batch_size_sum"):
             out["sum"] = float(line.rsplit(" ", 1)[1])
         elif line.startswith("rnrdp_batch_size_count"):
@@ -397,7 +393,7 @@ def _metrics_batch(url: str) -> dict | None:
         return None
     out = {}
     for line in text.splitlines():
-        if line.startswith("rnrdp_batch_size_bucket"):
+        if line.startswith("rnrdp_batch_size_bucket") and 'model="relocate"' in line:
             le = line.split('le="')[1].split('"')[0]
             out[le] = float(line.rsplit(" ", 1)[1])
     return out

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import logging
+import queue
+import threading
 import time
 from typing import Any, Iterable
 
@@ -22,6 +24,8 @@ from rnrdp_server.engine import Engine
 from rnrdp_server.errors import ApiError
 
 log = logging.getLogger("rnrdp_server.zenoh")
+
+BATCH_REPLY_INLINE = 2  # replies of forwards with more sessions go through the replier thread
 
 
 def make_config(
@@ -53,8 +57,13 @@ class ZenohFrontend:
         self.session = None
         self._queryables: list = []
         self._metrics = engine.metrics
+        # Replies of a batch go through this thread so the model worker can start its next
+        # forward at once; a lone reply is sent inline (one thread hop less).
+        self._replies: queue.SimpleQueue = queue.SimpleQueue()
+        self._replier = threading.Thread(target=self._reply_loop, name="rnrdp-zenoh-replier", daemon=True)
 
     def start(self) -> None:
+        self._replier.start()
         self.session = zenoh.open(self.conf)
         p, s = self.prefix, self.session
         self._queryables.append(s.declare_queryable(f"{p}/models", self._static(lambda: self.engine.models(), "models")))
@@ -73,6 +82,7 @@ class ZenohFrontend:
             except Exception:  # noqa: BLE001
                 pass
         self._queryables.clear()
+        self._replies.put(None)
         if self.session is not None:
             try:
                 self.session.close()
@@ -81,7 +91,21 @@ class ZenohFrontend:
             self.session = None
 
     # -- replies ----------------------------------------------------------------------------
+    def _reply_loop(self) -> None:
+        while True:
+            item = self._replies.get()
+            if item is None:
+                return
+            self._answer_now(*item)
+
     def _answer(self, query, op: str, status: int, body: dict, t0: float) -> None:
+        timing = body.get("timing")
+        if isinstance(timing, dict) and timing.get("batch", 0) > BATCH_REPLY_INLINE:
+            self._replies.put((query, op, status, body, t0))
+        else:
+            self._answer_now(query, op, status, body, t0)
+
+    def _answer_now(self, query, op: str, status: int, body: dict, t0: float) -> None:
         t1 = time.perf_counter()
         timing = body.get("timing") if status < 400 else None
         if isinstance(timing, dict):
