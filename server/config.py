@@ -27,7 +27,7 @@ A checkpoint file is loaded once however many models it serves.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from rnrdp_client.protocol import valid_name
 
@@ -119,7 +119,6 @@ class ServeConfig:
     debug_forward_delay_ms: float = 0.0  # test hook: sleep inside every forward
     max_tombstones: int = 100_000  # evicted ids remembered (their acts get 410)
     fast_path: bool = True  # serve POST /session/{id}/act below FastAPI (same behaviour)
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         problems = []

@@ -140,6 +140,9 @@ class Job:
     seq: int = 0
 
 
+STARVE_S = 0.5
+
+
 def _warming(state) -> list[bool]:
     """Per row: an RNR-DP session still laddering (its heads are discarded)."""
     w = getattr(state, "warmup", None)
@@ -330,7 +333,10 @@ class ModelRunner:
     def _step(self, inflight: list[Job]) -> list[Job]:
         """One forward over up to ``max_batch`` sessions; returns the jobs still in flight."""
         if len(inflight) > self.cfg.max_batch:
-            inflight.sort(key=lambda j: (j.remaining > 1, j.seq))
+            # one-NFE acts first (they answer a control loop now), then the rest oldest first;
+            # a job waiting longer than STARVE_S is served regardless, so laddering never starves
+            now = time.perf_counter()
+            inflight.sort(key=lambda j: (j.remaining > 1 and now - j.t_submit < STARVE_S, j.seq))
             todo, wait = inflight[: self.cfg.max_batch], inflight[self.cfg.max_batch :]
         else:
             todo, wait = inflight, []

@@ -208,3 +208,40 @@ def test_state_is_off_the_shared_batch(engine, obs_seq):
         t = getattr(s.state, name)
         assert t.shape[0] == 1 and t.untyped_storage().nbytes() == t.nbytes, name
     assert torch.is_tensor(s.state.buffer)
+
+
+def test_engine_serves_one_nfe_acts_before_laddering_ones(policies):
+    """max_batch=2 with three sessions laddering (8 NFEs each): a relaying session's act
+    rides in the next forward instead of waiting for the ladders."""
+    eng = Engine([ServedModel("r", policies["tiny-rnrdp"])], ServeConfig(max_batch=2, max_wait_ms=0, debug_forward_delay_ms=10))
+    eng.start(warmup=False)
+    try:
+        assert _act(eng, "relay", np.zeros(5, np.float32), seed=1).get()[0] == 200
+        order = []
+        lock = threading.Lock()
+
+        def recorder(name):
+            w = Waiter()
+
+            def done(st, body):
+                with lock:
+                    order.append(name)
+                w(st, body)
+
+            return w, done
+
+        ws = []
+        for i in range(3):
+            w, d = recorder(f"ladder{i}")
+            eng.act(f"ladder{i}", {"obs": np.zeros(5, np.float32), "seed": 10 + i}, d)
+            ws.append(w)
+        w, d = recorder("relay")
+        eng.act("relay", {"obs": np.ones(5, np.float32)}, d)
+        st, body = w.get()
+        assert st == 200 and body["nfe"] == 1
+        for x in ws:
+            assert x.get()[0] == 200
+        assert order[0] == "relay", order
+        assert body["timing"]["queue_ms"] < 8 * 10, body["timing"]
+    finally:
+        eng.stop()
