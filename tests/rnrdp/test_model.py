@@ -6,9 +6,12 @@ from rnrdp.model import NoiseAwareUnet1D, count_parameters
 from rnrdp.policy import build_model
 
 
+@pytest.mark.parametrize("full_res_skip", [False, True])
 @pytest.mark.parametrize("f", [1, 3, 4, 5, 16, 32, 48, 56, 64, 72, 74, 84])
-def test_accepts_any_horizon(f):
-    m = NoiseAwareUnet1D(action_dim=7, obs_cond_dim=2 * 11, down_dims=(16, 32, 64), step_embed_dim=16)
+def test_accepts_any_horizon(f, full_res_skip):
+    m = NoiseAwareUnet1D(
+        action_dim=7, obs_cond_dim=2 * 11, down_dims=(16, 32, 64), step_embed_dim=16, full_res_skip=full_res_skip
+    )
     x = torch.randn(2, f, 7)
     y = m(x, torch.randint(0, f, (2, f)), torch.randn(2, 22))
     assert y.shape == (2, f, 7)

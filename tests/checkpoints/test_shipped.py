@@ -1,0 +1,53 @@
+"""Every shipped checkpoint loads, carries the metadata the README promises, is small, and
+drives a short real episode through rnrdp-serve."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rnrdp.checkpoint import load_checkpoint
+from rnrdp_server.testing import ServerProcess
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = Path(sys.executable).parent
+SHIPPED = {
+    "stackcube-rnrdp": ("StackCube-v1", "pd_ee_delta_pos", "rnrdp", 48, 4),
+    "stackcube-dp": ("StackCube-v1", "pd_ee_delta_pos", "dp", 48, 4),
+    "relocate-rnrdp": ("AdroitHandRelocate-v1", None, "rnrdp", 39, 30),
+    "relocate-dp": ("AdroitHandRelocate-v1", None, "dp", 39, 30),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_metadata_size_and_provenance(name):
+    path = ROOT / "checkpoints" / f"{name}.pt"
+    assert path.stat().st_size <= 25 * 1024 * 1024
+    ck = load_checkpoint(path)
+    env_id, mode, kind, obs_dim, act_dim = SHIPPED[name]
+    c = ck.config
+    assert (c.env_id, c.control_mode, c.kind, c.obs_dim, c.action_dim) == (env_id, mode, kind, obs_dim, act_dim)
+    assert ck.provenance["iterations"] >= 1000 and len(ck.provenance["data_sha256"]) == 64
+    if kind == "dp":
+        assert (c.obs_horizon, c.pred_horizon, c.action_horizon) == (2, 16, 8)
+
+
+@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("stackcube", "StackCube")])
+def test_short_episode_through_the_server(tmp_path, task, env):
+    envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    args = ["--ckpt", str(ROOT / "checkpoints" / f"{task}-rnrdp.pt"), "--ckpt", str(ROOT / "checkpoints" / f"{task}-dp.pt"),
+            "--dp-samplers", "ddim8", "--http", "127.0.0.1:0"]
+    with ServerProcess(args, env=envvars) as srv:
+        for model in (f"{task}-rnrdp", f"{task}-dp-ddim8"):
+            out = tmp_path / model
+            r = subprocess.run(
+                [str(BIN / "rnrdp-client"), "--env", env, "--server", srv.http, "--model", model, "--episodes", "1",
+                 "--max-steps", "12", "--out", str(out), "--no-progress", "--no-plots"],
+                capture_output=True, text=True, timeout=300, env=envvars,
+            )
+            assert r.returncode == 0, r.stderr[-3000:]
+            rep = json.loads((out / "report.json").read_text())
+            assert rep["model"]["name"] == model and rep["latency_ms"]["n"] == 12
