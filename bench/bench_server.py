@@ -52,8 +52,10 @@ def rss_kb(pid: int) -> int:
 
 
 # -- 1. latency ----------------------------------------------------------------------------
-def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, n: int, obs_pool) -> dict:
-    """One in-process act, one HTTP act, one Zenoh act, repeated: all three see the same load."""
+def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, rounds: int, per_round: int, obs_pool) -> dict:
+    """Rounds of [in-process block, HTTP block, Zenoh block] of ``per_round`` acts each, so
+    slow drifts of the background load hit all three alike.  The first acts of a block
+    are dropped (the switch between processes disturbs them: caches, OpenMP threads)."""
     import torch
 
     from rnrdp.checkpoint import load_policy
@@ -62,38 +64,49 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, n
     st = policy.new_state(12345)
     ph = PolicyClient(http_url, model=model, seed=1)
     pz = PolicyClient(zenoh_url, model=model, seed=2)
-    rec: dict[str, list] = {k: [] for k in ("ip", "http", "zenoh", "http_c", "zenoh_c", "http_q", "zenoh_q")}
+    drop = 3
+    rec: dict[str, list] = {k: [] for k in ("ip", "http", "zenoh", "http_c", "zenoh_c", "http_q", "zenoh_q", "http_d", "zenoh_d")}
+    diffs: dict[str, list] = {"http": [], "zenoh": []}
     with torch.inference_mode():
         policy.act(st, torch.from_numpy(obs_pool[0][None]))  # ladder
         ph.act(obs_pool[0])
         pz.act(obs_pool[0])
-        for i in range(n + 20):
-            o = obs_pool[i % len(obs_pool)]
-            ot = torch.from_numpy(o[None])
-            t = time.perf_counter()
-            policy.act(st, ot)
-            ip = (time.perf_counter() - t) * 1e3
-            ph.act(o)
-            th = ph.last_timing
-            pz.act(o)
-            tz = pz.last_timing
-            if i < 20:
-                continue  # warm-up
-            rec["ip"].append(ip)
-            for tr, tm in (("http", th), ("zenoh", tz)):
-                rec[tr].append(tm["rtt_ms"])
-                rec[tr + "_c"].append(tm["compute_ms"])
-                rec[tr + "_q"].append(tm["queue_ms"])
+        for r in range(rounds + 1):
+            ip = []
+            for i in range(per_round + drop):
+                ot = torch.from_numpy(obs_pool[i % len(obs_pool)][None])
+                t = time.perf_counter()
+                policy.act(st, ot)
+                ip.append((time.perf_counter() - t) * 1e3)
+            blocks = {}
+            for tr, pc in (("http", ph), ("zenoh", pz)):
+                rtt, comp, q = [], [], []
+                for i in range(per_round + drop):
+                    pc.act(obs_pool[i % len(obs_pool)])
+                    tm = pc.last_timing
+                    rtt.append(tm["rtt_ms"])
+                    comp.append(tm["compute_ms"])
+                    q.append(tm["queue_ms"])
+                blocks[tr] = (rtt[drop:], comp[drop:], q[drop:])
+            if r == 0:
+                continue  # warm-up round
+            rec["ip"] += ip[drop:]
+            for tr, (rtt, comp, q) in blocks.items():
+                rec[tr] += rtt
+                rec[tr + "_c"] += comp
+                rec[tr + "_q"] += q
+                rec[tr + "_d"] += [a - b for a, b in zip(rtt, comp)]
+                diffs[tr].append(med(rtt) - med(ip[drop:]))
     ph.close()
     pz.close()
-    out = {"inprocess_step_ms": med(rec["ip"]), "acts": n}
+    out = {"inprocess_step_ms": med(rec["ip"]), "acts_per_side": len(rec["ip"])}
     for tr in ("http", "zenoh"):
         out[tr + "_rtt_ms"] = med(rec[tr])
         out[tr + "_p90_ms"] = float(np.percentile(rec[tr], 90))
         out[tr + "_compute_ms"] = med(rec[tr + "_c"])
         out[tr + "_queue_ms"] = med(rec[tr + "_q"])
-        out[tr + "_overhead_ms"] = med(rec[tr]) - med(rec["ip"])
-        out[tr + "_serving_overhead_ms"] = med([a - b for a, b in zip(rec[tr], rec[tr + "_c"])])
+        out[tr + "_overhead_ms"] = med(diffs[tr])
+        out[tr + "_serving_overhead_ms"] = med(rec[tr + "_d"])
     return out
 
 
@@ -253,12 +266,17 @@ def main(argv=None) -> int:
     ).start()
     zurl = f"zenoh:tcp/127.0.0.1:{zport}"
     print(f"# server: {srv.ready_line}", flush=True)
+    la = os.getloadavg()
+    results["machine"]["loadavg_start"] = la
+    print(f"# machine: {os.cpu_count()} CPUs, torch {torch.__version__} ({torch.get_num_threads()} threads), "
+          f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f} at start (other processes share these cores)", flush=True)
     try:
         if "latency" not in skip:
             results["latency"] = lat = {}
-            print(f"\n## 1. transport overhead (medians of {rounds * per_round} acts per side, interleaved act by act)")
+            print(f"\n## 1. transport overhead ({rounds} rounds x {per_round} acts per side, blocks interleaved)")
             for label, mname, path in (("relocate", "relocate", ckpt), ("tiny", "tiny", tiny)):
-                lat[label] = m = measure_latency(path, srv.http, zurl, mname, rounds * per_round, obs_pool if label == "relocate" else tiny_pool)
+                pool = obs_pool if label == "relocate" else tiny_pool
+                lat[label] = m = measure_latency(path, srv.http, zurl, mname, rounds, per_round, pool)
                 tag = "Relocate-sized (f=84, 64-128-256)" if label == "relocate" else "tiny model (f=8, 16-32-64): compute-noise-free view"
                 print(f"  [{tag}]")
                 print(f"    in-process relay step (policy.act, B=1) : {m['inprocess_step_ms']:7.3f} ms")
@@ -364,6 +382,9 @@ def main(argv=None) -> int:
             print(f"  server RSS growth per session, next {n}           : {per2 / 1024:6.1f} KB   (RSS -> {r2} kB)")
         finally:
             msrv.stop()
+    la = os.getloadavg()
+    results["machine"]["loadavg_end"] = la
+    print(f"\n# load average at the end: {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0
