@@ -6,7 +6,7 @@
                 [--dp-samplers ddpm,ddim8]
                 [--http HOST:PORT | --no-http] [--zenoh] [--zenoh-mode peer|client]
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
-                [--zenoh-no-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
+                [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
                 [--device auto|cpu|cuda[:N]] [--init ladder|noise]
                 [--max-batch 32] [--max-wait-ms 2] [--max-sessions 10000]
                 [--session-ttl-s 600] [--max-body-bytes 4194304]
@@ -62,7 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer", help="peer (default) or client of a router")
     z.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
     z.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447 (repeatable)")
-    z.add_argument("--zenoh-no-multicast", action="store_true", help="turn multicast scouting off")
+    z.add_argument(
+        "--zenoh-no-multicast", action="store_true",
+        help="multicast scouting off (the default when --zenoh-listen/--zenoh-connect are given)",
+    )
+    z.add_argument("--zenoh-multicast", action="store_true", help="multicast scouting on even with explicit endpoints")
     z.add_argument("--zenoh-prefix", default="rnrdp", help="key-expression prefix (default rnrdp)")
     z.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file to start from")
     b = p.add_argument_group("batching and limits")
@@ -78,6 +82,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
+
+
+def _multicast(args) -> bool:
+    """Scouting like the client: on with no explicit endpoints, off with them."""
+    if args.zenoh_multicast and args.zenoh_no_multicast:
+        raise SpecError("--zenoh-multicast and --zenoh-no-multicast contradict each other")
+    if args.zenoh_multicast:
+        return True
+    if args.zenoh_no_multicast:
+        return False
+    return not (args.zenoh_listen or args.zenoh_connect)
 
 
 def _host_port(s: str) -> tuple[str, int]:
@@ -185,7 +200,7 @@ def _serve(args) -> int:
                 mode=args.zenoh_mode,
                 connect=args.zenoh_connect,
                 listen=args.zenoh_listen,
-                multicast_scouting=not args.zenoh_no_multicast,
+                multicast_scouting=_multicast(args),
                 config_file=args.zenoh_config,
             )
             zfront = ZenohFrontend(engine, zconf, prefix=args.zenoh_prefix)

@@ -245,3 +245,15 @@ def test_engine_serves_one_nfe_acts_before_laddering_ones(policies):
         assert body["timing"]["queue_ms"] < 8 * 10, body["timing"]
     finally:
         eng.stop()
+
+
+def test_multicast_scouting_default_follows_endpoints():
+    from rnrdp_server.cli import _multicast
+
+    p = build_parser()
+    assert _multicast(p.parse_args(["--ckpt", "x", "--zenoh"])) is True
+    assert _multicast(p.parse_args(["--ckpt", "x", "--zenoh", "--zenoh-listen", "tcp/127.0.0.1:1"])) is False
+    assert _multicast(p.parse_args(["--ckpt", "x", "--zenoh", "--zenoh-connect", "tcp/h:1", "--zenoh-multicast"])) is True
+    assert _multicast(p.parse_args(["--ckpt", "x", "--zenoh", "--zenoh-no-multicast"])) is False
+    with pytest.raises(SpecError):
+        _multicast(p.parse_args(["--ckpt", "x", "--zenoh-multicast", "--zenoh-no-multicast"]))
