@@ -71,13 +71,20 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, r
         policy.act(st, torch.from_numpy(obs_pool[0][None]))  # ladder
         ph.act(obs_pool[0])
         pz.act(obs_pool[0])
+        default_threads = torch.get_num_threads()
         for r in range(rounds + 1):
-            ip = []
-            for i in range(per_round + drop):
-                ot = torch.from_numpy(obs_pool[i % len(obs_pool)][None])
-                t = time.perf_counter()
-                policy.act(st, ot)
-                ip.append((time.perf_counter() - t) * 1e3)
+            ips = {}
+            for nt in sorted({1, default_threads}):
+                torch.set_num_threads(nt)
+                ip = []
+                for i in range(per_round + drop):
+                    ot = torch.from_numpy(obs_pool[i % len(obs_pool)][None])
+                    t = time.perf_counter()
+                    policy.act(st, ot)
+                    ip.append((time.perf_counter() - t) * 1e3)
+                ips[nt] = ip[drop:]
+            torch.set_num_threads(default_threads)
+            ip = min(ips.values(), key=med)  # the faster in-process setting is the reference
             blocks = {}
             for tr, pc in (("http", ph), ("zenoh", pz)):
                 rtt, comp, q = [], [], []
@@ -90,16 +97,21 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, r
                 blocks[tr] = (rtt[drop:], comp[drop:], q[drop:])
             if r == 0:
                 continue  # warm-up round
-            rec["ip"] += ip[drop:]
+            rec["ip"] += ip
+            for nt, v in ips.items():
+                rec.setdefault(f"ip{nt}", []).extend(v)
             for tr, (rtt, comp, q) in blocks.items():
                 rec[tr] += rtt
                 rec[tr + "_c"] += comp
                 rec[tr + "_q"] += q
                 rec[tr + "_d"] += [a - b for a, b in zip(rtt, comp)]
-                diffs[tr].append(med(rtt) - med(ip[drop:]))
+                diffs[tr].append(med(rtt) - med(ip))
     ph.close()
     pz.close()
     out = {"inprocess_step_ms": med(rec["ip"]), "acts_per_side": len(rec["ip"])}
+    for k in rec:
+        if k.startswith("ip") and k != "ip":
+            out[f"inprocess_step_ms_{k[2:]}threads"] = med(rec[k])
     for tr in ("http", "zenoh"):
         out[tr + "_rtt_ms"] = med(rec[tr])
         out[tr + "_p90_ms"] = float(np.percentile(rec[tr], 90))
@@ -161,6 +173,8 @@ async def http_load(url: str, model: str, sessions: int, n: int, obs_pool, tag: 
 
 
 async def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, obs_pool, tag: str, on_ready=None) -> dict:
+    import zenoh
+
     loop = asyncio.get_running_loop()
 
     def get(key: str, payload: bytes) -> asyncio.Future:
@@ -171,7 +185,7 @@ async def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, o
             val = ok.payload.to_bytes() if ok is not None else None
             loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(val))
 
-        zsession.get(key, cb, payload=payload, timeout=30.0)
+        zsession.get(key, cb, payload=payload, timeout=30.0, consolidation=zenoh.ConsolidationMode.NONE)
         return fut
 
     async def one(i: int, ready: asyncio.Event, counts: list):
@@ -279,7 +293,8 @@ def main(argv=None) -> int:
                 lat[label] = m = measure_latency(path, srv.http, zurl, mname, rounds, per_round, pool)
                 tag = "Relocate-sized (f=84, 64-128-256)" if label == "relocate" else "tiny model (f=8, 16-32-64): compute-noise-free view"
                 print(f"  [{tag}]")
-                print(f"    in-process relay step (policy.act, B=1) : {m['inprocess_step_ms']:7.3f} ms")
+                per = ", ".join(f"{k.split('_')[-1]} {v:.3f}" for k, v in m.items() if k.startswith("inprocess_step_ms_"))
+                print(f"    in-process relay step (policy.act, B=1) : {m['inprocess_step_ms']:7.3f} ms  (faster of: {per})")
                 for tr in ("http", "zenoh"):
                     print(
                         f"    {tr:5s} act round trip (PolicyClient)    : {m[tr + '_rtt_ms']:7.3f} ms  (p90 {m[tr + '_p90_ms']:.3f}; "

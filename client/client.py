@@ -218,6 +218,9 @@ class ZenohTransport:
         except Exception as e:  # noqa: BLE001 - zenoh raises its own error type
             raise ServerUnavailable(self.url, f"cannot open a Zenoh session: {e}") from None
         self._queriers: dict[str, Any] = {}
+        # Zenoh's default consolidation holds replies until the query is finalised; we take
+        # the first reply, so let it through as soon as it arrives.
+        self._no_consolidation = zenoh.ConsolidationMode.NONE
 
     def _first_reply(self, replies, key: str) -> Any:
         for r in replies:
@@ -247,10 +250,12 @@ class ZenohTransport:
                 if q is None:
                     if len(self._queriers) > 64:
                         self._close_queriers()
-                    q = self._queriers[key] = self.session.declare_querier(key, timeout=self.timeout_s)
+                    q = self._queriers[key] = self.session.declare_querier(
+                        key, timeout=self.timeout_s, consolidation=self._no_consolidation
+                    )
                 replies = q.get(payload=payload)
             else:
-                replies = self.session.get(key, payload=payload, timeout=self.timeout_s)
+                replies = self.session.get(key, payload=payload, timeout=self.timeout_s, consolidation=self._no_consolidation)
         except Exception as e:  # noqa: BLE001
             raise ServerUnavailable(self.url, f"{key}: {e}") from None
         return self._first_reply(replies, key)

@@ -7,7 +7,7 @@
                 [--http HOST:PORT | --no-http] [--zenoh] [--zenoh-mode peer|client]
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
-                [--device auto|cpu|cuda[:N]] [--init ladder|noise]
+                [--device auto|cpu|cuda[:N]] [--init ladder|noise] [--torch-threads N] [--small-batch 4]
                 [--max-batch 32] [--max-wait-ms 2] [--max-sessions 10000]
                 [--session-ttl-s 600] [--max-body-bytes 4194304]
                 [--debug-forward-delay-ms 0]
@@ -51,7 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dp-samplers", default="ddpm", help="samplers for DP checkpoints given without one (default: ddpm)")
     p.add_argument("--init", choices=("ladder", "noise"), default="ladder", help="RNR-DP buffer initialisation (default ladder)")
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
-    p.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads (default: torch's choice)")
+    p.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads for big batches (default: torch's choice)")
+    p.add_argument(
+        "--small-batch", type=int, default=ServeConfig().small_batch,
+        help="forwards of fewer sessions run on one intra-op thread (default 4; 0 = always --torch-threads)",
+    )
     g = p.add_argument_group("HTTP")
     g.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT", help="listen address (default 127.0.0.1:8000; port 0 = any free)")
     g.add_argument("--no-http", action="store_true", help="do not serve HTTP")
@@ -180,6 +184,7 @@ def _serve(args) -> int:
         max_body_bytes=args.max_body_bytes,
         debug_forward_delay_ms=args.debug_forward_delay_ms,
         fast_path=not args.no_fast_path,
+        small_batch=args.small_batch,
     )
     if args.no_http and not args.zenoh:
         raise SpecError("nothing to serve on: --no-http without --zenoh")

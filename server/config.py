@@ -119,6 +119,7 @@ class ServeConfig:
     debug_forward_delay_ms: float = 0.0  # test hook: sleep inside every forward
     max_tombstones: int = 100_000  # evicted ids remembered (their acts get 410)
     fast_path: bool = True  # serve POST /session/{id}/act below FastAPI (same behaviour)
+    small_batch: int = 4  # forwards of fewer sessions use one intra-op thread (0: never)
 
     def __post_init__(self) -> None:
         problems = []
@@ -132,6 +133,8 @@ class ServeConfig:
             problems.append(f"session_ttl_s={self.session_ttl_s} (> 0)")
         if self.max_body_bytes < 64:
             problems.append(f"max_body_bytes={self.max_body_bytes} (>= 64)")
+        if self.small_batch < 0:
+            problems.append(f"small_batch={self.small_batch} (>= 0)")
         if self.debug_forward_delay_ms < 0:
             problems.append(f"debug_forward_delay_ms={self.debug_forward_delay_ms} (>= 0)")
         if problems:

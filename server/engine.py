@@ -188,13 +188,25 @@ class ModelRunner:
     def wait_ready(self, timeout: float | None = None) -> bool:
         return self._warm.wait(timeout)
 
+    def _threads_for(self, n: int) -> None:
+        """Intra-op threads for a forward of ``n`` sessions: one below ``small_batch``.
+
+        A one-session forward gains little from a second thread, and on a small machine
+        whose cores are shared (simulators, other servers) an OpenMP team waiting for a
+        descheduled thread makes it several times slower; big batches use them all."""
+        want = self._big_threads if n >= self.cfg.small_batch or self.cfg.small_batch <= 1 else 1
+        if want != self._threads_now:
+            torch.set_num_threads(want)
+            self._threads_now = want
+
     def _warmup(self) -> None:
-        """One throwaway forward: the first call into torch is slow (allocator, kernels)."""
+        """Throwaway forwards: the first calls into torch are slow (allocator, kernels)."""
         try:
             pol = self.policy
             st = pol.new_state(0)
             pol.observe(st, torch.zeros(1, self.obs_dim))
-            for _ in range(2):
+            for n in (1, max(1, self.cfg.small_batch)):
+                self._threads_for(n)
                 pol.forward(st)
         except Exception:  # noqa: BLE001 - a broken model reports on its first request
             log.exception("warm-up forward failed on model %s", self.name)
@@ -266,6 +278,8 @@ class ModelRunner:
             return new
 
     def _run(self) -> None:
+        self._big_threads = max(1, torch.get_num_threads())
+        self._threads_now = self._big_threads
         with torch.inference_mode():
             if self._do_warmup:
                 self._warmup()
@@ -349,6 +363,7 @@ class ModelRunner:
         try:
             states = [j.session.state for j in todo]
             batch = type(states[0]).stack(states) if n > 1 else states[0]
+            self._threads_for(n)
             pol.forward(batch)
             if self._delay:
                 time.sleep(self._delay)
