@@ -143,12 +143,19 @@ class Job:
 STARVE_S = 0.5
 
 
-def _warming(state) -> list[bool]:
-    """Per row: an RNR-DP session still laddering (its heads are discarded)."""
+def _status(policy, state) -> tuple[list[bool], list[bool], list[int]]:
+    """Per row, with as few tensor ops as possible: needs a forward; still laddering
+    (RNR-DP warm-up, whose heads are discarded); estimated forwards left before an action."""
+    nf = policy.needs_forward(state).tolist()
     w = getattr(state, "warmup", None)
-    if w is None:
-        return [False] * state.batch_size
-    return ((w > 0) & ~state.has_head).tolist()
+    if w is not None:  # RNR-DP: needs_forward == ~has_head
+        wl = w.tolist()
+        return nf, [x > 0 and f for x, f in zip(wl, nf)], [x + 1 for x in wl]
+    k = getattr(state, "k", None)
+    if k is not None:  # DP: denoising steps done on the current chunk
+        n = int(getattr(policy, "num_inference_steps", 1))
+        return nf, [False] * len(nf), [max(1, n - x) for x in k.tolist()]
+    return nf, [False] * len(nf), [1] * len(nf)
 
 
 class ModelRunner:
@@ -313,8 +320,7 @@ class ModelRunner:
             batch = type(states[0]).stack(states) if len(jobs) > 1 else states[0]
             obs = torch.from_numpy(np.stack([j.obs for j in jobs]))
             pol.observe(batch, obs)
-            nf = pol.needs_forward(batch).tolist()
-            warm = _warming(batch)
+            nf, warm, left = _status(pol, batch)
             parts = batch.split() if len(jobs) > 1 else [batch]
         except Exception as e:  # noqa: BLE001 - keep serving everyone else
             log.exception("observe failed on model %s", self.name)
@@ -323,10 +329,10 @@ class ModelRunner:
                 self._finish_error(j, ApiError("internal_error", f"observe failed: {type(e).__name__}: {e}"))
             return []
         now = time.perf_counter()
-        for j, part, f, w in zip(jobs, parts, nf, warm):
+        for j, part, f, w, r in zip(jobs, parts, nf, warm, left):
             j.session.state = part
             if (j.kind == "act" and f) or (j.kind == "prime" and w):
-                j.remaining = self._estimate(part, j.kind)
+                j.remaining = r - 1 if j.kind == "prime" else r
                 need.append(j)
             else:
                 j.t_start = now
@@ -335,14 +341,6 @@ class ModelRunner:
                 else:
                     self._finish_prime(j)
         return need
-
-    def _estimate(self, st, kind: str) -> int:
-        if hasattr(st, "warmup"):
-            w = int(st.warmup[0])
-            return w if kind == "prime" else w + 1
-        if hasattr(st, "k"):
-            return max(1, int(self.policy.num_inference_steps) - int(st.k[0]))
-        return 1
 
     def _step(self, inflight: list[Job]) -> list[Job]:
         """One forward over up to ``max_batch`` sessions; returns the jobs still in flight."""
@@ -368,8 +366,7 @@ class ModelRunner:
             if self._delay:
                 time.sleep(self._delay)
             t1 = time.perf_counter()
-            nf = pol.needs_forward(batch).tolist()
-            warm = _warming(batch)
+            nf, warm, _ = _status(pol, batch)
         except Exception as e:  # noqa: BLE001
             log.exception("forward failed on model %s (batch %d)", self.name, n)
             for j in todo:
