@@ -202,8 +202,14 @@ def test_oversized_content_length_refused_before_the_body(server, victim):
             b"POST /session/huge/act HTTP/1.1\r\nHost: x\r\nContent-Type: application/msgpack\r\n"
             b"Content-Length: 1000000000\r\n\r\n" + b"\x81"
         )
-        data = s.recv(65536)
+        data = b""
+        while True:  # the server answers at once and closes the connection
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
     assert data.startswith(b"HTTP/1.1 413"), data[:200]
+    assert b"connection: close" in data.lower()
     assert b"body_too_large" in data
     victim.check()
 
