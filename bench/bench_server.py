@@ -21,10 +21,14 @@ down dims 64-128-256, random weights)::
 
 from __future__ import annotations
 
+import os
+
+# Like rnrdp-serve: idle OpenMP threads sleep (spinning teams starve each other on shared cores).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import asyncio
 import json
-import os
 import statistics
 import sys
 import tempfile
@@ -119,6 +123,33 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, r
         out[tr + "_queue_ms"] = med(rec[tr + "_q"])
         out[tr + "_overhead_ms"] = med(diffs[tr])
         out[tr + "_serving_overhead_ms"] = med(rec[tr + "_d"])
+    return out
+
+
+def compute_ceiling(ckpt_path: str, S: int) -> dict:
+    """Forward time at B=1 (one thread, as the server runs it) and B=S (all threads): the
+    best aggregate/single ratio the model itself allows on this CPU right now."""
+    import torch
+
+    from rnrdp.checkpoint import load_policy
+
+    policy = load_policy(ckpt_path)
+    all_threads = torch.get_num_threads()
+    out = {}
+    with torch.inference_mode():
+        for B, nt, reps in ((1, 1, 40), (S, all_threads, 8)):
+            torch.set_num_threads(nt)
+            st = policy.new_state(list(range(B)))
+            policy.observe(st, torch.zeros(B, policy.cfg.obs_dim))
+            policy.forward(st)
+            ts = []
+            for _ in range(reps):
+                t = time.perf_counter()
+                policy.forward(st)
+                ts.append((time.perf_counter() - t) * 1e3)
+            out["fwd_b1_ms" if B == 1 else "fwd_bS_ms"] = med(ts)
+    torch.set_num_threads(all_threads)
+    out["ratio"] = (S / out["fwd_bS_ms"]) / (1 / out["fwd_b1_ms"])
     return out
 
 
@@ -334,7 +365,9 @@ def main(argv=None) -> int:
                 many["mean_batch"] = (m1["sum"] - m0["sum"]) / fw if fw else float("nan")
                 out[tr] = {"one": one, "many": many, "ratio": many["actions_per_s"] / one["actions_per_s"]}
             zs.close()
+            ceiling = compute_ceiling(ckpt, S)
             results["batching"] = out
+            results["batching"]["compute_ceiling"] = ceiling
             print(f"\n## 2. batching: {S} concurrent closed-loop sessions vs 1 alone (asyncio load generator, one process)")
             for tr, o in out.items():
                 print(
@@ -343,6 +376,10 @@ def main(argv=None) -> int:
                     f"ratio {o['ratio']:.2f}x  target >= 2.5  {'OK' if o['ratio'] >= 2.5 else 'MISSED'}  "
                     f"(mean batch {o['many']['mean_batch']:.1f})"
                 )
+            print(
+                f"  compute ceiling on this CPU now (in-process forwards, the server's thread policy): "
+                f"B=1 {ceiling['fwd_b1_ms']:.2f} ms, B={S} {ceiling['fwd_bS_ms']:.1f} ms -> at most {ceiling['ratio']:.2f}x"
+            )
             sys.stdout.flush()
     finally:
         hist = _metrics_batch(srv.http) if srv.http else None

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import socket
 import sys
@@ -153,6 +154,10 @@ def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning.  On a small
+    # machine shared with simulators and other processes, spinning teams starve each other
+    # (forwards 10-100x slower); an explicit OMP_WAIT_POLICY in the environment wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
