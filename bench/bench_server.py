@@ -12,8 +12,9 @@ down dims 64-128-256, random weights)::
    layout, same thread count).  Measured in interleaved rounds so background load hits
    both sides alike.  Targets: <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh (loopback).
 2. **Batching**: aggregate actions/s of 32 concurrent closed-loop sessions vs one session
-   alone, same load generator (asyncio in one process: raw HTTP/1.1 keep-alive
-   connections, Zenoh callbacks), so the generator stays cheap.  Target >= 2.5x.
+   alone, same load generator per transport, in one process and cheap: HTTP as asyncio
+   tasks on raw HTTP/1.1 keep-alive connections; Zenoh as one thread per session
+   blocking on its querier (one shared Zenoh session).  Target >= 2.5x.
 3. **Memory per idle session** at f = 84: the server's per-session state bytes and its
    RSS growth over 500 sessions (a second server with ``--init noise`` so that creating
    them costs 1 NFE each; the state is the same size).  Target <= 64 KB.
@@ -126,6 +127,49 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, r
     return out
 
 
+def run_batching(http_url: str, zport: int, S: int, n1: int, nb: int, obs_pool, tag: str) -> dict:
+    """1 session alone, then S at once, over each transport; batch sizes from /metrics."""
+    import zenoh
+
+    from rnrdp_server.zenoh_transport import make_config
+
+    zs = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{zport}"], multicast_scouting=False))
+    PolicyClient(f"zenoh:tcp/127.0.0.1:{zport}", model="relocate", timeout_s=10).close()  # routes settled
+    out = {}
+    try:
+        for tr in ("http", "zenoh"):
+            snap = {}
+
+            def mark(snap=snap):  # after laddering, before the measured phase
+                snap["m0"] = _batch_stats(http_url)
+
+            if tr == "http":
+                one = asyncio.run(http_load(http_url, "relocate", 1, n1, obs_pool, f"{tag}h1"))
+                many = asyncio.run(http_load(http_url, "relocate", S, nb, obs_pool, f"{tag}h{S}", on_ready=mark))
+            else:
+                one = zenoh_load(zs, "rnrdp", "relocate", 1, n1, obs_pool, f"{tag}z1")
+                many = zenoh_load(zs, "rnrdp", "relocate", S, nb, obs_pool, f"{tag}z{S}", on_ready=mark)
+            m0, m1 = snap["m0"], _batch_stats(http_url)
+            fw = m1["count"] - m0["count"]
+            many["forwards"] = fw
+            many["mean_batch"] = (m1["sum"] - m0["sum"]) / fw if fw else float("nan")
+            out[tr] = {"one": one, "many": many, "ratio": many["actions_per_s"] / one["actions_per_s"]}
+    finally:
+        zs.close()
+    return out
+
+
+def print_batching(out: dict, S: int) -> None:
+    for tr in ("http", "zenoh"):
+        o = out[tr]
+        print(
+            f"  {tr:5s}: 1 session {o['one']['actions_per_s']:7.1f} act/s ({o['one']['acts']} acts) | "
+            f"{S} sessions {o['many']['actions_per_s']:7.1f} act/s ({o['many']['acts']} acts) | "
+            f"ratio {o['ratio']:.2f}x  target >= 2.5  {'OK' if o['ratio'] >= 2.5 else 'MISSED'}  "
+            f"(mean batch {o['many']['mean_batch']:.1f})"
+        )
+
+
 def compute_ceiling(ckpt_path: str, S: int) -> dict:
     """Forward time at B=1 (one thread, as the server runs it) and B=S (all threads): the
     best aggregate/single ratio the model itself allows on this CPU right now."""
@@ -203,46 +247,56 @@ async def http_load(url: str, model: str, sessions: int, n: int, obs_pool, tag: 
     return {"sessions": sessions, "acts": sessions * n, "seconds": dt, "actions_per_s": sessions * n / dt}
 
 
-async def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, obs_pool, tag: str, on_ready=None) -> dict:
+def zenoh_load(zsession, prefix: str, model: str, sessions: int, n: int, obs_pool, tag: str, on_ready=None) -> dict:
+    """One thread per session, blocking on its querier's reply channel (Zenoh delivers to a
+    blocking channel about a millisecond sooner than to a Python callback)."""
+    import threading
+
     import zenoh
 
-    loop = asyncio.get_running_loop()
+    barrier = threading.Barrier(sessions + 1)
+    go = threading.Event()
+    errors: list = []
 
-    def get(key: str, payload: bytes) -> asyncio.Future:
-        fut = loop.create_future()
+    def first(q, payload):
+        for r in q.get(payload=payload):
+            if r.ok is None:
+                raise RuntimeError(f"zenoh act failed: {r.err.payload.to_bytes()[:200]!r}")
+            return r.ok.payload.to_bytes()
+        raise RuntimeError("zenoh act: no reply")
 
-        def cb(reply, fut=fut):
-            ok = reply.ok
-            val = ok.payload.to_bytes() if ok is not None else None
-            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(val))
+    def one(i: int):
+        try:
+            sid = f"{tag}-{i}"
+            q = zsession.declare_querier(key_session(model, sid, "act", prefix), timeout=60.0, consolidation=zenoh.ConsolidationMode.NONE)
+            obs = obs_pool[i % len(obs_pool)]
+            first(q, wire.encode({"obs": obs, "create": True}))  # creates and ladders
+            barrier.wait()
+            go.wait()
+            payload = wire.encode({"obs": obs, "create": False})
+            for _ in range(n):
+                first(q, payload)
+            q.undeclare()
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+            try:
+                barrier.abort()
+            except threading.BrokenBarrierError:
+                pass
 
-        zsession.get(key, cb, payload=payload, timeout=30.0, consolidation=zenoh.ConsolidationMode.NONE)
-        return fut
-
-    async def one(i: int, ready: asyncio.Event, counts: list):
-        sid = f"{tag}-{i}"
-        key = key_session(model, sid, "act", prefix)
-        obs = obs_pool[i % len(obs_pool)]
-        if await get(key, wire.encode({"obs": obs, "create": True})) is None:
-            raise RuntimeError("zenoh act failed")
-        counts.append(0)
-        await ready.wait()
-        payload = wire.encode({"obs": obs, "create": False})
-        for _ in range(n):
-            if await get(key, payload) is None:
-                raise RuntimeError("zenoh act failed")
-
-    ready = asyncio.Event()
-    counts: list = []
-    tasks = [asyncio.create_task(one(i, ready, counts)) for i in range(sessions)]
-    while len(counts) < sessions:
-        await asyncio.sleep(0.01)
+    threads = [threading.Thread(target=one, args=(i,), daemon=True) for i in range(sessions)]
+    for t in threads:
+        t.start()
+    barrier.wait()
     if on_ready is not None:
         on_ready()
     t0 = time.perf_counter()
-    ready.set()
-    await asyncio.gather(*tasks)
+    go.set()
+    for t in threads:
+        t.join()
     dt = time.perf_counter() - t0
+    if errors:
+        raise errors[0]
     return {"sessions": sessions, "acts": sessions * n, "seconds": dt, "actions_per_s": sessions * n / dt}
 
 
@@ -281,6 +335,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-acts", type=int, default=None, help="acts per session in the batching runs")
     ap.add_argument("--mem-sessions", type=int, default=500)
     ap.add_argument("--max-wait-ms", type=float, default=None, help="server --max-wait-ms (default: the server's)")
+    ap.add_argument("--throughput-wait-ms", type=float, default=10.0,
+                    help="also measure batching on a second server with this --max-wait-ms (0: skip)")
     ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
@@ -340,47 +396,32 @@ def main(argv=None) -> int:
             sys.stdout.flush()
 
         if "batching" not in skip:
-            import zenoh
-
-            from rnrdp_server.zenoh_transport import make_config
-
-            zs = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{zport}"], multicast_scouting=False))
-            PolicyClient(zurl, model="relocate", timeout_s=10).close()  # routes settled
-            n1 = batch_acts * 6
-            nb = batch_acts
             S = args.sessions
-            out = {}
-            for tr in ("http", "zenoh"):
-                snap = {}
-                mark = lambda: snap.setdefault("m0", _batch_stats(srv.http))  # noqa: E731 - after laddering
-                if tr == "http":
-                    one = asyncio.run(http_load(srv.http, "relocate", 1, n1, obs_pool, "h1"))
-                    many = asyncio.run(http_load(srv.http, "relocate", S, nb, obs_pool, f"h{S}", on_ready=mark))
-                else:
-                    one = asyncio.run(zenoh_load(zs, "rnrdp", "relocate", 1, n1, obs_pool, "z1"))
-                    many = asyncio.run(zenoh_load(zs, "rnrdp", "relocate", S, nb, obs_pool, f"z{S}", on_ready=mark))
-                m0, m1 = snap["m0"], _batch_stats(srv.http)
-                fw = m1["count"] - m0["count"]
-                many["forwards"] = fw
-                many["mean_batch"] = (m1["sum"] - m0["sum"]) / fw if fw else float("nan")
-                out[tr] = {"one": one, "many": many, "ratio": many["actions_per_s"] / one["actions_per_s"]}
-            zs.close()
+            out = run_batching(srv.http, zport, S, batch_acts * 6, batch_acts, obs_pool, "d")
             ceiling = compute_ceiling(ckpt, S)
-            results["batching"] = out
-            results["batching"]["compute_ceiling"] = ceiling
-            print(f"\n## 2. batching: {S} concurrent closed-loop sessions vs 1 alone (asyncio load generator, one process)")
-            for tr, o in out.items():
-                print(
-                    f"  {tr:5s}: 1 session {o['one']['actions_per_s']:7.1f} act/s ({o['one']['acts']} acts) | "
-                    f"{S} sessions {o['many']['actions_per_s']:7.1f} act/s ({o['many']['acts']} acts) | "
-                    f"ratio {o['ratio']:.2f}x  target >= 2.5  {'OK' if o['ratio'] >= 2.5 else 'MISSED'}  "
-                    f"(mean batch {o['many']['mean_batch']:.1f})"
-                )
+            results["batching"] = {"server_max_wait_ms": args.max_wait_ms, **out, "compute_ceiling": ceiling}
+            wait_label = f"--max-wait-ms {args.max_wait_ms:g}" if args.max_wait_ms is not None else "default --max-wait-ms 2"
+            print(f"\n## 2. batching: {S} concurrent closed-loop sessions vs 1 alone (one load-generator process; server {wait_label})")
+            print_batching(out, S)
             print(
                 f"  compute ceiling on this CPU now (in-process forwards, the server's thread policy): "
                 f"B=1 {ceiling['fwd_b1_ms']:.2f} ms, B={S} {ceiling['fwd_bS_ms']:.1f} ms -> at most {ceiling['ratio']:.2f}x"
             )
             sys.stdout.flush()
+            if args.throughput_wait_ms > 0:
+                zport2 = free_port()
+                srv2 = ServerProcess(
+                    ["--ckpt", f"relocate={ckpt}", "--http", "127.0.0.1:0", "--zenoh", "--zenoh-listen", f"tcp/127.0.0.1:{zport2}",
+                     "--max-batch", str(max(32, S)), "--log-level", "warning", "--max-wait-ms", str(args.throughput_wait_ms)]
+                ).start()
+                try:
+                    out2 = run_batching(srv2.http, zport2, S, batch_acts * 6, batch_acts, obs_pool, "t")
+                finally:
+                    srv2.stop()
+                results["batching_throughput"] = {"server_max_wait_ms": args.throughput_wait_ms, **out2}
+                print(f"  same with the server tuned for throughput (--max-wait-ms {args.throughput_wait_ms:g}: closed loops merge into full batches):")
+                print_batching(out2, S)
+                sys.stdout.flush()
     finally:
         hist = _metrics_batch(srv.http) if srv.http else None
         srv.stop()
@@ -432,6 +473,12 @@ def main(argv=None) -> int:
                 f"{'OK' if per <= 64 * 1024 else 'MISSED'}  (RSS {before} -> {after} kB)"
             )
             print(f"  server RSS growth per session, next {n}           : {per2 / 1024:6.1f} KB   (RSS -> {r2} kB)")
+            both = (r2 - r0) * 1024 / (2 * n)
+            mem["rss_growth_per_session_all_bytes"] = both
+            print(
+                f"  server RSS growth per session, all {2 * n}          : {both / 1024:6.1f} KB   target <= 64  "
+                f"{'OK' if both <= 64 * 1024 else 'MISSED'}"
+            )
         finally:
             msrv.stop()
     la = os.getloadavg()
