@@ -19,12 +19,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from rnrdp_server.testing import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -46,11 +47,6 @@ save_checkpoint(path, Checkpoint(cfg, m.state_dict(), MinMaxNormalizer(-o, o), M
 print(sum(p.numel() for p in m.parameters()))
 """
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _exe(name: str) -> str:
@@ -101,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"making the checkpoint failed:\n{r.stderr[-3000:]}")
         n_params = int(r.stdout.strip().splitlines()[-1])
 
-        hport, zport = _free_port(), _free_port()
+        hport, zport = free_port(), free_port()
         http, zenoh = f"http://127.0.0.1:{hport}", f"zenoh:tcp/127.0.0.1:{zport}"
         log = tmp_p / "server.log"
         env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
