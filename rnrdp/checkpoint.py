@@ -39,7 +39,7 @@ class Checkpoint:
     path: str | None = None
 
 
-def _atomic_torch_save(obj: Any, path: Path) -> None:
+def atomic_torch_save(obj: Any, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
     os.close(fd)
@@ -55,7 +55,7 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
 
 
 def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
-    _atomic_torch_save(
+    atomic_torch_save(
         {
             "format": FORMAT,
             "version": VERSION,

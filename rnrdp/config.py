@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 POLICY_KINDS = ("rnrdp", "dp")
@@ -205,7 +205,6 @@ class TrainConfig:
     seed: int = 0
     ckpt_every: int = 1000
     log_every: int = 10
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         problems = []

@@ -42,10 +42,6 @@ class DiffusionPolicy(Policy[ChunkState]):
         self.timesteps = self.timesteps.to(self.device)
         self.num_inference_steps = int(self.timesteps.shape[0])
 
-    @property
-    def name_suffix(self) -> str:
-        return "ddpm" if self.sampler == "ddpm" else f"ddim{self.num_inference_steps}"
-
     def _kind_fields(self, batch: int, seed: Tensor, counter: Tensor) -> dict[str, Tensor]:
         c = self.cfg
         return dict(

@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from rnrdp.checkpoint import Checkpoint, _atomic_torch_save, save_checkpoint
+from rnrdp.checkpoint import Checkpoint, atomic_torch_save, save_checkpoint
 from rnrdp.config import PolicyConfig, TrainConfig
 from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.policy import build_model
@@ -54,8 +54,7 @@ def init_distributed(device: str) -> DistInfo:
 
 
 def resolve_device(device: str, info: DistInfo) -> torch.device:
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    """``device`` is ``cpu`` or ``cuda`` (``auto`` already resolved)."""
     if device == "cuda":
         if not torch.cuda.is_available():
             raise RuntimeError("--device cuda requested but CUDA is not available")
@@ -156,7 +155,9 @@ def train(
 ) -> dict[str, Any]:
     """Train and write the EMA checkpoint to ``out``; returns a summary dict."""
     out = Path(out)
-    info = init_distributed(device if device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    info = init_distributed(device)
     dev = resolve_device(device, info)
     torch.manual_seed(tcfg.seed)
 
@@ -206,7 +207,7 @@ def train(
             **(data_info or {}),
             "iterations": it,
             "final_loss": loss_avg,
-            "train_config": {k: v for k, v in asdict(tcfg).items() if k != "extra"},
+            "train_config": asdict(tcfg),
             "num_samples": len(win),
             "num_episodes": len(episodes),
             "world_size": info.world,
@@ -219,7 +220,7 @@ def train(
         if not info.is_main:
             return
         save_checkpoint(out, Checkpoint(cfg, dict(ema.shadow), obs_n, act_n, provenance(it)))
-        _atomic_torch_save(
+        atomic_torch_save(
             {
                 "config": cfg.to_json(),
                 "iter": it,
