@@ -170,29 +170,43 @@ def print_batching(out: dict, S: int) -> None:
         )
 
 
-def compute_ceiling(ckpt_path: str, S: int) -> dict:
-    """Forward time at B=1 (one thread, as the server runs it) and B=S (all threads): the
-    best aggregate/single ratio the model itself allows on this CPU right now."""
+def compute_ceiling(ckpt_path: str, S: int, shards: int) -> dict:
+    """Forward time at B=1 and at B=S cut into ``shards`` parallel single-threaded shards
+    (the server's CPU policy): the best aggregate/single ratio the model itself allows on
+    this CPU right now."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import torch
 
     from rnrdp.checkpoint import load_policy
 
     policy = load_policy(ckpt_path)
-    all_threads = torch.get_num_threads()
-    out = {}
-    with torch.inference_mode():
-        for B, nt, reps in ((1, 1, 40), (S, all_threads, 8)):
-            torch.set_num_threads(nt)
-            st = policy.new_state(list(range(B)))
-            policy.observe(st, torch.zeros(B, policy.cfg.obs_dim))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+
+    def fwd(st):
+        with torch.inference_mode():
             policy.forward(st)
+
+    def states(B):
+        st = policy.new_state(list(range(B)))
+        with torch.inference_mode():
+            policy.observe(st, torch.zeros(B, policy.cfg.obs_dim))
+        return st
+
+    out = {}
+    with ThreadPoolExecutor(max(1, shards)) as pool:
+        one = [states(1)]
+        parts = [states(len(range(S)[k::shards])) for k in range(shards)]
+        for name, sts, reps in (("fwd_b1_ms", one, 40), ("fwd_bS_ms", parts, 8)):
+            list(pool.map(fwd, sts))
             ts = []
             for _ in range(reps):
                 t = time.perf_counter()
-                policy.forward(st)
+                list(pool.map(fwd, sts))
                 ts.append((time.perf_counter() - t) * 1e3)
-            out["fwd_b1_ms" if B == 1 else "fwd_bS_ms"] = med(ts)
-    torch.set_num_threads(all_threads)
+            out[name] = med(ts)
+    torch.set_num_threads(threads)
     out["ratio"] = (S / out["fwd_bS_ms"]) / (1 / out["fwd_b1_ms"])
     return out
 
@@ -398,9 +412,9 @@ def main(argv=None) -> int:
         if "batching" not in skip:
             S = args.sessions
             out = run_batching(srv.http, zport, S, batch_acts * 6, batch_acts, obs_pool, "d")
-            ceiling = compute_ceiling(ckpt, S)
+            ceiling = compute_ceiling(ckpt, S, shards=max(1, os.cpu_count() or 1))
             results["batching"] = {"server_max_wait_ms": args.max_wait_ms, **out, "compute_ceiling": ceiling}
-            wait_label = f"--max-wait-ms {args.max_wait_ms:g}" if args.max_wait_ms is not None else "default --max-wait-ms 2"
+            wait_label = f"--max-wait-ms {args.max_wait_ms:g}" if args.max_wait_ms is not None else "defaults: --max-wait-ms 2, --max-wait-frac 0.15"
             print(f"\n## 2. batching: {S} concurrent closed-loop sessions vs 1 alone (one load-generator process; server {wait_label})")
             print_batching(out, S)
             print(

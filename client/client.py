@@ -17,11 +17,20 @@ about a third of a generic HTTP client per request.
 Server strings: ``http://HOST:PORT`` (or https), ``zenoh`` (Zenoh defaults: peer mode,
 multicast scouting) and ``zenoh:ENDPOINT[,ENDPOINT...]`` (connect there, scouting off),
 e.g. ``zenoh:tcp/127.0.0.1:7447``; ``zenoh_mode="client"`` talks through a router.
+
+``wait`` says how the calling thread waits for a reply: ``"block"`` (the default) sleeps
+in the kernel; ``"spin"`` polls, yielding the core to any other runnable thread between
+polls.  Spinning keeps the CPU awake, so the reply is seen a wake-up sooner (about
+0.1-0.2 ms on a virtual machine, where waking an idle vCPU is slow) at the price of one
+busy core for the length of every call.  Use it on a control computer with a core to
+spare; never with many clients on a few cores.
 """
 
 from __future__ import annotations
 
 import http.client
+import os
+import select
 import socket
 import threading
 import time
@@ -44,6 +53,14 @@ from rnrdp_client.errors import (
 from rnrdp_client.protocol import DEFAULT_PREFIX, key_create, key_healthz, key_models, key_session, valid_id
 
 __all__ = ["PolicyClient", "list_models", "connect"]
+
+WAITS = ("block", "spin")
+
+
+def _check_wait(wait: str) -> str:
+    if wait not in WAITS:
+        raise ValueError(f"wait must be one of {WAITS}, got {wait!r}")
+    return wait
 
 
 # -- transports ----------------------------------------------------------------------------
@@ -68,7 +85,7 @@ class HttpTransport:
 
     _HEADERS = {"Content-Type": wire.MSGPACK, "Accept": wire.MSGPACK}
 
-    def __init__(self, url: str, timeout_s: float):
+    def __init__(self, url: str, timeout_s: float, wait: str = "block"):
         u = urlsplit(url)
         if u.scheme not in ("http", "https") or not u.hostname:
             raise ValueError(f"not an HTTP server URL: {url!r}")
@@ -78,6 +95,8 @@ class HttpTransport:
         self.port = u.port or (443 if self.https else 80)
         self.base = u.path.rstrip("/")
         self.timeout_s = timeout_s
+        # TLS may hold decrypted bytes the socket no longer shows as readable: no polling there
+        self.spin = _check_wait(wait) == "spin" and not self.https
         self._conn: http.client.HTTPConnection | None = None
 
     def _new_conn(self) -> http.client.HTTPConnection:
@@ -125,6 +144,8 @@ class HttpTransport:
                     if early is None:
                         raise
                     return early
+                if self.spin:
+                    _spin_until_readable(conn.sock, self.timeout_s)
                 resp = conn.getresponse()
                 data = resp.read()
                 if resp.will_close:
@@ -186,6 +207,30 @@ class HttpTransport:
         self._drop()
 
 
+def _spin_until_readable(sock: socket.socket, timeout_s: float) -> None:
+    """Poll until ``sock`` has bytes; ``socket.timeout`` after ``timeout_s``, like a blocking read."""
+    deadline = time.monotonic() + timeout_s
+    fd = sock.fileno()
+    while not select.select((fd,), (), (), 0)[0]:
+        if time.monotonic() > deadline:
+            raise socket.timeout("timed out")
+        os.sched_yield()
+
+
+def _spin_replies(handler, zerror: type):
+    """The replies of a Zenoh query, polled instead of waited for; ends when the
+    query is finalised (its last reply, or its timeout)."""
+    while True:
+        try:
+            r = handler.try_recv()
+        except zerror:  # empty and closed
+            return
+        if r is None:
+            os.sched_yield()
+            continue
+        yield r
+
+
 class ZenohTransport:
     """Queries to the server's queryables (see :mod:`rnrdp_client.protocol`)."""
 
@@ -197,12 +242,14 @@ class ZenohTransport:
         prefix: str = DEFAULT_PREFIX,
         multicast_scouting: bool | None = None,
         config_file: str | None = None,
+        wait: str = "block",
     ):
         import json
 
         import zenoh
 
         self._zenoh = zenoh
+        self.spin = _check_wait(wait) == "spin"
         self.timeout_s = timeout_s
         self.prefix = prefix.strip("/")
         self.url = "zenoh:" + ",".join(endpoints) if endpoints else "zenoh"
@@ -258,6 +305,8 @@ class ZenohTransport:
                 replies = self.session.get(key, payload=payload, timeout=self.timeout_s, consolidation=self._no_consolidation)
         except Exception as e:  # noqa: BLE001
             raise ServerUnavailable(self.url, f"{key}: {e}") from None
+        if self.spin:
+            replies = _spin_replies(replies, self._zenoh.ZError)
         return self._first_reply(replies, key)
 
     def _close_queriers(self) -> None:
@@ -317,13 +366,13 @@ class ZenohTransport:
             pass
 
 
-def connect(server: str, timeout_s: float = 10.0, **zenoh_kw: Any):
+def connect(server: str, timeout_s: float = 10.0, wait: str = "block", **zenoh_kw: Any):
     """The transport for a server string (see the module docstring)."""
     if server.startswith(("http://", "https://")):
-        return HttpTransport(server, timeout_s)
+        return HttpTransport(server, timeout_s, wait)
     if server == "zenoh" or server.startswith("zenoh:"):
         endpoints = [e for e in server[6:].split(",") if e] if server.startswith("zenoh:") else []
-        return ZenohTransport(endpoints, timeout_s, **zenoh_kw)
+        return ZenohTransport(endpoints, timeout_s, wait=wait, **zenoh_kw)
     raise ValueError(f"server must be http://HOST:PORT, zenoh or zenoh:ENDPOINT, got {server!r}")
 
 
@@ -380,6 +429,7 @@ class PolicyClient:
     ``metadata`` is the model's ``/models`` entry, fetched when the client is made.
     ``last_timing`` after every act: ``rtt_ms`` (client round trip), ``queue_ms`` and
     ``compute_ms`` (server), ``server_ms``, ``nfe``, ``step``, ``batch``.
+    ``wait="spin"`` polls for replies instead of sleeping (see the module docstring).
     With ``auto_recover=True`` a lost session (evicted, or the server restarted) is
     created again and re-laddered on the current observation; ``recoveries`` counts it.
     """
@@ -393,6 +443,7 @@ class PolicyClient:
         timeout_s: float = 10.0,
         auto_recover: bool = False,
         *,
+        wait: str = "block",
         delete_on_close: bool = True,
         zenoh_mode: str | None = None,
         zenoh_prefix: str | None = None,
@@ -414,7 +465,8 @@ class PolicyClient:
         self._lock = threading.RLock()
         self._live = False  # the server is known to hold this session
         self._closed = False
-        self._t = connect(server, timeout_s, **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast))
+        self.wait = _check_wait(wait)
+        self._t = connect(server, timeout_s, wait, **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast))
         try:
             models = self._t.models()
             self.metadata: dict = self._pick(models, model)

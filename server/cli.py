@@ -7,8 +7,8 @@
                 [--http HOST:PORT | --no-http] [--zenoh] [--zenoh-mode peer|client]
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
-                [--device auto|cpu|cuda[:N]] [--init ladder|noise] [--torch-threads N] [--small-batch 4]
-                [--max-batch 32] [--max-wait-ms 2] [--max-sessions 10000]
+                [--device auto|cpu|cuda[:N]] [--init ladder|noise] [--cpu-shards N] [--min-shard 4] [--torch-threads N]
+                [--max-batch 32] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-inline] [--max-sessions 10000]
                 [--session-ttl-s 600] [--max-body-bytes 4194304]
                 [--debug-forward-delay-ms 0]
 
@@ -52,11 +52,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dp-samplers", default="ddpm", help="samplers for DP checkpoints given without one (default: ddpm)")
     p.add_argument("--init", choices=("ladder", "noise"), default="ladder", help="RNR-DP buffer initialisation (default ladder)")
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
-    p.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads for big batches (default: torch's choice)")
     p.add_argument(
-        "--small-batch", type=int, default=ServeConfig().small_batch,
-        help="forwards of fewer sessions run on one intra-op thread (default 4; 0 = always --torch-threads)",
+        "--cpu-shards", type=int, default=None,
+        help="CPU: split a batched forward into up to N shards run in parallel, one per core (default: the core count)",
     )
+    p.add_argument(
+        "--min-shard", type=int, default=ServeConfig().min_shard,
+        help=f"sessions per shard, at least (default {ServeConfig().min_shard}; smaller batches run as one forward)",
+    )
+    p.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads per forward (default 1 on CPU)")
     g = p.add_argument_group("HTTP")
     g.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT", help="listen address (default 127.0.0.1:8000; port 0 = any free)")
     g.add_argument("--no-http", action="store_true", help="do not serve HTTP")
@@ -77,7 +81,18 @@ def build_parser() -> argparse.ArgumentParser:
     b = p.add_argument_group("batching and limits")
     d = ServeConfig()
     b.add_argument("--max-batch", type=int, default=d.max_batch, help=f"sessions per forward (default {d.max_batch})")
-    b.add_argument("--max-wait-ms", type=float, default=d.max_wait_ms, help=f"wait for a fuller batch (default {d.max_wait_ms})")
+    b.add_argument(
+        "--max-wait-ms", type=float, default=d.max_wait_ms,
+        help=f"an idle worker waits this long for a fuller batch, at least (default {d.max_wait_ms:g})",
+    )
+    b.add_argument(
+        "--max-wait-frac", type=float, default=d.max_wait_frac,
+        help=f"... or this fraction of the last forward's time, when longer (default {d.max_wait_frac:g}; 0 = off)",
+    )
+    b.add_argument(
+        "--no-inline", action="store_true",
+        help="always hand acts to the model worker thread (default: a lone session's one-NFE Zenoh act runs on the thread that got it)",
+    )
     b.add_argument("--max-sessions", type=int, default=d.max_sessions, help=f"default {d.max_sessions}")
     b.add_argument("--session-ttl-s", type=float, default=d.session_ttl_s, help=f"evict sessions idle this long (default {d.session_ttl_s:g})")
     b.add_argument("--max-body-bytes", type=int, default=d.max_body_bytes, help=f"default {d.max_body_bytes}")
@@ -87,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
+
+
+def _usable_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
 
 
 def _multicast(args) -> bool:
@@ -154,9 +176,10 @@ def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str
 
 
 def main(argv: list[str] | None = None) -> int:
-    # Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning.  On a small
-    # machine shared with simulators and other processes, spinning teams starve each other
-    # (forwards 10-100x slower); an explicit OMP_WAIT_POLICY in the environment wins.
+    # Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning, for anyone who
+    # asks for --torch-threads > 1.  On a small machine shared with simulators and other
+    # processes, spinning teams starve each other (forwards 10-100x slower); an explicit
+    # OMP_WAIT_POLICY in the environment wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -175,21 +198,25 @@ def _serve(args) -> int:
     from rnrdp_server.engine import Engine
 
     sys.setswitchinterval(max(args.switch_interval_ms, 0.05) / 1000.0)
-    if args.torch_threads:
-        torch.set_num_threads(args.torch_threads)
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
+    shards = args.cpu_shards if args.cpu_shards is not None else _usable_cores()
+    # Parallelism comes from shards (see the engine); each forward runs on one intra-op thread.
+    torch.set_num_threads(args.torch_threads or 1)
     specs = [parse_ckpt_spec(s) for s in args.ckpt]
     cfg = ServeConfig(
         max_batch=args.max_batch,
         max_wait_ms=args.max_wait_ms,
+        max_wait_frac=args.max_wait_frac,
+        inline=not args.no_inline,
         max_sessions=args.max_sessions,
         session_ttl_s=args.session_ttl_s,
         max_body_bytes=args.max_body_bytes,
         debug_forward_delay_ms=args.debug_forward_delay_ms,
         fast_path=not args.no_fast_path,
-        small_batch=args.small_batch,
+        shards=shards,
+        min_shard=args.min_shard,
     )
     if args.no_http and not args.zenoh:
         raise SpecError("nothing to serve on: --no-http without --zenoh")

@@ -112,14 +112,17 @@ class ServeConfig:
     """Limits and batching knobs (the CLI flags of the same names)."""
 
     max_batch: int = 32  # sessions in one forward
-    max_wait_ms: float = 2.0  # how long an idle worker waits for the rest of a batch
+    max_wait_ms: float = 2.0  # how long an idle worker waits for the rest of a batch, at least
+    max_wait_frac: float = 0.15  # ... or this fraction of the last forward's time, if longer
     max_sessions: int = 10_000
     session_ttl_s: float = 600.0  # idle sessions are evicted after this long
     max_body_bytes: int = 4 * 1024 * 1024
     debug_forward_delay_ms: float = 0.0  # test hook: sleep inside every forward
     max_tombstones: int = 100_000  # evicted ids remembered (their acts get 410)
     fast_path: bool = True  # serve POST /session/{id}/act below FastAPI (same behaviour)
-    small_batch: int = 4  # forwards of fewer sessions use one intra-op thread (0: never)
+    shards: int = 1  # CPU: a big forward is split into up to this many parallel shards
+    min_shard: int = 4  # sessions per shard, at least
+    inline: bool = True  # a lone session's one-NFE act runs on the transport thread that got it
 
     def __post_init__(self) -> None:
         problems = []
@@ -127,14 +130,18 @@ class ServeConfig:
             problems.append(f"max_batch={self.max_batch} (>= 1)")
         if self.max_wait_ms < 0:
             problems.append(f"max_wait_ms={self.max_wait_ms} (>= 0)")
+        if not 0 <= self.max_wait_frac <= 1:
+            problems.append(f"max_wait_frac={self.max_wait_frac} (in [0, 1])")
         if self.max_sessions < 1:
             problems.append(f"max_sessions={self.max_sessions} (>= 1)")
         if self.session_ttl_s <= 0:
             problems.append(f"session_ttl_s={self.session_ttl_s} (> 0)")
         if self.max_body_bytes < 64:
             problems.append(f"max_body_bytes={self.max_body_bytes} (>= 64)")
-        if self.small_batch < 0:
-            problems.append(f"small_batch={self.small_batch} (>= 0)")
+        if self.shards < 1:
+            problems.append(f"shards={self.shards} (>= 1)")
+        if self.min_shard < 1:
+            problems.append(f"min_shard={self.min_shard} (>= 1)")
         if self.debug_forward_delay_ms < 0:
             problems.append(f"debug_forward_delay_ms={self.debug_forward_delay_ms} (>= 0)")
         if problems:

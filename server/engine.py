@@ -13,10 +13,19 @@ model; each worker iteration
 3. answers every job whose session no longer needs a forward (its action is popped)
    right away; laddering sessions stay in flight for the next iterations.
 
-When the worker is idle and a job arrives it may wait up to ``max_wait_ms`` for the
-other recently active sessions of the model to send theirs, so closed-loop clients are
-batched together; a lone session never waits.  A session's actions depend only on its
-seed and observations (counter-based noise), so batching never changes results.
+When the worker is idle and a job arrives it may wait for the other recently active
+sessions of the model to send theirs, so closed-loop clients are batched together: up to
+``max_wait_ms``, or ``max_wait_frac`` of the last forward's time when that is longer (a
+wait is worth more when the forward it fills is long).  A lone session never waits.
+
+A transport may offer a job for *inline* execution (Zenoh does): when the model is idle,
+no other session is expected back within the wait, and the act needs at most one
+forward, the submitting thread runs it itself.  That saves two thread hand-offs
+(submit -> worker -> reply) on the latency-critical single-session path; the thread is
+held for at most one forward.  Everything else goes through the worker.
+
+A session's actions depend only on its seed and observations (counter-based noise), so
+neither batching nor the inline path changes results.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ import logging
 import threading
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -143,6 +153,15 @@ class Job:
 STARVE_S = 0.5
 
 
+def _stack(states: list):
+    return type(states[0]).stack(states) if len(states) > 1 else states[0]
+
+
+def _forward_in_inference_mode(policy, state) -> None:
+    with torch.inference_mode():  # thread-local: each shard thread enters it
+        policy.forward(state)
+
+
 def _status(policy, state) -> tuple[list[bool], list[bool], list[int]]:
     """Per row, with as few tensor ops as possible: needs a forward; still laddering
     (RNR-DP warm-up, whose heads are discarded); estimated forwards left before an action."""
@@ -172,6 +191,15 @@ class ModelRunner:
         self._cond = threading.Condition(threading.Lock())
         self._pending: collections.deque[Job] = collections.deque()
         self._recent: dict[str, Session] = {}  # sessions answered lately and not back yet
+        self._handoff: list[Job] = []  # admitted by an inline run but still in flight
+        self._busy = False  # the worker holds jobs (waiting for a batch or computing)
+        self._inline = False  # a transport thread is running a job inline
+        self._fwd_s = 0.0  # wall time of the latest forward
+        on_cpu = torch.device(model.policy.device).type == "cpu"
+        self._shards = max(1, cfg.shards) if on_cpu else 1
+        self._pool = (
+            ThreadPoolExecutor(self._shards - 1, thread_name_prefix=f"rnrdp-shard-{self.name}") if self._shards > 1 else None
+        )
         self._stopping = False
         self._seq = 0
         self._delay = cfg.debug_forward_delay_ms / 1000.0
@@ -181,6 +209,7 @@ class ModelRunner:
         self._m_queue = metrics.child(metrics.queue, self.name)
         self._m_compute = metrics.child(metrics.compute, self.name)
         self._m_nfe = metrics.child(metrics.nfe, self.name)
+        self._m_inline = metrics.child(metrics.inline, self.name)
         self.forwards = 0
 
     @property
@@ -195,26 +224,51 @@ class ModelRunner:
     def wait_ready(self, timeout: float | None = None) -> bool:
         return self._warm.wait(timeout)
 
-    def _threads_for(self, n: int) -> None:
-        """Intra-op threads for a forward of ``n`` sessions: one below ``small_batch``.
+    def _groups(self, jobs: list[Job]) -> list[list[Job]]:
+        """``jobs`` cut into contiguous shards of at least ``min_shard`` sessions, one per
+        shard thread."""
+        k = min(self._shards, len(jobs) // max(1, self.cfg.min_shard)) if self._pool is not None else 1
+        if k <= 1:
+            return [jobs]
+        q, r = divmod(len(jobs), k)
+        out, i = [], 0
+        for g in range(k):
+            n = q + (g < r)
+            out.append(jobs[i : i + n])
+            i += n
+        return out
 
-        A one-session forward gains little from a second thread, and on a small machine
-        whose cores are shared (simulators, other servers) an OpenMP team waiting for a
-        descheduled thread makes it several times slower; big batches use them all."""
-        want = self._big_threads if n >= self.cfg.small_batch or self.cfg.small_batch <= 1 else 1
-        if want != self._threads_now:
-            torch.set_num_threads(want)
-            self._threads_now = want
+    def _forward_shards(self, states: list) -> None:
+        """``policy.forward`` on every stacked state; shards after the first run on the
+        pool's threads at the same time.
+
+        Why shards and not intra-op threads: a forward is a few hundred small ops, and an
+        OpenMP team either sleeps between them (a wake-up per op: batched forwards 1.6x
+        slower on this VM) or spins (several times slower as soon as another process wants
+        the core).  Independent single-threaded forwards need neither."""
+        pol = self.policy
+        futures = [self._pool.submit(_forward_in_inference_mode, pol, st) for st in states[1:]] if len(states) > 1 else []
+        try:
+            pol.forward(states[0])
+        finally:
+            errors = [f.exception() for f in futures]
+        for e in errors:
+            if e is not None:
+                raise e
 
     def _warmup(self) -> None:
-        """Throwaway forwards: the first calls into torch are slow (allocator, kernels)."""
+        """Throwaway forwards: the first calls into torch are slow (allocator, kernels),
+        on every shard thread."""
         try:
             pol = self.policy
             st = pol.new_state(0)
             pol.observe(st, torch.zeros(1, self.obs_dim))
-            for n in (1, max(1, self.cfg.small_batch)):
-                self._threads_for(n)
-                pol.forward(st)
+            pol.forward(st)
+            n = self._shards if self._pool is not None else 1
+            sts = [pol.new_state(list(range(self.cfg.min_shard))) for _ in range(n)]
+            for x in sts:
+                pol.observe(x, torch.zeros(self.cfg.min_shard, self.obs_dim))
+            self._forward_shards(sts)
         except Exception:  # noqa: BLE001 - a broken model reports on its first request
             log.exception("warm-up forward failed on model %s", self.name)
 
@@ -224,8 +278,12 @@ class ModelRunner:
             self._cond.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
 
-    def submit(self, job: Job) -> None:
+    def submit(self, job: Job, inline: bool = False) -> None:
+        """Queue ``job`` for the worker, or with ``inline`` run it on this thread when the
+        model is idle and nobody else is expected (see the module docstring)."""
         s = job.session
         if s.t_done is not None:  # think time of this closed loop: reply -> next request
             sample = min(job.t_submit - s.t_done, 1.0)
@@ -236,8 +294,46 @@ class ModelRunner:
             self._recent.pop(s.id, None)
             self._seq += 1
             job.seq = self._seq
-            self._pending.append(job)
-            self._cond.notify()
+            now = time.perf_counter()
+            here = (
+                inline
+                and self.cfg.inline
+                and not (self._busy or self._inline or self._pending or self._handoff)
+                and self._at_most_one_forward(job)
+                and not self._coming_soon(now, now + self._wait_s())
+            )
+            if here:
+                self._inline = True
+            else:
+                self._pending.append(job)
+                self._cond.notify()
+        if here:
+            self._run_inline(job)
+
+    def _at_most_one_forward(self, job: Job) -> bool:
+        st = job.session.state
+        if job.kind != "act" or job.fresh or st is None:
+            return False
+        nf, _, left = _status(self.policy, st)
+        return not nf[0] or left[0] <= 1
+
+    def _run_inline(self, job: Job) -> None:
+        self._m_inline.inc()
+        still: list[Job] = []
+        try:
+            with torch.inference_mode():
+                need = self._admit([job])
+                if need:
+                    still = self._step(need)
+        finally:
+            with self._cond:
+                self._inline = False
+                self._handoff.extend(still)  # not expected: the worker finishes them
+                if self._pending or self._handoff:
+                    self._cond.notify()
+
+    def _wait_s(self) -> float:
+        return max(self.cfg.max_wait_ms / 1000.0, self.cfg.max_wait_frac * self._fwd_s)
 
     # -- worker ---------------------------------------------------------------------------
     def _coming_soon(self, now: float, deadline: float) -> bool:
@@ -247,7 +343,7 @@ class ModelRunner:
         closed-loop client is expected at ``t_done + think``.  Sessions overdue by more
         than their usual think time (plus the wait) count as idle and are forgotten, so a
         lone session or one that went quiet never makes the others wait."""
-        slack = self.cfg.max_wait_ms / 1000.0
+        slack = self._wait_s()
         soon, stale = False, []
         for sid, s in self._recent.items():
             think = s.think if s.think is not None else slack
@@ -259,18 +355,21 @@ class ModelRunner:
             del self._recent[sid]
         return soon
 
-    def _take(self, have_inflight: bool) -> list[Job] | None:
-        """Block for work; ``None`` means stop."""
+    def _take(self, have_inflight: bool) -> tuple[list[Job], list[Job]] | None:
+        """Block for work: (new jobs, jobs handed over by an inline run); ``None`` means stop."""
         cfg = self.cfg
         with self._cond:
             if not have_inflight:
-                while not self._pending and not self._stopping:
+                self._busy = False
+                while (self._inline or not (self._pending or self._handoff)) and not self._stopping:
                     self._cond.wait()
                 if self._stopping:
                     return None
-                if cfg.max_wait_ms > 0:
-                    # the idle worker waits at most max_wait, and only for sessions predicted back by then
-                    deadline = max(self._pending[0].t_submit, time.perf_counter()) + cfg.max_wait_ms / 1000.0
+                self._busy = True
+                wait = self._wait_s()
+                if wait > 0 and self._pending:
+                    # the idle worker waits at most `wait`, and only for sessions predicted back by then
+                    deadline = max(self._pending[0].t_submit, time.perf_counter()) + wait
                     while not self._stopping and len(self._pending) < cfg.max_batch:
                         now = time.perf_counter()
                         if now >= deadline or not self._coming_soon(now, deadline):
@@ -282,20 +381,21 @@ class ModelRunner:
             new = []
             while self._pending and len(new) < cap:
                 new.append(self._pending.popleft())
-            return new
+            handed, self._handoff = self._handoff, []
+            return new, handed
 
     def _run(self) -> None:
-        self._big_threads = max(1, torch.get_num_threads())
-        self._threads_now = self._big_threads
         with torch.inference_mode():
             if self._do_warmup:
                 self._warmup()
             self._warm.set()
             inflight: list[Job] = []
             while True:
-                new = self._take(bool(inflight))
-                if new is None:
+                got = self._take(bool(inflight))
+                if got is None:
                     break
+                new, handed = got
+                inflight.extend(handed)
                 if new:
                     inflight.extend(self._admit(new))
                 if inflight:
@@ -316,9 +416,8 @@ class ModelRunner:
                 s = j.session
                 if s.state is None or j.fresh:
                     s.state = pol.new_state(s.seed)
-            states = [j.session.state for j in jobs]
-            batch = type(states[0]).stack(states) if len(jobs) > 1 else states[0]
-            obs = torch.from_numpy(np.stack([j.obs for j in jobs]))
+            batch = _stack([j.session.state for j in jobs])
+            obs = torch.from_numpy(np.stack([j.obs for j in jobs]) if len(jobs) > 1 else jobs[0].obs[None])
             pol.observe(batch, obs)
             nf, warm, left = _status(pol, batch)
             parts = batch.split() if len(jobs) > 1 else [batch]
@@ -352,21 +451,19 @@ class ModelRunner:
             todo, wait = inflight[: self.cfg.max_batch], inflight[self.cfg.max_batch :]
         else:
             todo, wait = inflight, []
-        pol = self.policy
         n = len(todo)
         t0 = time.perf_counter()
         for j in todo:
             if j.t_start is None:
                 j.t_start = t0
         try:
-            states = [j.session.state for j in todo]
-            batch = type(states[0]).stack(states) if n > 1 else states[0]
-            self._threads_for(n)
-            pol.forward(batch)
+            groups = self._groups(todo)
+            batches = [_stack([j.session.state for j in g]) for g in groups]
+            self._forward_shards(batches)
             if self._delay:
                 time.sleep(self._delay)
             t1 = time.perf_counter()
-            nf, warm, _ = _status(pol, batch)
+            self._fwd_s = t1 - t0
         except Exception as e:  # noqa: BLE001
             log.exception("forward failed on model %s (batch %d)", self.name, n)
             for j in todo:
@@ -377,6 +474,21 @@ class ModelRunner:
         self._m_batch.observe(n)
         self._m_forward.observe(t1 - t0)
         self._m_nfe.inc(n)
+        still = []
+        for g, batch in zip(groups, batches):
+            still += self._after_forward(g, batch, n)
+        return still + wait
+
+    def _after_forward(self, todo: list[Job], batch, n: int) -> list[Job]:
+        """Answer the jobs of one shard whose forward is done; returns those still in flight."""
+        try:
+            nf, warm, _ = _status(self.policy, batch)
+        except Exception as e:  # noqa: BLE001
+            log.exception("status failed on model %s", self.name)
+            for j in todo:
+                j.session.state = None
+                self._finish_error(j, ApiError("internal_error", f"forward failed: {type(e).__name__}: {e}"))
+            return []
         done_flags = [(not f) if j.kind == "act" else (not w) for j, f, w in zip(todo, nf, warm)]
         for j in todo:
             j.nfe += 1
@@ -384,11 +496,11 @@ class ModelRunner:
             if n > j.batch:
                 j.batch = n
         still = [j for j, d in zip(todo, done_flags) if not d]
-        if n > 1 and all(done_flags) and all(j.kind == "act" for j in todo):
+        if len(todo) > 1 and all(done_flags) and all(j.kind == "act" for j in todo):
             # the steady state: every session relays once and gets its action -- pop batched
             self._finish_act(todo, batch)
-            return wait
-        parts = batch.split() if n > 1 else [batch]
+            return []
+        parts = batch.split() if len(todo) > 1 else [batch]
         acts = []
         for j, part, d in zip(todo, parts, done_flags):
             j.session.state = part
@@ -399,7 +511,7 @@ class ModelRunner:
                     self._finish_prime(j)
         for j, part in acts:
             self._finish_act([j], part)
-        return still + wait
+        return still
 
     # -- completions ----------------------------------------------------------------------
     def _release(self, j: Job, now_mono: float) -> None:
@@ -407,7 +519,8 @@ class ModelRunner:
         s.nfe_total += j.nfe
         s.last_used = now_mono
         s.t_done = time.perf_counter()
-        self._recent[s.id] = s
+        with self._cond:  # an inline run and the worker both get here
+            self._recent[s.id] = s
         s.busy = False  # before replying: the client may send its next act at once
 
     def _finish_act(self, jobs: list[Job], state) -> None:
@@ -572,7 +685,9 @@ class Engine:
             self._g_sessions[s.runner.name].dec()
 
     # -- API ------------------------------------------------------------------------------
-    def act(self, sid: str, msg: Any, done: Done) -> None:
+    def act(self, sid: str, msg: Any, done: Done, inline: bool = False) -> None:
+        """``inline``: the caller's thread may run the act itself (see :meth:`ModelRunner.submit`);
+        only for transports whose threads may be held for one forward."""
         self._check_id(sid)
         req = parse_act(msg)
         with self._lock:
@@ -590,7 +705,7 @@ class Engine:
                     raise ApiError("session_busy", f"session {sid!r} already has a request in flight; acts are not interleaved")
             s.busy = True
             s.last_used = time.monotonic()
-        self._submit(s, Job("act", s, obs, done))
+        self._submit(s, Job("act", s, obs, done), inline)
 
     def create(self, msg: Any, done: Done) -> None:
         req = parse_create(msg)
@@ -683,9 +798,9 @@ class Engine:
         if seed is not None and seed != s.seed:
             raise ApiError("session_conflict", f"session {s.id!r} has seed {s.seed}, not {seed}; reset it to change the seed")
 
-    def _submit(self, s: Session, job: Job) -> None:
+    def _submit(self, s: Session, job: Job, inline: bool = False) -> None:
         try:
-            s.runner.submit(job)
+            s.runner.submit(job, inline)
         except ApiError:
             s.busy = False
             raise

@@ -35,6 +35,9 @@ class Metrics:
         )
         self.batch = Histogram("rnrdp_batch_size", "Sessions stacked into one forward", ["model"], buckets=_BATCH_BUCKETS, registry=r)
         self.nfe = Counter("rnrdp_nfe", "Network evaluations, counted per session", ["model"], registry=r)
+        self.inline = Counter(
+            "rnrdp_inline_acts", "Acts run on the transport thread that received them (no hand-off to the worker)", ["model"], registry=r
+        )
         self.sessions = Gauge("rnrdp_active_sessions", "Sessions held", ["model"], registry=r)
         self.evicted = Counter("rnrdp_evicted_sessions", "Sessions evicted after the idle TTL", ["model"], registry=r)
         self._children: dict[tuple, object] = {}

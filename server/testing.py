@@ -148,3 +148,16 @@ class ServerProcess:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def metric(http_base: str, name: str, **labels: str) -> float:
+    """One sample of a server's ``/metrics``, e.g. ``metric(url, "rnrdp_batch_size_sum",
+    model="relocate")``; 0 when the series does not exist (yet)."""
+    import urllib.request
+
+    text = urllib.request.urlopen(f"{http_base}/metrics", timeout=10).read().decode()
+    want = name + ("{" + ",".join(f'{k}="{v}"' for k, v in sorted(labels.items())) + "}" if labels else "")
+    for line in text.splitlines():
+        if line.startswith(want + " "):
+            return float(line.rsplit(" ", 1)[1])
+    return 0.0

@@ -2,9 +2,11 @@
 :mod:`rnrdp_client.protocol`).
 
 Query payloads and replies are the msgpack messages of the HTTP API; a refusal is sent
-with ``query.reply_err`` carrying the error body.  Queryable callbacks only decode and
-hand the request to the engine; the model worker replies when the action is ready, so a
-slow forward never blocks Zenoh's threads.
+with ``query.reply_err`` carrying the error body.  Queryable callbacks decode and hand
+the request to the engine.  A lone session's one-NFE act runs right on the callback's
+thread (the engine's inline path: no hand-off to the worker and back), so that thread is
+held for at most one forward; laddering, Diffusion Policy re-plans and batches go to the
+model worker, which replies when the action is ready.
 """
 
 from __future__ import annotations
@@ -166,7 +168,7 @@ class ZenohFrontend:
                     raise ApiError("not_found", f"no operation at key {key!r}; expected {base}<id>/(act|reset|get|delete)")
                 sid, op = parts
                 if op == "act":
-                    engine.act(sid, _with_model(msg, model), lambda st, b: self._answer(query, "act", st, b, t0))
+                    engine.act(sid, _with_model(msg, model), lambda st, b: self._answer(query, "act", st, b, t0), inline=True)
                     return
                 # the session must belong to the key's model
                 if op == "reset":

@@ -58,13 +58,14 @@ def test_client_works_with_torch_blocked(server):
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
 
 
+@pytest.mark.parametrize("wait", ["block", "spin"])
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
-def test_contract(server, transport, obs_seq, reference):
+def test_contract(server, transport, wait, obs_seq, reference):
     url = server.http if transport == "http" else server.zenoh
     models = list_models(url)
     assert [m["name"] for m in models] == ["cli-rnrdp"]
     obs = obs_seq(6, seed=1)
-    with PolicyClient(url, model=None, session_id=None, seed=4, timeout_s=10.0) as pc:
+    with PolicyClient(url, model=None, session_id=None, seed=4, timeout_s=10.0, wait=wait) as pc:
         assert CONTRACT_META <= set(pc.metadata) and pc.metadata["name"] == pc.model == "cli-rnrdp"
         assert pc.metadata["obs_dim"] == 4 and pc.metadata["buffer_size"] == 6
         got = []
@@ -105,6 +106,8 @@ def test_create_first_obs_then_loop(server, obs_seq, reference):
 def test_explicit_session_id_and_seed_validation(server):
     with pytest.raises(ValueError):
         PolicyClient(server.http, session_id="has space")
+    with pytest.raises(ValueError, match="wait must be one of"):
+        PolicyClient(server.http, wait="busy")
     with pytest.raises(TypeError):
         PolicyClient(server.http, seed="1")
     with pytest.raises(ValueError):
@@ -137,7 +140,8 @@ def test_server_unavailable_names_the_url():
         list_models(url)
 
 
-def test_timeout_is_server_unavailable():
+@pytest.mark.parametrize("wait", ["block", "spin"])
+def test_timeout_is_server_unavailable(wait):
     """A server that accepts but never answers: ServerUnavailable after timeout_s."""
     import socket
 
@@ -148,7 +152,7 @@ def test_timeout_is_server_unavailable():
     try:
         t0 = time.monotonic()
         with pytest.raises(ServerUnavailable, match="no reply within"):
-            PolicyClient(url, timeout_s=0.5)
+            PolicyClient(url, timeout_s=0.5, wait=wait)
         assert time.monotonic() - t0 < 3
     finally:
         s.close()

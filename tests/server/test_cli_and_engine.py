@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -64,7 +65,8 @@ def test_cli_reports_bad_arguments(tmp_path, capsys):
     assert main(["--ckpt", "x.pt", "--http", "nonsense"]) == 2
     help_text = build_parser().format_help()
     for flag in ("--debug-forward-delay-ms", "--dp-samplers", "--zenoh-connect", "--zenoh-listen", "--session-ttl-s",
-                 "--max-sessions", "--max-body-bytes", "--max-batch", "--max-wait-ms"):
+                 "--max-sessions", "--max-body-bytes", "--max-batch", "--max-wait-ms", "--max-wait-frac", "--no-inline",
+                 "--cpu-shards", "--min-shard"):
         assert flag in help_text
 
 
@@ -83,11 +85,12 @@ class Waiter:
         return self.value
 
 
-@pytest.fixture(scope="module")
-def engine(policies):
+@pytest.fixture(scope="module", params=[1, 2], ids=["one-forward", "two-shards"])
+def engine(policies, request):
+    """With ``shards=2`` a forward of 4 sessions runs as two parallel 2-session shards."""
     eng = Engine(
         [ServedModel("r", policies["tiny-rnrdp"]), ServedModel("d", policies["tinydp-dp-ddim8"])],
-        ServeConfig(max_batch=4, max_wait_ms=0),
+        ServeConfig(max_batch=4, max_wait_ms=0, shards=request.param, min_shard=2),
     )
     eng.start()
     yield eng
@@ -129,6 +132,70 @@ def test_engine_batches_sessions_in_different_phases(engine, obs_seq, reference)
         np.testing.assert_allclose(np.stack(got[i]), want, **TOL)
 
 
+def test_shards_split_big_forwards_and_change_nothing(policies, obs_seq, reference):
+    """8 concurrent sessions, shards=2: forwards of 8 run as two parallel shards of 4; every
+    session's actions equal its solo run."""
+    eng = Engine([ServedModel("r", policies["tiny-rnrdp"])], ServeConfig(max_batch=8, max_wait_ms=50, shards=2, min_shard=4))
+    assert eng.runners["r"]._groups(list(range(8))) == [[0, 1, 2, 3], [4, 5, 6, 7]]
+    assert eng.runners["r"]._groups(list(range(7))) == [list(range(7))]  # a shard of 3 < min_shard
+    eng.start()
+    try:
+        obs = {i: obs_seq(6, seed=400 + i) for i in range(8)}
+        got, batches = {i: [] for i in range(8)}, []
+        for k in range(6):
+            ws = {i: _act(eng, f"s{i}", obs[i][k], seed=40 + i) for i in range(8)}
+            for i, w in ws.items():
+                st, body = w.get()
+                assert st == 200, body
+                got[i].append(body["action"])
+                batches.append(body["timing"]["batch"])
+        for i in range(8):
+            np.testing.assert_allclose(np.stack(got[i]), reference("tiny-rnrdp", 40 + i, obs[i])[0], **TOL)
+        assert max(batches) == 8
+    finally:
+        eng.stop()
+
+
+def test_batching_wait_grows_with_the_forward_time(policies):
+    """Two closed loops, one 5 ms slower to come back: with max_wait_ms=0 the worker waits
+    only when the wait is a fraction of a (slow, 40 ms) forward, and then they share it."""
+
+    def mean_batch(frac: float) -> float:
+        eng = Engine(
+            [ServedModel("r", policies["tiny-rnrdp"])],
+            ServeConfig(max_batch=4, max_wait_ms=0, max_wait_frac=frac, debug_forward_delay_ms=40),
+        )
+        eng.start(warmup=False)
+        sizes: list[int] = []
+
+        def loop(sid: str, think_s: float):
+            for k in range(12):
+                st, body = _act(eng, sid, np.full(5, k, np.float32), seed=1).get()
+                assert st == 200, body
+                if k >= 2:  # past laddering
+                    sizes.append(body["timing"]["batch"])
+                time.sleep(think_s)
+
+        try:
+            _act(eng, "a", np.zeros(5, np.float32), seed=1).get()
+            _act(eng, "b", np.zeros(5, np.float32), seed=1).get()
+            ts = [threading.Thread(target=loop, args=("a", 0.0)), threading.Thread(target=loop, args=("b", 0.005))]
+            for t in ts:
+                t.start()
+            for t in ts:
+                t.join(60)
+        finally:
+            eng.stop()
+        return sum(sizes) / len(sizes)
+
+    assert ServeConfig().max_wait_frac > 0
+    shared = mean_batch(0.5)  # wait up to 20 ms after a 40 ms forward
+    alone = mean_batch(0.0)  # never wait: the late loop misses the forward the other starts
+    assert shared >= 1.7 and alone <= 1.4, (shared, alone)
+    with pytest.raises(ValueError, match="max_wait_frac"):
+        ServeConfig(max_wait_frac=2.0)
+
+
 def test_engine_refusals_change_nothing(engine, obs_seq, reference):
     obs = obs_seq(3, seed=300)
     st, body = _act(engine, "keep", obs[0], model="r", seed=5).get()
@@ -152,7 +219,6 @@ def test_engine_eviction(policies):
     try:
         st, body = _act(eng, "old", np.zeros(5, np.float32)).get()
         assert st == 200
-        import time
 
         deadline = time.monotonic() + 5
         while eng.session_count() and time.monotonic() < deadline:
@@ -200,8 +266,6 @@ def test_state_is_off_the_shared_batch(engine, obs_seq):
     """Each idle session holds only its own B=1 tensors (no view into a batch)."""
     for i in range(4):
         _act(engine, f"m{i}", obs_seq(1, seed=i)[0], model="r", seed=i)
-    import time
-
     time.sleep(0.5)
     s = engine._sessions["m0"]
     for name in ("buffer", "obs", "head"):

@@ -9,6 +9,7 @@ import pytest
 
 from rnrdp_client import PolicyClient, list_models
 from rnrdp_server import schemas
+from rnrdp_server.testing import metric
 
 TOL = dict(rtol=1e-5, atol=1e-5)
 META_KEYS = {
@@ -46,6 +47,7 @@ def test_healthz(raw):
 
 def test_full_episode_shapes_and_steps(server, obs_seq, reference):
     obs = obs_seq(40, seed=1)
+    inline0 = metric(server.http, "rnrdp_inline_acts_total", model="tiny-rnrdp")
     with PolicyClient(server.http, model="tiny-rnrdp", seed=11) as pc:
         assert pc.metadata["name"] == "tiny-rnrdp" and pc.metadata["buffer_size"] == 8
         got, nfes = [], []
@@ -64,6 +66,8 @@ def test_full_episode_shapes_and_steps(server, obs_seq, reference):
     want, want_nfe = reference("tiny-rnrdp", 11, obs)
     assert want_nfe == nfes
     np.testing.assert_allclose(np.stack(got), want, **TOL)
+    # HTTP acts always go to the worker: the event loop is never held for a forward
+    assert metric(server.http, "rnrdp_inline_acts_total", model="tiny-rnrdp") == inline0
 
 
 def test_create_with_first_obs_ladders_before_the_loop(server, obs_seq, reference):

@@ -13,7 +13,7 @@ import pytest
 
 from rnrdp_client import BadRequest, ModelNotFound, PolicyClient, SessionLost, list_models, wire
 from rnrdp_client.protocol import key_create, key_healthz, key_models, key_session
-from rnrdp_server.testing import ServerProcess, free_port
+from rnrdp_server.testing import ServerProcess, free_port, metric
 
 TOL = dict(rtol=1e-5, atol=1e-5)
 
@@ -53,7 +53,9 @@ def test_zenoh_models_and_health(server, zs):
 
 
 def test_zenoh_episode_matches_inprocess(server, obs_seq, reference):
+    """A lone session: its one-NFE acts run inline on Zenoh's thread, with the same results."""
     obs = obs_seq(20, seed=50)
+    inline0 = metric(server.http, "rnrdp_inline_acts_total", model="tiny-rnrdp")
     with PolicyClient(server.zenoh, model="tiny-rnrdp", seed=51) as pc:
         got, nfes = [], []
         for i, o in enumerate(obs):
@@ -65,6 +67,26 @@ def test_zenoh_episode_matches_inprocess(server, obs_seq, reference):
     want, want_nfe = reference("tiny-rnrdp", 51, obs)
     assert nfes == want_nfe == [8] + [1] * 19
     np.testing.assert_allclose(np.stack(got), want, **TOL)
+    # the laddering first act goes to the worker; of the 19 relaying ones nearly all run inline
+    inline = metric(server.http, "rnrdp_inline_acts_total", model="tiny-rnrdp") - inline0
+    assert 15 <= inline <= 19, inline
+
+
+def test_zenoh_no_inline_hands_every_act_to_the_worker(ckpts, obs_seq, reference):
+    zport = free_port()
+    srv = ServerProcess(
+        ["--ckpt", ckpts["rnrdp"], "--http", "127.0.0.1:0", "--zenoh", "--zenoh-no-multicast",
+         "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--torch-threads", "1", "--no-inline"]
+    ).start()
+    try:
+        obs = obs_seq(10, seed=52)
+        with PolicyClient(f"zenoh:tcp/127.0.0.1:{zport}", seed=53) as pc:
+            got = [pc.act(o) for o in obs]
+        np.testing.assert_allclose(np.stack(got), reference("tiny-rnrdp", 53, obs)[0], **TOL)
+        assert metric(srv.http, "rnrdp_inline_acts_total", model="tiny-rnrdp") == 0
+        assert metric(srv.http, "rnrdp_batch_size_count", model="tiny-rnrdp") >= 17  # 8 ladder + 9 relay forwards
+    finally:
+        assert srv.stop() == 0, srv.log_tail()
 
 
 def test_zenoh_dp_and_concurrent_sessions(server, obs_seq, reference):
