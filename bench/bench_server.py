@@ -7,14 +7,17 @@ down dims 64-128-256, random weights)::
     .venv/bin/python bench/bench_server.py            # ~1-2 minutes on 2 cores
     .venv/bin/python bench/bench_server.py --quick    # fewer samples
 
-1. **Transport overhead** = median client-measured act latency (``PolicyClient``) minus
-   the median in-process relay step (``policy.act`` on a B = 1 state, same process
-   layout, same thread count).  Measured in interleaved rounds so background load hits
-   both sides alike.  Targets: <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh (loopback).
+1. **Transport overhead** = median over iterations of (client-measured act latency
+   (``PolicyClient``) - the in-process relay step of the same iteration) (``policy.act``
+   on a B = 1 state, one intra-op thread, as the server runs it).  Each iteration does one
+   in-process step and one act per side, in rotating order, so background load hits the
+   pair alike.  Sides: HTTP and Zenoh, each with the client's default ``wait="block"``
+   and with ``wait="spin"``.  Targets: <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.
 2. **Batching**: aggregate actions/s of 32 concurrent closed-loop sessions vs one session
-   alone, same load generator per transport, in one process and cheap: HTTP as asyncio
-   tasks on raw HTTP/1.1 keep-alive connections; Zenoh as one thread per session
-   blocking on its querier (one shared Zenoh session).  Target >= 2.5x.
+   alone, with the server's default settings, three alternating pairs per transport
+   (median ratio); one load-generator process: HTTP as asyncio tasks on raw HTTP/1.1
+   keep-alive connections, Zenoh as one thread per session blocking on its querier (one
+   shared Zenoh session).  Target >= 2.5x.
 3. **Memory per idle session** at f = 84: the server's per-session state bytes and its
    RSS growth over 500 sessions (a second server with ``--init noise`` so that creating
    them costs 1 NFE each; the state is the same size).  Target <= 64 KB.
@@ -57,78 +60,95 @@ def rss_kb(pid: int) -> int:
 
 
 # -- 1. latency ----------------------------------------------------------------------------
-def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, rounds: int, per_round: int, obs_pool) -> dict:
-    """Rounds of [in-process block, HTTP block, Zenoh block] of ``per_round`` acts each, so
-    slow drifts of the background load hit all three alike.  The first acts of a block
-    are dropped (the switch between processes disturbs them: caches, OpenMP threads)."""
+SIDES = ("http", "zenoh", "http-spin", "zenoh-spin")
+
+
+def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool) -> dict:
+    """``iters`` iterations of one in-process relay step and one act on each side (HTTP
+    and Zenoh, each with ``wait="block"`` and ``wait="spin"``), in a rotating order.  The
+    overhead of a side is the median over iterations of (its act - that iteration's
+    in-process step): pairs 30 ms apart see the same background load, which on a shared
+    virtual machine swings the step time itself by 50% within seconds."""
     import torch
 
     from rnrdp.checkpoint import load_policy
 
     policy = load_policy(ckpt_path)
     st = policy.new_state(12345)
-    ph = PolicyClient(http_url, model=model, seed=1)
-    pz = PolicyClient(zenoh_url, model=model, seed=2)
-    drop = 3
-    rec: dict[str, list] = {k: [] for k in ("ip", "http", "zenoh", "http_c", "zenoh_c", "http_q", "zenoh_q", "http_d", "zenoh_d")}
-    diffs: dict[str, list] = {"http": [], "zenoh": []}
-    with torch.inference_mode():
-        policy.act(st, torch.from_numpy(obs_pool[0][None]))  # ladder
-        ph.act(obs_pool[0])
-        pz.act(obs_pool[0])
-        default_threads = torch.get_num_threads()
-        for r in range(rounds + 1):
-            ips = {}
-            for nt in sorted({1, default_threads}):
-                torch.set_num_threads(nt)
-                ip = []
-                for i in range(per_round + drop):
-                    ot = torch.from_numpy(obs_pool[i % len(obs_pool)][None])
-                    t = time.perf_counter()
-                    policy.act(st, ot)
-                    ip.append((time.perf_counter() - t) * 1e3)
-                ips[nt] = ip[drop:]
-            torch.set_num_threads(default_threads)
-            ip = min(ips.values(), key=med)  # the faster in-process setting is the reference
-            blocks = {}
-            for tr, pc in (("http", ph), ("zenoh", pz)):
-                rtt, comp, q = [], [], []
-                for i in range(per_round + drop):
-                    pc.act(obs_pool[i % len(obs_pool)])
-                    tm = pc.last_timing
-                    rtt.append(tm["rtt_ms"])
-                    comp.append(tm["compute_ms"])
-                    q.append(tm["queue_ms"])
-                blocks[tr] = (rtt[drop:], comp[drop:], q[drop:])
-            if r == 0:
-                continue  # warm-up round
-            rec["ip"] += ip
-            for nt, v in ips.items():
-                rec.setdefault(f"ip{nt}", []).extend(v)
-            for tr, (rtt, comp, q) in blocks.items():
-                rec[tr] += rtt
-                rec[tr + "_c"] += comp
-                rec[tr + "_q"] += q
-                rec[tr + "_d"] += [a - b for a, b in zip(rtt, comp)]
-                diffs[tr].append(med(rtt) - med(ip))
-    ph.close()
-    pz.close()
-    out = {"inprocess_step_ms": med(rec["ip"]), "acts_per_side": len(rec["ip"])}
-    for k in rec:
-        if k.startswith("ip") and k != "ip":
-            out[f"inprocess_step_ms_{k[2:]}threads"] = med(rec[k])
-    for tr in ("http", "zenoh"):
-        out[tr + "_rtt_ms"] = med(rec[tr])
-        out[tr + "_p90_ms"] = float(np.percentile(rec[tr], 90))
-        out[tr + "_compute_ms"] = med(rec[tr + "_c"])
-        out[tr + "_queue_ms"] = med(rec[tr + "_q"])
-        out[tr + "_overhead_ms"] = med(diffs[tr])
-        out[tr + "_serving_overhead_ms"] = med(rec[tr + "_d"])
+    clients = {
+        side: PolicyClient(http_url if side.startswith("http") else zenoh_url, model=model, seed=k,
+                           wait="spin" if side.endswith("spin") else "block")
+        for k, side in enumerate(SIDES)
+    }
+    names = ("ip", *SIDES)
+    rec: dict[str, list] = {k: [] for k in names}
+    parts: dict[str, dict[str, list]] = {side: {"compute": [], "queue": [], "diff": []} for side in SIDES}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the server runs a one-session forward
+    try:
+        with torch.inference_mode():
+            policy.act(st, torch.from_numpy(obs_pool[0][None]))  # ladder
+            for pc in clients.values():
+                pc.act(obs_pool[0])
+            warm = 10
+            for i in range(iters + warm):
+                o = obs_pool[i % len(obs_pool)]
+                got = {}
+                for k in range(len(names)):
+                    side = names[(i + k) % len(names)]
+                    if side == "ip":
+                        ot = torch.from_numpy(o[None])
+                        t = time.perf_counter()
+                        policy.act(st, ot)
+                        got["ip"] = (time.perf_counter() - t) * 1e3
+                    else:
+                        pc = clients[side]
+                        pc.act(o)
+                        got[side] = pc.last_timing["rtt_ms"]
+                        if i >= warm:
+                            parts[side]["compute"].append(pc.last_timing["compute_ms"])
+                            parts[side]["queue"].append(pc.last_timing["queue_ms"])
+                if i < warm:
+                    continue
+                for k, v in got.items():
+                    rec[k].append(v)
+                for side in SIDES:
+                    parts[side]["diff"].append(got[side] - got["ip"])
+    finally:
+        torch.set_num_threads(threads)
+        for pc in clients.values():
+            pc.close()
+    out = {"iterations": iters, "inprocess_step_ms": med(rec["ip"])}
+    for side in SIDES:
+        out[side] = {
+            "rtt_ms": med(rec[side]),
+            "p90_ms": float(np.percentile(rec[side], 90)),
+            "compute_ms": med(parts[side]["compute"]),
+            "queue_ms": med(parts[side]["queue"]),
+            "overhead_ms": med(parts[side]["diff"]),
+        }
     return out
 
 
-def run_batching(http_url: str, zport: int, S: int, n1: int, nb: int, obs_pool, tag: str) -> dict:
-    """1 session alone, then S at once, over each transport; batch sizes from /metrics."""
+def print_latency(m: dict, tag: str) -> None:
+    print(f"  [{tag}]")
+    print(f"    in-process relay step (policy.act, B=1, 1 thread) : {m['inprocess_step_ms']:7.3f} ms")
+    for side in SIDES:
+        r = m[side]
+        print(
+            f"    {side:10s} act round trip (PolicyClient)       : {r['rtt_ms']:7.3f} ms  (p90 {r['p90_ms']:.3f}; "
+            f"server queue {r['queue_ms']:.3f}, compute {r['compute_ms']:.3f})"
+        )
+    for side in SIDES:
+        target = 1.0 if side.startswith("http") else 0.5
+        o = m[side]["overhead_ms"]
+        print(f"    {side:10s} overhead = act - in-process step   : {o:7.3f} ms   target <= {target}  {'OK' if o <= target else 'MISSED'}")
+
+
+def run_batching(http_url: str, zport: int, S: int, n1: int, nb: int, obs_pool, tag: str, pairs: int = 3) -> dict:
+    """``pairs`` x (1 session alone, then S at once) over each transport, alternating, so
+    both sides of a ratio see the same background; the ratio is the median over pairs.
+    Batch sizes from /metrics."""
     import zenoh
 
     from rnrdp_server.zenoh_transport import make_config
@@ -138,22 +158,34 @@ def run_batching(http_url: str, zport: int, S: int, n1: int, nb: int, obs_pool, 
     out = {}
     try:
         for tr in ("http", "zenoh"):
-            snap = {}
+            ones, manys, ratios, batch_sum, batch_n = [], [], [], 0.0, 0.0
+            for p in range(pairs):
+                snap = {}
 
-            def mark(snap=snap):  # after laddering, before the measured phase
-                snap["m0"] = _batch_stats(http_url)
+                def mark(snap=snap):  # after laddering, before the measured phase
+                    snap["m0"] = _batch_stats(http_url)
 
-            if tr == "http":
-                one = asyncio.run(http_load(http_url, "relocate", 1, n1, obs_pool, f"{tag}h1"))
-                many = asyncio.run(http_load(http_url, "relocate", S, nb, obs_pool, f"{tag}h{S}", on_ready=mark))
-            else:
-                one = zenoh_load(zs, "rnrdp", "relocate", 1, n1, obs_pool, f"{tag}z1")
-                many = zenoh_load(zs, "rnrdp", "relocate", S, nb, obs_pool, f"{tag}z{S}", on_ready=mark)
-            m0, m1 = snap["m0"], _batch_stats(http_url)
-            fw = m1["count"] - m0["count"]
-            many["forwards"] = fw
-            many["mean_batch"] = (m1["sum"] - m0["sum"]) / fw if fw else float("nan")
-            out[tr] = {"one": one, "many": many, "ratio": many["actions_per_s"] / one["actions_per_s"]}
+                t = f"{tag}{p}"
+                if tr == "http":
+                    one = asyncio.run(http_load(http_url, "relocate", 1, n1, obs_pool, f"{t}h1"))
+                    many = asyncio.run(http_load(http_url, "relocate", S, nb, obs_pool, f"{t}h{S}", on_ready=mark))
+                else:
+                    one = zenoh_load(zs, "rnrdp", "relocate", 1, n1, obs_pool, f"{t}z1")
+                    many = zenoh_load(zs, "rnrdp", "relocate", S, nb, obs_pool, f"{t}z{S}", on_ready=mark)
+                m0, m1 = snap["m0"], _batch_stats(http_url)
+                batch_sum += m1["sum"] - m0["sum"]
+                batch_n += m1["count"] - m0["count"]
+                ones.append(one["actions_per_s"])
+                manys.append(many["actions_per_s"])
+                ratios.append(many["actions_per_s"] / one["actions_per_s"])
+            out[tr] = {
+                "one_actions_per_s": ones,
+                "many_actions_per_s": manys,
+                "ratios": ratios,
+                "ratio": med(ratios),
+                "acts": {"one": n1, "many": S * nb},
+                "mean_batch": batch_sum / batch_n if batch_n else float("nan"),
+            }
     finally:
         zs.close()
     return out
@@ -163,10 +195,9 @@ def print_batching(out: dict, S: int) -> None:
     for tr in ("http", "zenoh"):
         o = out[tr]
         print(
-            f"  {tr:5s}: 1 session {o['one']['actions_per_s']:7.1f} act/s ({o['one']['acts']} acts) | "
-            f"{S} sessions {o['many']['actions_per_s']:7.1f} act/s ({o['many']['acts']} acts) | "
-            f"ratio {o['ratio']:.2f}x  target >= 2.5  {'OK' if o['ratio'] >= 2.5 else 'MISSED'}  "
-            f"(mean batch {o['many']['mean_batch']:.1f})"
+            f"  {tr:5s}: 1 session {med(o['one_actions_per_s']):7.1f} act/s | {S} sessions {med(o['many_actions_per_s']):7.1f} act/s | "
+            f"ratio {o['ratio']:.2f}x (pairs: {', '.join(f'{r:.2f}' for r in o['ratios'])})  target >= 2.5  "
+            f"{'OK' if o['ratio'] >= 2.5 else 'MISSED'}  (mean batch {o['mean_batch']:.1f})"
         )
 
 
@@ -344,18 +375,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer samples")
     ap.add_argument("--sessions", type=int, default=32)
-    ap.add_argument("--rounds", type=int, default=None, help="interleaved latency rounds")
-    ap.add_argument("--per-round", type=int, default=None, help="acts per latency round and side")
+    ap.add_argument("--iters", type=int, default=None, help="latency iterations (each: one act per side)")
     ap.add_argument("--batch-acts", type=int, default=None, help="acts per session in the batching runs")
     ap.add_argument("--mem-sessions", type=int, default=500)
     ap.add_argument("--max-wait-ms", type=float, default=None, help="server --max-wait-ms (default: the server's)")
-    ap.add_argument("--throughput-wait-ms", type=float, default=10.0,
+    ap.add_argument("--throughput-wait-ms", type=float, default=0.0,
                     help="also measure batching on a second server with this --max-wait-ms (0: skip)")
     ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
-    rounds = args.rounds or (4 if args.quick else 8)
-    per_round = args.per_round or (40 if args.quick else 50)
+    iters = args.iters or (150 if args.quick else 400)
     batch_acts = args.batch_acts or (15 if args.quick else 30)
     skip = set(filter(None, args.skip.split(",")))
 
@@ -388,25 +417,11 @@ def main(argv=None) -> int:
     try:
         if "latency" not in skip:
             results["latency"] = lat = {}
-            print(f"\n## 1. transport overhead ({rounds} rounds x {per_round} acts per side, blocks interleaved)")
+            print(f"\n## 1. transport overhead ({iters} iterations; each: one in-process step and one act per side, order rotating)")
             for label, mname, path in (("relocate", "relocate", ckpt), ("tiny", "tiny", tiny)):
                 pool = obs_pool if label == "relocate" else tiny_pool
-                lat[label] = m = measure_latency(path, srv.http, zurl, mname, rounds, per_round, pool)
-                tag = "Relocate-sized (f=84, 64-128-256)" if label == "relocate" else "tiny model (f=8, 16-32-64): compute-noise-free view"
-                print(f"  [{tag}]")
-                per = ", ".join(f"{k.split('_')[-1]} {v:.3f}" for k, v in m.items() if k.startswith("inprocess_step_ms_"))
-                print(f"    in-process relay step (policy.act, B=1) : {m['inprocess_step_ms']:7.3f} ms  (faster of: {per})")
-                for tr in ("http", "zenoh"):
-                    print(
-                        f"    {tr:5s} act round trip (PolicyClient)    : {m[tr + '_rtt_ms']:7.3f} ms  (p90 {m[tr + '_p90_ms']:.3f}; "
-                        f"server queue {m[tr + '_queue_ms']:.3f}, compute {m[tr + '_compute_ms']:.3f})"
-                    )
-                for tr, target in (("http", 1.0), ("zenoh", 0.5)):
-                    o, o2 = m[tr + "_overhead_ms"], m[tr + "_serving_overhead_ms"]
-                    print(
-                        f"    {tr:5s} overhead = rtt - in-process step : {o:7.3f} ms   target <= {target}  {'OK' if o <= target else 'MISSED'}"
-                        f"   | rtt - server compute: {o2:.3f} ms"
-                    )
+                lat[label] = m = measure_latency(path, srv.http, zurl, mname, iters, pool)
+                print_latency(m, "Relocate-sized (f=84, 64-128-256)" if label == "relocate" else "tiny model (f=8, 16-32-64)")
             sys.stdout.flush()
 
         if "batching" not in skip:

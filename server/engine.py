@@ -340,16 +340,18 @@ class ModelRunner:
         """Whether a recently answered session is predicted back before ``deadline``.
 
         Each session's "think time" (reply sent -> its next request) is tracked; a
-        closed-loop client is expected at ``t_done + think``.  Sessions overdue by more
-        than their usual think time (plus the wait) count as idle and are forgotten, so a
-        lone session or one that went quiet never makes the others wait."""
+        closed-loop client is expected at ``t_done + think``.  One already overdue by more
+        than a wait is not worth waiting for (sessions driven one after another by a single
+        process are late and early by turns), and one overdue by more than its usual think
+        time (plus the wait) counts as idle and is forgotten, so a lone session or one that
+        went quiet never makes the others wait."""
         slack = self._wait_s()
         soon, stale = False, []
         for sid, s in self._recent.items():
             think = s.think if s.think is not None else slack
             if now - s.t_done > 2 * think + slack:
                 stale.append(sid)
-            elif s.t_done + think <= deadline:
+            elif now - slack <= s.t_done + think <= deadline:
                 soon = True
         for sid in stale:
             del self._recent[sid]
