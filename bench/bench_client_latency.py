@@ -84,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=max(1, (os.cpu_count() or 2) // 2),
                     help="torch threads of the server (default: half the cores, so the client and the sim keep "
                     "the rest; on 2 cores, 2 threads contend with them and double the forward time)")
+    ap.add_argument("--wait", choices=("block", "spin", "both"), default="both",
+                    help="the client's reply wait: block, spin, or both side by side (default)")
     ap.add_argument("--keep", default=None, help="keep the reports and plots in this folder")
     args = ap.parse_args(argv)
 
@@ -111,11 +113,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             _wait_ready(proc, http, zenoh, log)
             reports = {}
-            for name, server in (("http", http), ("zenoh", zenoh)):
+            waits = ("block", "spin") if args.wait == "both" else (args.wait,)
+            sides = [(tr, server, w) for w in waits for tr, server in (("http", http), ("zenoh", zenoh))]
+            for tr, server, w in sides:
+                name = tr if w == "block" else f"{tr}-{w}"
                 out = out_root / f"relocate-{args.kind}-{name}"
                 cmd = [_exe("rnrdp-client"), "--env", "Relocate", "--server", server, "--model", "relocate",
                        "--episodes", str(args.episodes), "--seed", str(args.seed), "--max-steps", str(args.max_steps),
-                       "--sessions", str(args.sessions), "--out", str(out), "--no-progress"]
+                       "--sessions", str(args.sessions), "--wait", w, "--out", str(out), "--no-progress"]
                 if args.realtime:
                     cmd.append("--realtime")
                 print(f"[bench] {name}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
@@ -135,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"Relocate-sized {args.kind} (f=84, obs 39, act 30, UNet 64-128-256, {n_params / 1e6:.2f} M params, random "
           f"weights), {args.episodes} ep x {args.max_steps} steps, {args.sessions} session(s), server torch threads "
           f"{args.threads}, {mode}; every act counted (laddering happens in the warm-up reset, reported apart):")
-    cols = ["transport", "p50 ms", "p95 ms", "p99 ms", "max ms", "miss@100Hz", "server compute p50",
+    cols = ["transport (wait)", "p50 ms", "p95 ms", "p99 ms", "max ms", "miss@100Hz", "server compute p50",
             "transport p50", "transport p99", "NFE/act", "warm-up ms"]
     rows = []
     for name, rep in reports.items():

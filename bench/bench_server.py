@@ -8,10 +8,10 @@ down dims 64-128-256, random weights)::
     .venv/bin/python bench/bench_server.py --quick    # fewer samples
 
 1. **Transport overhead** = median over iterations of (client-measured act latency
-   (``PolicyClient``) - the in-process relay step of the same iteration) (``policy.act``
-   on a B = 1 state, one intra-op thread, as the server runs it).  Each iteration does one
-   in-process step and one act per side, in rotating order, so background load hits the
-   pair alike.  Sides: HTTP and Zenoh, each with the client's default ``wait="block"``
+   (``PolicyClient``) - the in-process relay step (``policy.act`` on a B = 1 state, one
+   intra-op thread, as the server runs it) of the same iteration).  Each iteration runs a
+   short block of in-process steps and of acts per side, in rotating order, so background
+   load hits the pair alike.  Sides: HTTP and Zenoh, each with the client's default ``wait="block"``
    and with ``wait="spin"``.  Targets: <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.
 2. **Batching**: aggregate actions/s of 32 concurrent closed-loop sessions vs one session
    alone, with the server's default settings, three alternating pairs per transport
@@ -63,12 +63,15 @@ def rss_kb(pid: int) -> int:
 SIDES = ("http", "zenoh", "http-spin", "zenoh-spin")
 
 
-def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool) -> dict:
-    """``iters`` iterations of one in-process relay step and one act on each side (HTTP
-    and Zenoh, each with ``wait="block"`` and ``wait="spin"``), in a rotating order.  The
-    overhead of a side is the median over iterations of (its act - that iteration's
-    in-process step): pairs 30 ms apart see the same background load, which on a shared
-    virtual machine swings the step time itself by 50% within seconds."""
+def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool, block: int = 6) -> dict:
+    """``iters`` iterations, each one block of ``block`` in-process relay steps and one
+    block of acts per side (HTTP and Zenoh, each with ``wait="block"`` and ``wait="spin"``),
+    in rotating order.  A side's overhead is the median over iterations of (its block
+    median - that iteration's in-process block median): blocks a fraction of a second apart
+    see the same background load, which on a shared virtual machine swings the step time
+    itself by 50% within seconds.  Blocks (not single acts) so that in-process and server
+    forwards run equally often on caches warm with their own weights; the first act of
+    every block is dropped."""
     import torch
 
     from rnrdp.checkpoint import load_policy
@@ -90,35 +93,37 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
             policy.act(st, torch.from_numpy(obs_pool[0][None]))  # ladder
             for pc in clients.values():
                 pc.act(obs_pool[0])
-            warm = 10
+            warm = 2
             for i in range(iters + warm):
-                o = obs_pool[i % len(obs_pool)]
-                got = {}
+                got: dict[str, list] = {}
                 for k in range(len(names)):
                     side = names[(i + k) % len(names)]
-                    if side == "ip":
-                        ot = torch.from_numpy(o[None])
-                        t = time.perf_counter()
-                        policy.act(st, ot)
-                        got["ip"] = (time.perf_counter() - t) * 1e3
-                    else:
-                        pc = clients[side]
-                        pc.act(o)
-                        got[side] = pc.last_timing["rtt_ms"]
-                        if i >= warm:
-                            parts[side]["compute"].append(pc.last_timing["compute_ms"])
-                            parts[side]["queue"].append(pc.last_timing["queue_ms"])
+                    ts = got[side] = []
+                    for j in range(block):
+                        o = obs_pool[(i * block + j) % len(obs_pool)]
+                        if side == "ip":
+                            ot = torch.from_numpy(o[None])
+                            t = time.perf_counter()
+                            policy.act(st, ot)
+                            ts.append((time.perf_counter() - t) * 1e3)
+                        else:
+                            pc = clients[side]
+                            pc.act(o)
+                            ts.append(pc.last_timing["rtt_ms"])
+                            if i >= warm and j > 0:
+                                parts[side]["compute"].append(pc.last_timing["compute_ms"])
+                                parts[side]["queue"].append(pc.last_timing["queue_ms"])
                 if i < warm:
                     continue
                 for k, v in got.items():
-                    rec[k].append(v)
+                    rec[k] += v[1:]
                 for side in SIDES:
-                    parts[side]["diff"].append(got[side] - got["ip"])
+                    parts[side]["diff"].append(med(got[side][1:]) - med(got["ip"][1:]))
     finally:
         torch.set_num_threads(threads)
         for pc in clients.values():
             pc.close()
-    out = {"iterations": iters, "inprocess_step_ms": med(rec["ip"])}
+    out = {"iterations": iters, "block": block, "inprocess_step_ms": med(rec["ip"])}
     for side in SIDES:
         out[side] = {
             "rtt_ms": med(rec[side]),
@@ -375,7 +380,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="fewer samples")
     ap.add_argument("--sessions", type=int, default=32)
-    ap.add_argument("--iters", type=int, default=None, help="latency iterations (each: one act per side)")
+    ap.add_argument("--iters", type=int, default=None, help="latency iterations (each: a block of acts per side)")
     ap.add_argument("--batch-acts", type=int, default=None, help="acts per session in the batching runs")
     ap.add_argument("--mem-sessions", type=int, default=500)
     ap.add_argument("--max-wait-ms", type=float, default=None, help="server --max-wait-ms (default: the server's)")
@@ -384,7 +389,7 @@ def main(argv=None) -> int:
     ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
-    iters = args.iters or (150 if args.quick else 400)
+    iters = args.iters or (25 if args.quick else 60)
     batch_acts = args.batch_acts or (15 if args.quick else 30)
     skip = set(filter(None, args.skip.split(",")))
 
@@ -417,7 +422,7 @@ def main(argv=None) -> int:
     try:
         if "latency" not in skip:
             results["latency"] = lat = {}
-            print(f"\n## 1. transport overhead ({iters} iterations; each: one in-process step and one act per side, order rotating)")
+            print(f"\n## 1. transport overhead ({iters} iterations; each: a block of 6 in-process steps and of 6 acts per side, order rotating)")
             for label, mname, path in (("relocate", "relocate", ckpt), ("tiny", "tiny", tiny)):
                 pool = obs_pool if label == "relocate" else tiny_pool
                 lat[label] = m = measure_latency(path, srv.http, zurl, mname, iters, pool)

@@ -24,7 +24,7 @@ trap 'kill "$SERVER" 2>/dev/null || true; wait "$SERVER" 2>/dev/null || true' EX
 
 echo "[quickstart] waiting for $URL/healthz (server pid $SERVER, log $OUT/server.log)"
 for _ in $(seq 1 120); do
-  if $PY -c "import httpx, sys; sys.exit(httpx.get('$URL/healthz', timeout=1).status_code != 200)" 2>/dev/null; then
+  if $PY -c "import urllib.request; urllib.request.urlopen('$URL/healthz', timeout=1)" 2>/dev/null; then
     break
   fi
   kill -0 "$SERVER" 2>/dev/null || { echo "[quickstart] server exited:" >&2; cat "$OUT/server.log" >&2; exit 1; }

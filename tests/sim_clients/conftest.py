@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
-from rnrdp_server.testing import free_port
+from rnrdp_server.testing import ServerProcess, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 VENV_BIN = Path(sys.executable).parent
@@ -47,65 +47,33 @@ def ckpt_dir(tmp_path_factory) -> Path:
     return out
 
 
-class Server:
-    def __init__(self, proc: subprocess.Popen, http: str, zenoh: str | None, log: Path):
-        self.proc, self.http, self.zenoh, self.log = proc, http, zenoh, log
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-
-
-def start_server(ckpts: dict[str, Path], log_dir: Path, *, zenoh: bool = False, extra: list[str] | None = None,
-                 wait_s: float = 90.0) -> Server:
-    import httpx
-
-    port = free_port()
-    cmd = [_exe("rnrdp-serve")]
+def start_server(ckpts: dict[str, Path], *, zenoh: bool = False, extra: list[str] | None = None,
+                 wait_s: float = 90.0) -> ServerProcess:
+    """A real rnrdp-serve with these checkpoints (``srv.http``, and ``srv.zenoh`` with ``zenoh``)."""
+    args = []
     for name, path in ckpts.items():
-        cmd += ["--ckpt", f"{name}={path}"]
-    cmd += ["--http", f"127.0.0.1:{port}"]
+        args += ["--ckpt", f"{name}={path}"]
+    args += ["--http", "127.0.0.1:0"]
     zep = None
     if zenoh:
-        zport = free_port()
-        zep = f"tcp/127.0.0.1:{zport}"
-        cmd += ["--zenoh", "--zenoh-listen", zep]
-    cmd += list(extra or [])
-    log = log_dir / f"server-{port}.log"
-    fh = open(log, "w")
-    proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=ROOT, env=sim_env())
-    srv = Server(proc, f"http://127.0.0.1:{port}", f"zenoh:{zep}" if zep else None, log)
-    t0 = time.monotonic()
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError(f"rnrdp-serve exited with {proc.returncode}:\n{log.read_text()[-3000:]}")
-        try:
-            if httpx.get(f"{srv.http}/models", timeout=1.0).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() - t0 > wait_s:
-            srv.stop()
-            raise RuntimeError(f"rnrdp-serve not ready after {wait_s} s:\n{log.read_text()[-3000:]}")
-        time.sleep(0.2)
+        zep = f"tcp/127.0.0.1:{free_port()}"
+        args += ["--zenoh", "--zenoh-listen", zep]
+    srv = ServerProcess(args + list(extra or []), ready_timeout=wait_s, env=sim_env()).start()
+    srv.zenoh = f"zenoh:{zep}" if zep else None
     if zenoh:
-        # The HTTP side being up does not mean the Zenoh queryable is: ask it too.
+        # listening is not the same as routed: wait until a fresh client sees the queryables
         from rnrdp_client import list_models
 
+        t0 = time.monotonic()
         while True:
             try:
-                if list_models(srv.zenoh):
+                if list_models(srv.zenoh, timeout_s=2.0):
                     break
             except Exception:  # noqa: BLE001
                 pass
             if time.monotonic() - t0 > wait_s:
                 srv.stop()
-                raise RuntimeError(f"rnrdp-serve's Zenoh side not ready after {wait_s} s:\n{log.read_text()[-3000:]}")
+                raise RuntimeError(f"rnrdp-serve's Zenoh side not ready after {wait_s} s:\n{srv.log_tail()}")
             time.sleep(0.3)
     return srv
 
@@ -113,7 +81,7 @@ def start_server(ckpts: dict[str, Path], log_dir: Path, *, zenoh: bool = False, 
 @pytest.fixture(scope="session")
 def server(ckpt_dir, tmp_path_factory):
     """One server for most tests: every test checkpoint, HTTP and Zenoh."""
-    srv = start_server({k: ckpt_dir / f"{k}.pt" for k in CKPTS}, tmp_path_factory.mktemp("srvlog"), zenoh=True)
+    srv = start_server({k: ckpt_dir / f"{k}.pt" for k in CKPTS}, zenoh=True)
     yield srv
     srv.stop()
 

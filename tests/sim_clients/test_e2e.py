@@ -150,7 +150,7 @@ def test_maniskill3(server, tmp_path, env, model, obs, act):
 
 def test_realtime_against_slowed_server(ckpt_dir, tmp_path):
     """Every forward takes 25 ms more: at 100 Hz most ticks hold the previous action; at 20 Hz few do."""
-    srv = start_server({"relocate": ckpt_dir / "relocate.pt"}, tmp_path, extra=["--debug-forward-delay-ms", "25"])
+    srv = start_server({"relocate": ckpt_dir / "relocate.pt"}, extra=["--debug-forward-delay-ms", "25"])
     try:
         out = tmp_path / "rt"
         r = run_cli(["--env", "Relocate", "--server", srv.http, "--episodes", "1", "--max-steps", "30", "--realtime",
@@ -190,7 +190,7 @@ def test_mismatch_refused(server, tmp_path):
 def test_dims_mismatch_refused(ckpt_dir, tmp_path):
     subprocess.run([sys.executable, str(Path(__file__).parent / "make_ckpts.py"), str(tmp_path), "bad=Relocate:rnrdp:40:28"],
                    check=True, capture_output=True, cwd=ROOT, timeout=120)
-    srv = start_server({"bad": tmp_path / "bad.pt"}, tmp_path)
+    srv = start_server({"bad": tmp_path / "bad.pt"})
     try:
         r = run_cli(["--env", "Relocate", "--server", srv.http, "--episodes", "1"])
     finally:
