@@ -85,7 +85,7 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
     }
     names = ("ip", *SIDES)
     rec: dict[str, list] = {k: [] for k in names}
-    parts: dict[str, dict[str, list]] = {side: {"compute": [], "queue": [], "diff": []} for side in SIDES}
+    parts: dict[str, dict[str, list]] = {side: {"compute": [], "queue": [], "diff": [], "wire": []} for side in SIDES}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the server runs a one-session forward
     try:
@@ -111,8 +111,10 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
                             pc.act(o)
                             ts.append(pc.last_timing["rtt_ms"])
                             if i >= warm and j > 0:
-                                parts[side]["compute"].append(pc.last_timing["compute_ms"])
-                                parts[side]["queue"].append(pc.last_timing["queue_ms"])
+                                tm = pc.last_timing
+                                parts[side]["compute"].append(tm["compute_ms"])
+                                parts[side]["queue"].append(tm["queue_ms"])
+                                parts[side]["wire"].append(tm["rtt_ms"] - tm["compute_ms"] - tm["queue_ms"])
                 if i < warm:
                     continue
                 for k, v in got.items():
@@ -131,8 +133,18 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
             "compute_ms": med(parts[side]["compute"]),
             "queue_ms": med(parts[side]["queue"]),
             "overhead_ms": med(parts[side]["diff"]),
+            "overhead_ci95_ms": _median_ci(parts[side]["diff"]),
+            "rtt_minus_server_ms": med(parts[side]["wire"]),
         }
     return out
+
+
+def _median_ci(xs: list, reps: int = 2000) -> list:
+    """95% bootstrap interval of the median."""
+    rng = np.random.default_rng(0)
+    a = np.asarray(xs)
+    meds = np.median(a[rng.integers(0, len(a), (reps, len(a)))], axis=1)
+    return [float(np.percentile(meds, 2.5)), float(np.percentile(meds, 97.5))]
 
 
 def print_latency(m: dict, tag: str) -> None:
@@ -142,12 +154,15 @@ def print_latency(m: dict, tag: str) -> None:
         r = m[side]
         print(
             f"    {side:10s} act round trip (PolicyClient)       : {r['rtt_ms']:7.3f} ms  (p90 {r['p90_ms']:.3f}; "
-            f"server queue {r['queue_ms']:.3f}, compute {r['compute_ms']:.3f})"
+            f"server queue {r['queue_ms']:.3f}, compute {r['compute_ms']:.3f}; act - both {r['rtt_minus_server_ms']:.3f})"
         )
     for side in SIDES:
         target = 1.0 if side.startswith("http") else 0.5
-        o = m[side]["overhead_ms"]
-        print(f"    {side:10s} overhead = act - in-process step   : {o:7.3f} ms   target <= {target}  {'OK' if o <= target else 'MISSED'}")
+        o, (lo, hi) = m[side]["overhead_ms"], m[side]["overhead_ci95_ms"]
+        print(
+            f"    {side:10s} overhead = act - in-process step   : {o:7.3f} ms  [95% CI {lo:.3f}, {hi:.3f}]   "
+            f"target <= {target}  {'OK' if o <= target else 'MISSED'}"
+        )
 
 
 def run_batching(http_url: str, zport: int, S: int, n1: int, nb: int, obs_pool, tag: str, pairs: int = 3) -> dict:
@@ -389,7 +404,7 @@ def main(argv=None) -> int:
     ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
-    iters = args.iters or (25 if args.quick else 60)
+    iters = args.iters or (40 if args.quick else 120)
     batch_acts = args.batch_acts or (15 if args.quick else 30)
     skip = set(filter(None, args.skip.split(",")))
 
