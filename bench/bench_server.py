@@ -453,7 +453,7 @@ def main(argv=None) -> int:
             print(f"\n## 2. batching: {S} concurrent closed-loop sessions vs 1 alone (one load-generator process; server {wait_label})")
             print_batching(out, S)
             print(
-                f"  compute ceiling on this CPU now (in-process forwards, the server's thread policy): "
+                f"  compute ceiling on this CPU now (in-process forwards, the server's policy: single-threaded shards, one per core): "
                 f"B=1 {ceiling['fwd_b1_ms']:.2f} ms, B={S} {ceiling['fwd_bS_ms']:.1f} ms -> at most {ceiling['ratio']:.2f}x"
             )
             sys.stdout.flush()
