@@ -1,0 +1,91 @@
+"""The deploy/ files against the real CLI and a real Zenoh router."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from rnrdp_client import PolicyClient
+from rnrdp_server.cli import build_parser
+from rnrdp_server.config import parse_ckpt_spec
+from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+
+
+def _env_file(path: Path) -> dict[str, str]:
+    out = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            k, v = line.split("=", 1)
+            out[k] = v
+    return out
+
+
+def _exec_start(env: dict[str, str]) -> list[str]:
+    """The unit's ExecStart as systemd expands it: ``$VAR`` splits into words, ``${VAR}`` is one."""
+    line = next(x for x in (DEPLOY / "rnrdp-serve.service").read_text().splitlines() if x.startswith("ExecStart="))
+    words = []
+    for w in shlex.split(line[len("ExecStart="):]):
+        m = re.fullmatch(r"\$(\w+)", w)
+        if m:
+            words += env[m.group(1)].split()
+        else:
+            words.append(re.sub(r"\$\{(\w+)\}", lambda g: env[g.group(1)], w))
+    return words
+
+
+def test_unit_command_line_parses_with_the_real_cli():
+    env = _env_file(DEPLOY / "rnrdp-serve.env")
+    argv = _exec_start(env)
+    assert argv[0].endswith("/rnrdp-serve")
+    args = build_parser().parse_args(argv[1:])
+    assert len(args.ckpt) == 2 and args.zenoh and args.zenoh_mode == "client"
+    specs = [parse_ckpt_spec(c) for c in args.ckpt]
+    assert specs[1].name == "relocate-dp-ddim8" and specs[1].sampler.suffix == "ddim8"
+    assert args.http == "127.0.0.1:8000" and args.max_sessions == 10000
+    assert Path(args.zenoh_config).name == "zenoh-client.json5"
+    for name in ("relocate-rnrdp.pt", "relocate-dp.pt"):  # the shipped checkpoints it names
+        assert (DEPLOY.parent / "checkpoints" / name).exists()
+
+
+def test_zenoh_file_serves_through_a_router(tmp_path):
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(DEPLOY / "zenoh-client.json5"))
+    assert conf.get_json("mode") == '"client"'
+    port = free_port()
+    code = (
+        "import sys, zenoh\n"
+        "c = zenoh.Config()\n"
+        "c.insert_json5('mode', '\"router\"')\n"
+        f"c.insert_json5('listen/endpoints', '[\"tcp/127.0.0.1:{port}\"]')\n"
+        "c.insert_json5('scouting/multicast/enabled', 'false')\n"
+        "s = zenoh.open(c)\n"
+        "print('up', flush=True)\n"
+        "sys.stdin.read()\n"
+    )
+    router = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert router.stdout.readline().strip() == "up"
+        ckpt = make_checkpoint(tmp_path / "t.pt", "rnrdp", obs_dim=5, action_dim=3, buffer_size=4)
+        ep = f"tcp/127.0.0.1:{port}"
+        srv = ServerProcess(
+            ["--ckpt", ckpt, "--no-http", "--zenoh", "--zenoh-config", str(DEPLOY / "zenoh-client.json5"),
+             "--zenoh-mode", "client", "--zenoh-connect", ep, "--torch-threads", "1"]
+        ).start()
+        try:
+            with PolicyClient(f"zenoh:{ep}", zenoh_mode="client", zenoh_config=str(DEPLOY / "zenoh-client.json5"), seed=1) as pc:
+                a = pc.act(np.zeros(5, np.float32))
+                assert a.shape == (3,) and pc.last_timing["nfe"] == 4
+        finally:
+            assert srv.stop() == 0, srv.log_tail()
+    finally:
+        router.stdin.close()
+        router.wait(10)
