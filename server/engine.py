@@ -318,7 +318,6 @@ class ModelRunner:
         return not nf[0] or left[0] <= 1
 
     def _run_inline(self, job: Job) -> None:
-        self._m_inline.inc()
         still: list[Job] = []
         try:
             with torch.inference_mode():
@@ -326,6 +325,7 @@ class ModelRunner:
                 if need:
                     still = self._step(need)
         finally:
+            self._m_inline.inc()
             with self._cond:
                 self._inline = False
                 self._handoff.extend(still)  # not expected: the worker finishes them
@@ -472,13 +472,13 @@ class ModelRunner:
                 j.session.state = None  # possibly half-updated: the session starts over
                 self._finish_error(j, ApiError("internal_error", f"forward failed: {type(e).__name__}: {e}"))
             return wait
-        self.forwards += 1
-        self._m_batch.observe(n)
-        self._m_forward.observe(t1 - t0)
-        self._m_nfe.inc(n)
         still = []
         for g, batch in zip(groups, batches):
             still += self._after_forward(g, batch, n)
+        self.forwards += 1  # after the replies: bookkeeping is off the critical path
+        self._m_batch.observe(n)
+        self._m_forward.observe(t1 - t0)
+        self._m_nfe.inc(n)
         return still + wait
 
     def _after_forward(self, todo: list[Job], batch, n: int) -> list[Job]:
@@ -526,7 +526,9 @@ class ModelRunner:
         s.busy = False  # before replying: the client may send its next act at once
 
     def _finish_act(self, jobs: list[Job], state) -> None:
-        """Pop the action of every job's session; ``state`` stacks them in order."""
+        """Pop the action of every job's session; ``state`` stacks them in order.  The
+        sessions get their states back before any is released (a reset or GET may come
+        in as soon as one is); the metrics wait until the replies are out."""
         try:
             actions = self.policy.pop_action(state).detach().to("cpu", torch.float32).numpy()
         except Exception as e:  # noqa: BLE001
@@ -535,9 +537,6 @@ class ModelRunner:
                 j.session.state = None
                 self._finish_error(j, ApiError("internal_error", f"pop_action failed: {type(e).__name__}: {e}"))
             return
-        if len(jobs) > 1:
-            for j, part in zip(jobs, state.split()):
-                j.session.state = part
         t = time.perf_counter()
         now_mono = time.monotonic()
         replies = []
@@ -546,8 +545,6 @@ class ModelRunner:
             step = s.step
             s.step += 1
             q, c = j.t_start - j.t_submit, t - j.t_start
-            self._m_queue.observe(q)
-            self._m_compute.observe(c)
             body = {
                 "session_id": s.id,
                 "model": self.name,
@@ -556,10 +553,16 @@ class ModelRunner:
                 "nfe": j.nfe,
                 "timing": {"queue_ms": q * 1e3, "compute_ms": c * 1e3, "batch": j.batch},
             }
-            self._release(j, now_mono)
             replies.append((j, body))
+        if len(jobs) > 1:
+            for j, part in zip(jobs, state.split()):
+                j.session.state = part
         for j, body in replies:
+            self._release(j, now_mono)
             self._reply(j, 200, body)
+        for j, body in replies:
+            self._m_queue.observe(body["timing"]["queue_ms"] / 1e3)
+            self._m_compute.observe(body["timing"]["compute_ms"] / 1e3)
 
     def _finish_prime(self, j: Job) -> None:
         t = time.perf_counter()
