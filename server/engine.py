@@ -295,40 +295,64 @@ class ModelRunner:
             self._seq += 1
             job.seq = self._seq
             now = time.perf_counter()
-            here = (
-                inline
-                and self.cfg.inline
-                and not (self._busy or self._inline or self._pending or self._handoff)
-                and self._at_most_one_forward(job)
-                and not self._coming_soon(now, now + self._wait_s())
-            )
-            if here:
+            here: int | None = None
+            if inline and self.cfg.inline and not (self._busy or self._inline or self._pending or self._handoff):
+                here = self._inline_forwards(job)
+                if here is not None and self._coming_soon(now, now + self._wait_s()):
+                    here = None
+            if here is not None:
                 self._inline = True
             else:
                 self._pending.append(job)
                 self._cond.notify()
-        if here:
-            self._run_inline(job)
+        if here is not None:
+            self._run_inline(job, here)
 
-    def _at_most_one_forward(self, job: Job) -> bool:
+    def _inline_forwards(self, job: Job) -> int | None:
+        """The forwards (0 or 1) an act needs if it may run inline, else ``None``."""
         st = job.session.state
         if job.kind != "act" or job.fresh or st is None:
-            return False
+            return None
         nf, _, left = _status(self.policy, st)
-        return not nf[0] or left[0] <= 1
+        if not nf[0]:
+            return 0
+        return 1 if left[0] <= 1 else None
 
-    def _run_inline(self, job: Job) -> None:
-        still: list[Job] = []
+    def _run_inline(self, job: Job, forwards: int) -> None:
+        """The single-session path, straight through: observe, at most one forward, reply."""
+        pol = self.policy
+        handoff = False
         try:
             with torch.inference_mode():
-                need = self._admit([job])
-                if need:
-                    still = self._step(need)
+                st = job.session.state
+                try:
+                    pol.observe(st, torch.from_numpy(job.obs[None]))
+                    t0 = job.t_start = time.perf_counter()
+                    if forwards:
+                        pol.forward(st)
+                        if self._delay:
+                            time.sleep(self._delay)
+                        self._fwd_s = time.perf_counter() - t0
+                        job.nfe, job.batch = 1, 1
+                    handoff = bool(pol.needs_forward(st)[0])  # not expected: the worker goes on
+                except Exception as e:  # noqa: BLE001 - keep serving everyone else
+                    log.exception("inline act failed on model %s", self.name)
+                    job.session.state = None
+                    self._finish_error(job, ApiError("internal_error", f"forward failed: {type(e).__name__}: {e}"))
+                    return
+                if not handoff:
+                    self._finish_act([job], st)
+                if forwards:
+                    self.forwards += 1
+                    self._m_batch.observe(1)
+                    self._m_forward.observe(self._fwd_s)
+                    self._m_nfe.inc(1)
         finally:
             self._m_inline.inc()
             with self._cond:
                 self._inline = False
-                self._handoff.extend(still)  # not expected: the worker finishes them
+                if handoff:
+                    self._handoff.append(job)
                 if self._pending or self._handoff:
                     self._cond.notify()
 

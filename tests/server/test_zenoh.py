@@ -72,6 +72,23 @@ def test_zenoh_episode_matches_inprocess(server, obs_seq, reference):
     assert 15 <= inline <= 19, inline
 
 
+def test_zenoh_dp_lone_session_pops_queued_actions_inline(server, obs_seq, reference):
+    """DP over Zenoh, one session: the re-planning act (8 NFEs) goes to the worker, the
+    7 acts that pop a queued action run inline; results equal the in-process policy."""
+    obs = obs_seq(16, seed=54)
+    inline0 = metric(server.http, "rnrdp_inline_acts_total", model="tinydp-dp-ddim8")
+    with PolicyClient(server.zenoh, model="tinydp-dp-ddim8", seed=55) as pc:
+        got, nfes = [], []
+        for o in obs:
+            got.append(pc.act(o))
+            nfes.append(pc.last_timing["nfe"])
+    want, want_nfe = reference("tinydp-dp-ddim8", 55, obs)
+    assert nfes == want_nfe
+    np.testing.assert_allclose(np.stack(got), want, **TOL)
+    inline = metric(server.http, "rnrdp_inline_acts_total", model="tinydp-dp-ddim8") - inline0
+    assert 10 <= inline <= nfes.count(0), (inline, nfes)
+
+
 def test_zenoh_no_inline_hands_every_act_to_the_worker(ckpts, obs_seq, reference):
     zport = free_port()
     srv = ServerProcess(
