@@ -148,6 +148,7 @@ class Job:
     remaining: int = 1  # estimated forwards left (scheduling only)
     batch: int = 0  # largest forward this job rode in
     seq: int = 0
+    by_worker: bool = False  # taken by the worker (counted in ModelRunner._open)
 
 
 STARVE_S = 0.5
@@ -193,6 +194,7 @@ class ModelRunner:
         self._recent: dict[str, Session] = {}  # sessions answered lately and not back yet
         self._handoff: list[Job] = []  # admitted by an inline run but still in flight
         self._busy = False  # the worker holds jobs (waiting for a batch or computing)
+        self._open = 0  # jobs the worker took and has not answered yet
         self._inline = False  # a transport thread is running a job inline
         self._fwd_s = 0.0  # wall time of the latest forward
         on_cpu = torch.device(model.policy.device).type == "cpu"
@@ -408,6 +410,11 @@ class ModelRunner:
             while self._pending and len(new) < cap:
                 new.append(self._pending.popleft())
             handed, self._handoff = self._handoff, []
+            for j in new:
+                j.by_worker = True
+            self._open += len(new) + len(handed)  # handed jobs were counted by no one
+            for j in handed:
+                j.by_worker = True
             return new, handed
 
     def _run(self) -> None:
@@ -547,6 +554,7 @@ class ModelRunner:
         s.t_done = time.perf_counter()
         with self._cond:  # an inline run and the worker both get here
             self._recent[s.id] = s
+            self._done_by_worker(j)
         s.busy = False  # before replying: the client may send its next act at once
 
     def _finish_act(self, jobs: list[Job], state) -> None:
@@ -596,7 +604,20 @@ class ModelRunner:
         body.update(nfe=j.nfe, timing={"queue_ms": (j.t_start - j.t_submit) * 1e3, "compute_ms": (t - j.t_start) * 1e3, "batch": j.batch})
         self._reply(j, 200, body)
 
+    def _done_by_worker(self, j: Job) -> None:
+        """Caller holds the lock.  When the worker answers its last open job it counts as
+        idle at once, before the reply goes out: a lone session's next act may then run
+        inline even if it arrives before the worker is back in ``_take`` (under load it
+        otherwise would not, and every later act would queue behind the worker too)."""
+        if j.by_worker:
+            j.by_worker = False
+            self._open -= 1
+            if self._open == 0 and not self._pending and not self._handoff:
+                self._busy = False
+
     def _finish_error(self, j: Job, err: ApiError) -> None:
+        with self._cond:
+            self._done_by_worker(j)
         s = j.session
         s.last_used = time.monotonic()
         s.busy = False
