@@ -149,6 +149,14 @@ class Policy(ABC, Generic[S]):
         are dropped from later forwards, exactly as a batching server does."""
         self.observe(state, obs)
         nfe = torch.zeros(state.batch_size, dtype=torch.long)
+        while True:  # while every row needs a forward (always so at B = 1): no split and re-stack
+            need = self.needs_forward(state)
+            if not bool(need.all()):
+                break
+            self.forward(state)
+            nfe += 1
+        if not bool(need.any()):
+            return self.pop_action(state), nfe
         parts = state.split()
         while True:
             todo = [i for i, p in enumerate(parts) if bool(self.needs_forward(p))]
