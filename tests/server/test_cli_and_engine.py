@@ -63,6 +63,11 @@ def test_cli_reports_bad_arguments(tmp_path, capsys):
     assert "no such checkpoint" in capsys.readouterr().err
     assert main(["--ckpt", "x.pt", "--no-http"]) == 2
     assert main(["--ckpt", "x.pt", "--http", "nonsense"]) == 2
+    capsys.readouterr()
+    assert main(["--ckpt", "x.pt", "--cpu-shards", "0", "--http", "127.0.0.1:0"]) == 2
+    assert "shards=0" in capsys.readouterr().err
+    assert main(["--ckpt", "x.pt", "--max-wait-frac", "1.5", "--http", "127.0.0.1:0"]) == 2
+    assert "max_wait_frac=1.5" in capsys.readouterr().err
     help_text = build_parser().format_help()
     for flag in ("--debug-forward-delay-ms", "--dp-samplers", "--zenoh-connect", "--zenoh-listen", "--session-ttl-s",
                  "--max-sessions", "--max-body-bytes", "--max-batch", "--max-wait-ms", "--max-wait-frac", "--no-inline",
