@@ -9,7 +9,8 @@ model; each worker iteration
    refuses a second one with 409), pushing each job's observation into its session;
 2. picks up to ``max_batch`` sessions that need a network evaluation -- one-NFE acts
    first, then laddering / DDPM sessions, oldest first -- stacks their states, runs
-   exactly one ``policy.forward`` and splits the result back;
+   exactly one ``policy.forward`` (on CPU cut into up to ``shards`` parallel
+   single-threaded shards of at least ``min_shard`` sessions) and splits the result back;
 3. answers every job whose session no longer needs a forward (its action is popped)
    right away; laddering sessions stay in flight for the next iterations.
 
@@ -22,7 +23,8 @@ A transport may offer a job for *inline* execution (Zenoh does): when the model 
 no other session is expected back within the wait, and the act needs at most one
 forward, the submitting thread runs it itself.  That saves two thread hand-offs
 (submit -> worker -> reply) on the latency-critical single-session path; the thread is
-held for at most one forward.  Everything else goes through the worker.
+held for at most one forward.  Everything else goes through the worker, which counts as
+idle from the moment it answers its last open job.
 
 A session's actions depend only on its seed and observations (counter-based noise), so
 neither batching nor the inline path changes results.
