@@ -94,6 +94,7 @@ class Session:
         "nfe_total",
         "t_done",
         "think",
+        "next_forwards",
     )
 
     def __init__(self, sid: str, runner: "ModelRunner", seed: int):
@@ -108,6 +109,7 @@ class Session:
         self.nfe_total = 0
         self.t_done: float | None = None  # perf_counter of the last reply (batching heuristic)
         self.think: float | None = None  # EMA of reply -> next request
+        self.next_forwards: int | None = None  # forwards the next act needs, when known (inline path)
 
     def summary(self) -> dict:
         st, pol = self.state, self.runner.model.policy
@@ -194,7 +196,6 @@ class ModelRunner:
         self._cond = threading.Condition(threading.Lock())
         self._pending: collections.deque[Job] = collections.deque()
         self._recent: dict[str, Session] = {}  # sessions answered lately and not back yet
-        self._handoff: list[Job] = []  # admitted by an inline run but still in flight
         self._busy = False  # the worker holds jobs (waiting for a batch or computing)
         self._open = 0  # jobs the worker took and has not answered yet
         self._inline = False  # a transport thread is running a job inline
@@ -300,7 +301,7 @@ class ModelRunner:
             job.seq = self._seq
             now = time.perf_counter()
             here: int | None = None
-            if inline and self.cfg.inline and not (self._busy or self._inline or self._pending or self._handoff):
+            if inline and self.cfg.inline and not (self._busy or self._inline or self._pending):
                 here = self._inline_forwards(job)
                 if here is not None and self._coming_soon(now, now + self._wait_s()):
                     here = None
@@ -314,18 +315,23 @@ class ModelRunner:
 
     def _inline_forwards(self, job: Job) -> int | None:
         """The forwards (0 or 1) an act needs if it may run inline, else ``None``."""
-        st = job.session.state
-        if job.kind != "act" or job.fresh or st is None:
+        s = job.session
+        if job.kind != "act" or job.fresh or s.state is None:
             return None
-        nf, _, left = _status(self.policy, st)
-        if not nf[0]:
-            return 0
-        return 1 if left[0] <= 1 else None
+        n = s.next_forwards
+        if n is None:
+            n = self._forwards_before_action(s.state)
+        return n if n <= 1 else None
+
+    def _forwards_before_action(self, state) -> int:
+        nf, _, left = _status(self.policy, state)
+        return left[0] if nf[0] else 0
 
     def _run_inline(self, job: Job, forwards: int) -> None:
-        """The single-session path, straight through: observe, at most one forward, reply."""
+        """The single-session path, straight through: observe, at most one forward, reply.
+        ``forwards`` comes from the session's status, so after it the action is ready (if
+        not, ``pop_action`` refuses and the act fails cleanly)."""
         pol = self.policy
-        handoff = False
         try:
             with torch.inference_mode():
                 st = job.session.state
@@ -338,14 +344,15 @@ class ModelRunner:
                             time.sleep(self._delay)
                         self._fwd_s = time.perf_counter() - t0
                         job.nfe, job.batch = 1, 1
-                    handoff = bool(pol.needs_forward(st)[0])  # not expected: the worker goes on
                 except Exception as e:  # noqa: BLE001 - keep serving everyone else
                     log.exception("inline act failed on model %s", self.name)
                     job.session.state = None
                     self._finish_error(job, ApiError("internal_error", f"forward failed: {type(e).__name__}: {e}"))
                     return
-                if not handoff:
-                    self._finish_act([job], st)
+                self._finish_act([job], st)
+                s = job.session
+                if s.state is st:  # off the critical path: what the session's next act will need
+                    s.next_forwards = self._forwards_before_action(st)
                 if forwards:
                     self.forwards += 1
                     self._m_batch.observe(1)
@@ -355,9 +362,7 @@ class ModelRunner:
             self._m_inline.inc()
             with self._cond:
                 self._inline = False
-                if handoff:
-                    self._handoff.append(job)
-                if self._pending or self._handoff:
+                if self._pending:
                     self._cond.notify()
 
     def _wait_s(self) -> float:
@@ -385,13 +390,13 @@ class ModelRunner:
             del self._recent[sid]
         return soon
 
-    def _take(self, have_inflight: bool) -> tuple[list[Job], list[Job]] | None:
-        """Block for work: (new jobs, jobs handed over by an inline run); ``None`` means stop."""
+    def _take(self, have_inflight: bool) -> list[Job] | None:
+        """Block for work; ``None`` means stop."""
         cfg = self.cfg
         with self._cond:
             if not have_inflight:
                 self._busy = False
-                while (self._inline or not (self._pending or self._handoff)) and not self._stopping:
+                while (self._inline or not self._pending) and not self._stopping:
                     self._cond.wait()
                 if self._stopping:
                     return None
@@ -411,13 +416,10 @@ class ModelRunner:
             new = []
             while self._pending and len(new) < cap:
                 new.append(self._pending.popleft())
-            handed, self._handoff = self._handoff, []
             for j in new:
                 j.by_worker = True
-            self._open += len(new) + len(handed)  # handed jobs were counted by no one
-            for j in handed:
-                j.by_worker = True
-            return new, handed
+            self._open += len(new)
+            return new
 
     def _run(self) -> None:
         with torch.inference_mode():
@@ -426,11 +428,9 @@ class ModelRunner:
             self._warm.set()
             inflight: list[Job] = []
             while True:
-                got = self._take(bool(inflight))
-                if got is None:
+                new = self._take(bool(inflight))
+                if new is None:
                     break
-                new, handed = got
-                inflight.extend(handed)
                 if new:
                     inflight.extend(self._admit(new))
                 if inflight:
@@ -554,6 +554,7 @@ class ModelRunner:
         s.nfe_total += j.nfe
         s.last_used = now_mono
         s.t_done = time.perf_counter()
+        s.next_forwards = None  # unknown until the inline path works it out
         with self._cond:  # an inline run and the worker both get here
             self._recent[s.id] = s
             self._done_by_worker(j)
@@ -614,7 +615,7 @@ class ModelRunner:
         if j.by_worker:
             j.by_worker = False
             self._open -= 1
-            if self._open == 0 and not self._pending and not self._handoff:
+            if self._open == 0 and not self._pending:
                 self._busy = False
 
     def _finish_error(self, j: Job, err: ApiError) -> None:
