@@ -43,7 +43,7 @@ import numpy as np
 
 from rnrdp_client import PolicyClient, wire
 from rnrdp_client.protocol import key_session
-from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint
+from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint, metric
 
 RELOCATE = dict(obs_dim=39, action_dim=30, buffer_size=84, down_dims=(64, 128, 256), step_embed_dim=64, task="Relocate")
 
@@ -539,18 +539,7 @@ def main(argv=None) -> int:
 
 
 def _batch_stats(url: str) -> dict:
-    import urllib.request
-
-    text = urllib.request.urlopen(f"{url}/metrics", timeout=5).read().decode()
-    out = {"sum": 0.0, "count": 0.0}
-    for line in text.splitlines():
-        if 'model="relocate"' not in line:
-            continue
-        if line.startswith("rnrdp_batch_size_sum"):
-            out["sum"] = float(line.rsplit(" ", 1)[1])
-        elif line.startswith("rnrdp_batch_size_count"):
-            out["count"] = float(line.rsplit(" ", 1)[1])
-    return out
+    return {k: metric(url, f"rnrdp_batch_size_{k}", model="relocate") for k in ("sum", "count")}
 
 
 def _metrics_batch(url: str) -> dict | None:

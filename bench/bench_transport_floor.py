@@ -19,7 +19,6 @@ dearer the wake-ups; the rnrdp overhead in ``bench_server.py`` sits on top of th
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import socket
 import statistics
@@ -28,6 +27,7 @@ import sys
 import time
 
 from rnrdp_server.testing import free_port
+from rnrdp_server.zenoh_transport import make_config
 
 REPLY = b"x" * 300  # about an act reply
 REQUEST = b"y" * 250  # about an act request
@@ -37,19 +37,6 @@ def _busy(seconds: float) -> None:
     t = time.perf_counter()
     while time.perf_counter() - t < seconds:
         pass
-
-
-def _zenoh_conf(listen: str | None = None, connect: str | None = None):
-    import zenoh
-
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        c.insert_json5("listen/endpoints", json.dumps([listen]))
-    if connect:
-        c.insert_json5("connect/endpoints", json.dumps([connect]))
-    return c
 
 
 def responder(kind: str, port: int, delay_s: float) -> None:
@@ -73,7 +60,7 @@ def responder(kind: str, port: int, delay_s: float) -> None:
         query.reply(query.key_expr, REPLY)
         query.drop()
 
-    session = zenoh.open(_zenoh_conf(listen=f"tcp/127.0.0.1:{port}"))
+    session = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False))
     q = session.declare_queryable("floor/**", cb)  # noqa: F841 - kept alive
     print("ready", flush=True)
     sys.stdin.read()  # until the requester is done
@@ -93,7 +80,7 @@ def requester(kind: str, port: int, delay_s: float, n: int, wait: str) -> float:
     else:
         import zenoh
 
-        session = zenoh.open(_zenoh_conf(connect=f"tcp/127.0.0.1:{port}"))
+        session = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False))
         time.sleep(0.5)  # routes
         q = session.declare_querier("floor/act", timeout=10, consolidation=zenoh.ConsolidationMode.NONE)
         for _ in range(n):

@@ -354,10 +354,7 @@ class ModelRunner:
                 if s.state is st:  # off the critical path: what the session's next act will need
                     s.next_forwards = self._forwards_before_action(st)
                 if forwards:
-                    self.forwards += 1
-                    self._m_batch.observe(1)
-                    self._m_forward.observe(self._fwd_s)
-                    self._m_nfe.inc(1)
+                    self._count_forward(1, self._fwd_s)
         finally:
             self._m_inline.inc()
             with self._cond:
@@ -508,11 +505,14 @@ class ModelRunner:
         still = []
         for g, batch in zip(groups, batches):
             still += self._after_forward(g, batch, n)
-        self.forwards += 1  # after the replies: bookkeeping is off the critical path
-        self._m_batch.observe(n)
-        self._m_forward.observe(t1 - t0)
-        self._m_nfe.inc(n)
+        self._count_forward(n, t1 - t0)  # after the replies: bookkeeping is off the critical path
         return still + wait
+
+    def _count_forward(self, n: int, seconds: float) -> None:
+        self.forwards += 1
+        self._m_batch.observe(n)
+        self._m_forward.observe(seconds)
+        self._m_nfe.inc(n)
 
     def _after_forward(self, todo: list[Job], batch, n: int) -> list[Job]:
         """Answer the jobs of one shard whose forward is done; returns those still in flight."""
@@ -772,9 +772,7 @@ class Engine:
             if obs is not None:
                 s.busy = True
         if obs is None:
-            body = s.summary()
-            body.update(nfe=0, timing={"queue_ms": 0.0, "compute_ms": 0.0, "batch": 0})
-            done(201, body)
+            done(201, _no_work_reply(s))
             return
         self._submit(s, Job("prime", s, obs, _with_status(done, 201)))
 
@@ -795,9 +793,7 @@ class Engine:
             else:
                 s.busy = True
         if obs is None:
-            body = s.summary()
-            body.update(nfe=0, timing={"queue_ms": 0.0, "compute_ms": 0.0, "batch": 0})
-            done(200, body)
+            done(200, _no_work_reply(s))
             return
         self._submit(s, Job("prime", s, obs, done, fresh=True))
 
@@ -905,6 +901,13 @@ def _malloc_trim() -> None:
             _trim_fn = False
     if _trim_fn:
         _trim_fn(0)
+
+
+def _no_work_reply(s: Session) -> dict:
+    """The reply of a create / reset that needed no forward."""
+    body = s.summary()
+    body.update(nfe=0, timing={"queue_ms": 0.0, "compute_ms": 0.0, "batch": 0})
+    return body
 
 
 def _with_status(done: Done, ok_status: int) -> Done:

@@ -161,3 +161,38 @@ def metric(http_base: str, name: str, **labels: str) -> float:
         if line.startswith(want + " "):
             return float(line.rsplit(" ", 1)[1])
     return 0.0
+
+
+class ZenohRouter:
+    """A Zenoh router in a subprocess, listening on ``endpoint`` (multicast scouting off);
+    a context manager."""
+
+    def __init__(self, port: int | None = None):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "ZenohRouter":
+        code = (
+            "import sys, zenoh\n"
+            "c = zenoh.Config()\n"
+            "c.insert_json5('mode', '\"router\"')\n"
+            f"c.insert_json5('listen/endpoints', '[\"{self.endpoint}\"]')\n"
+            "c.insert_json5('scouting/multicast/enabled', 'false')\n"
+            "s = zenoh.open(c)\n"
+            "print('up', flush=True)\n"
+            "sys.stdin.read()\n"
+        )
+        self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        if self.proc.stdout.readline().strip() != "up":
+            self.__exit__()
+            raise RuntimeError("the Zenoh router did not start")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()

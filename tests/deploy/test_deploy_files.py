@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import re
 import shlex
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +11,7 @@ import numpy as np
 from rnrdp_client import PolicyClient
 from rnrdp_server.cli import build_parser
 from rnrdp_server.config import parse_ckpt_spec
-from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint
+from rnrdp_server.testing import ServerProcess, ZenohRouter, make_checkpoint
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 
@@ -60,22 +58,9 @@ def test_zenoh_file_serves_through_a_router(tmp_path):
 
     conf = zenoh.Config.from_file(str(DEPLOY / "zenoh-client.json5"))
     assert conf.get_json("mode") == '"client"'
-    port = free_port()
-    code = (
-        "import sys, zenoh\n"
-        "c = zenoh.Config()\n"
-        "c.insert_json5('mode', '\"router\"')\n"
-        f"c.insert_json5('listen/endpoints', '[\"tcp/127.0.0.1:{port}\"]')\n"
-        "c.insert_json5('scouting/multicast/enabled', 'false')\n"
-        "s = zenoh.open(c)\n"
-        "print('up', flush=True)\n"
-        "sys.stdin.read()\n"
-    )
-    router = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    try:
-        assert router.stdout.readline().strip() == "up"
+    with ZenohRouter() as router:
         ckpt = make_checkpoint(tmp_path / "t.pt", "rnrdp", obs_dim=5, action_dim=3, buffer_size=4)
-        ep = f"tcp/127.0.0.1:{port}"
+        ep = router.endpoint
         srv = ServerProcess(
             ["--ckpt", ckpt, "--no-http", "--zenoh", "--zenoh-config", str(DEPLOY / "zenoh-client.json5"),
              "--zenoh-mode", "client", "--zenoh-connect", ep, "--torch-threads", "1"]
@@ -86,6 +71,3 @@ def test_zenoh_file_serves_through_a_router(tmp_path):
                 assert a.shape == (3,) and pc.last_timing["nfe"] == 4
         finally:
             assert srv.stop() == 0, srv.log_tail()
-    finally:
-        router.stdin.close()
-        router.wait(10)

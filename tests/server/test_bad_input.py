@@ -32,12 +32,17 @@ class Victim:
         self.i += 1
 
 
+def _watched(server, obs_seq, reference, seed: int):
+    obs = obs_seq(N, seed=seed)
+    want, _ = reference("tiny-rnrdp", seed, obs)
+    v = Victim(server.http, seed, obs, want)
+    v.check()
+    return v
+
+
 @pytest.fixture(scope="module")
 def victim(server, obs_seq, reference):
-    obs = obs_seq(N, seed=77)
-    want, _ = reference("tiny-rnrdp", 77, obs)
-    v = Victim(server.http, 77, obs, want)
-    v.check()
+    v = _watched(server, obs_seq, reference, 77)
     yield v
     v.pc.close()
 
@@ -45,10 +50,7 @@ def victim(server, obs_seq, reference):
 @pytest.fixture(scope="module")
 def target(server, obs_seq, reference):
     """A second session that receives the bad requests itself."""
-    obs = obs_seq(N, seed=78)
-    want, _ = reference("tiny-rnrdp", 78, obs)
-    v = Victim(server.http, 78, obs, want)
-    v.check()
+    v = _watched(server, obs_seq, reference, 78)
     yield v
     v.pc.close()
 

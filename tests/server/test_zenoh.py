@@ -3,8 +3,6 @@ through a router."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 import time
 
@@ -13,7 +11,7 @@ import pytest
 
 from rnrdp_client import BadRequest, ModelNotFound, PolicyClient, SessionLost, list_models, wire
 from rnrdp_client.protocol import key_create, key_healthz, key_models, key_session
-from rnrdp_server.testing import ServerProcess, free_port, metric
+from rnrdp_server.testing import ServerProcess, ZenohRouter, free_port, metric
 
 TOL = dict(rtol=1e-5, atol=1e-5)
 
@@ -183,21 +181,8 @@ def test_zenoh_errors(server, zs, obs_seq):
 
 def test_zenoh_client_mode_through_a_router(ckpts, obs_seq, reference):
     """Server and client both in client mode, connected only to a Zenoh router."""
-    port = free_port()
-    code = (
-        "import sys, time, zenoh\n"
-        "c = zenoh.Config()\n"
-        "c.insert_json5('mode', '\"router\"')\n"
-        f"c.insert_json5('listen/endpoints', '[\"tcp/127.0.0.1:{port}\"]')\n"
-        "c.insert_json5('scouting/multicast/enabled', 'false')\n"
-        "s = zenoh.open(c)\n"
-        "print('up', flush=True)\n"
-        "sys.stdin.read()\n"
-    )
-    router = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    try:
-        assert router.stdout.readline().strip() == "up"
-        ep = f"tcp/127.0.0.1:{port}"
+    with ZenohRouter() as router:
+        ep = router.endpoint
         srv = ServerProcess(
             ["--ckpt", ckpts["rnrdp"], "--no-http", "--zenoh", "--zenoh-mode", "client", "--zenoh-connect", ep,
              "--zenoh-no-multicast", "--torch-threads", "1"]
@@ -211,9 +196,6 @@ def test_zenoh_client_mode_through_a_router(ckpts, obs_seq, reference):
             np.testing.assert_allclose(np.stack(got), reference("tiny-rnrdp", 81, obs)[0], **TOL)
         finally:
             assert srv.stop() == 0, srv.log_tail()
-    finally:
-        router.stdin.close()
-        router.wait(10)
 
 
 def test_zenoh_unreachable_server_is_reported(obs_seq):
