@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rnrdp_client import PolicyClient, SessionBusy, SessionLost, wire
-from rnrdp_server.testing import ServerProcess
+from rnrdp_server.testing import ServerProcess, free_port
 
 TOL = dict(rtol=1e-5, atol=1e-5)
 DELAY_MS = 30
@@ -21,8 +21,10 @@ MAX_SESSIONS = 6
 
 @pytest.fixture(scope="module")
 def slow(ckpts):
+    zport = free_port()
     srv = ServerProcess(
         [
+            "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
             "--ckpt", f"relay={ckpts['rnrdp']}",
             "--ckpt", f"chunk={ckpts['dp']}:ddim8",
             "--http", "127.0.0.1:0",
@@ -33,6 +35,7 @@ def slow(ckpts):
             "--torch-threads", "1",
         ]
     ).start()
+    srv.zenoh = f"zenoh:tcp/127.0.0.1:{zport}"
     yield srv
     assert srv.stop() == 0, srv.log_tail()
     assert "TEST HOOK ACTIVE" in srv.log_tail(100_000)
@@ -167,3 +170,40 @@ def test_slow_forward_stalls_neither_healthz_nor_other_models(slow, raw_for):
     # the other model's worker did not wait for the relay model's forwards
     assert res["chunk"]["queue_ms"] < 100, res
     assert res["relay"]["nfe"] == 8 and res["chunk"]["nfe"] == 8
+
+
+def test_slow_forward_stalls_no_zenoh_query(slow):
+    """A slow forward stalls no Zenoh query either: /healthz sent over the same Zenoh
+    session as a laddering act (8 forwards x 30 ms) answers meanwhile."""
+    import zenoh
+
+    from rnrdp_client import list_models
+    from rnrdp_client.protocol import key_healthz, key_session
+    from rnrdp_server.zenoh_transport import make_config
+
+    list_models(slow.zenoh)  # routes up
+    zs = zenoh.open(make_config(connect=[slow.zenoh[len("zenoh:"):]], multicast_scouting=False))
+    res = {}
+
+    def first(key, msg=None):
+        for r in zs.get(key, payload=wire.encode(msg) if msg is not None else None, timeout=10):
+            return wire.decode((r.ok or r.err).payload.to_bytes())
+        raise AssertionError(f"no reply on {key}")
+
+    def ladder():
+        res["relay"] = first(key_session("relay", "zladder", "act"), {"obs": np.zeros(5, np.float32), "seed": 43})
+
+    try:
+        first(key_healthz())
+        t = threading.Thread(target=ladder)
+        t.start()
+        time.sleep(0.1)
+        t0 = time.perf_counter()
+        h = first(key_healthz())
+        dt = time.perf_counter() - t0
+        t.join(10)
+    finally:
+        zs.close()
+    assert h["status"] == "ok" and h["busy_sessions"] >= 1
+    assert dt < 0.15, f"/healthz over Zenoh took {dt * 1e3:.0f} ms during laddering"
+    assert res["relay"]["nfe"] == 8
