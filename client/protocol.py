@@ -42,15 +42,14 @@ Every error reply, on both transports, is ``{"error": {"status": int, "code": st
 
 from __future__ import annotations
 
-import re
+import string
 
 DEFAULT_PREFIX = "rnrdp"
 
 # Session ids and model names travel in URLs and key expressions: keep them to a safe set.
 ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
 NAME_PATTERN = r"^[A-Za-z0-9_.\-]{1,64}$"
-_ID_RE = re.compile(ID_PATTERN)
-_NAME_RE = re.compile(NAME_PATTERN)
+_SAFE_CHARS = string.ascii_letters + string.digits + "_.-"
 
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
 JSON_TYPES = ("application/json",)
@@ -80,12 +79,20 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
 LOST_CODES = ("unknown_session", "session_evicted")
 
 
+def _in_safe_set(s: object, max_len: int) -> bool:
+    # str.strip instead of the regex: a few times cheaper on the per-act path, and no "$"
+    # that would let a trailing newline through
+    return isinstance(s, str) and 0 < len(s) <= max_len and not s.strip(_SAFE_CHARS)
+
+
 def valid_id(s: object) -> bool:
-    return isinstance(s, str) and _ID_RE.match(s) is not None
+    """Whether ``s`` matches :data:`ID_PATTERN`."""
+    return _in_safe_set(s, 128)
 
 
 def valid_name(s: object) -> bool:
-    return isinstance(s, str) and _NAME_RE.match(s) is not None
+    """Whether ``s`` matches :data:`NAME_PATTERN`."""
+    return _in_safe_set(s, 64)
 
 
 def error_body(code: str, message: str, status: int | None = None) -> dict:

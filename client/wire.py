@@ -134,8 +134,18 @@ def _wire_dtype(dt: np.dtype) -> np.dtype:
     return ALLOWED_DTYPES[le]
 
 
+# Native little-endian whitelisted dtypes -> their wire string: the encoder's fast path.
+_WIRE_STR: dict[np.dtype, str] = {dt: dt.str for dt in ALLOWED_DTYPES.values()}
+_ND_KEYS = frozenset((NDARRAY_KEY, "dtype", "shape", "data"))
+
+
 def pack_ndarray(a: np.ndarray) -> dict[str, Any]:
     """The wire map of an ndarray (refuses non-numeric dtypes)."""
+    s = _WIRE_STR.get(a.dtype)
+    # Why a fast path: on the per-act path each numpy call costs tens of microseconds
+    # with caches cold after a forward; a whitelisted C-contiguous array needs none.
+    if s is not None and a.flags.c_contiguous and a.ndim <= MAX_NDIM:
+        return {NDARRAY_KEY: True, "dtype": s, "shape": list(a.shape), "data": a.tobytes()}
     dt = _wire_dtype(a.dtype)
     if a.ndim > MAX_NDIM:
         raise WireError(f"ndarray has {a.ndim} dimensions; at most {MAX_NDIM} are allowed")
@@ -147,9 +157,9 @@ def unpack_ndarray(m: dict[Any, Any], *, data_b64: bool = False) -> np.ndarray:
     """The ndarray of a wire map; raises :class:`WireError` on any rule broken."""
     if m.get(NDARRAY_KEY) is not True:
         raise WireError(f"ndarray map needs {NDARRAY_KEY!r}: true")
-    extra = set(m) - {NDARRAY_KEY, "dtype", "shape", "data"}
-    missing = {"dtype", "shape", "data"} - set(m)
-    if missing or extra:
+    if m.keys() != _ND_KEYS:
+        extra = set(m) - _ND_KEYS
+        missing = _ND_KEYS - set(m)
         raise WireError(
             f"ndarray map must have exactly the keys __ndarray__, dtype, shape, data"
             f"{'; missing ' + ', '.join(sorted(missing)) if missing else ''}"
@@ -178,7 +188,8 @@ def unpack_ndarray(m: dict[Any, Any], *, data_b64: bool = False) -> np.ndarray:
             f"ndarray data has {len(data)} bytes but shape {list(shape)} x itemsize {dt.itemsize} "
             f"needs {n * dt.itemsize}"
         )
-    return np.frombuffer(data, dtype=dt).reshape(tuple(shape))
+    a = np.frombuffer(data, dtype=dt)
+    return a if len(shape) == 1 else a.reshape(tuple(shape))
 
 
 # -- msgpack -------------------------------------------------------------------------------

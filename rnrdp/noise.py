@@ -41,6 +41,9 @@ def draw(seeds: Tensor, counters: Tensor, shape: tuple[int, ...]) -> Tensor:
     """One standard-normal tensor ``(B, *shape)`` on the CPU, row ``i`` from draw ``counters[i]``
     of stream ``seeds[i]``.  The caller advances its counters."""
     gen = _generator()
+    if len(seeds) == 1:  # a lone session (the per-act path): no scatter into a batch
+        gen.manual_seed(stream_seed(seeds.tolist()[0], counters.tolist()[0]))
+        return torch.randn((1, *shape), generator=gen)
     out = torch.empty((len(seeds), *shape), dtype=torch.float32)
     for i, (s, c) in enumerate(zip(seeds.tolist(), counters.tolist())):
         gen.manual_seed(stream_seed(s, c))

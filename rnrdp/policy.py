@@ -111,11 +111,14 @@ class Policy(ABC, Generic[S]):
         """Push the newest raw observation ``(B, C_o)``; the first one fills the whole window."""
         if obs.shape != (state.batch_size, self.cfg.obs_dim):
             raise ValueError(f"obs must have shape {(state.batch_size, self.cfg.obs_dim)}, got {tuple(obs.shape)}")
-        o = self.obs_normalizer.normalize(obs.to(self.device, torch.float32))
-        first = ~state.has_obs
-        shifted = torch.cat([state.obs[:, 1:], o[:, None]], dim=1)
-        filled = o[:, None].expand_as(state.obs)
-        state.obs = torch.where(first[:, None, None], filled, shifted)
+        if obs.dtype != torch.float32 or obs.device != self.device:
+            obs = obs.to(self.device, torch.float32)
+        o = self.obs_normalizer.normalize(obs)[:, None]  # (B, 1, C_o)
+        if state.obs.shape[1] == 1:
+            state.obs = o
+        else:  # a session's first observation fills its whole window (where broadcasts o)
+            shifted = torch.cat([state.obs[:, 1:], o], dim=1)
+            state.obs = torch.where(state.has_obs[:, None, None], shifted, o)
         state.has_obs = torch.ones_like(state.has_obs)
 
     def pop_action(self, state: S) -> Tensor:

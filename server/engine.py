@@ -565,7 +565,10 @@ class ModelRunner:
         sessions get their states back before any is released (a reset or GET may come
         in as soon as one is); the metrics wait until the replies are out."""
         try:
-            actions = self.policy.pop_action(state).detach().to("cpu", torch.float32).numpy()
+            a = self.policy.pop_action(state)
+            if a.device.type != "cpu" or a.dtype != torch.float32:
+                a = a.to("cpu", torch.float32)
+            actions = a.numpy()  # a fresh tensor: its rows go out as they are, uncopied
         except Exception as e:  # noqa: BLE001
             log.exception("pop_action failed on model %s", self.name)
             for j in jobs:
@@ -583,7 +586,7 @@ class ModelRunner:
             body = {
                 "session_id": s.id,
                 "model": self.name,
-                "action": actions[i].copy(),
+                "action": actions[i],
                 "step": step,
                 "nfe": j.nfe,
                 "timing": {"queue_ms": q * 1e3, "compute_ms": c * 1e3, "batch": j.batch},

@@ -6,6 +6,7 @@ Nothing here touches a session: a refused request changes no state.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from typing import Any
 
 import numpy as np
@@ -14,6 +15,7 @@ from rnrdp_server.errors import ApiError
 
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 _NUMERIC = set("biuf")
+_F32 = np.dtype(np.float32)
 
 ACT_FIELDS = {"obs", "model", "seed", "create"}
 CREATE_FIELDS = {"obs", "model", "seed", "session_id"}
@@ -113,6 +115,13 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
             if k != "state" and not isinstance(v, (np.ndarray, list)):
                 raise ApiError("invalid_obs", f"obs[{k!r}] must be an array, got {type(v).__name__}")
         return check_obs(obs["state"], obs_dim)
+    if type(obs) is np.ndarray and obs.dtype == _F32 and obs.shape == (obs_dim,):
+        # The per-act fast path (what every client sends): two cheap numpy calls instead
+        # of several ufuncs, each of which costs tens of microseconds with caches cold
+        # after a forward.  The (double) sum of float32 values cannot overflow, so it is
+        # finite exactly when every element is.
+        if math.isfinite(sum(obs.tolist())):
+            return obs.copy()  # writable: the decoded array is a view on the message bytes
     if isinstance(obs, np.ndarray):
         a = obs
     elif isinstance(obs, list):

@@ -77,6 +77,7 @@ BAD_BODIES = [
     ("ragged obs", wire.encode({"obs": [[1.0], [1.0, 2.0]]}), 422, "invalid_obs"),
     ("NaN obs", wire.encode({"obs": np.array([0, np.nan, 0, 0, 0], np.float32)}), 422, "invalid_obs"),
     ("Inf obs", wire.encode({"obs": np.array([0, 0, np.inf, 0, 0], np.float64)}), 422, "invalid_obs"),
+    ("+Inf and -Inf float32 obs", wire.encode({"obs": np.array([0, np.inf, -np.inf, 0, 0], np.float32)}), 422, "invalid_obs"),
     ("float64 beyond float32", wire.encode({"obs": np.array([0, 0, 0, 0, 1e300])}), 422, "invalid_obs"),
     ("obs map without state", wire.encode({"obs": {"rgb": np.zeros((2, 2), np.uint8)}}), 422, "invalid_obs"),
     ("object dtype", raw_msgpack({"obs": {"__ndarray__": True, "dtype": "|O", "shape": [5], "data": b"\0" * 40}}), 400, "malformed_body"),
@@ -163,7 +164,7 @@ def test_unsupported_media_type(raw, victim, code_of):
     victim.check()
 
 
-@pytest.mark.parametrize("sid", ["a b", "x" * 129, "semi;colon", "star*"])
+@pytest.mark.parametrize("sid", ["a b", "x" * 129, "semi;colon", "star*", "trailing-newline\n", "caf\u00e9"])
 def test_invalid_session_ids(raw, victim, code_of, sid):
     from urllib.parse import quote
 
