@@ -18,12 +18,20 @@ Server strings: ``http://HOST:PORT`` (or https), ``zenoh`` (Zenoh defaults: peer
 multicast scouting) and ``zenoh:ENDPOINT[,ENDPOINT...]`` (connect there, scouting off),
 e.g. ``zenoh:tcp/127.0.0.1:7447``; ``zenoh_mode="client"`` talks through a router.
 
-``wait`` says how the calling thread waits for a reply: ``"block"`` (the default) sleeps
-in the kernel; ``"spin"`` polls, yielding the core to any other runnable thread between
-polls.  Spinning keeps the CPU awake, so the reply is seen a wake-up sooner (about
-0.1-0.2 ms on a virtual machine, where waking an idle vCPU is slow) at the price of one
-busy core for the length of every call.  Use it on a control computer with a core to
-spare; never with many clients on a few cores.
+``wait`` says how the calling thread waits for a reply:
+
+* ``"auto"`` (the default) polls for the first 50 ms of a call (``AUTO_SPIN_S``), then
+  sleeps in the kernel.  At most one call per spare core polls at once (a process on
+  ``n`` usable cores lets ``n - 1`` calls poll; the others, and every call on one
+  core, sleep at once).
+* ``"spin"`` polls for the whole call, whatever else the process does.
+* ``"block"`` always sleeps in the kernel.
+
+Polling yields the core to any other runnable thread between polls.  It keeps the CPU
+awake, so the reply is seen a wake-up sooner (0.1-0.2 ms on a virtual machine, where
+waking an idle vCPU is slow) at the price of a busy core while the call lasts: with
+RNR-DP that is the server's forward time, most of every control period.  Pass
+``wait="block"`` where that core is wanted for something else.
 """
 
 from __future__ import annotations
@@ -54,13 +62,51 @@ from rnrdp_client.protocol import DEFAULT_PREFIX, key_create, key_healthz, key_m
 
 __all__ = ["PolicyClient", "list_models", "connect"]
 
-WAITS = ("block", "spin")
+WAITS = ("auto", "spin", "block")
+AUTO_SPIN_S = 0.05  # "auto" polls this long, then sleeps (a DP re-plan may take far longer)
 
 
 def _check_wait(wait: str) -> str:
     if wait not in WAITS:
         raise ValueError(f"wait must be one of {WAITS}, got {wait!r}")
     return wait
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+# Process-wide: "auto" calls poll only while a core is left for everything else.
+_SPIN_SLOTS = threading.BoundedSemaphore(max(1, _usable_cores() - 1))
+_SPIN_ALLOWED = _usable_cores() > 1
+
+
+class _Poll:
+    """How one call waits: ``seconds`` of polling (0: sleep at once), then sleeping.  As
+    a context manager it holds an "auto" call's spin slot for the call."""
+
+    __slots__ = ("seconds", "_slot")
+
+    def __init__(self, wait: str, timeout_s: float):
+        self._slot = False
+        if wait == "spin":
+            self.seconds = timeout_s
+        elif wait == "auto" and _SPIN_ALLOWED and _SPIN_SLOTS.acquire(blocking=False):
+            self._slot = True
+            self.seconds = min(AUTO_SPIN_S, timeout_s)
+        else:
+            self.seconds = 0.0
+
+    def __enter__(self) -> "_Poll":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._slot:
+            self._slot = False
+            _SPIN_SLOTS.release()
 
 
 # -- transports ----------------------------------------------------------------------------
@@ -85,7 +131,7 @@ class HttpTransport:
 
     _HEADERS = {"Content-Type": wire.MSGPACK, "Accept": wire.MSGPACK}
 
-    def __init__(self, url: str, timeout_s: float, wait: str = "block"):
+    def __init__(self, url: str, timeout_s: float, wait: str = "auto"):
         u = urlsplit(url)
         if u.scheme not in ("http", "https") or not u.hostname:
             raise ValueError(f"not an HTTP server URL: {url!r}")
@@ -96,7 +142,7 @@ class HttpTransport:
         self.base = u.path.rstrip("/")
         self.timeout_s = timeout_s
         # TLS may hold decrypted bytes the socket no longer shows as readable: no polling there
-        self.spin = _check_wait(wait) == "spin" and not self.https
+        self.wait = "block" if self.https else _check_wait(wait)
         self._conn: http.client.HTTPConnection | None = None
 
     def _new_conn(self) -> http.client.HTTPConnection:
@@ -144,8 +190,10 @@ class HttpTransport:
                     if early is None:
                         raise
                     return early
-                if self.spin:
-                    _spin_until_readable(conn.sock, self.timeout_s)
+                if self.wait != "block":
+                    with _Poll(self.wait, self.timeout_s) as poll:
+                        if poll.seconds and not _poll_readable(conn.sock, poll.seconds) and self.wait == "spin":
+                            raise socket.timeout("timed out")
                 resp = conn.getresponse()
                 data = resp.read()
                 if resp.will_close:
@@ -207,28 +255,33 @@ class HttpTransport:
         self._drop()
 
 
-def _spin_until_readable(sock: socket.socket, timeout_s: float) -> None:
-    """Poll until ``sock`` has bytes; ``socket.timeout`` after ``timeout_s``, like a blocking read."""
-    deadline = time.monotonic() + timeout_s
+def _poll_readable(sock: socket.socket, seconds: float) -> bool:
+    """Poll up to ``seconds`` for bytes on ``sock``; whether they came."""
+    deadline = time.perf_counter() + seconds
     fd = sock.fileno()
     while not select.select((fd,), (), (), 0)[0]:
-        if time.monotonic() > deadline:
-            raise socket.timeout("timed out")
+        if time.perf_counter() > deadline:
+            return False
         os.sched_yield()
+    return True
 
 
-def _spin_replies(handler, zerror: type):
-    """The replies of a Zenoh query, polled instead of waited for; ends when the
-    query is finalised (its last reply, or its timeout)."""
+def _polled_replies(handler, zerror: type, seconds: float):
+    """The replies of a Zenoh query: polled for up to ``seconds``, then waited for; ends
+    when the query is finalised (its last reply, or its timeout)."""
+    deadline = time.perf_counter() + seconds
     while True:
         try:
             r = handler.try_recv()
         except zerror:  # empty and closed
             return
-        if r is None:
+        if r is not None:
+            yield r
+        elif time.perf_counter() > deadline:
+            break
+        else:
             os.sched_yield()
-            continue
-        yield r
+    yield from handler
 
 
 class ZenohTransport:
@@ -242,14 +295,14 @@ class ZenohTransport:
         prefix: str = DEFAULT_PREFIX,
         multicast_scouting: bool | None = None,
         config_file: str | None = None,
-        wait: str = "block",
+        wait: str = "auto",
     ):
         import json
 
         import zenoh
 
         self._zenoh = zenoh
-        self.spin = _check_wait(wait) == "spin"
+        self.wait = _check_wait(wait)
         self.timeout_s = timeout_s
         self.prefix = prefix.strip("/")
         self.url = "zenoh:" + ",".join(endpoints) if endpoints else "zenoh"
@@ -305,9 +358,10 @@ class ZenohTransport:
                 replies = self.session.get(key, payload=payload, timeout=self.timeout_s, consolidation=self._no_consolidation)
         except Exception as e:  # noqa: BLE001
             raise ServerUnavailable(self.url, f"{key}: {e}") from None
-        if self.spin:
-            replies = _spin_replies(replies, self._zenoh.ZError)
-        return self._first_reply(replies, key)
+        if self.wait == "block":
+            return self._first_reply(replies, key)
+        with _Poll(self.wait, self.timeout_s + 1.0) as poll:  # the query's own timeout ends a "spin" wait
+            return self._first_reply(_polled_replies(replies, self._zenoh.ZError, poll.seconds), key)
 
     def _close_queriers(self) -> None:
         for q in self._queriers.values():
@@ -366,7 +420,7 @@ class ZenohTransport:
             pass
 
 
-def connect(server: str, timeout_s: float = 10.0, wait: str = "block", **zenoh_kw: Any):
+def connect(server: str, timeout_s: float = 10.0, wait: str = "auto", **zenoh_kw: Any):
     """The transport for a server string (see the module docstring)."""
     if server.startswith(("http://", "https://")):
         return HttpTransport(server, timeout_s, wait)
@@ -429,7 +483,7 @@ class PolicyClient:
     ``metadata`` is the model's ``/models`` entry, fetched when the client is made.
     ``last_timing`` after every act: ``rtt_ms`` (client round trip), ``queue_ms`` and
     ``compute_ms`` (server), ``server_ms``, ``nfe``, ``step``, ``batch``.
-    ``wait="spin"`` polls for replies instead of sleeping (see the module docstring).
+    ``wait`` is ``"auto"`` (poll, then sleep), ``"spin"`` or ``"block"`` (see the module docstring).
     With ``auto_recover=True`` a lost session (evicted, or the server restarted) is
     created again and re-laddered on the current observation; ``recoveries`` counts it.
     """
@@ -443,7 +497,7 @@ class PolicyClient:
         timeout_s: float = 10.0,
         auto_recover: bool = False,
         *,
-        wait: str = "block",
+        wait: str = "auto",
         delete_on_close: bool = True,
         zenoh_mode: str | None = None,
         zenoh_prefix: str | None = None,

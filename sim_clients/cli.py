@@ -42,8 +42,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="override the episode length (quick runs)")
     p.add_argument("--control-mode", default=None, help="override the env's control mode (ManiSkill)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
-    p.add_argument("--wait", choices=("block", "spin"), default="block",
-                   help="how the client waits for a reply: block (default) or spin (a wake-up sooner, one busy core per session)")
+    p.add_argument("--wait", choices=("auto", "spin", "block"), default="auto",
+                   help="how the client waits for a reply: auto (default: poll up to 50 ms while a core is spare, then sleep), "
+                        "spin (always poll: one busy core per waiting session) or block (always sleep)")
     p.add_argument("--out", default=None, help="output folder (default runs/client/ENV-MODEL-TRANSPORT-MODE-TIME)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

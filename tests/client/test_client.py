@@ -58,7 +58,7 @@ def test_client_works_with_torch_blocked(server):
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
 
 
-@pytest.mark.parametrize("wait", ["block", "spin"])
+@pytest.mark.parametrize("wait", ["auto", "spin", "block"])
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_contract(server, transport, wait, obs_seq, reference):
     url = server.http if transport == "http" else server.zenoh
@@ -140,7 +140,7 @@ def test_server_unavailable_names_the_url():
         list_models(url)
 
 
-@pytest.mark.parametrize("wait", ["block", "spin"])
+@pytest.mark.parametrize("wait", ["auto", "spin", "block"])
 def test_timeout_is_server_unavailable(wait):
     """A server that accepts but never answers: ServerUnavailable after timeout_s."""
     import socket
@@ -202,3 +202,57 @@ def test_recovery_after_server_restart(ckpt, make_server, server_args, transport
 def test_public_names():
     for name in ("PolicyClient", "list_models", "ServerUnavailable", "SessionLost", "BadRequest", "ModelNotFound"):
         assert hasattr(rnrdp_client, name)
+
+
+@pytest.fixture(scope="module")
+def slow_server(ckpt, make_server, server_args):
+    """Every forward takes 400 ms more: a call waits that long for its reply."""
+    zport = free_port()
+    srv = make_server(server_args(ckpt, 0, zport, extra=["--init", "noise", "--debug-forward-delay-ms", "400"]))
+    srv.zenoh = f"zenoh:tcp/127.0.0.1:{zport}"
+    return srv
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_wait_modes_cpu_cost(slow_server, transport, obs_seq):
+    """CPU burnt by one 400 ms act: "block" sleeps, "auto" polls for AUTO_SPIN_S only,
+    "spin" polls for the whole call (the contrast shows the measurement sees polling)."""
+    from rnrdp_client.client import AUTO_SPIN_S, _usable_cores
+
+    url = slow_server.http if transport == "http" else slow_server.zenoh
+    o = obs_seq(1)[0]
+    cpu = {}
+    for wait in ("block", "auto", "spin"):
+        with PolicyClient(url, seed=1, timeout_s=10.0, wait=wait) as pc:
+            pc.create()
+            c0, t0 = time.process_time(), time.perf_counter()
+            pc.act(o)
+            cpu[wait], wall = time.process_time() - c0, time.perf_counter() - t0
+            assert wall >= 0.4, wall
+    assert cpu["block"] < 0.05, cpu
+    if _usable_cores() > 1:
+        assert cpu["auto"] < AUTO_SPIN_S + 0.06, cpu
+        assert cpu["spin"] > 0.2, cpu
+    else:  # one core: "auto" never polls
+        assert cpu["auto"] < 0.05, cpu
+
+
+def test_auto_polls_on_spare_cores_only():
+    """At most usable cores - 1 "auto" calls poll at once; the next one sleeps at once."""
+    from rnrdp_client.client import AUTO_SPIN_S, _Poll, _usable_cores
+
+    held = []
+    try:
+        for _ in range(max(0, _usable_cores() - 1)):
+            p = _Poll("auto", 10.0).__enter__()
+            assert p.seconds == AUTO_SPIN_S
+            held.append(p)
+        assert _Poll("auto", 10.0).seconds == 0.0
+        assert _Poll("spin", 10.0).seconds == 10.0  # asked for explicitly: not rationed
+        assert _Poll("block", 10.0).seconds == 0.0
+    finally:
+        for p in held:
+            p.__exit__(None, None, None)
+    if _usable_cores() > 1:
+        with _Poll("auto", 10.0) as p:  # the slots came back
+            assert p.seconds == AUTO_SPIN_S
