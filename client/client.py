@@ -1,8 +1,8 @@
 """``PolicyClient``: one control session on an rnrdp policy server, over HTTP or Zenoh.
 
-Needs numpy and msgpack (plus zenoh for Zenoh servers) -- never torch.  HTTP uses the
-standard library's ``http.client`` with a kept-alive connection: on loopback it costs
-about a third of a generic HTTP client per request.
+Needs numpy and msgpack (plus zenoh for Zenoh servers) -- never torch.  HTTP goes over
+one kept-alive connection with the lean HTTP/1.1 of :mod:`rnrdp_client.http11` (about
+0.13 ms less per request than ``http.client``, which is used for https only).
 
 ::
 
@@ -58,6 +58,7 @@ from rnrdp_client.errors import (
     SessionLost,
     from_reply,
 )
+from rnrdp_client.http11 import ConnectionClosed, Http11Connection, Response
 from rnrdp_client.protocol import DEFAULT_PREFIX, key_create, key_healthz, key_models, key_session, valid_id
 
 __all__ = ["PolicyClient", "list_models", "connect"]
@@ -126,6 +127,38 @@ def _error_of(status: int, data: bytes, ctype: str | None, url: str) -> ServerRe
     return from_reply(status, None, f"HTTP {status}: {text}", url)
 
 
+class _TlsConnection:
+    """``http.client`` over TLS behind the interface of :class:`Http11Connection`."""
+
+    def __init__(self, host: str, port: int, timeout_s: float):
+        self._c = http.client.HTTPSConnection(host, port, timeout=timeout_s)
+        self._c.connect()
+        try:
+            self._c.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError:
+            pass
+
+    @property
+    def sock(self):
+        return self._c.sock
+
+    def send(self, method: str, target: str, body: bytes | None, headers: dict[str, str]) -> None:
+        self._c.request(method, target, body=body, headers=headers)
+
+    def read_response(self, method: str) -> Response:
+        if self._c.sock is None:
+            raise ConnectionClosed("the connection is closed")
+        r = self._c.getresponse()
+        body = r.read()
+        return Response(r.status, {k.lower(): v for k, v in r.getheaders()}, body, bool(r.will_close))
+
+    def close(self) -> None:
+        try:
+            self._c.close()
+        except OSError:
+            pass
+
+
 class HttpTransport:
     """Requests over one kept-alive HTTP/1.1 connection (reconnects when it drops)."""
 
@@ -143,24 +176,16 @@ class HttpTransport:
         self.timeout_s = timeout_s
         # TLS may hold decrypted bytes the socket no longer shows as readable: no polling there
         self.wait = "block" if self.https else _check_wait(wait)
-        self._conn: http.client.HTTPConnection | None = None
+        self._conn: Http11Connection | _TlsConnection | None = None
 
-    def _new_conn(self) -> http.client.HTTPConnection:
-        cls = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
-        conn = cls(self.host, self.port, timeout=self.timeout_s)
-        conn.connect()
-        try:
-            conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        except OSError:
-            pass
-        return conn
+    def _new_conn(self):
+        if not self.https:
+            return Http11Connection(self.host, self.port, self.timeout_s)
+        return _TlsConnection(self.host, self.port, self.timeout_s)
 
     def _drop(self) -> None:
         if self._conn is not None:
-            try:
-                self._conn.close()
-            except OSError:
-                pass
+            self._conn.close()
             self._conn = None
 
     def request(self, method: str, path: str, msg: Any = None) -> Any:
@@ -183,7 +208,7 @@ class HttpTransport:
                     self._conn = self._new_conn()
                 conn = self._conn
                 try:
-                    conn.request(method, self.base + path, body=body, headers=self._HEADERS)
+                    conn.send(method, self.base + path, body, self._HEADERS)
                 except (BrokenPipeError, ConnectionResetError):
                     # the server may have refused the body early (413) and closed: read its reply
                     early = self._early_reply(conn, method)
@@ -194,18 +219,18 @@ class HttpTransport:
                     with _Poll(self.wait, self.timeout_s) as poll:
                         if poll.seconds and not _poll_readable(conn.sock, poll.seconds) and self.wait == "spin":
                             raise socket.timeout("timed out")
-                resp = conn.getresponse()
-                data = resp.read()
+                resp = conn.read_response(method)
                 if resp.will_close:
                     self._drop()
-                return resp.status, data, resp.getheader("content-type")
+                return resp.status, resp.body, resp.header("content-type")
             except ConnectionRefusedError:
                 self._drop()
                 raise ServerUnavailable(self.url, "connection refused") from None
             except socket.timeout:
                 self._drop()
                 raise ServerUnavailable(self.url, f"no reply within {self.timeout_s:g} s") from None
-            except (http.client.RemoteDisconnected, BrokenPipeError, ConnectionResetError, ConnectionAbortedError) as e:
+            except (ConnectionClosed, http.client.RemoteDisconnected, BrokenPipeError, ConnectionResetError,
+                    ConnectionAbortedError) as e:
                 # a kept-alive connection the server closed meanwhile: one retry on a new one
                 self._drop()
                 if reused and attempt == 0:
@@ -218,16 +243,12 @@ class HttpTransport:
 
     def _early_reply(self, conn, method: str):
         try:
-            if conn.sock is None:
-                return None
-            resp = http.client.HTTPResponse(conn.sock, method=method)
-            resp.begin()
-            data = resp.read()
+            resp = conn.read_response(method)
         except (OSError, http.client.HTTPException):
             return None
         finally:
             self._drop()
-        return resp.status, data, resp.getheader("content-type")
+        return resp.status, resp.body, resp.header("content-type")
 
     # API
     def models(self) -> list[dict]:
