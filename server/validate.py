@@ -22,7 +22,7 @@ CREATE_FIELDS = {"obs", "model", "seed", "session_id"}
 RESET_FIELDS = {"obs", "seed"}
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: a frozen dataclass's __init__ is several times slower, on every act
 class ActRequest:
     obs: Any
     model: str | None = None

@@ -213,6 +213,5 @@ def _with_model(msg: Any, model: str) -> Any:
         given = msg.get("model")
         if given is not None and given != model:
             raise ApiError("invalid_request", f"payload names model {given!r} but the key names {model!r}")
-        msg = dict(msg)
-        msg["model"] = model
+        msg["model"] = model  # the freshly decoded message is ours: no copy
     return msg
