@@ -9,7 +9,7 @@ down dims 64-128-256, random weights)::
 
 1. **Transport overhead** = median over iterations of (client-measured act latency
    (``PolicyClient``) - the in-process relay step (``policy.act`` on a B = 1 state, one
-   intra-op thread, as the server runs it) of the same iteration).  Each iteration runs a
+   intra-op thread, as the server runs it, in a process of its own) of the same iteration).  Each iteration runs a
    short block of in-process steps and of acts per side, in rotating order, so background
    load hits the pair alike.  Sides: HTTP and Zenoh, each with the client's default
    ``wait="auto"`` (poll, then sleep) and with ``wait="block"`` (sleep at once).  Targets:
@@ -35,6 +35,7 @@ import argparse
 import asyncio
 import json
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -64,6 +65,55 @@ def rss_kb(pid: int) -> int:
 SIDES = ("http", "zenoh", "http-block", "zenoh-block")  # the client's default wait ("auto"), then "block"
 
 
+class StepProcess:
+    """The in-process reference in a process of its own: a user's process running the policy
+    itself, with no transport in it.  (Measured inside the load generator instead, which
+    holds the benchmark's Zenoh sessions and HTTP connections, the Relocate-sized step came
+    out 0.3-0.8 ms slower than in the server, which flattered every overhead.)"""
+
+    def __init__(self, ckpt_path: str, pool_path: str):
+        self.proc = subprocess.Popen(
+            [sys.executable, __file__, "--_step", ckpt_path, pool_path],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )
+        if self.proc.stdout.readline().strip() != "ready":
+            raise SystemExit("the in-process reference failed to start")
+
+    def block(self, start: int, n: int) -> list[float]:
+        """``n`` relay steps (ms) on observations ``start, start + 1, ...`` of the pool."""
+        self.proc.stdin.write(f"{start} {n}\n")
+        self.proc.stdin.flush()
+        return [float(x) for x in self.proc.stdout.readline().split()]
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait(10)
+
+
+def step_process_main(ckpt_path: str, pool_path: str) -> int:
+    import torch
+
+    from rnrdp.checkpoint import load_policy
+
+    torch.set_num_threads(1)  # as the server runs a one-session forward
+    policy = load_policy(ckpt_path)
+    pool = np.load(pool_path, allow_pickle=False)
+    st = policy.new_state(12345)
+    with torch.inference_mode():
+        policy.act(st, torch.from_numpy(pool[0][None]))  # ladder
+        print("ready", flush=True)
+        for line in sys.stdin:
+            start, n = map(int, line.split())
+            ts = []
+            for j in range(n):
+                o = torch.from_numpy(pool[(start + j) % len(pool)][None])
+                t = time.perf_counter()
+                policy.act(st, o)
+                ts.append((time.perf_counter() - t) * 1e3)
+            print(" ".join(f"{x:.6f}" for x in ts), flush=True)
+    return 0
+
+
 def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool, block: int = 6) -> dict:
     """``iters`` iterations, each one block of ``block`` in-process relay steps and one
     block of acts per side (HTTP and Zenoh, each with ``wait="auto"`` and ``wait="block"``),
@@ -72,11 +122,16 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
     see the same background load, which on a shared virtual machine swings the step time
     itself by 50% within seconds.  Blocks (not single acts) so that in-process and server
     forwards run equally often on caches warm with their own weights; the first act of
-    every block is dropped."""
+    every block is dropped.  The in-process steps run in a process of their own
+    (:class:`StepProcess`); the same step in this load-generating process ("lg") is
+    reported beside it."""
     import torch
 
     from rnrdp.checkpoint import load_policy
 
+    pool_path = str(Path(ckpt_path).with_suffix(".obs.npy"))
+    np.save(pool_path, np.stack(obs_pool))
+    ref = StepProcess(ckpt_path, pool_path)
     policy = load_policy(ckpt_path)
     st = policy.new_state(12345)
     clients = {
@@ -84,7 +139,7 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
                            wait="block" if side.endswith("block") else "auto")
         for k, side in enumerate(SIDES)
     }
-    names = ("ip", *SIDES)
+    names = ("ip", "lg", *SIDES)
     rec: dict[str, list] = {k: [] for k in names}
     parts: dict[str, dict[str, list]] = {side: {"compute": [], "queue": [], "diff": [], "wire": []} for side in SIDES}
     threads = torch.get_num_threads()
@@ -99,10 +154,13 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
                 got: dict[str, list] = {}
                 for k in range(len(names)):
                     side = names[(i + k) % len(names)]
+                    if side == "ip":
+                        got[side] = ref.block(i * block, block)
+                        continue
                     ts = got[side] = []
                     for j in range(block):
                         o = obs_pool[(i * block + j) % len(obs_pool)]
-                        if side == "ip":
+                        if side == "lg":
                             ot = torch.from_numpy(o[None])
                             t = time.perf_counter()
                             policy.act(st, ot)
@@ -126,7 +184,8 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
         torch.set_num_threads(threads)
         for pc in clients.values():
             pc.close()
-    out = {"iterations": iters, "block": block, "inprocess_step_ms": med(rec["ip"])}
+        ref.close()
+    out = {"iterations": iters, "block": block, "inprocess_step_ms": med(rec["ip"]), "loadgen_step_ms": med(rec["lg"])}
     for side in SIDES:
         out[side] = {
             "rtt_ms": med(rec[side]),
@@ -150,7 +209,8 @@ def _median_ci(xs: list, reps: int = 2000) -> list:
 
 def print_latency(m: dict, tag: str) -> None:
     print(f"  [{tag}]")
-    print(f"    in-process relay step (policy.act, B=1, 1 thread) : {m['inprocess_step_ms']:7.3f} ms")
+    print(f"    in-process relay step (policy.act, B=1, 1 thread, own process) : {m['inprocess_step_ms']:7.3f} ms"
+          f"  (the same in the load generator: {m['loadgen_step_ms']:.3f} ms)")
     for side in SIDES:
         r = m[side]
         print(
@@ -404,7 +464,10 @@ def main(argv=None) -> int:
                     help="also measure batching on a second server with this --max-wait-ms (0: skip)")
     ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--_step", nargs=2, metavar=("CKPT", "POOL"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args._step:
+        return step_process_main(*args._step)
     iters = args.iters or (40 if args.quick else 120)
     batch_acts = args.batch_acts or (15 if args.quick else 30)
     skip = set(filter(None, args.skip.split(",")))
