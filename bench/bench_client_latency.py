@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="torch threads of the server (default: half the cores, so the client and the sim keep "
                     "the rest; on 2 cores, 2 threads contend with them and double the forward time)")
     ap.add_argument("--wait", choices=("auto", "spin", "block", "both"), default="both",
-                    help="the client's reply wait: auto, spin, block, or both auto and spin side by side (default)")
+                    help="the client's reply wait: auto, spin, block, or both auto and block side by side (default)")
     ap.add_argument("--keep", default=None, help="keep the reports and plots in this folder")
     args = ap.parse_args(argv)
 
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             _wait_ready(proc, http, zenoh, log)
             reports = {}
-            waits = ("auto", "spin") if args.wait == "both" else (args.wait,)
+            waits = ("auto", "block") if args.wait == "both" else (args.wait,)
             sides = [(tr, server, w) for w in waits for tr, server in (("http", http), ("zenoh", zenoh))]
             for tr, server, w in sides:
                 name = tr if w == "auto" else f"{tr}-{w}"

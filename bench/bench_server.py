@@ -12,9 +12,8 @@ down dims 64-128-256, random weights)::
    intra-op thread, as the server runs it, in a process of its own) of the same iteration).  Each iteration runs a
    short block of in-process steps and of acts per side, in rotating order, so background
    load hits the pair alike.  Sides: HTTP and Zenoh, each with the client's default
-   ``wait="auto"`` (which sleeps in the kernel here: fewer than 4 cores beside a loopback
-   server) and with ``wait="spin"`` (polls through the call).  Targets: <= 1.0 ms over
-   HTTP, <= 0.5 ms over Zenoh.
+   ``wait="auto"`` (poll, then sleep) and with ``wait="block"`` (sleep at once).  Targets:
+   <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.
 2. **Batching**: aggregate actions/s of 32 concurrent closed-loop sessions vs one session
    alone, with the server's default settings, three alternating pairs per transport
    (median ratio); one load-generator process: HTTP as asyncio tasks on raw HTTP/1.1
@@ -63,7 +62,7 @@ def rss_kb(pid: int) -> int:
 
 
 # -- 1. latency ----------------------------------------------------------------------------
-SIDES = ("http", "zenoh", "http-spin", "zenoh-spin")  # the client's default wait ("auto"), then "spin"
+SIDES = ("http", "zenoh", "http-block", "zenoh-block")  # the client's default wait ("auto"), then "block"
 
 
 class StepProcess:
@@ -117,7 +116,7 @@ def step_process_main(ckpt_path: str, pool_path: str) -> int:
 
 def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool, block: int = 6) -> dict:
     """``iters`` iterations, each one block of ``block`` in-process relay steps and one
-    block of acts per side (HTTP and Zenoh, each with ``wait="auto"`` and ``wait="spin"``),
+    block of acts per side (HTTP and Zenoh, each with ``wait="auto"`` and ``wait="block"``),
     in rotating order.  A side's overhead is the median over iterations of (its block
     median - that iteration's in-process block median): blocks a fraction of a second apart
     see the same background load, which on a shared virtual machine swings the step time
@@ -137,7 +136,7 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
     st = policy.new_state(12345)
     clients = {
         side: PolicyClient(http_url if side.startswith("http") else zenoh_url, model=model, seed=k,
-                           wait="spin" if side.endswith("spin") else "auto")
+                           wait="block" if side.endswith("block") else "auto")
         for k, side in enumerate(SIDES)
     }
     names = ("ip", "lg", *SIDES)

@@ -21,12 +21,9 @@ e.g. ``zenoh:tcp/127.0.0.1:7447``; ``zenoh_mode="client"`` talks through a route
 ``wait`` says how the calling thread waits for a reply:
 
 * ``"auto"`` (the default) polls for the first 50 ms of a call (``AUTO_SPIN_S``), then
-  sleeps in the kernel -- where the process has cores to spare: at least 2 usable cores
-  for a server on another machine, at least 4 for one on this machine (a loopback
-  address, or Zenoh scouting), because a polling client takes the core that the
-  server's forward would use (on 2 vCPUs shared with the server it made the server's
-  7 ms forward 0.2-0.7 ms slower: more than the wake-up it saves).  Elsewhere "auto"
-  sleeps at once.  At most ``n - 1`` calls of a process on ``n`` cores poll at once.
+  sleeps in the kernel.  At most one call per spare core polls at once (a process on
+  ``n`` usable cores lets ``n - 1`` calls poll; the others, and every call on one
+  core, sleep at once).
 * ``"spin"`` polls for the whole call, whatever else the process does.
 * ``"block"`` always sleeps in the kernel.
 
@@ -88,30 +85,17 @@ _SPIN_SLOTS = threading.BoundedSemaphore(max(1, _usable_cores() - 1))
 _SPIN_ALLOWED = _usable_cores() > 1
 
 
-LOCAL_AUTO_CORES = 4  # "auto" polls for a server on this machine only with this many cores
-
-
-def _auto_may_poll(local_server: bool) -> bool:
-    return _usable_cores() >= (LOCAL_AUTO_CORES if local_server else 2)
-
-
-def _is_loopback(host: str) -> bool:
-    h = host.strip("[]").lower()
-    return h == "localhost" or h == "::1" or h.startswith("127.")
-
-
 class _Poll:
     """How one call waits: ``seconds`` of polling (0: sleep at once), then sleeping.  As
-    a context manager it holds an "auto" call's spin slot for the call.  ``auto_ok``:
-    whether "auto" may poll at all for this transport (see the module docstring)."""
+    a context manager it holds an "auto" call's spin slot for the call."""
 
     __slots__ = ("seconds", "_slot")
 
-    def __init__(self, wait: str, timeout_s: float, auto_ok: bool = True):
+    def __init__(self, wait: str, timeout_s: float):
         self._slot = False
         if wait == "spin":
             self.seconds = timeout_s
-        elif wait == "auto" and auto_ok and _SPIN_ALLOWED and _SPIN_SLOTS.acquire(blocking=False):
+        elif wait == "auto" and _SPIN_ALLOWED and _SPIN_SLOTS.acquire(blocking=False):
             self._slot = True
             self.seconds = min(AUTO_SPIN_S, timeout_s)
         else:
@@ -192,7 +176,6 @@ class HttpTransport:
         self.timeout_s = timeout_s
         # TLS may hold decrypted bytes the socket no longer shows as readable: no polling there
         self.wait = "block" if self.https else _check_wait(wait)
-        self._auto_ok = _auto_may_poll(_is_loopback(self.host))
         self._conn: Http11Connection | _TlsConnection | None = None
 
     def _new_conn(self):
@@ -233,7 +216,7 @@ class HttpTransport:
                         raise
                     return early
                 if self.wait != "block":
-                    with _Poll(self.wait, self.timeout_s, self._auto_ok) as poll:
+                    with _Poll(self.wait, self.timeout_s) as poll:
                         if poll.seconds and not _poll_readable(conn.sock, poll.seconds) and self.wait == "spin":
                             raise socket.timeout("timed out")
                 resp = conn.read_response(method)
@@ -322,14 +305,6 @@ def _polled_replies(handler, zerror: type, seconds: float):
     yield from handler
 
 
-def _endpoint_host(endpoint: str) -> str:
-    """``tcp/127.0.0.1:7447`` -> ``127.0.0.1``; ``tcp/[::1]:7447`` -> ``::1``."""
-    addr = endpoint.split("/", 1)[-1].split("#", 1)[0]
-    if addr.startswith("["):
-        return addr[1 : addr.find("]")]
-    return addr.rsplit(":", 1)[0]
-
-
 class ZenohTransport:
     """Queries to the server's queryables (see :mod:`rnrdp_client.protocol`)."""
 
@@ -349,9 +324,6 @@ class ZenohTransport:
 
         self._zenoh = zenoh
         self.wait = _check_wait(wait)
-        # scouting finds servers anywhere, maybe here: counted as local
-        local = not endpoints or any(_is_loopback(_endpoint_host(e)) for e in endpoints)
-        self._auto_ok = _auto_may_poll(local)
         self.timeout_s = timeout_s
         self.prefix = prefix.strip("/")
         self.url = "zenoh:" + ",".join(endpoints) if endpoints else "zenoh"
@@ -409,7 +381,7 @@ class ZenohTransport:
             raise ServerUnavailable(self.url, f"{key}: {e}") from None
         if self.wait == "block":
             return self._first_reply(replies, key)
-        with _Poll(self.wait, self.timeout_s + 1.0, self._auto_ok) as poll:  # the query's own timeout ends a "spin" wait
+        with _Poll(self.wait, self.timeout_s + 1.0) as poll:  # the query's own timeout ends a "spin" wait
             return self._first_reply(_polled_replies(replies, self._zenoh.ZError, poll.seconds), key)
 
     def _close_queriers(self) -> None:

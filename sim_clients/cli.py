@@ -43,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--control-mode", default=None, help="override the env's control mode (ManiSkill)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
     p.add_argument("--wait", choices=("auto", "spin", "block"), default="auto",
-                   help="how the client waits for a reply: auto (default: poll up to 50 ms where cores are spare, then sleep), "
+                   help="how the client waits for a reply: auto (default: poll up to 50 ms while a core is spare, then sleep), "
                         "spin (always poll: one busy core per waiting session) or block (always sleep)")
     p.add_argument("--out", default=None, help="output folder (default runs/client/ENV-MODEL-TRANSPORT-MODE-TIME)")
     p.add_argument("--no-plots", action="store_true")

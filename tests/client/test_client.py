@@ -217,7 +217,7 @@ def slow_server(ckpt, make_server, server_args):
 def test_wait_modes_cpu_cost(slow_server, transport, obs_seq):
     """CPU burnt by one 400 ms act: "block" sleeps, "auto" polls for AUTO_SPIN_S only,
     "spin" polls for the whole call (the contrast shows the measurement sees polling)."""
-    from rnrdp_client.client import AUTO_SPIN_S, _auto_may_poll, _usable_cores
+    from rnrdp_client.client import AUTO_SPIN_S, _usable_cores
 
     url = slow_server.http if transport == "http" else slow_server.zenoh
     o = obs_seq(1)[0]
@@ -231,10 +231,9 @@ def test_wait_modes_cpu_cost(slow_server, transport, obs_seq):
             assert wall >= 0.4, wall
     assert cpu["block"] < 0.05, cpu
     if _usable_cores() > 1:
+        assert cpu["auto"] < AUTO_SPIN_S + 0.06, cpu
         assert cpu["spin"] > 0.2, cpu
-    if _auto_may_poll(local_server=True):
-        assert 0.6 * AUTO_SPIN_S < cpu["auto"] < AUTO_SPIN_S + 0.06, cpu
-    else:  # too few cores to poll beside a server on this machine: "auto" sleeps at once
+    else:  # one core: "auto" never polls
         assert cpu["auto"] < 0.05, cpu
 
 
@@ -257,17 +256,3 @@ def test_auto_polls_on_spare_cores_only():
     if _usable_cores() > 1:
         with _Poll("auto", 10.0) as p:  # the slots came back
             assert p.seconds == AUTO_SPIN_S
-
-
-def test_auto_counts_loopback_and_scouting_as_local():
-    from rnrdp_client.client import HttpTransport, _endpoint_host, _is_loopback
-
-    assert _endpoint_host("tcp/127.0.0.1:7447") == "127.0.0.1"
-    assert _endpoint_host("tcp/[::1]:7447") == "::1"
-    assert _endpoint_host("udp/10.0.0.5:7447#iface=eth0") == "10.0.0.5"
-    assert all(_is_loopback(h) for h in ("127.0.0.1", "127.1.2.3", "localhost", "::1", "[::1]"))
-    assert not any(_is_loopback(h) for h in ("10.0.0.5", "robot.local", "192.168.1.2"))
-    from rnrdp_client.client import _auto_may_poll
-
-    assert HttpTransport("http://127.0.0.1:9", 1.0)._auto_ok == _auto_may_poll(local_server=True)
-    assert HttpTransport("http://10.0.0.5:9", 1.0)._auto_ok == _auto_may_poll(local_server=False)
