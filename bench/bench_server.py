@@ -10,7 +10,7 @@ down dims 64-128-256, random weights)::
 1. **Transport overhead** = median over iterations of (client-measured act latency
    (``PolicyClient``) - the in-process relay step (``policy.act`` on a B = 1 state, one
    intra-op thread, as the server runs it, in a process of its own) of the same iteration).  Each iteration runs a
-   short block of in-process steps and of acts per side, in rotating order, so background
+   short block of in-process steps and of acts per side, in random order, so background
    load hits the pair alike.  Sides: HTTP and Zenoh, each with the client's default
    ``wait="auto"`` (poll, then sleep) and with ``wait="block"`` (sleep at once).  Targets:
    <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.
@@ -67,9 +67,9 @@ SIDES = ("http", "zenoh", "http-block", "zenoh-block")  # the client's default w
 
 class StepProcess:
     """The in-process reference in a process of its own: a user's process running the policy
-    itself, with no transport in it.  (Measured inside the load generator instead, which
-    holds the benchmark's Zenoh sessions and HTTP connections, the Relocate-sized step came
-    out 0.3-0.8 ms slower than in the server, which flattered every overhead.)"""
+    itself, with no transport in it, rather than the load generator, which holds the
+    benchmark's Zenoh sessions and HTTP connections (there the step runs 0-0.25 ms slower,
+    which would flatter every overhead)."""
 
     def __init__(self, ckpt_path: str, pool_path: str):
         self.proc = subprocess.Popen(
@@ -117,7 +117,7 @@ def step_process_main(ckpt_path: str, pool_path: str) -> int:
 def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool, block: int = 6) -> dict:
     """``iters`` iterations, each one block of ``block`` in-process relay steps and one
     block of acts per side (HTTP and Zenoh, each with ``wait="auto"`` and ``wait="block"``),
-    in rotating order.  A side's overhead is the median over iterations of (its block
+    in a random order.  A side's overhead is the median over iterations of (its block
     median - that iteration's in-process block median): blocks a fraction of a second apart
     see the same background load, which on a shared virtual machine swings the step time
     itself by 50% within seconds.  Blocks (not single acts) so that in-process and server
@@ -150,10 +150,13 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
             for pc in clients.values():
                 pc.act(obs_pool[0])
             warm = 2
+            order = np.random.default_rng(7)
             for i in range(iters + warm):
                 got: dict[str, list] = {}
-                for k in range(len(names)):
-                    side = names[(i + k) % len(names)]
+                # a fresh random order every iteration: a block runs slower right after the
+                # other process's forwards, and a fixed (even rotating) order hands that
+                # penalty to the same side every time
+                for side in [names[j] for j in order.permutation(len(names))]:
                     if side == "ip":
                         got[side] = ref.block(i * block, block)
                         continue
@@ -501,7 +504,7 @@ def main(argv=None) -> int:
     try:
         if "latency" not in skip:
             results["latency"] = lat = {}
-            print(f"\n## 1. transport overhead ({iters} iterations; each: a block of 6 in-process steps and of 6 acts per side, order rotating)")
+            print(f"\n## 1. transport overhead ({iters} iterations; each: a block of 6 in-process steps and of 6 acts per side, order random)")
             for label, mname, path in (("relocate", "relocate", ckpt), ("tiny", "tiny", tiny)):
                 pool = obs_pool if label == "relocate" else tiny_pool
                 lat[label] = m = measure_latency(path, srv.http, zurl, mname, iters, pool)
