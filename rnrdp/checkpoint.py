@@ -103,9 +103,11 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     return Checkpoint(cfg, weights, obs_n, act_n, provenance, str(path))
 
 
-def build_policy(ckpt: Checkpoint, device: str | torch.device = "cpu", **policy_kwargs: Any):
+def build_policy(ckpt: Checkpoint, device: str | torch.device = "cpu", compile: bool = True, **policy_kwargs: Any):
     """A ready :class:`RelayPolicy` or :class:`DiffusionPolicy` from a loaded checkpoint.
 
+    ``compile``: run forwards through the network's frozen TorchScript graph
+    (:meth:`rnrdp.policy.Policy.compile_for_inference`; same results, faster).
     ``policy_kwargs``: ``init`` for RNR-DP; ``sampler`` and ``num_inference_steps`` for DP.
     """
     from rnrdp.dp import DiffusionPolicy
@@ -119,10 +121,13 @@ def build_policy(ckpt: Checkpoint, device: str | torch.device = "cpu", **policy_
         raise CheckpointError(f"{ckpt.path}: weights do not fit the config: {str(e).splitlines()[0]}") from None
     cls = RelayPolicy if ckpt.config.kind == "rnrdp" else DiffusionPolicy
     try:
-        return cls(ckpt.config, model, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **policy_kwargs)
+        pol = cls(ckpt.config, model, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **policy_kwargs)
     except ValueError as e:
         raise CheckpointError(f"{ckpt.path}: {e}") from None
+    if compile:
+        pol.compile_for_inference()
+    return pol
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu", **policy_kwargs: Any):
-    return build_policy(load_checkpoint(path), device=device, **policy_kwargs)
+def load_policy(path: str | Path, device: str | torch.device = "cpu", compile: bool = True, **policy_kwargs: Any):
+    return build_policy(load_checkpoint(path), device=device, compile=compile, **policy_kwargs)

@@ -68,7 +68,7 @@ class DiffusionPolicy(Policy[ChunkState]):
             state.chunk = torch.where(starting[:, None, None], fresh, state.chunk)
         t = self.timesteps[state.k]  # (B,)
         levels = t[:, None].expand(-1, c.pred_horizon)
-        eps = self.model(state.chunk, levels, self._obs_cond(state))
+        eps = self.net(state.chunk, levels, self._obs_cond(state))
         if self.sampler == "ddpm":
             step_noise = self._noise(state, shape)
             chunk = ddpm_step(self.schedule, eps, state.chunk, t[:, None], step_noise, c.prediction_type)

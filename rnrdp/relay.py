@@ -58,7 +58,7 @@ class RelayPolicy(Policy[RelayState]):
         """One NFE: ``buffer (B, f, C_a)`` at levels ``[0..f-1]`` -> denoised ``(B, f, C_a)``
         at levels ``[clean, 0, ..., f-2]``."""
         levels = self.levels[None]  # (1, f): every session's slots carry the same labels
-        eps = self.model(buffer, levels, obs_cond)
+        eps = self.net(buffer, levels, obs_cond)
         return ddpm_step(self.schedule, eps, buffer, levels, step_noise, self.cfg.prediction_type)
 
     @torch.no_grad()

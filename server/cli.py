@@ -8,7 +8,7 @@
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
                 [--device auto|cpu|cuda[:N]] [--init ladder|noise] [--cpu-shards N] [--min-shard 4] [--torch-threads N]
-                [--max-batch 32] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-inline] [--max-sessions 10000]
+                [--max-batch 32] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-compile] [--no-inline] [--max-sessions 10000]
                 [--session-ttl-s 600] [--max-body-bytes 4194304]
                 [--debug-forward-delay-ms 0]
 
@@ -90,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"... or this fraction of the last forward's time, when longer (default {d.max_wait_frac:g}; 0 = off)",
     )
     b.add_argument(
+        "--no-compile", action="store_true",
+        help="run forwards through the PyTorch modules (default: their frozen TorchScript graphs, same results, faster)",
+    )
+    b.add_argument(
         "--no-inline", action="store_true",
         help="always hand acts to the model worker thread (default: a lone session's one-NFE Zenoh act runs on the thread that got it)",
     )
@@ -129,7 +133,7 @@ def _host_port(s: str) -> tuple[str, int]:
     return (host.strip("[]") or "127.0.0.1"), int(port)
 
 
-def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str):
+def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str, compile: bool = True):
     """Load every checkpoint once and build the served models."""
     from rnrdp.checkpoint import build_policy, load_checkpoint
     from rnrdp.dp import DiffusionPolicy
@@ -148,7 +152,7 @@ def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str
         if cfg.kind == "rnrdp":
             if spec.sampler is not None:
                 raise SpecError(f"{spec.path}: an RNR-DP checkpoint takes no sampler (got :{spec.sampler.suffix})")
-            pol = build_policy(ckpt, device=device, init=init)
+            pol = build_policy(ckpt, device=device, compile=compile, init=init)
             name = spec.name or default_name(cfg.task, "rnrdp", None)
             out.append(ServedModel(name, pol, checkpoint=spec.path, init=init))
             continue
@@ -160,12 +164,12 @@ def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str
             )
         for smp in chosen:
             kw = smp.policy_kwargs()
-            net = shared_net.get(spec.path)
-            if net is None:
-                pol = build_policy(ckpt, device=device, **kw)
-                shared_net[spec.path] = pol.model
-            else:  # same file, another sampler: share the network
-                pol = DiffusionPolicy(cfg, net, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **kw)
+            first = shared_net.get(spec.path)
+            if first is None:
+                pol = shared_net[spec.path] = build_policy(ckpt, device=device, compile=compile, **kw)
+            else:  # same file, another sampler: share the network (and its compiled graph)
+                pol = DiffusionPolicy(cfg, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **kw)
+                pol.net, pol.compiled = first.net, first.compiled
             name = spec.name or default_name(cfg.task, "dp", smp)
             out.append(ServedModel(name, pol, checkpoint=spec.path))
     names = [m.name for m in out]
@@ -221,7 +225,7 @@ def _serve(args) -> int:
     if args.no_http and not args.zenoh:
         raise SpecError("nothing to serve on: --no-http without --zenoh")
     try:
-        models = load_models(specs, args.dp_samplers, device, args.init)
+        models = load_models(specs, args.dp_samplers, device, args.init, compile=not args.no_compile)
     except CheckpointError as e:
         raise SpecError(str(e)) from None
     if cfg.debug_forward_delay_ms:

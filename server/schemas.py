@@ -135,6 +135,7 @@ class ModelInfo(BaseModel):
     control_hz: Optional[float] = None
     obs_keys: list[str]
     device: str
+    compiled: bool = Field(False, description="forwards run through the network's frozen TorchScript graph")
     checkpoint: Optional[str] = None
 
 

@@ -45,6 +45,10 @@ def test_load_models_names_and_shared_network(ckpts):
     by = {m.name: m for m in ms}
     assert set(by) == {"tiny-rnrdp", "tinydp-dp-ddpm", "tinydp-dp-ddim8"}
     assert by["tinydp-dp-ddpm"].policy.model is by["tinydp-dp-ddim8"].policy.model  # loaded once
+    assert by["tinydp-dp-ddpm"].policy.net is by["tinydp-dp-ddim8"].policy.net  # compiled once
+    assert all(m.metadata()["compiled"] for m in ms)
+    eager = load_models([parse_ckpt_spec(ckpts["dp"])], "ddpm,ddim8", "cpu", "ladder", compile=False)
+    assert not any(m.metadata()["compiled"] or m.policy.net is not m.policy.model for m in eager)
     assert by["tinydp-dp-ddim8"].metadata()["num_inference_steps"] == 8
     ms = load_models([parse_ckpt_spec(f"a={ckpts['dp']}:ddim2"), parse_ckpt_spec(f"b={ckpts['dp']}:ddpm")], "ddpm", "cpu", "ladder")
     assert [m.name for m in ms] == ["a", "b"] and ms[0].policy.num_inference_steps == 2
