@@ -9,9 +9,10 @@ down dims 64-128-256, random weights)::
 
 1. **Transport overhead** = median over iterations of (client-measured act latency
    (``PolicyClient``) - the in-process relay step (``policy.act`` on a B = 1 state, one
-   intra-op thread, as the server runs it, in a process of its own) of the same iteration).  Each iteration runs a
-   short block of in-process steps and of acts per side, in random order, so background
-   load hits the pair alike.  Sides: HTTP and Zenoh, each with the client's default
+   intra-op thread, as the server runs it, in a process of its own) of the same
+   iteration).  Each iteration runs a block of 16 in-process steps and of 16 acts per
+   side, in random order, so background load hits the pair alike; the first 4 of each
+   block are left out, so what is measured is a control loop's steady state.  Sides: HTTP and Zenoh, each with the client's default
    ``wait="auto"`` (poll, then sleep) and with ``wait="block"`` (sleep at once).  Targets:
    <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.
 2. **Batching**: aggregate actions/s of 32 concurrent closed-loop sessions vs one session
@@ -114,15 +115,18 @@ def step_process_main(ckpt_path: str, pool_path: str) -> int:
     return 0
 
 
-def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool, block: int = 6) -> dict:
+def measure_latency(
+    ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool, block: int = 6, drop: int = 1
+) -> dict:
     """``iters`` iterations, each one block of ``block`` in-process relay steps and one
     block of acts per side (HTTP and Zenoh, each with ``wait="auto"`` and ``wait="block"``),
     in a random order.  A side's overhead is the median over iterations of (its block
     median - that iteration's in-process block median): blocks a fraction of a second apart
     see the same background load, which on a shared virtual machine swings the step time
     itself by 50% within seconds.  Blocks (not single acts) so that in-process and server
-    forwards run equally often on caches warm with their own weights; the first act of
-    every block is dropped.  The in-process steps run in a process of their own
+    forwards run equally often on caches warm with their own weights; the first ``drop``
+    acts of every block are dropped (the steady state of a control loop, not the first
+    act after another side's work).  The in-process steps run in a process of their own
     (:class:`StepProcess`); the same step in this load-generating process ("lg") is
     reported beside it."""
     import torch
@@ -172,7 +176,7 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
                             pc = clients[side]
                             pc.act(o)
                             ts.append(pc.last_timing["rtt_ms"])
-                            if i >= warm and j > 0:
+                            if i >= warm and j >= drop:
                                 tm = pc.last_timing
                                 parts[side]["compute"].append(tm["compute_ms"])
                                 parts[side]["queue"].append(tm["queue_ms"])
@@ -180,9 +184,9 @@ def measure_latency(ckpt_path: str, http_url: str, zenoh_url: str, model: str, i
                 if i < warm:
                     continue
                 for k, v in got.items():
-                    rec[k] += v[1:]
+                    rec[k] += v[drop:]
                 for side in SIDES:
-                    parts[side]["diff"].append(med(got[side][1:]) - med(got["ip"][1:]))
+                    parts[side]["diff"].append(med(got[side][drop:]) - med(got["ip"][drop:]))
     finally:
         torch.set_num_threads(threads)
         for pc in clients.values():
@@ -460,6 +464,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer samples")
     ap.add_argument("--sessions", type=int, default=32)
     ap.add_argument("--iters", type=int, default=None, help="latency iterations (each: a block of acts per side)")
+    ap.add_argument("--block", type=int, default=16, help="acts per side per iteration (default 16)")
+    ap.add_argument("--drop", type=int, default=4, help="first acts of each block left out (default 4)")
     ap.add_argument("--batch-acts", type=int, default=None, help="acts per session in the batching runs")
     ap.add_argument("--mem-sessions", type=int, default=500)
     ap.add_argument("--max-wait-ms", type=float, default=None, help="server --max-wait-ms (default: the server's)")
@@ -471,7 +477,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args._step:
         return step_process_main(*args._step)
-    iters = args.iters or (40 if args.quick else 120)
+    iters = args.iters or (20 if args.quick else 60)
     batch_acts = args.batch_acts or (15 if args.quick else 30)
     skip = set(filter(None, args.skip.split(",")))
 
@@ -504,10 +510,11 @@ def main(argv=None) -> int:
     try:
         if "latency" not in skip:
             results["latency"] = lat = {}
-            print(f"\n## 1. transport overhead ({iters} iterations; each: a block of 6 in-process steps and of 6 acts per side, order random)")
+            print(f"\n## 1. transport overhead ({iters} iterations; each: a block of {args.block} in-process steps and of {args.block} "
+                  f"acts per side, order random, the first {args.drop} of each block left out)")
             for label, mname, path in (("relocate", "relocate", ckpt), ("tiny", "tiny", tiny)):
                 pool = obs_pool if label == "relocate" else tiny_pool
-                lat[label] = m = measure_latency(path, srv.http, zurl, mname, iters, pool)
+                lat[label] = m = measure_latency(path, srv.http, zurl, mname, iters, pool, args.block, args.drop)
                 print_latency(m, "Relocate-sized (f=84, 64-128-256)" if label == "relocate" else "tiny model (f=8, 16-32-64)")
             sys.stdout.flush()
 
