@@ -164,19 +164,21 @@ def test_realtime_fast_policy_meets_every_tick(relocate):
 
 def test_run_episodes_concurrent_deterministic_seeds():
     spec = RunSpec(episodes=5, seed=10, max_steps=4, sessions=3, deadline_ms=10.0)
-    clients = []
+    clients: dict[int, FakeClient] = {}
 
     def mk(session, seed):
-        clients.append(FakeClient(30))
-        return clients[-1]
+        assert session not in clients  # at most one session per worker
+        clients[session] = FakeClient(30, delay_s=0.005)
+        return clients[session]
 
     out = run_episodes(lambda: make_env(resolve_env("Relocate")), mk, spec)
     assert [e.index for e in out] == list(range(5))
     assert [e.seed for e in out] == [10, 11, 12, 13, 14]
-    # One session per worker, re-seeded for each of its episodes, closed at the end.
-    assert len(clients) == 3 and all(c.closed for c in clients)
-    assert sorted(seed for c in clients for seed, _ in c.resets) == [10, 11, 12, 13, 14]
-    assert {e.session for e in out} == {0, 1, 2}
+    # One session per worker that got an episode (a worker that starts after the others
+    # drained the queue gets none), re-seeded for each of its episodes, closed at the end.
+    assert 1 <= len(clients) <= 3 and set(clients) <= {0, 1, 2} and all(c.closed for c in clients.values())
+    assert sorted(seed for c in clients.values() for seed, _ in c.resets) == [10, 11, 12, 13, 14]
+    assert {e.session for e in out} == set(clients)
     for e in out:
         assert e.session_id == clients[e.session].session_id
 
