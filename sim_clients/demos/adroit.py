@@ -100,11 +100,18 @@ class Episode:
         )
 
 
-def rollout(env, expert, seed: int, record: bool = True) -> Episode:
-    """Run ``expert`` for one full episode from ``env.reset(seed=seed)``."""
+def rollout(env, expert, seed: int, record: bool = True, perturb: float = 0.0) -> Episode:
+    """Run ``expert`` for one full episode from ``env.reset(seed=seed)``.
+
+    ``perturb`` > 0 (DART-style): the env executes the expert's action plus Gaussian noise
+    of that standard deviation (actions live in [-1, 1]; seeded by ``seed``), while the
+    episode records the expert's clean action.  The expert is closed-loop, so the demos
+    then show it recovering from states off its own path -- the states a learned policy
+    drifts into."""
     u = env.unwrapped
     obs, _ = env.reset(seed=int(seed))
     expert.reset(obs)
+    noise = np.random.default_rng([int(seed), 0x0DA27]) if perturb > 0 else None
     ep = Episode(seed=int(seed), success=False, first_success=None)
     if record:
         ep.observations.append(obs.copy())
@@ -113,7 +120,10 @@ def rollout(env, expert, seed: int, record: bool = True) -> Episode:
     t = 0
     while True:
         a = expert.act(obs)
-        obs, r, term, trunc, info = env.step(a)
+        executed = a
+        if noise is not None:
+            executed = np.clip(a + noise.normal(0.0, perturb, np.shape(a)), -1.0, 1.0).astype(np.float32)
+        obs, r, term, trunc, info = env.step(executed)
         ok = bool(info.get("success", False))
         if ok and not ep.success:
             ep.success, ep.first_success = True, t
@@ -185,7 +195,7 @@ def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
 # Driver
 # ----------------------------------------------------------------------------
 def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = False,
-            expert_factory: Optional[Callable] = None, progress: bool = True):
+            expert_factory: Optional[Callable] = None, progress: bool = True, perturb: float = 0.0):
     """Run seeds ``seed, seed+1, ...``.
 
     ``eval_only``: exactly ``n`` seeds, nothing recorded.  Otherwise: until
@@ -205,7 +215,7 @@ def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = F
     try:
         while attempts < limit and (eval_only or len(kept) < n):
             s = seed + attempts
-            ep = rollout(env, expert_factory(env, s), s, record=not eval_only)
+            ep = rollout(env, expert_factory(env, s), s, record=not eval_only, perturb=perturb)
             attempts += 1
             if ep.success:
                 succ += 1
@@ -239,14 +249,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing dataset with the same id")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    parser.add_argument("--perturb", type=float, default=0.0,
+                        help="DART-style: execute the expert's action plus N(0, PERTURB^2) noise, record the clean "
+                             "action (default 0: none)")
 
 
 def run(args) -> int:
     task = args.env
     n = int(args.n)
     max_attempts = args.max_attempts if args.max_attempts is not None else 3 * n + 10
+    perturb = float(getattr(args, "perturb", 0.0))
+    if not 0.0 <= perturb <= 1.0:
+        raise SystemExit(f"--perturb must be in [0, 1] (a noise std in action units), got {perturb}")
     kept, st = collect(task, n, int(args.seed), int(max_attempts), eval_only=args.eval_only,
-                       progress=not getattr(args, "no_progress", False))
+                       progress=not getattr(args, "no_progress", False), perturb=perturb)
     rate = st["successes"] / max(st["attempts"], 1)
     print(f"{TASKS[task]['env_id']}: success rate {rate:.1%} "
           f"({st['successes']}/{st['attempts']} attempts, seeds {args.seed}.."

@@ -108,3 +108,29 @@ def test_cli_hook_eval_only(capsys):
     assert adroit.run(args) == 0
     out = capsys.readouterr().out
     assert "success rate 100.0% (1/1" in out and "s per episode" in out
+
+
+def test_perturbed_rollout_records_clean_actions_off_the_clean_path():
+    """DART-style demos: the env executes noisy actions, the episode records the expert's
+    clean ones, so the recorded states leave the unperturbed path; seeded, so repeatable."""
+    env = adroit.make_task_env("Relocate")
+    clean = adroit.rollout(env, RelocateExpert(env), seed=3)
+    noisy = adroit.rollout(env, RelocateExpert(env), seed=3, perturb=0.01)
+    again = adroit.rollout(env, RelocateExpert(env), seed=3, perturb=0.01)
+    obs_c, obs_n = np.stack(clean.observations), np.stack(noisy.observations)
+    assert obs_c.shape == obs_n.shape
+    np.testing.assert_array_equal(obs_c[0], obs_n[0])  # same start
+    assert np.abs(obs_n[50:] - obs_c[50:]).max() > 1e-3  # the noise moved the states
+    np.testing.assert_array_equal(obs_n, np.stack(again.observations))
+    # the recorded actions are the expert's answers to the states it saw: in range, and
+    # not those of the clean run
+    acts = np.stack(noisy.actions)
+    assert np.all(np.abs(acts) <= 1.0) and not np.array_equal(acts, np.stack(clean.actions))
+    assert noisy.success  # at this noise level the expert still recovers
+
+
+def test_perturb_out_of_range_is_refused():
+    p = argparse.ArgumentParser()
+    adroit.add_arguments(p)
+    with pytest.raises(SystemExit, match="--perturb must be in"):
+        adroit.run(p.parse_args(["--env", "Relocate", "--n", "1", "--perturb", "2", "--eval-only"]))
