@@ -520,8 +520,9 @@ def main(argv=None) -> int:
 
         if "batching" not in skip:
             S = args.sessions
-            out = run_batching(srv.http, zport, S, batch_acts * 6, batch_acts, obs_pool, "d")
+            # the ceiling first: measured right after the batching load it once came out half as high
             ceiling = compute_ceiling(ckpt, S, shards=max(1, os.cpu_count() or 1))
+            out = run_batching(srv.http, zport, S, batch_acts * 6, batch_acts, obs_pool, "d")
             results["batching"] = {"server_max_wait_ms": args.max_wait_ms, **out, "compute_ceiling": ceiling}
             wait_label = f"--max-wait-ms {args.max_wait_ms:g}" if args.max_wait_ms is not None else "defaults: --max-wait-ms 2, --max-wait-frac 0.15"
             print(f"\n## 2. batching: {S} concurrent closed-loop sessions vs 1 alone (one load-generator process; server {wait_label})")
