@@ -46,9 +46,8 @@ import numpy as np
 
 from rnrdp_client import PolicyClient, wire
 from rnrdp_client.protocol import key_session
-from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint, metric
+from rnrdp_server.testing import RELOCATE_SIZED, ServerProcess, free_port, make_checkpoint, metric
 
-RELOCATE = dict(obs_dim=39, action_dim=30, buffer_size=84, down_dims=(64, 128, 256), step_embed_dim=64, task="Relocate")
 
 
 def med(xs) -> float:
@@ -91,6 +90,20 @@ class StepProcess:
         self.proc.wait(10)
 
 
+def timed_steps(policy, state, pool, start: int, n: int) -> list[float]:
+    """``n`` in-process relay steps (``policy.act``, ms each) on observations ``start, start +
+    1, ...`` of ``pool``; the caller holds ``torch.inference_mode``."""
+    import torch
+
+    ts = []
+    for j in range(n):
+        o = torch.from_numpy(pool[(start + j) % len(pool)][None])
+        t = time.perf_counter()
+        policy.act(state, o)
+        ts.append((time.perf_counter() - t) * 1e3)
+    return ts
+
+
 def step_process_main(ckpt_path: str, pool_path: str) -> int:
     import torch
 
@@ -105,13 +118,7 @@ def step_process_main(ckpt_path: str, pool_path: str) -> int:
         print("ready", flush=True)
         for line in sys.stdin:
             start, n = map(int, line.split())
-            ts = []
-            for j in range(n):
-                o = torch.from_numpy(pool[(start + j) % len(pool)][None])
-                t = time.perf_counter()
-                policy.act(st, o)
-                ts.append((time.perf_counter() - t) * 1e3)
-            print(" ".join(f"{x:.6f}" for x in ts), flush=True)
+            print(" ".join(f"{x:.6f}" for x in timed_steps(policy, st, pool, start, n)), flush=True)
     return 0
 
 
@@ -164,23 +171,19 @@ def measure_latency(
                     if side == "ip":
                         got[side] = ref.block(i * block, block)
                         continue
+                    if side == "lg":
+                        got[side] = timed_steps(policy, st, obs_pool, i * block, block)
+                        continue
                     ts = got[side] = []
+                    pc = clients[side]
                     for j in range(block):
-                        o = obs_pool[(i * block + j) % len(obs_pool)]
-                        if side == "lg":
-                            ot = torch.from_numpy(o[None])
-                            t = time.perf_counter()
-                            policy.act(st, ot)
-                            ts.append((time.perf_counter() - t) * 1e3)
-                        else:
-                            pc = clients[side]
-                            pc.act(o)
-                            ts.append(pc.last_timing["rtt_ms"])
-                            if i >= warm and j >= drop:
-                                tm = pc.last_timing
-                                parts[side]["compute"].append(tm["compute_ms"])
-                                parts[side]["queue"].append(tm["queue_ms"])
-                                parts[side]["wire"].append(tm["rtt_ms"] - tm["compute_ms"] - tm["queue_ms"])
+                        pc.act(obs_pool[(i * block + j) % len(obs_pool)])
+                        tm = pc.last_timing
+                        ts.append(tm["rtt_ms"])
+                        if i >= warm and j >= drop:
+                            parts[side]["compute"].append(tm["compute_ms"])
+                            parts[side]["queue"].append(tm["queue_ms"])
+                            parts[side]["wire"].append(tm["rtt_ms"] - tm["compute_ms"] - tm["queue_ms"])
                 if i < warm:
                     continue
                 for k, v in got.items():
@@ -486,7 +489,7 @@ def main(argv=None) -> int:
     from rnrdp.checkpoint import load_policy
 
     tmp = Path(tempfile.mkdtemp(prefix="rnrdp-bench-"))
-    ckpt = make_checkpoint(tmp / "relocate.pt", "rnrdp", **RELOCATE)
+    ckpt = make_checkpoint(tmp / "relocate.pt", "rnrdp", **RELOCATE_SIZED)
     tiny = make_checkpoint(tmp / "tiny.pt", "rnrdp", obs_dim=5, action_dim=3, buffer_size=8)
     rng = np.random.default_rng(0)
     obs_pool = [rng.uniform(-1, 1, 39).astype(np.float32) for _ in range(64)]

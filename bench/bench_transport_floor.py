@@ -32,12 +32,11 @@ import sys
 import tempfile
 import time
 
-from rnrdp_server.testing import free_port, make_checkpoint
+from rnrdp_server.testing import RELOCATE_SIZED, free_port, make_checkpoint
 from rnrdp_server.zenoh_transport import make_config
 
 REPLY = b"x" * 292  # about an act reply, with the 8-byte duration in front
 REQUEST = b"y" * 250  # about an act request
-RELOCATE = dict(obs_dim=39, action_dim=30, buffer_size=84, down_dims=(64, 128, 256), step_embed_dim=64, task="Relocate")
 
 
 def _stand_in(delay: str):
@@ -58,10 +57,10 @@ def _stand_in(delay: str):
 
     torch.set_num_threads(1)  # as the server runs a one-session forward
     with tempfile.TemporaryDirectory() as d:
-        policy = load_policy(make_checkpoint(f"{d}/relocate.pt", **RELOCATE))
+        policy = load_policy(make_checkpoint(f"{d}/relocate.pt", **RELOCATE_SIZED))
     state = policy.new_state(0)
     with torch.inference_mode():
-        policy.observe(state, torch.zeros(1, RELOCATE["obs_dim"]))
+        policy.observe(state, torch.zeros(1, RELOCATE_SIZED["obs_dim"]))
 
     def forward() -> float:
         t = time.perf_counter()

@@ -73,16 +73,16 @@ def _check_wait(wait: str) -> str:
     return wait
 
 
-def _usable_cores() -> int:
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity), at least 1."""
     try:
-        return len(os.sched_getaffinity(0))
+        return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
-        return os.cpu_count() or 1
+        return max(1, os.cpu_count() or 1)
 
 
-# Process-wide: "auto" calls poll only while a core is left for everything else.
-_SPIN_SLOTS = threading.BoundedSemaphore(max(1, _usable_cores() - 1))
-_SPIN_ALLOWED = _usable_cores() > 1
+# Process-wide: "auto" calls poll only while a core is left for everything else (none on one core).
+_SPIN_SLOTS = threading.BoundedSemaphore(usable_cores() - 1) if usable_cores() > 1 else None
 
 
 class _Poll:
@@ -95,7 +95,7 @@ class _Poll:
         self._slot = False
         if wait == "spin":
             self.seconds = timeout_s
-        elif wait == "auto" and _SPIN_ALLOWED and _SPIN_SLOTS.acquire(blocking=False):
+        elif wait == "auto" and _SPIN_SLOTS is not None and _SPIN_SLOTS.acquire(blocking=False):
             self._slot = True
             self.seconds = min(AUTO_SPIN_S, timeout_s)
         else:

@@ -106,7 +106,7 @@ class Policy(ABC, Generic[S]):
 
         Why: a forward is a few hundred small ops, and the Python module calls around them
         cost as much as the ops at batch 1 -- the graph runs the same ops without them
-        (f = 84 Relocate-sized UNet, one CPU thread: 6.0 -> 4.3 ms).  Every batch size and
+        (Relocate-sized relay step at batch 1 in bench/bench_relay_step.py: 6.9 -> 4.9 ms).  Every batch size and
         level layout gives the module's results (checked here on a batch of two with
         per-row levels before the graph is used)."""
         import warnings

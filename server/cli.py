@@ -32,6 +32,7 @@ import socket
 import sys
 import threading
 
+from rnrdp_client.client import usable_cores
 from rnrdp_server.config import CkptSpec, ServeConfig, SpecError, default_name, parse_ckpt_spec, parse_samplers
 
 log = logging.getLogger("rnrdp_server")
@@ -106,13 +107,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
-
-
-def _usable_cores() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
 
 
 def _multicast(args) -> bool:
@@ -205,7 +199,7 @@ def _serve(args) -> int:
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    shards = args.cpu_shards if args.cpu_shards is not None else _usable_cores()
+    shards = args.cpu_shards if args.cpu_shards is not None else usable_cores()
     # Parallelism comes from shards (see the engine); each forward runs on one intra-op thread.
     torch.set_num_threads(args.torch_threads or 1)
     specs = [parse_ckpt_spec(s) for s in args.ckpt]

@@ -77,7 +77,7 @@ class ServedModel:
             m["first_act_nfe"] = int(m["num_inference_steps"])
         m["obs_keys"] = ["state"]
         m["device"] = str(p.device)
-        m["compiled"] = bool(getattr(p, "compiled", False))
+        m["compiled"] = p.compiled
         m["checkpoint"] = self.checkpoint
         return m
 

@@ -23,6 +23,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+# The paper's Relocate-sized RNR-DP network (f = 84, C_o = 39, C_a = 30, UNet 64-128-256), the
+# benchmarks' model: ``make_checkpoint(path, **RELOCATE_SIZED)``.
+RELOCATE_SIZED = dict(obs_dim=39, action_dim=30, buffer_size=84, down_dims=(64, 128, 256), step_embed_dim=64, task="Relocate")
+
+
 def make_checkpoint(
     path: str | Path,
     kind: str = "rnrdp",

@@ -5,8 +5,8 @@ Nothing here touches a session: a refused request changes no state.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np

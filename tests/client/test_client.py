@@ -217,7 +217,7 @@ def slow_server(ckpt, make_server, server_args):
 def test_wait_modes_cpu_cost(slow_server, transport, obs_seq):
     """CPU burnt by one 400 ms act: "block" sleeps, "auto" polls for AUTO_SPIN_S only,
     "spin" polls for the whole call (the contrast shows the measurement sees polling)."""
-    from rnrdp_client.client import AUTO_SPIN_S, _usable_cores
+    from rnrdp_client.client import AUTO_SPIN_S, usable_cores
 
     url = slow_server.http if transport == "http" else slow_server.zenoh
     o = obs_seq(1)[0]
@@ -230,7 +230,7 @@ def test_wait_modes_cpu_cost(slow_server, transport, obs_seq):
             cpu[wait], wall = time.process_time() - c0, time.perf_counter() - t0
             assert wall >= 0.4, wall
     assert cpu["block"] < 0.05, cpu
-    if _usable_cores() > 1:
+    if usable_cores() > 1:
         assert cpu["auto"] < AUTO_SPIN_S + 0.06, cpu
         assert cpu["spin"] > 0.2, cpu
     else:  # one core: "auto" never polls
@@ -239,11 +239,11 @@ def test_wait_modes_cpu_cost(slow_server, transport, obs_seq):
 
 def test_auto_polls_on_spare_cores_only():
     """At most usable cores - 1 "auto" calls poll at once; the next one sleeps at once."""
-    from rnrdp_client.client import AUTO_SPIN_S, _Poll, _usable_cores
+    from rnrdp_client.client import AUTO_SPIN_S, _Poll, usable_cores
 
     held = []
     try:
-        for _ in range(max(0, _usable_cores() - 1)):
+        for _ in range(max(0, usable_cores() - 1)):
             p = _Poll("auto", 10.0).__enter__()
             assert p.seconds == AUTO_SPIN_S
             held.append(p)
@@ -253,6 +253,6 @@ def test_auto_polls_on_spare_cores_only():
     finally:
         for p in held:
             p.__exit__(None, None, None)
-    if _usable_cores() > 1:
+    if usable_cores() > 1:
         with _Poll("auto", 10.0) as p:  # the slots came back
             assert p.seconds == AUTO_SPIN_S
