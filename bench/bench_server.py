@@ -14,7 +14,10 @@ down dims 64-128-256, random weights)::
    side, in random order, so background load hits the pair alike; the first 4 of each
    block are left out, so what is measured is a control loop's steady state.  Sides: HTTP and Zenoh, each with the client's default
    ``wait="auto"`` (poll, then sleep) and with ``wait="block"`` (sleep at once).  Targets:
-   <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.
+   <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.  ``--bound`` adds two sides that run no
+   rnrdp code on the act path (``bench/zenoh_minimal_lane.py``: the real messages and
+   the relay step, with Zenoh's default and its low-latency transport), measured the same
+   way: the least a Python Zenoh act costs on this machine.
 2. **Batching**: aggregate actions/s of 32 concurrent closed-loop sessions vs one session
    alone, with the server's default settings, three alternating pairs per transport
    (median ratio); one load-generator process: HTTP as asyncio tasks on raw HTTP/1.1
@@ -63,6 +66,40 @@ def rss_kb(pid: int) -> int:
 
 # -- 1. latency ----------------------------------------------------------------------------
 SIDES = ("http", "zenoh", "http-block", "zenoh-block")  # the client's default wait ("auto"), then "block"
+BOUND_PREFIX = "min-"  # --bound: bench/zenoh_minimal_lane.py, no rnrdp code on the act path
+
+
+class MinimalLanes:
+    """``--bound``: two :mod:`zenoh_minimal_lane` responders (default transport and
+    low-latency transport) serving ``ckpt``, and client factories for them."""
+
+    def __init__(self, ckpt_path: str):
+        self.lanes = {}
+        for side, extra in ((f"{BOUND_PREFIX}zenoh", []), (f"{BOUND_PREFIX}zenoh-ll", ["--lowlatency"])):
+            port = free_port()
+            proc = subprocess.Popen(
+                [sys.executable, str(Path(__file__).with_name("zenoh_minimal_lane.py")), ckpt_path, str(port), *extra],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            )
+            if proc.stdout.readline().strip() != "ready":
+                raise SystemExit("a minimal Zenoh lane failed to start")
+            self.lanes[side] = (proc, port, bool(extra))
+
+    def clients(self) -> dict:
+        from zenoh_minimal_lane import MinimalClient
+
+        return {
+            side: (lambda first, port=port, ll=ll: MinimalClient(port, "relocate", "bound", first, lowlatency=ll))
+            for side, (_, port, ll) in self.lanes.items()
+        }
+
+    def close(self) -> None:
+        for proc, _, _ in self.lanes.values():
+            proc.stdin.close()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
 
 
 class StepProcess:
@@ -123,7 +160,8 @@ def step_process_main(ckpt_path: str, pool_path: str) -> int:
 
 
 def measure_latency(
-    ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool, block: int = 6, drop: int = 1
+    ckpt_path: str, http_url: str, zenoh_url: str, model: str, iters: int, obs_pool, block: int = 6, drop: int = 1,
+    bounds: dict | None = None,
 ) -> dict:
     """``iters`` iterations, each one block of ``block`` in-process relay steps and one
     block of acts per side (HTTP and Zenoh, each with ``wait="auto"`` and ``wait="block"``),
@@ -135,7 +173,8 @@ def measure_latency(
     acts of every block are dropped (the steady state of a control loop, not the first
     act after another side's work).  The in-process steps run in a process of their own
     (:class:`StepProcess`); the same step in this load-generating process ("lg") is
-    reported beside it."""
+    reported beside it.  ``bounds``: more sides, name -> a function making a client from
+    the first observation (``--bound``: the minimal Zenoh lanes)."""
     import torch
 
     from rnrdp.checkpoint import load_policy
@@ -150,16 +189,19 @@ def measure_latency(
                            wait="block" if side.endswith("block") else "auto")
         for k, side in enumerate(SIDES)
     }
-    names = ("ip", "lg", *SIDES)
+    for side, make in (bounds or {}).items():
+        clients[side] = make(obs_pool[0])  # laddered by its first act
+    sides = tuple(clients)
+    names = ("ip", "lg", *sides)
     rec: dict[str, list] = {k: [] for k in names}
-    parts: dict[str, dict[str, list]] = {side: {"compute": [], "queue": [], "diff": [], "wire": []} for side in SIDES}
+    parts: dict[str, dict[str, list]] = {side: {"compute": [], "queue": [], "diff": [], "wire": []} for side in sides}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the server runs a one-session forward
     try:
         with torch.inference_mode():
             policy.act(st, torch.from_numpy(obs_pool[0][None]))  # ladder
-            for pc in clients.values():
-                pc.act(obs_pool[0])
+            for side in SIDES:
+                clients[side].act(obs_pool[0])
             warm = 2
             order = np.random.default_rng(7)
             for i in range(iters + warm):
@@ -188,15 +230,15 @@ def measure_latency(
                     continue
                 for k, v in got.items():
                     rec[k] += v[drop:]
-                for side in SIDES:
+                for side in sides:
                     parts[side]["diff"].append(med(got[side][drop:]) - med(got["ip"][drop:]))
     finally:
         torch.set_num_threads(threads)
         for pc in clients.values():
             pc.close()
         ref.close()
-    out = {"iterations": iters, "block": block, "inprocess_step_ms": med(rec["ip"]), "loadgen_step_ms": med(rec["lg"])}
-    for side in SIDES:
+    out = {"iterations": iters, "block": block, "inprocess_step_ms": med(rec["ip"]), "loadgen_step_ms": med(rec["lg"]), "sides": list(sides)}
+    for side in sides:
         out[side] = {
             "rtt_ms": med(rec[side]),
             "p90_ms": float(np.percentile(rec[side], 90)),
@@ -221,19 +263,17 @@ def print_latency(m: dict, tag: str) -> None:
     print(f"  [{tag}]")
     print(f"    in-process relay step (policy.act, B=1, 1 thread, own process) : {m['inprocess_step_ms']:7.3f} ms"
           f"  (the same in the load generator: {m['loadgen_step_ms']:.3f} ms)")
-    for side in SIDES:
+    for side in m["sides"]:
         r = m[side]
         print(
-            f"    {side:10s} act round trip (PolicyClient)       : {r['rtt_ms']:7.3f} ms  (p90 {r['p90_ms']:.3f}; "
+            f"    {side:14s} act round trip                      : {r['rtt_ms']:7.3f} ms  (p90 {r['p90_ms']:.3f}; "
             f"server queue {r['queue_ms']:.3f}, compute {r['compute_ms']:.3f}; act - both {r['rtt_minus_server_ms']:.3f})"
         )
-    for side in SIDES:
+    for side in m["sides"]:
         target = 1.0 if side.startswith("http") else 0.5
         o, (lo, hi) = m[side]["overhead_ms"], m[side]["overhead_ci95_ms"]
-        print(
-            f"    {side:10s} overhead = act - in-process step   : {o:7.3f} ms  [95% CI {lo:.3f}, {hi:.3f}]   "
-            f"target <= {target}  {'OK' if o <= target else 'MISSED'}"
-        )
+        verdict = "(a bound, not rnrdp)" if side.startswith(BOUND_PREFIX) else f"target <= {target}  {'OK' if o <= target else 'MISSED'}"
+        print(f"    {side:14s} overhead = act - in-process step   : {o:7.3f} ms  [95% CI {lo:.3f}, {hi:.3f}]   {verdict}")
 
 
 def run_batching(http_url: str, zport: int, S: int, n1: int, nb: int, obs_pool, tag: str, pairs: int = 3) -> dict:
@@ -474,6 +514,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-wait-ms", type=float, default=None, help="server --max-wait-ms (default: the server's)")
     ap.add_argument("--throughput-wait-ms", type=float, default=0.0,
                     help="also measure batching on a second server with this --max-wait-ms (0: skip)")
+    ap.add_argument("--bound", action="store_true",
+                    help="also measure bench/zenoh_minimal_lane.py (no rnrdp code on the act path) beside the Relocate-sized sides")
     ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--_step", nargs=2, metavar=("CKPT", "POOL"), help=argparse.SUPPRESS)
@@ -515,10 +557,16 @@ def main(argv=None) -> int:
             results["latency"] = lat = {}
             print(f"\n## 1. transport overhead ({iters} iterations; each: a block of {args.block} in-process steps and of {args.block} "
                   f"acts per side, order random, the first {args.drop} of each block left out)")
-            for label, mname, path in (("relocate", "relocate", ckpt), ("tiny", "tiny", tiny)):
-                pool = obs_pool if label == "relocate" else tiny_pool
-                lat[label] = m = measure_latency(path, srv.http, zurl, mname, iters, pool, args.block, args.drop)
-                print_latency(m, "Relocate-sized (f=84, 64-128-256)" if label == "relocate" else "tiny model (f=8, 16-32-64)")
+            lanes = MinimalLanes(ckpt) if args.bound else None
+            try:
+                for label, mname, path in (("relocate", "relocate", ckpt), ("tiny", "tiny", tiny)):
+                    pool = obs_pool if label == "relocate" else tiny_pool
+                    bounds = lanes.clients() if lanes and label == "relocate" else None
+                    lat[label] = m = measure_latency(path, srv.http, zurl, mname, iters, pool, args.block, args.drop, bounds)
+                    print_latency(m, "Relocate-sized (f=84, 64-128-256)" if label == "relocate" else "tiny model (f=8, 16-32-64)")
+            finally:
+                if lanes:
+                    lanes.close()
             sys.stdout.flush()
 
         if "batching" not in skip:
