@@ -50,6 +50,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--list-models", action="store_true", help="print the server's models and exit")
     p.add_argument("--compare", nargs="+", metavar="REPORT", help="print reports (or run folders) side by side")
+    p.add_argument("--png", default=None, metavar="PATH", help="with --compare: also plot success and deadline misses to PATH")
     return p
 
 
@@ -98,11 +99,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
 
+    if args.png and not args.compare:
+        _err("--png goes with --compare")
+        return EXIT_USAGE
     if args.compare:
         from rnrdp_sim.report import compare
 
         try:
-            print(compare(args.compare))
+            print(compare(args.compare, png=args.png))
+            if args.png:
+                print(f"plot: {args.png}")
         except (OSError, ValueError, KeyError) as e:
             _err(f"cannot compare: {e}")
             return EXIT_USAGE

@@ -115,3 +115,40 @@ def plot_success_vs_rate(rows: Sequence[dict[str, Any]], path: str | Path, *, ti
     fig.savefig(path, format="png")
     plt.close(fig)
     return {"path": str(path), "points": int(len(rows))}
+
+
+def plot_success_bars(entries: Sequence[dict[str, Any]], path: str | Path, *, title: str) -> dict[str, Any]:
+    """Several runs side by side: success rate (Wilson 95% CI) and deadline-miss rate, one
+    row of panels per task.  ``entries``: dicts with ``task``, ``label``, ``success_rate``,
+    ``success_ci95`` (lo, hi) and ``deadline_miss_rate``."""
+    plt = _plt()
+    tasks = list(dict.fromkeys(e["task"] for e in entries))
+    per = [[e for e in entries if e["task"] == t] for t in tasks]
+    height = sum(0.32 * len(rows) + 0.9 for rows in per)
+    fig, axes = plt.subplots(len(tasks), 2, figsize=(10, max(2.4, height)), dpi=110, squeeze=False,
+                             gridspec_kw={"height_ratios": [len(rows) for rows in per]})
+    for (ax_s, ax_m), task, rows in zip(axes, tasks, per):
+        y = np.arange(len(rows))[::-1]
+        sr = np.asarray([e["success_rate"] for e in rows], dtype=float)
+        lo = np.asarray([e["success_ci95"][0] for e in rows], dtype=float)
+        hi = np.asarray([e["success_ci95"][1] for e in rows], dtype=float)
+        miss = np.asarray([e["deadline_miss_rate"] for e in rows], dtype=float)
+        err = np.clip([(sr - lo) * 100, (hi - sr) * 100], 0, None)  # a Wilson bound can sit a rounding error past the rate
+        ax_s.barh(y, sr * 100, xerr=err, color="tab:green", alpha=0.8, capsize=3)
+        ax_m.barh(y, miss * 100, color="tab:orange", alpha=0.8)
+        for ax, vals, ends in ((ax_s, sr, hi), (ax_m, miss, miss)):
+            ax.set_xlim(0, 100)
+            ax.grid(axis="x", alpha=0.3)
+            for yy, v, end in zip(y, vals, ends):  # the label right of the bar and its interval
+                ax.text(min(end * 100 + 1.5, 90), yy, f"{v * 100:.0f}%", va="center", fontsize=7)
+        ax_s.set_yticks(y)
+        ax_s.set_yticklabels([e["label"] for e in rows], fontsize=8)
+        ax_m.set_yticks([])
+        ax_s.set_ylabel(task, fontsize=9)
+    axes[-1][0].set_xlabel("success rate (%), 95% CI")
+    axes[-1][1].set_xlabel("deadline-miss rate (%)")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
+    return {"path": str(path), "bars": len(entries), "tasks": tasks}

@@ -229,7 +229,8 @@ def load_report(path: str | Path) -> dict[str, Any]:
     return rep
 
 
-def compare(paths: Sequence[str | Path]) -> str:
+def load_reports(paths: Sequence[str | Path]) -> list[tuple[str, dict[str, Any]]]:
+    """``(label, report)`` for each report file or run folder; the label is the folder's name."""
     reps = []
     for p in paths:
         p = Path(p)
@@ -237,5 +238,31 @@ def compare(paths: Sequence[str | Path]) -> str:
             p = p / "report.json"
         label = p.parent.name if p.name == "report.json" else p.stem
         reps.append((label, load_report(p)))
+    return reps
+
+
+def summary_entries(reports: Sequence[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
+    """One entry per report for :func:`rnrdp_sim.plots.plot_success_bars`: its task, a
+    "model, mode" label and its pooled success and deadline-miss rates."""
+    out = []
+    for _, rep in reports:
+        mode = "real-time" if rep.get("mode") == "realtime" else "lock-step"
+        out.append({
+            "task": str(rep.get("env", {}).get("name")),
+            "label": f"{rep.get('model', {}).get('name')}, {mode}",
+            "success_rate": rep["success_rate"],
+            "success_ci95": rep["success_ci95"],
+            "deadline_miss_rate": rep.get("deadline_miss_rate") or 0.0,
+        })
+    return out
+
+
+def compare(paths: Sequence[str | Path], png: str | Path | None = None) -> str:
+    """The side-by-side table; with ``png`` also a bar chart of success and deadline misses."""
+    reps = load_reports(paths)
+    if png is not None:
+        from rnrdp_sim import plots as P
+
+        P.plot_success_bars(summary_entries(reps), png, title="success and deadline misses, side by side")
     header, rows = compare_rows(reps)
     return format_table(header, rows)

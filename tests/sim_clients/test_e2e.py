@@ -126,9 +126,13 @@ def test_dp_nfe_and_compare(server, tmp_path):
     r2 = run_cli(["--env", "Relocate", "--server", server.http, "--model", "relocate", "--episodes", "1",
                   "--max-steps", "17", "--out", str(other), "--no-plots", "--no-progress"])
     assert r2.returncode == 0, r2.stderr[-3000:]
-    cmp_ = run_cli(["--compare", str(out / "report.json"), str(other)])
+    png = tmp_path / "side_by_side.png"
+    cmp_ = run_cli(["--compare", str(out / "report.json"), str(other), "--png", str(png)])
     assert cmp_.returncode == 0, cmp_.stderr
     assert "dp" in cmp_.stdout and "rnrdp" in cmp_.stdout and "deadline-miss rate" in cmp_.stdout
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"plot: {png}" in cmp_.stdout
+    lonely = run_cli(["--png", str(tmp_path / "x.png")])
+    assert lonely.returncode != 0 and "--png goes with --compare" in lonely.stderr
 
 
 @pytest.mark.parametrize("env,model,obs,act", [("StackCube-v1", "stackcube", 48, 4), ("PushT-v1", "pusht", 31, 6)])

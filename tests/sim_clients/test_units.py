@@ -15,7 +15,8 @@ from fakes import FakeClient, ResetlessClient  # noqa: E402
 from rnrdp_sim.check import ModelMismatch, choose_model, env_problems  # noqa: E402
 from rnrdp_sim.envs import EnvUnavailable, check_available, make_env, resolve_env  # noqa: E402
 from rnrdp_sim.metrics import latency_stats, wilson_interval  # noqa: E402
-from rnrdp_sim.report import RateRun, build_report, compare, write_outputs  # noqa: E402
+from rnrdp_sim.plots import plot_success_bars  # noqa: E402
+from rnrdp_sim.report import RateRun, build_report, compare, load_reports, summary_entries, write_outputs  # noqa: E402
 from rnrdp_sim.runner import RunSpec, run_episode_realtime, run_episode_sync, run_episodes  # noqa: E402
 
 PNG_SIG = b"\x89PNG\r\n\x1a\n"
@@ -235,3 +236,24 @@ def test_success_vs_rate_plot(tmp_path, relocate):
     assert rep["transport"] == "zenoh"
     assert rep["plots"]["success_vs_rate"]["points"] == 3
     assert (tmp_path / "success_vs_rate.png").read_bytes()[:8] == PNG_SIG
+
+
+def test_success_bars_from_reports(tmp_path, relocate):
+    """Two runs' reports on disk -> one entry each (task, label, pooled rates) -> one PNG."""
+    dirs = []
+    for name, mode in (("fake-a", "sync"), ("fake-b", "realtime")):
+        runs = _fake_runs(relocate, n=4 if name == "fake-a" else 2, steps=5)
+        rep = build_report(env=relocate.describe(), model={"name": name, "kind": "rnrdp"}, server="http://127.0.0.1:1",
+                           mode=mode, runs=runs, settings={})
+        write_outputs(rep, runs, tmp_path / name, plots=False)
+        dirs.append(tmp_path / name)
+    entries = summary_entries(load_reports(dirs))
+    assert [e["label"] for e in entries] == ["fake-a, lock-step", "fake-b, real-time"]
+    assert {e["task"] for e in entries} == {"Relocate"}
+    assert entries[0]["success_rate"] == pytest.approx(1 / 4) and entries[1]["success_rate"] == pytest.approx(1 / 2)
+    lo, hi = entries[0]["success_ci95"]
+    assert lo < 0.25 < hi
+    out = plot_success_bars(entries + [{**entries[0], "task": "Door", "success_rate": 0.0, "success_ci95": [1e-17, 0.4]}],
+                            tmp_path / "bars.png", title="t")
+    assert out["bars"] == 3 and out["tasks"] == ["Relocate", "Door"]
+    assert (tmp_path / "bars.png").read_bytes()[:8] == PNG_SIG
