@@ -3,7 +3,7 @@
 ::
 
     rnrdp-serve --ckpt relocate.pt [--ckpt door.pt ...] [--ckpt NAME=PATH[:SAMPLER] ...]
-                [--dp-samplers ddpm,ddim8]
+                [--dp-samplers ddpm,ddim8] [--dp-action-horizon 1,8]
                 [--http HOST:PORT | --no-http] [--zenoh] [--zenoh-mode peer|client]
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
@@ -25,6 +25,7 @@ more, to exercise real-time clients against a slow policy.  Never use it in prod
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import signal
@@ -33,7 +34,15 @@ import sys
 import threading
 
 from rnrdp_client.client import usable_cores
-from rnrdp_server.config import CkptSpec, ServeConfig, SpecError, default_name, parse_ckpt_spec, parse_samplers
+from rnrdp_server.config import (
+    CkptSpec,
+    ServeConfig,
+    SpecError,
+    default_name,
+    parse_action_horizons,
+    parse_ckpt_spec,
+    parse_samplers,
+)
 
 log = logging.getLogger("rnrdp_server")
 
@@ -51,6 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--ckpt", action="append", required=True, metavar="[NAME=]PATH[:SAMPLER]", help="checkpoint to serve (repeatable)")
     p.add_argument("--dp-samplers", default="ddpm", help="samplers for DP checkpoints given without one (default: ddpm)")
+    p.add_argument(
+        "--dp-action-horizon", default=None, metavar="T_A[,T_A...]",
+        help="DP: actions executed per plan (T_a) instead of each checkpoint's own; a list serves every DP model once "
+             "per value (1,8: re-plan every step and every 8); a value other than the checkpoint's adds -ta<T_a> to the name",
+    )
     p.add_argument("--init", choices=("ladder", "noise"), default="ladder", help="RNR-DP buffer initialisation (default ladder)")
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
     p.add_argument(
@@ -127,8 +141,11 @@ def _host_port(s: str) -> tuple[str, int]:
     return (host.strip("[]") or "127.0.0.1"), int(port)
 
 
-def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str, compile: bool = True):
-    """Load every checkpoint once and build the served models."""
+def load_models(
+    specs: list[CkptSpec], samplers_arg: str, device: str, init: str, compile: bool = True, action_horizons: list[int] | None = None
+):
+    """Load every checkpoint once and build the served models.  ``action_horizons``: the DP
+    ``T_a`` values to serve each DP (checkpoint, sampler) at (``None``: its own)."""
     from rnrdp.checkpoint import build_policy, load_checkpoint
     from rnrdp.dp import DiffusionPolicy
 
@@ -151,21 +168,28 @@ def load_models(specs: list[CkptSpec], samplers_arg: str, device: str, init: str
             out.append(ServedModel(name, pol, checkpoint=spec.path, init=init))
             continue
         chosen = [spec.sampler] if spec.sampler is not None else samplers
-        if spec.name is not None and len(chosen) > 1:
+        horizons = action_horizons or [cfg.action_horizon]
+        if spec.name is not None and len(chosen) * len(horizons) > 1:
             raise SpecError(
-                f"--ckpt {spec.name}={spec.path} names one model but --dp-samplers lists {len(chosen)}; "
-                f"write one --ckpt NAME=PATH:SAMPLER per sampler"
+                f"--ckpt {spec.name}={spec.path} names one model but --dp-samplers and --dp-action-horizon make "
+                f"{len(chosen) * len(horizons)}; write one --ckpt NAME=PATH:SAMPLER per sampler and one T_a"
             )
-        for smp in chosen:
-            kw = smp.policy_kwargs()
-            first = shared_net.get(spec.path)
-            if first is None:
-                pol = shared_net[spec.path] = build_policy(ckpt, device=device, compile=compile, **kw)
-            else:  # same file, another sampler: share the network (and its compiled graph)
-                pol = DiffusionPolicy(cfg, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **kw)
-                pol.net, pol.compiled = first.net, first.compiled
-            name = spec.name or default_name(cfg.task, "dp", smp)
-            out.append(ServedModel(name, pol, checkpoint=spec.path))
+        for ta in horizons:
+            try:  # the network does not depend on T_a: only how much of each plan is executed
+                cfg_ta = dataclasses.replace(cfg, action_horizon=ta)
+            except ValueError as e:
+                raise SpecError(f"{spec.path}: --dp-action-horizon {ta}: {e}") from None
+            for smp in chosen:
+                kw = smp.policy_kwargs()
+                first = shared_net.get(spec.path)
+                if first is None:
+                    ck = ckpt if ta == cfg.action_horizon else dataclasses.replace(ckpt, config=cfg_ta)
+                    pol = shared_net[spec.path] = build_policy(ck, device=device, compile=compile, **kw)
+                else:  # same file, another sampler or T_a: share the network (and its compiled graph)
+                    pol = DiffusionPolicy(cfg_ta, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **kw)
+                    pol.net, pol.compiled = first.net, first.compiled
+                name = spec.name or default_name(cfg.task, "dp", smp, None if ta == cfg.action_horizon else ta)
+                out.append(ServedModel(name, pol, checkpoint=spec.path))
     names = [m.name for m in out]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
@@ -219,7 +243,10 @@ def _serve(args) -> int:
     if args.no_http and not args.zenoh:
         raise SpecError("nothing to serve on: --no-http without --zenoh")
     try:
-        models = load_models(specs, args.dp_samplers, device, args.init, compile=not args.no_compile)
+        models = load_models(
+            specs, args.dp_samplers, device, args.init, compile=not args.no_compile,
+            action_horizons=parse_action_horizons(args.dp_action_horizon),
+        )
     except CheckpointError as e:
         raise SpecError(str(e)) from None
     if cfg.debug_forward_delay_ms:

@@ -74,6 +74,20 @@ def parse_samplers(s: str) -> list[Sampler]:
     return out
 
 
+def parse_action_horizons(s: str | None) -> list[int] | None:
+    """``--dp-action-horizon``: comma-separated ``T_a`` values (ints >= 1), or ``None``
+    (every DP checkpoint executes its own ``T_a``)."""
+    if s is None:
+        return None
+    parts = [x.strip() for x in s.split(",") if x.strip()]
+    if not parts or not all(x.isdigit() and int(x) >= 1 for x in parts):
+        raise SpecError(f"--dp-action-horizon expects ints >= 1 separated by commas (e.g. 8 or 1,8), got {s!r}")
+    out = [int(x) for x in parts]
+    if len(set(out)) != len(out):
+        raise SpecError(f"--dp-action-horizon {s!r} lists a value twice")
+    return out
+
+
 @dataclass(frozen=True)
 class CkptSpec:
     path: str
@@ -101,9 +115,13 @@ def parse_ckpt_spec(spec: str) -> CkptSpec:
     return CkptSpec(path=spec, name=name, sampler=sampler)
 
 
-def default_name(task: str, kind: str, sampler: Sampler | None) -> str:
+def default_name(task: str, kind: str, sampler: Sampler | None, action_horizon: int | None = None) -> str:
+    """``<task>-<kind>[-<sampler>][-ta<T_a>]``; ``action_horizon`` only when it is not the
+    checkpoint's own."""
     base = re.sub(r"[^a-z0-9_.\-]+", "-", (task or "custom").lower()).strip("-") or "custom"
     name = f"{base}-{kind}" if sampler is None else f"{base}-{kind}-{sampler.suffix}"
+    if action_horizon is not None:
+        name += f"-ta{action_horizon}"
     return name[:64]
 
 

@@ -10,7 +10,15 @@ import pytest
 import torch
 
 from rnrdp_server.cli import build_parser, load_models, main
-from rnrdp_server.config import ServeConfig, SpecError, default_name, parse_ckpt_spec, parse_sampler, parse_samplers
+from rnrdp_server.config import (
+    ServeConfig,
+    SpecError,
+    default_name,
+    parse_action_horizons,
+    parse_ckpt_spec,
+    parse_sampler,
+    parse_samplers,
+)
 from rnrdp_server.engine import ApiError, Engine, ServedModel
 
 TOL = dict(rtol=1e-5, atol=1e-5)
@@ -60,6 +68,22 @@ def test_load_models_names_and_shared_network(ckpts):
         load_models([parse_ckpt_spec(f"x={ckpts['dp']}")], "ddpm,ddim8", "cpu", "ladder")
     with pytest.raises(SpecError, match="named"):
         load_models([parse_ckpt_spec(ckpts["rnrdp"]), parse_ckpt_spec(ckpts["rnrdp"])], "ddpm", "cpu", "ladder")
+    # --dp-action-horizon: one network, each (sampler, T_a); the checkpoint's own T_a keeps the plain name
+    ms = load_models([parse_ckpt_spec(ckpts["rnrdp"]), parse_ckpt_spec(ckpts["dp"])], "ddpm,ddim8", "cpu", "ladder",
+                     action_horizons=[1, 8])
+    by = {m.name: m for m in ms}
+    assert set(by) == {"tiny-rnrdp", "tinydp-dp-ddpm", "tinydp-dp-ddim8", "tinydp-dp-ddpm-ta1", "tinydp-dp-ddim8-ta1"}
+    assert {by[n].policy.cfg.action_horizon for n in ("tinydp-dp-ddpm-ta1", "tinydp-dp-ddim8-ta1")} == {1}
+    assert len({id(m.policy.model) for m in ms if m.policy.cfg.kind == "dp"}) == 1
+    assert by["tinydp-dp-ddim8-ta1"].metadata()["nfe_per_action"] == 8.0
+    with pytest.raises(SpecError, match=r"--dp-action-horizon 16: .*action_horizon = 17 > pred_horizon=16"):
+        load_models([parse_ckpt_spec(ckpts["dp"])], "ddim8", "cpu", "ladder", action_horizons=[15, 16])
+    with pytest.raises(SpecError, match="one T_a"):
+        load_models([parse_ckpt_spec(f"x={ckpts['dp']}:ddim8")], "ddpm", "cpu", "ladder", action_horizons=[1, 8])
+    for bad in ("0", "a", "", "1,,x", "2,2"):
+        with pytest.raises(SpecError, match="--dp-action-horizon"):
+            parse_action_horizons(bad)
+    assert parse_action_horizons(None) is None and parse_action_horizons("8, 1") == [8, 1]
 
 
 def test_cli_reports_bad_arguments(tmp_path, capsys):

@@ -9,7 +9,7 @@ import pytest
 
 from rnrdp_client import PolicyClient, list_models
 from rnrdp_server import schemas
-from rnrdp_server.testing import metric
+from rnrdp_server.testing import ServerProcess, metric
 
 TOL = dict(rtol=1e-5, atol=1e-5)
 META_KEYS = {
@@ -142,6 +142,41 @@ def test_dp_chunking_costs_one_denoise_per_chunk(server, obs_seq, reference, mod
     want, want_nfe = reference(model, 3, obs)
     assert want_nfe == nfes
     np.testing.assert_allclose(np.stack(got), want, **TOL)
+
+
+def test_dp_action_horizon_served_side_by_side(ckpts, obs_seq):
+    """``--dp-action-horizon 8,3``: one network, served as T_a = 8 (the checkpoint's own,
+    name unchanged) and T_a = 3 (``-ta3``), each re-planning on its own cadence with the
+    actions of an in-process policy at that T_a."""
+    import dataclasses
+
+    import torch
+
+    from rnrdp.checkpoint import build_policy, load_checkpoint
+
+    srv = ServerProcess(["--ckpt", ckpts["dp"], "--dp-samplers", "ddim8", "--dp-action-horizon", "8,3",
+                         "--http", "127.0.0.1:0", "--torch-threads", "1"]).start()
+    try:
+        by = {m["name"]: m for m in list_models(srv.http)}
+        assert set(by) == {"tinydp-dp-ddim8", "tinydp-dp-ddim8-ta3"}
+        assert (by["tinydp-dp-ddim8"]["action_horizon"], by["tinydp-dp-ddim8-ta3"]["action_horizon"]) == (8, 3)
+        assert by["tinydp-dp-ddim8-ta3"]["nfe_per_action"] == pytest.approx(8 / 3)
+        obs = obs_seq(7, seed=8)
+        with PolicyClient(srv.http, model="tinydp-dp-ddim8-ta3", seed=2) as pc:
+            got, nfes = [], []
+            for o in obs:
+                got.append(pc.act(o))
+                nfes.append(pc.last_timing["nfe"])
+        assert nfes == [8, 0, 0, 8, 0, 0, 8]
+        ck = load_checkpoint(ckpts["dp"])
+        ref = build_policy(dataclasses.replace(ck, config=dataclasses.replace(ck.config, action_horizon=3)),
+                           sampler="ddim", num_inference_steps=8)
+        st = ref.new_state(2)
+        with torch.no_grad():
+            want = [ref.act(st, torch.as_tensor(o)[None])[0][0].numpy() for o in obs]
+        np.testing.assert_allclose(np.stack(got), np.stack(want), **TOL)
+    finally:
+        assert srv.stop() == 0, srv.log_tail()
 
 
 def test_ddpm_and_ddim8_side_by_side_from_one_checkpoint(server, obs_seq):
