@@ -49,7 +49,7 @@ import numpy as np
 
 from rnrdp_client import PolicyClient, wire
 from rnrdp_client.protocol import key_session
-from rnrdp_server.testing import RELOCATE_SIZED, ServerProcess, free_port, make_checkpoint, metric
+from rnrdp_server.testing import RELOCATE_SIZED, ServerProcess, end_child, free_port, make_checkpoint, metric
 
 
 
@@ -95,11 +95,7 @@ class MinimalLanes:
 
     def close(self) -> None:
         for proc, _, _ in self.lanes.values():
-            proc.stdin.close()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            end_child(proc)
 
 
 class StepProcess:
@@ -123,8 +119,7 @@ class StepProcess:
         return [float(x) for x in self.proc.stdout.readline().split()]
 
     def close(self) -> None:
-        self.proc.stdin.close()
-        self.proc.wait(10)
+        end_child(self.proc)
 
 
 def timed_steps(policy, state, pool, start: int, n: int) -> list[float]:

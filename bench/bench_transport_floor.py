@@ -32,7 +32,7 @@ import sys
 import tempfile
 import time
 
-from rnrdp_server.testing import RELOCATE_SIZED, free_port, make_checkpoint
+from rnrdp_server.testing import RELOCATE_SIZED, end_child, free_port, make_checkpoint
 from rnrdp_server.zenoh_transport import make_config
 
 REPLY = b"x" * 292  # about an act reply, with the 8-byte duration in front
@@ -163,11 +163,7 @@ def main(argv=None) -> int:
                 assert resp.stdout.readline().strip() == "ready"
                 row.append(requester(kind, port, args.n, wait))
             finally:
-                resp.stdin.close()
-                try:
-                    resp.wait(10)
-                except subprocess.TimeoutExpired:
-                    resp.kill()
+                end_child(resp)
         print(f"{kind:12s}  {wait:5s}  " + "  ".join(f"{v:8.3f}" for v in row))
     return 0
 

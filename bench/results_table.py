@@ -14,7 +14,7 @@ import argparse
 from pathlib import Path
 
 from rnrdp_sim.plots import plot_success_bars
-from rnrdp_sim.report import load_reports, summary_entries
+from rnrdp_sim.report import load_reports, mode_label, summary_entries
 
 
 def row(rep: dict) -> dict:
@@ -22,7 +22,7 @@ def row(rep: dict) -> dict:
     return {
         "task": rep["env"]["name"],
         "model": rep["model"]["name"],
-        "mode": "real-time" if rep["settings"]["realtime"] else "lock-step",
+        "mode": mode_label(rep),
         "success": f"{100 * rep['success_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]",
         "p50": f"{rep['latency_ms']['p50']:.1f}",
         "p99": f"{rep['latency_ms']['p99']:.1f}",

@@ -168,6 +168,17 @@ def metric(http_base: str, name: str, **labels: str) -> float:
     return 0.0
 
 
+def end_child(proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    """End a helper process that runs until its stdin closes; killed if it does not exit."""
+    if proc.stdin is not None:
+        proc.stdin.close()
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout)
+
+
 class ZenohRouter:
     """A Zenoh router in a subprocess, listening on ``endpoint`` (multicast scouting off);
     a context manager."""
@@ -196,8 +207,4 @@ class ZenohRouter:
 
     def __exit__(self, *exc) -> None:
         if self.proc is not None:
-            self.proc.stdin.close()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+            end_child(self.proc)

@@ -241,15 +241,19 @@ def load_reports(paths: Sequence[str | Path]) -> list[tuple[str, dict[str, Any]]
     return reps
 
 
+def mode_label(rep: dict[str, Any]) -> str:
+    """"lock-step" or "real-time", as the tables and plots name a report's mode."""
+    return "real-time" if rep.get("mode") == "realtime" else "lock-step"
+
+
 def summary_entries(reports: Sequence[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
     """One entry per report for :func:`rnrdp_sim.plots.plot_success_bars`: its task, a
     "model, mode" label and its pooled success and deadline-miss rates."""
     out = []
     for _, rep in reports:
-        mode = "real-time" if rep.get("mode") == "realtime" else "lock-step"
         out.append({
             "task": str(rep.get("env", {}).get("name")),
-            "label": f"{rep.get('model', {}).get('name')}, {mode}",
+            "label": f"{rep.get('model', {}).get('name')}, {mode_label(rep)}",
             "success_rate": rep["success_rate"],
             "success_ci95": rep["success_ci95"],
             "deadline_miss_rate": rep.get("deadline_miss_rate") or 0.0,
