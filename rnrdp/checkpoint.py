@@ -21,7 +21,11 @@ from rnrdp.config import ConfigError, PolicyConfig
 from rnrdp.normalizer import MinMaxNormalizer
 
 FORMAT = "rnrdp-checkpoint"
-VERSION = 1
+VERSION = 2
+# Version 2 adds the normalisers' range floor (``min_range``).  A version-1 reader would
+# silently apply its pre-floor normalisation to floored stats, so a file with a floor says 2
+# (old readers refuse it by name); a file without one still says 1 and loads everywhere.
+SUPPORTED_VERSIONS = (1, 2)
 _REQUIRED = ("format", "version", "config", "provenance", "weights", "obs_normalizer", "action_normalizer")
 
 
@@ -54,11 +58,17 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
         raise
 
 
+def file_version(ckpt: Checkpoint) -> int:
+    """The oldest format version that holds ``ckpt`` faithfully."""
+    floors = (ckpt.obs_normalizer.min_range, ckpt.action_normalizer.min_range)
+    return VERSION if any(m is not None for m in floors) else 1
+
+
 def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
     atomic_torch_save(
         {
             "format": FORMAT,
-            "version": VERSION,
+            "version": file_version(ckpt),
             "config": ckpt.config.to_json(),
             "provenance": json.dumps(ckpt.provenance, sort_keys=True),
             "weights": {k: v.detach().cpu().contiguous() for k, v in ckpt.weights.items()},
@@ -85,8 +95,10 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     missing = [k for k in _REQUIRED if k not in raw]
     if missing:
         raise CheckpointError(f"{path}: checkpoint is missing keys {missing}")
-    if raw["version"] != VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {raw['version']} is not supported (expected {VERSION})")
+    if raw["version"] not in SUPPORTED_VERSIONS:
+        raise CheckpointError(
+            f"{path}: checkpoint version {raw['version']} is not supported (expected one of {SUPPORTED_VERSIONS})"
+        )
     try:
         cfg = PolicyConfig.from_dict(json.loads(raw["config"]))
         provenance = json.loads(raw["provenance"])
@@ -95,7 +107,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     try:
         obs_n = MinMaxNormalizer.from_state_dict(raw["obs_normalizer"])
         act_n = MinMaxNormalizer.from_state_dict(raw["action_normalizer"])
-    except (KeyError, TypeError, AttributeError) as e:
+    except (KeyError, TypeError, AttributeError, ValueError) as e:
         raise CheckpointError(f"{path}: bad normalizer stats in checkpoint: {e}") from None
     weights = raw["weights"]
     if not isinstance(weights, dict) or not all(isinstance(v, Tensor) for v in weights.values()):

@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
 POLICY_KINDS = ("rnrdp", "dp")
+PRECISIONS = ("auto", "fp32", "bf16")  # training compute precision (rnrdp.train.loop.resolve_precision)
 PAD_MODES = ("delta", "repeat")  # how action windows are padded past an episode's end
 
 
@@ -205,6 +207,17 @@ class TrainConfig:
     seed: int = 0
     ckpt_every: int = 1000
     log_every: int = 10
+    # Floor on every normaliser dimension's range (rnrdp.normalizer); None = no floor (the
+    # normaliser before it existed).  0.02 is rnrdp.normalizer.DEFAULT_MIN_RANGE.
+    norm_min_range: float | None = 0.02
+    # auto: bf16 autocast where the CPU has AMX-BF16 / AVX512-BF16 or the GPU supports bf16,
+    # fp32 otherwise.  Master weights, optimiser state and EMA stay fp32 in every mode.
+    precision: str = "auto"
+    # End-of-run buffer-use diagnostic (rnrdp.train.diagnostics) on this many windows; 0 = skip.
+    diag_windows: int = 256
+    # Episodes held out of training (the last ones) for the diagnostic; 0 = train on all and
+    # measure on the last training episodes' windows.
+    holdout_episodes: int = 0
 
     def __post_init__(self) -> None:
         problems = []
@@ -222,5 +235,14 @@ class TrainConfig:
             problems.append(f"levels_per={self.levels_per!r} (expected sample|batch)")
         if self.warmup_steps < 0:
             problems.append(f"warmup_steps={self.warmup_steps}")
+        m = self.norm_min_range
+        if m is not None and not (isinstance(m, (int, float)) and math.isfinite(m) and m > 0):
+            problems.append(f"norm_min_range={m!r} (expected a number > 0, or None for no floor)")
+        if self.precision not in PRECISIONS:
+            problems.append(f"precision={self.precision!r} (expected one of {'|'.join(PRECISIONS)})")
+        if self.diag_windows < 0:
+            problems.append(f"diag_windows={self.diag_windows} (expected >= 0)")
+        if self.holdout_episodes < 0:
+            problems.append(f"holdout_episodes={self.holdout_episodes} (expected >= 0)")
         if problems:
             raise ConfigError("invalid TrainConfig: " + "; ".join(problems))

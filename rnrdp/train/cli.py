@@ -50,13 +50,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     t.add_argument("--levels-per", choices=["sample", "batch"], default="sample")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--ckpt-every", type=int, default=1000)
+    t.add_argument(
+        "--norm-min-range", type=float, default=0.02, metavar="M",
+        help="floor on each obs/action dimension's normalisation range: narrower spans are widened about\n"
+        "their midpoint to M, so a near-constant dimension is not amplified by 2/span (0 = no floor,\n"
+        "the normaliser before this option; stored in the checkpoint)",
+    )
     return p.parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from rnrdp.data import DatasetError, check_task, load_demos
-    from rnrdp.train.loop import train
+    from rnrdp.train.loop import TrainError, train
 
     try:
         task = custom_task(args.task, args.env_id) if args.env_id else get_task(args.task)
@@ -88,21 +94,26 @@ def main(argv: list[str] | None = None) -> int:
             levels_per=args.levels_per,
             seed=args.seed,
             ckpt_every=args.ckpt_every,
+            norm_min_range=args.norm_min_range or None,
         )
     except (ConfigError, DatasetError) as e:
         print(f"rnrdp-train: error: {e}", file=sys.stderr)
         return 2
     data_info = {"data_file": str(args.data), "data_sha256": demos.sha256, "data_env_id": demos.env_id}
-    summary = train(
-        cfg,
-        tcfg,
-        demos.episodes,
-        args.out,
-        device=args.device,
-        resume=args.resume,
-        data_info=data_info,
-        progress=not args.no_progress,
-    )
+    try:
+        summary = train(
+            cfg,
+            tcfg,
+            demos.episodes,
+            args.out,
+            device=args.device,
+            resume=args.resume,
+            data_info=data_info,
+            progress=not args.no_progress,
+        )
+    except TrainError as e:
+        print(f"rnrdp-train: error: {e}", file=sys.stderr)
+        return 2
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds")}))
     return 0

@@ -33,6 +33,10 @@ from rnrdp.train.levels import dp_levels, rnrdp_levels
 from rnrdp.train.windows import EpisodeLike, build_windows
 
 
+class TrainError(ValueError):
+    """A problem with what training was asked to do (rnrdp-train prints it as one line)."""
+
+
 @dataclass(frozen=True)
 class DistInfo:
     rank: int = 0
@@ -57,7 +61,7 @@ def resolve_device(device: str, info: DistInfo) -> torch.device:
     """``device`` is ``cpu`` or ``cuda`` (``auto`` already resolved)."""
     if device == "cuda":
         if not torch.cuda.is_available():
-            raise RuntimeError("--device cuda requested but CUDA is not available")
+            raise TrainError("--device cuda requested but CUDA is not available")
         torch.cuda.set_device(info.local_rank)
         return torch.device("cuda", info.local_rank)
     return torch.device(device)
@@ -162,8 +166,8 @@ def train(
     torch.manual_seed(tcfg.seed)
 
     win = build_windows(episodes, cfg)
-    obs_n = MinMaxNormalizer.fit(win.obs)
-    act_n = MinMaxNormalizer.fit(win.actions)
+    obs_n = MinMaxNormalizer.fit(win.obs, min_range=tcfg.norm_min_range)
+    act_n = MinMaxNormalizer.fit(win.actions, min_range=tcfg.norm_min_range)
     # Normalise the flat data once; windows are then pure gathers.
     win.obs, win.actions = obs_n.normalize(win.obs), act_n.normalize(win.actions)
 
@@ -180,11 +184,25 @@ def train(
     rpath = resume_path(out)
     if resume:
         if not rpath.is_file():
-            raise FileNotFoundError(f"--resume: no training state at {rpath}")
+            raise TrainError(f"--resume: no training state at {rpath}")
         st = torch.load(rpath, map_location="cpu", weights_only=True)
         saved_cfg = PolicyConfig.from_dict(json.loads(st["config"]))
         if saved_cfg != cfg:
-            raise ValueError(f"--resume: {rpath} was trained with a different config:\n{saved_cfg}\nvs\n{cfg}")
+            diff = [
+                f"{k} {getattr(saved_cfg, k)!r} vs {getattr(cfg, k)!r}"
+                for k in saved_cfg.to_dict()
+                if getattr(saved_cfg, k) != getattr(cfg, k)
+            ]
+            raise TrainError(f"--resume: {rpath} was trained with a different config ({'; '.join(diff)})")
+        # The normalisers are refitted from the data on resume: a different floor would change
+        # what the network's inputs and targets mean half-way through.  Files from before the
+        # floor existed were trained without one.
+        saved_floor = st.get("norm_min_range")
+        if saved_floor != tcfg.norm_min_range:
+            raise TrainError(
+                f"--resume: {rpath} was trained with --norm-min-range {saved_floor or 0} "
+                f"but this run asks for {tcfg.norm_min_range or 0}; pass --norm-min-range {saved_floor or 0}"
+            )
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["lr_scheduler"])
@@ -199,7 +217,7 @@ def train(
         ddp_model = nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
     if tcfg.batch_size % info.world:
-        raise ValueError(f"batch_size={tcfg.batch_size} must be divisible by the world size {info.world}")
+        raise TrainError(f"batch_size={tcfg.batch_size} must be divisible by the world size {info.world}")
     local_batch = tcfg.batch_size // info.world
 
     def provenance(it: int) -> dict[str, Any]:
@@ -223,6 +241,7 @@ def train(
         atomic_torch_save(
             {
                 "config": cfg.to_json(),
+                "norm_min_range": tcfg.norm_min_range,
                 "iter": it,
                 "loss_avg": loss_avg,
                 "seconds": t_spent,
