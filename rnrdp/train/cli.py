@@ -2,7 +2,9 @@
 
     rnrdp-train --data demos.h5 --task StackCube --policy rnrdp --out stackcube.pt \\
         [--iters N] [--batch-size B] [--device auto|cpu|cuda] [--resume] [overrides...]
+        [--precision auto|fp32|bf16] [--norm-min-range 0.02]
 
+Prints the resolved precision at the start; it is stored in the checkpoint's provenance.
 Runs unchanged under ``torchrun --nproc-per-node N`` (DistributedDataParallel).
 """
 
@@ -26,6 +28,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--iters", type=int, default=10_000)
     p.add_argument("--batch-size", type=int, default=256, help="global batch (split across DDP ranks)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument(
+        "--precision", default="auto", choices=["auto", "fp32", "bf16"],
+        help="compute precision of forward + loss (bf16 autocast; weights, optimiser and EMA stay fp32).\n"
+        "auto = bf16 on a CPU with AMX-BF16/AVX512-BF16 or a bf16 GPU, else fp32",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT.resume")
     p.add_argument("--max-episodes", type=int, default=None)
     p.add_argument("--no-progress", action="store_true")
@@ -95,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             ckpt_every=args.ckpt_every,
             norm_min_range=args.norm_min_range or None,
+            precision=args.precision,
         )
     except (ConfigError, DatasetError) as e:
         print(f"rnrdp-train: error: {e}", file=sys.stderr)
@@ -115,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rnrdp-train: error: {e}", file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:
-        print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds")}))
+        print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds", "precision")}))
     return 0
 
 

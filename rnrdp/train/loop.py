@@ -15,7 +15,7 @@ import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import torch
 import torch.distributed as dist
@@ -67,6 +67,44 @@ def resolve_device(device: str, info: DistInfo) -> torch.device:
     return torch.device(device)
 
 
+def cpu_bf16_flags(cpuinfo: str | None = None) -> list[str]:
+    """The bf16 matrix units this CPU advertises in ``/proc/cpuinfo`` (``amx_bf16``,
+    ``avx512_bf16``); empty where there are none or the file cannot be read (not Linux)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return []
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags = set(line.partition(":")[2].split())
+            return [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
+    return []
+
+
+def resolve_precision(precision: str, dev: torch.device, cpuinfo: str | None = None) -> tuple[str, str]:
+    """``auto|fp32|bf16`` -> ``(fp32|bf16, why)``.
+
+    auto picks bf16 where the hardware has bf16 matrix units: a CPU with AMX-BF16 or
+    AVX512-BF16 (without them bf16 matmuls are converted in software and are no faster than
+    fp32) and a GPU that supports bf16.  At paper size (f = 84, UNet 64-128-256, batch 256)
+    bench/bench_train_step.py measures the gain; very small models (16-32-64) gain nothing.
+    """
+    if precision in ("fp32", "bf16"):
+        return precision, "requested"
+    if precision != "auto":
+        raise TrainError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    if dev.type == "cuda":
+        ok = torch.cuda.is_bf16_supported()
+        return ("bf16", "auto: the GPU supports bf16") if ok else ("fp32", "auto: the GPU has no bf16")
+    if dev.type == "cpu":
+        flags = cpu_bf16_flags(cpuinfo)
+        if flags:
+            return "bf16", f"auto: the CPU has {', '.join(f.upper().replace('_', '-') for f in flags)}"
+        return "fp32", "auto: the CPU has no AMX-BF16 or AVX512-BF16"
+    return "fp32", f"auto: no bf16 policy for device type {dev.type!r}"
+
+
 def lr_factor(step: int, warmup: int, total: int) -> float:
     """Linear warm-up to 1 over ``warmup`` steps, then cosine decay to 0 at ``total``."""
     if step < warmup:
@@ -108,9 +146,21 @@ class IndexStream:
 
 
 def diffusion_loss(
-    model: nn.Module, cfg: PolicyConfig, tcfg: TrainConfig, schedule, obs: Tensor, actions: Tensor, gen: torch.Generator
+    model: nn.Module,
+    cfg: PolicyConfig,
+    tcfg: TrainConfig,
+    schedule,
+    obs: Tensor,
+    actions: Tensor,
+    gen: torch.Generator,
+    precision: str = "fp32",
 ) -> Tensor:
-    """``obs (B, T_o, C_o)``, ``actions (B, L, C_a)``, both normalised -> scalar MSE loss."""
+    """``obs (B, T_o, C_o)``, ``actions (B, L, C_a)``, both normalised -> scalar fp32 MSE loss.
+
+    ``precision="bf16"`` runs the network's forward under bf16 autocast (its matmuls and
+    convolutions in bf16 from the fp32 weights; the backward follows the same casts, so the
+    gradients land on the fp32 weights).  Levels, noising and the loss stay fp32.
+    """
     b, L = actions.shape[:2]
     if cfg.kind == "rnrdp":
         levels = rnrdp_levels(b, L, tcfg.schedule, tcfg.p_linear, tcfg.levels_per, gen)
@@ -119,9 +169,10 @@ def diffusion_loss(
     levels = levels.to(actions.device)
     noise = torch.randn(actions.shape, generator=gen).to(actions.device)
     noisy = add_noise(schedule, actions, noise, levels)
-    pred = model(noisy, levels, obs.flatten(1))
+    with torch.autocast(actions.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        pred = model(noisy, levels, obs.flatten(1))
     target = noise if cfg.prediction_type == "epsilon" else actions
-    return F.mse_loss(pred, target)
+    return F.mse_loss(pred.float(), target)
 
 
 def file_digest(path: str | Path | None) -> str | None:
@@ -156,14 +207,25 @@ def train(
     resume: bool = False,
     data_info: dict[str, Any] | None = None,
     progress: bool = True,
+    log: Callable[[str], None] | None = print,
 ) -> dict[str, Any]:
-    """Train and write the EMA checkpoint to ``out``; returns a summary dict."""
+    """Train and write the EMA checkpoint to ``out``; returns a summary dict.
+
+    ``log`` receives the run's report lines (the precision at the start) on rank 0; None
+    silences them."""
     out = Path(out)
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     info = init_distributed(device)
     dev = resolve_device(device, info)
     torch.manual_seed(tcfg.seed)
+    precision, why = resolve_precision(tcfg.precision, dev)
+
+    def say(line: str) -> None:
+        if log is not None and info.is_main:
+            log(line)
+
+    say(f"rnrdp-train: precision {precision} ({why}); master weights, optimiser and EMA fp32")
 
     win = build_windows(episodes, cfg)
     obs_n = MinMaxNormalizer.fit(win.obs, min_range=tcfg.norm_min_range)
@@ -226,6 +288,7 @@ def train(
             "iterations": it,
             "final_loss": loss_avg,
             "train_config": asdict(tcfg),
+            "precision": precision,
             "num_samples": len(win),
             "num_episodes": len(episodes),
             "world_size": info.world,
@@ -263,7 +326,7 @@ def train(
     for it in range(start, tcfg.iters):
         idx = stream.take(tcfg.batch_size)[info.rank :: info.world]
         obs, actions = win.gather(idx[:local_batch])
-        loss = diffusion_loss(ddp_model, cfg, tcfg, schedule, obs.to(dev), actions.to(dev), gen)
+        loss = diffusion_loss(ddp_model, cfg, tcfg, schedule, obs.to(dev), actions.to(dev), gen, precision)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -295,4 +358,5 @@ def train(
         "seconds": t_spent,
         "digest": digest,
         "losses": losses,
+        "precision": precision,
     }

@@ -1,4 +1,4 @@
-"""Training options end to end on a tiny model: the normaliser floor."""
+"""Training options end to end on a tiny model: the normaliser floor and --precision."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ from rnrdp.checkpoint import load_checkpoint, load_policy
 from rnrdp.config import ConfigError, PolicyConfig, TrainConfig
 from rnrdp.data import Episode
 from rnrdp.train import cli
-from rnrdp.train.loop import train
+from rnrdp.train.loop import cpu_bf16_flags, diffusion_loss, resolve_precision, train
 
 TINY = dict(buffer_size=6, down_dims=(16, 32, 64), step_embed_dim=16, task="toy")
 
@@ -26,11 +26,11 @@ def toy_episodes(n=6, T=30, seed=0):
     return eps
 
 
-def _train(tmp_path, name="m.pt", kind="rnrdp", **tkw):
+def _train(tmp_path, name="m.pt", kind="rnrdp", log=None, **tkw):
     cfg = PolicyConfig(kind=kind, obs_dim=3, action_dim=3, action_horizon=4, **TINY)
     tcfg = TrainConfig(**{**dict(iters=3, batch_size=8, warmup_steps=1, ckpt_every=0, diag_windows=0), **tkw})
     out = tmp_path / name
-    return out, train(cfg, tcfg, toy_episodes(), out, device="cpu", progress=False)
+    return out, train(cfg, tcfg, toy_episodes(), out, device="cpu", progress=False, log=log)
 
 
 @pytest.mark.parametrize("floor", [0.02, None])
@@ -67,7 +67,7 @@ def test_cli_floor_option_and_resume_mismatch_is_one_line(tmp_path, capsys):
     out = tmp_path / "c.pt"
     base = ["--data", str(path), "--task", "toy", "--env-id", "Toy-v0", "--out", str(out), "--batch-size", "8",
             "--device", "cpu", "--no-progress", "--down-dims", "16,32,64", "--step-embed-dim", "16", "-f", "6",
-            "--warmup-steps", "1"]
+            "--warmup-steps", "1", "--precision", "fp32"]
     assert cli.main([*base, "--iters", "2", "--norm-min-range", "0"]) == 0
     assert load_checkpoint(out).obs_normalizer.min_range is None
     capsys.readouterr()
@@ -82,3 +82,65 @@ def test_cli_floor_option_and_resume_mismatch_is_one_line(tmp_path, capsys):
 def test_train_config_validates_the_floor():
     with pytest.raises(ConfigError, match="norm_min_range"):
         TrainConfig(norm_min_range=0.0)
+
+
+# -- --precision --------------------------------------------------------------------------
+
+def test_auto_precision_follows_the_cpu_flags():
+    cpu = torch.device("cpu")
+    amx = "processor : 0\nflags\t\t: fpu sse avx512f amx_bf16 amx_tile avx512_bf16\n"
+    plain = "processor : 0\nflags\t\t: fpu sse avx2 avx512f\n"
+    assert cpu_bf16_flags(amx) == ["amx_bf16", "avx512_bf16"] and cpu_bf16_flags(plain) == []
+    assert resolve_precision("auto", cpu, amx)[0] == "bf16"
+    assert "AMX-BF16" in resolve_precision("auto", cpu, amx)[1]
+    assert resolve_precision("auto", cpu, plain)[0] == "fp32"
+    assert resolve_precision("auto", cpu, "")[0] == "fp32"  # no flags line (not Linux)
+    assert resolve_precision("bf16", cpu, plain) == ("bf16", "requested")
+    assert resolve_precision("fp32", cpu, amx) == ("fp32", "requested")
+    with pytest.raises(ConfigError, match="precision"):
+        TrainConfig(precision="fp16")
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_forward_runs_in_the_requested_precision_and_the_loss_is_fp32(precision):
+    from rnrdp.policy import build_model
+    from rnrdp.schedule import make_schedule
+
+    cfg = PolicyConfig(kind="rnrdp", obs_dim=3, action_dim=3, **TINY)
+    model = build_model(cfg)
+    seen = []
+    model.final[1].register_forward_hook(lambda m, i, o: seen.append(o.dtype))
+    loss = diffusion_loss(model, cfg, TrainConfig(), make_schedule(6), torch.randn(4, 2, 3), torch.rand(4, 6, 3) * 2 - 1,
+                          torch.Generator().manual_seed(0), precision)
+    assert seen == [torch.bfloat16 if precision == "bf16" else torch.float32]
+    assert loss.dtype == torch.float32
+    loss.backward()
+    assert all(p.grad.dtype == torch.float32 for p in model.parameters() if p.grad is not None)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_both_precisions_train_and_save_fp32_loadable_checkpoints(tmp_path, precision):
+    lines = []
+    out, summary = _train(tmp_path, precision=precision, iters=4, ckpt_every=2, log=lines.append)
+    assert summary["precision"] == precision
+    assert lines[0].startswith(f"rnrdp-train: precision {precision} (requested)")
+    assert np.isfinite(summary["losses"]).all()
+    ck = load_checkpoint(out)
+    assert ck.provenance["precision"] == precision and ck.provenance["train_config"]["precision"] == precision
+    assert all(v.dtype == torch.float32 for v in ck.weights.values() if v.dtype.is_floating_point)  # EMA weights
+    st = torch.load(out.with_name(out.name + ".resume"), weights_only=True)
+    assert all(v.dtype == torch.float32 for v in st["model"].values() if v.dtype.is_floating_point)  # master weights
+    assert all(v.dtype == torch.float32 for v in st["ema"]["shadow"].values() if v.dtype.is_floating_point)
+    moments = [t for s in st["optimizer"]["state"].values() for k, t in s.items() if k in ("exp_avg", "exp_avg_sq")]
+    assert moments and all(t.dtype == torch.float32 for t in moments)
+    pol = load_policy(out)
+    a, _ = pol.act(pol.new_state(0), torch.zeros(1, 3))
+    assert a.dtype == torch.float32 and torch.isfinite(a).all()
+
+
+def test_auto_resolves_and_is_recorded(tmp_path):
+    out, summary = _train(tmp_path, precision="auto")
+    expected = "bf16" if cpu_bf16_flags() else "fp32"
+    assert summary["precision"] == expected
+    ck = load_checkpoint(out)
+    assert ck.provenance["precision"] == expected and ck.provenance["train_config"]["precision"] == "auto"
