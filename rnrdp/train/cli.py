@@ -2,9 +2,11 @@
 
     rnrdp-train --data demos.h5 --task StackCube --policy rnrdp --out stackcube.pt \\
         [--iters N] [--batch-size B] [--device auto|cpu|cuda] [--resume] [overrides...]
-        [--precision auto|fp32|bf16] [--norm-min-range 0.02]
+        [--precision auto|fp32|bf16] [--norm-min-range 0.02] [--diag-windows 256] [--holdout-episodes K]
 
-Prints the resolved precision at the start; it is stored in the checkpoint's provenance.
+Prints the resolved precision at the start and a buffer-use line at the end (RNR-DP: how much
+the executed action moves when the relay buffer vs the observations are swapped, with a
+warning when the network ignores its buffer); both are stored in the checkpoint's provenance.
 Runs unchanged under ``torchrun --nproc-per-node N`` (DistributedDataParallel).
 """
 
@@ -63,6 +65,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "their midpoint to M, so a near-constant dimension is not amplified by 2/span (0 = no floor,\n"
         "the normaliser before this option; stored in the checkpoint)",
     )
+    d = p.add_argument_group("buffer-use diagnostic (end of run; RNR-DP only)")
+    d.add_argument(
+        "--diag-windows", type=int, default=256, metavar="N",
+        help="windows on which to measure how much the executed action depends on the buffer vs the\n"
+        "observations (printed and stored in the checkpoint's provenance; 0 = skip)",
+    )
+    d.add_argument(
+        "--holdout-episodes", type=int, default=0, metavar="K",
+        help="keep the last K episodes out of training and measure on them (default 0: train on all,\n"
+        "measure on the last 10%% of the training episodes, and say so)",
+    )
     return p.parse_args(argv)
 
 
@@ -103,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
             ckpt_every=args.ckpt_every,
             norm_min_range=args.norm_min_range or None,
             precision=args.precision,
+            diag_windows=args.diag_windows,
+            holdout_episodes=args.holdout_episodes,
         )
     except (ConfigError, DatasetError) as e:
         print(f"rnrdp-train: error: {e}", file=sys.stderr)
@@ -123,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rnrdp-train: error: {e}", file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:
-        print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds", "precision")}))
+        print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds", "precision", "buffer_use")}))
     return 0
 
 

@@ -28,6 +28,7 @@ from rnrdp.config import PolicyConfig, TrainConfig
 from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.policy import build_model
 from rnrdp.schedule import add_noise, make_schedule
+from rnrdp.train.diagnostics import last_episodes, run_diagnostic
 from rnrdp.train.ema import EMA
 from rnrdp.train.levels import dp_levels, rnrdp_levels
 from rnrdp.train.windows import EpisodeLike, build_windows
@@ -211,8 +212,8 @@ def train(
 ) -> dict[str, Any]:
     """Train and write the EMA checkpoint to ``out``; returns a summary dict.
 
-    ``log`` receives the run's report lines (the precision at the start) on rank 0; None
-    silences them."""
+    ``log`` receives the run's few report lines (precision at the start, buffer use at the
+    end) on rank 0; None silences them."""
     out = Path(out)
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -227,7 +228,19 @@ def train(
 
     say(f"rnrdp-train: precision {precision} ({why}); master weights, optimiser and EMA fp32")
 
-    win = build_windows(episodes, cfg)
+    # Held-out episodes (the last ones) are only measured by the buffer-use diagnostic.
+    k_out = tcfg.holdout_episodes
+    if k_out and k_out >= len(episodes):
+        raise TrainError(f"holdout_episodes={k_out} leaves no episodes to train on (there are {len(episodes)})")
+    train_eps = list(episodes[:-k_out]) if k_out else list(episodes)
+    if k_out:
+        diag_eps = list(episodes[-k_out:])
+        diag_what = f"windows of {k_out} held-out episode{'s' if k_out != 1 else ''}"
+    else:
+        k = last_episodes(len(train_eps))
+        diag_eps = train_eps[-k:]
+        diag_what = f"windows of the last {k} training episode{'s' if k != 1 else ''}, not held out"
+    win = build_windows(train_eps, cfg)
     obs_n = MinMaxNormalizer.fit(win.obs, min_range=tcfg.norm_min_range)
     act_n = MinMaxNormalizer.fit(win.actions, min_range=tcfg.norm_min_range)
     # Normalise the flat data once; windows are then pure gathers.
@@ -241,6 +254,7 @@ def train(
     stream = IndexStream(len(win), tcfg.seed)
     gen = torch.Generator().manual_seed(tcfg.seed * 1_000 + info.rank)
     start, loss_avg, t_spent = 0, None, 0.0
+    buffer_use: dict[str, Any] | None = None
     losses: list[float] = []
 
     rpath = resume_path(out)
@@ -290,7 +304,9 @@ def train(
             "train_config": asdict(tcfg),
             "precision": precision,
             "num_samples": len(win),
-            "num_episodes": len(episodes),
+            "num_episodes": len(train_eps),
+            "holdout_episodes": k_out,
+            **({"buffer_use": buffer_use} if buffer_use is not None else {}),
             "world_size": info.world,
             "train_seconds": round(t_spent, 1),
             "torch": torch.__version__,
@@ -345,6 +361,15 @@ def train(
             save(it + 1)
     bar.close()
     t_spent += time.perf_counter() - t0
+    if info.is_main and tcfg.diag_windows:
+        # On the EMA weights, i.e. the network the checkpoint ships.
+        ema_model = build_model(cfg).to(dev)
+        ema_model.load_state_dict(ema.shadow)
+        buffer_use, lines = run_diagnostic(
+            ema_model, cfg, diag_eps, obs_n, act_n, windows=diag_what, n=tcfg.diag_windows, seed=tcfg.seed
+        )
+        for line in lines:
+            say(line)
     save(tcfg.iters)
     digest = weights_digest(model)
     if info.world > 1:
@@ -359,4 +384,5 @@ def train(
         "digest": digest,
         "losses": losses,
         "precision": precision,
+        "buffer_use": buffer_use,
     }

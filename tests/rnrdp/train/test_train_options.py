@@ -1,4 +1,5 @@
-"""Training options end to end on a tiny model: the normaliser floor and --precision."""
+"""Training options end to end on a tiny model: the normaliser floor, --precision, and the
+buffer-use diagnostic."""
 
 import numpy as np
 import pytest
@@ -8,7 +9,8 @@ from rnrdp.checkpoint import load_checkpoint, load_policy
 from rnrdp.config import ConfigError, PolicyConfig, TrainConfig
 from rnrdp.data import Episode
 from rnrdp.train import cli
-from rnrdp.train.loop import cpu_bf16_flags, diffusion_loss, resolve_precision, train
+from rnrdp.train.diagnostics import IGNORES_BUFFER_RATIO, _derangement, buffer_sensitivity, run_diagnostic
+from rnrdp.train.loop import TrainError, cpu_bf16_flags, diffusion_loss, resolve_precision, train
 
 TINY = dict(buffer_size=6, down_dims=(16, 32, 64), step_embed_dim=16, task="toy")
 
@@ -67,7 +69,7 @@ def test_cli_floor_option_and_resume_mismatch_is_one_line(tmp_path, capsys):
     out = tmp_path / "c.pt"
     base = ["--data", str(path), "--task", "toy", "--env-id", "Toy-v0", "--out", str(out), "--batch-size", "8",
             "--device", "cpu", "--no-progress", "--down-dims", "16,32,64", "--step-embed-dim", "16", "-f", "6",
-            "--warmup-steps", "1", "--precision", "fp32"]
+            "--warmup-steps", "1", "--precision", "fp32", "--diag-windows", "0"]
     assert cli.main([*base, "--iters", "2", "--norm-min-range", "0"]) == 0
     assert load_checkpoint(out).obs_normalizer.min_range is None
     capsys.readouterr()
@@ -77,6 +79,13 @@ def test_cli_floor_option_and_resume_mismatch_is_one_line(tmp_path, capsys):
     assert cli.main([*base, "--iters", "3", "--resume", "--norm-min-range", "0"]) == 0
     assert cli.main([*base, "--iters", "1", "--norm-min-range", "-1"]) == 2
     assert "norm_min_range" in capsys.readouterr().err
+    # the diagnostic on its own, on the checkpoint's own demos
+    from rnrdp.train import diagnostics
+
+    assert diagnostics.main(["--ckpt", str(out), "--data", str(path), "-n", "16"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("buffer use: action change ") and "16 windows of the last 1 episode of" in printed
+    assert ", trained on)" in printed
 
 
 def test_train_config_validates_the_floor():
@@ -144,3 +153,116 @@ def test_auto_resolves_and_is_recorded(tmp_path):
     assert summary["precision"] == expected
     ck = load_checkpoint(out)
     assert ck.provenance["precision"] == expected and ck.provenance["train_config"]["precision"] == "auto"
+
+
+# -- buffer-use diagnostic ----------------------------------------------------------------
+
+class ObsOnly(torch.nn.Module):
+    """Ignores its buffer: the output is a function of the observations alone."""
+
+    def __init__(self, f, ca, co):
+        super().__init__()
+        self.lin = torch.nn.Linear(co, ca)
+        self.f = f
+
+    def forward(self, actions, levels, obs_cond):
+        return torch.tanh(self.lin(obs_cond))[:, None].expand(-1, self.f, -1)
+
+
+class CancelsBuffer(ObsOnly):
+    """Epsilon prediction that cancels the buffer exactly: x0 = g(obs) whatever the buffer holds."""
+
+    def __init__(self, f, ca, co):
+        super().__init__(f, ca, co)
+        from rnrdp.schedule import make_schedule
+
+        self.ab = make_schedule(f).alphas_cumprod
+
+    def forward(self, actions, levels, obs_cond):
+        ab = self.ab[levels][..., None]
+        return (actions - ab.sqrt() * super().forward(actions, levels, obs_cond)) / (1 - ab).sqrt()
+
+
+class Copies(torch.nn.Module):
+    """Sample prediction that returns its input: the action is the buffer's slot 0."""
+
+    def forward(self, actions, levels, obs_cond):
+        return actions
+
+
+def _windows(cfg, n=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(n, cfg.obs_horizon, cfg.obs_dim, generator=g) * 2 - 1,
+            torch.rand(n, cfg.buffer_size, cfg.action_dim, generator=g) * 2 - 1)
+
+
+def test_derangement_moves_every_window():
+    for n in (2, 3, 17, 256):
+        p = _derangement(n, torch.Generator().manual_seed(n))
+        assert sorted(p.tolist()) == list(range(n)) and bool((p != torch.arange(n)).all())
+
+
+@pytest.mark.parametrize("model_cls,prediction_type", [(ObsOnly, "sample"), (CancelsBuffer, "epsilon")])
+def test_a_network_that_ignores_its_buffer_scores_zero_and_warns(model_cls, prediction_type):
+    cfg = PolicyConfig(kind="rnrdp", obs_dim=3, action_dim=4, buffer_size=8, prediction_type=prediction_type)
+    torch.manual_seed(0)
+    obs, act = _windows(cfg)
+    use = buffer_sensitivity(model_cls(8, 4, 6), cfg, obs, act, n=32)
+    assert use.n == 32
+    assert use.buffer_change < 1e-5 and use.obs_change > 0.05
+    assert use.ratio < IGNORES_BUFFER_RATIO and use.ignores_buffer
+    assert "ignores its relay buffer" in use.warning()
+
+
+def test_a_network_that_copies_its_buffer_scores_high():
+    cfg = PolicyConfig(kind="rnrdp", obs_dim=3, action_dim=4, buffer_size=8, prediction_type="sample")
+    obs, act = _windows(cfg)
+    use = buffer_sensitivity(Copies(), cfg, obs, act)
+    assert use.n == 64 and use.buffer_change > 0.3 and use.obs_change == 0.0
+    assert use.ratio == float("inf") and not use.ignores_buffer and use.warning() is None
+    assert use.to_dict()["ratio"] is None and use.to_dict()["ignores_buffer"] is False
+
+
+def test_run_diagnostic_lines_and_dp_skip():
+    cfg = PolicyConfig(kind="rnrdp", obs_dim=3, action_dim=3, buffer_size=6, prediction_type="sample")
+    from rnrdp.normalizer import MinMaxNormalizer
+
+    on = MinMaxNormalizer.fit(torch.randn(50, 3))
+    an = MinMaxNormalizer.fit(torch.rand(50, 3) * 2 - 1)
+    entry, lines = run_diagnostic(ObsOnly(6, 3, 6), cfg, toy_episodes(2), on, an, windows="windows of 2 toys")
+    assert entry["ignores_buffer"] and len(lines) == 2
+    assert lines[0].startswith("buffer use: action change ") and "when the observations are (ratio" in lines[0]
+    assert "60 windows of 2 toys" in lines[0] and lines[1].startswith("WARNING")
+    entry, lines = run_diagnostic(ObsOnly(6, 3, 6), cfg.replace(kind="dp"), toy_episodes(2), on, an, windows="x")
+    assert "skipped" in entry and lines == ["buffer use: skipped (Diffusion Policy has no relay buffer)"]
+
+
+def test_training_ends_with_the_buffer_use_line_and_provenance(tmp_path):
+    lines = []
+    out, summary = _train(tmp_path, precision="fp32", iters=3, diag_windows=40, log=lines.append)
+    use = summary["buffer_use"]
+    assert use["n"] == 30  # the last episode (10% of 6, at least 1) has 30 windows
+    for k in ("buffer_change", "obs_change", "ratio"):
+        assert np.isfinite(use[k]) and use[k] >= 0, use
+    line = next(x for x in lines if x.startswith("buffer use:"))
+    assert f"action change {use['buffer_change']:.3g} when the buffer is swapped" in line
+    assert "windows of the last 1 training episode, not held out" in line
+    assert load_checkpoint(out).provenance["buffer_use"] == use
+
+
+def test_held_out_episodes_are_not_trained_on(tmp_path):
+    lines = []
+    out, summary = _train(tmp_path, precision="fp32", diag_windows=256, holdout_episodes=2, log=lines.append)
+    ck = load_checkpoint(out)
+    assert ck.provenance["num_episodes"] == 4 and ck.provenance["holdout_episodes"] == 2
+    assert ck.provenance["num_samples"] == 4 * 30 and summary["buffer_use"]["n"] == 60
+    assert any("60 windows of 2 held-out episodes" in x for x in lines)
+    with pytest.raises(TrainError, match="no episodes to train on"):
+        _train(tmp_path, precision="fp32", holdout_episodes=6)
+
+
+def test_dp_training_notes_the_skip(tmp_path):
+    lines = []
+    out, summary = _train(tmp_path, kind="dp", precision="fp32", diag_windows=16, log=lines.append)
+    assert load_checkpoint(out).provenance["buffer_use"] == {"skipped": "Diffusion Policy has no relay buffer"}
+    assert "buffer use: skipped (Diffusion Policy has no relay buffer)" in lines

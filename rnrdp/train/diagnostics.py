@@ -1,0 +1,252 @@
+"""Buffer-use diagnostic: does the executed action depend on the relay buffer, or only on the
+observations?
+
+RNR-DP's action is meant to be *committed gradually*: a slot enters the buffer as noise and
+is refined over ``f`` steps, so what it becomes depends on what the buffer already holds.  A
+network can instead learn to ignore its noisy input and regress the action from the last
+``T_o`` observations (observed on the sample-prediction Relocate checkpoint: swapping the
+buffer moved the action by 0.014, swapping the observations by 0.63).  It is then a per-step
+regressor, the regime in which Diffusion Policy at ``T_a = 1`` also fails.
+
+On demo windows, with the buffer in its steady-state layout -- each window's clean action
+sequence noised at the linear levels ``0..f-1`` -- one relay step gives the executed action
+(slot 0's denoised output, :meth:`rnrdp.relay.RelayPolicy.relay_step`).  Then:
+
+* ``buffer_change``: mean |change| of that action (normalised units, over windows and action
+  dims) when every window's buffer is replaced by another window's (a derangement);
+* ``obs_change``: the same when the observation windows are swapped instead;
+* ``ratio = buffer_change / obs_change``.  Below :data:`IGNORES_BUFFER_RATIO` the network
+  ignores its buffer.
+
+Note that with epsilon prediction slot 0's action is ``(x - sqrt(1 - abar_0) eps) / sqrt(abar_0)``
+with ``abar_0`` close to 1, so the buffer passes through unless the network learns to cancel
+it; the measure is the same in both prediction types: how much the *executed action* moves.
+
+Diffusion Policy has no relay buffer (its chunk starts from fresh noise), so the diagnostic
+is RNR-DP's only: :func:`run_diagnostic` returns a ``skipped`` note for ``kind="dp"``.
+
+    python -m rnrdp.train.diagnostics --ckpt relocate.pt --data demos [--last-episodes K] [-n 256]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import asdict, dataclass
+from typing import Any, Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from rnrdp.config import PolicyConfig
+from rnrdp.normalizer import MinMaxNormalizer
+from rnrdp.schedule import add_noise, ddpm_step, make_schedule
+from rnrdp.train.windows import EpisodeLike, build_windows
+
+IGNORES_BUFFER_RATIO = 0.05  # below this, the network is a per-step regressor
+
+Denoiser = Callable[[Tensor, Tensor, Tensor], Tensor]  # (B, f, C_a), (1, f), (B, T_o*C_o) -> (B, f, C_a)
+
+
+@dataclass(frozen=True)
+class BufferUse:
+    buffer_change: float  # mean |delta executed action| when the buffer is swapped
+    obs_change: float  # ... when the observation window is swapped
+    ratio: float  # buffer_change / obs_change (inf when only the buffer matters)
+    n: int  # windows measured
+    windows: str  # where they came from, for the report line
+
+    @property
+    def ignores_buffer(self) -> bool:
+        return self.ratio < IGNORES_BUFFER_RATIO
+
+    def line(self) -> str:
+        return (
+            f"buffer use: action change {self.buffer_change:.3g} when the buffer is swapped, "
+            f"{self.obs_change:.3g} when the observations are (ratio {self.ratio:.3g}; {self.n} {self.windows})"
+        )
+
+    def warning(self) -> str | None:
+        if not self.ignores_buffer:
+            return None
+        return (
+            f"WARNING: the network ignores its relay buffer (ratio {self.ratio:.3g} < {IGNORES_BUFFER_RATIO}): "
+            "each action is a fresh function of the last T_o observations, a per-step regressor, not a "
+            "gradually committed RNR-DP action (epsilon prediction, a larger f or more training may help)"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        if not math.isfinite(self.ratio):  # JSON has no inf; None = the observations do not matter at all
+            d["ratio"] = None
+        d["threshold"] = IGNORES_BUFFER_RATIO
+        d["ignores_buffer"] = self.ignores_buffer
+        return d
+
+
+def _derangement(n: int, g: torch.Generator) -> Tensor:
+    """``(n,)`` long: a random permutation with no fixed point (every window gets another's)."""
+    p = torch.randperm(n, generator=g)
+    out = torch.empty_like(p)
+    out[p] = p.roll(-1)  # p[k] -> p[k+1], a single n-cycle
+    return out
+
+
+@torch.no_grad()
+def executed_action(model: Denoiser, cfg: PolicyConfig, schedule, buffer: Tensor, obs: Tensor) -> Tensor:
+    """One relay step's executed action: ``buffer (B, f, C_a)`` at levels ``0..f-1``,
+    ``obs (B, T_o, C_o)`` (normalised) -> slot 0's clean output ``(B, C_a)``."""
+    levels = torch.arange(cfg.buffer_size, device=buffer.device)[None]
+    out = model(buffer, levels, obs.flatten(1))
+    # slot 0 steps from level 0 to clean, which adds no noise: zeros keep the result deterministic
+    return ddpm_step(schedule, out, buffer, levels, torch.zeros_like(buffer), cfg.prediction_type)[:, 0]
+
+
+@torch.no_grad()
+def buffer_sensitivity(
+    policy_or_model: Any,
+    cfg: PolicyConfig | None,
+    obs: Tensor,
+    actions: Tensor,
+    *,
+    n: int = 256,
+    seed: int = 0,
+    windows: str = "windows",
+) -> BufferUse:
+    """Measure how much the executed action depends on the buffer versus the observations.
+
+    Args:
+        policy_or_model: a :class:`rnrdp.relay.RelayPolicy` (its network is used), or any
+            denoiser ``model(actions (B, f, C_a), levels (1, f), obs_cond (B, T_o*C_o))``.
+        cfg: the RNR-DP config (None: the policy's).
+        obs: normalised observation windows ``(N, T_o, C_o)``.
+        actions: their normalised clean action windows ``(N, f, C_a)``.
+        n: windows to measure (a seeded random subset when ``N > n``; all otherwise, N >= 2).
+        windows: description of where the windows came from, for :meth:`BufferUse.line`.
+    """
+    if hasattr(policy_or_model, "net") and hasattr(policy_or_model, "cfg"):
+        cfg = cfg or policy_or_model.cfg
+        model = policy_or_model.net
+    else:
+        model = policy_or_model
+    if cfg is None or cfg.kind != "rnrdp":
+        raise ValueError("buffer_sensitivity needs an rnrdp config (Diffusion Policy has no relay buffer)")
+    if obs.shape[0] != actions.shape[0] or obs.shape[0] < 2:
+        raise ValueError(f"need >= 2 paired windows, got obs {tuple(obs.shape)} and actions {tuple(actions.shape)}")
+    if actions.shape[1:] != (cfg.buffer_size, cfg.action_dim) or obs.shape[1:] != (cfg.obs_horizon, cfg.obs_dim):
+        raise ValueError(
+            f"windows must be obs (N, {cfg.obs_horizon}, {cfg.obs_dim}) and actions (N, {cfg.buffer_size}, "
+            f"{cfg.action_dim}), got {tuple(obs.shape)} and {tuple(actions.shape)}"
+        )
+    was_training = getattr(model, "training", False)
+    if was_training:
+        model.eval()
+    try:
+        dev = next(iter(model.parameters())).device if hasattr(model, "parameters") else torch.device("cpu")
+    except StopIteration:
+        dev = torch.device("cpu")
+    g = torch.Generator().manual_seed(seed)
+    if obs.shape[0] > n:
+        pick = torch.randperm(obs.shape[0], generator=g)[:n]
+        obs, actions = obs[pick], actions[pick]
+    m = obs.shape[0]
+    obs, actions = obs.to(dev, torch.float32), actions.to(dev, torch.float32)
+    schedule = make_schedule(cfg.buffer_size).to(dev)
+    levels = torch.arange(cfg.buffer_size, device=dev)[None].expand(m, -1)
+    noise = torch.randn(actions.shape, generator=g).to(dev)
+    buffer = add_noise(schedule, actions, noise, levels)  # the relay buffer's steady-state layout
+    perm = _derangement(m, g).to(dev)
+    try:
+        base = executed_action(model, cfg, schedule, buffer, obs)
+        d_buf = (executed_action(model, cfg, schedule, buffer[perm], obs) - base).abs().mean().item()
+        d_obs = (executed_action(model, cfg, schedule, buffer, obs[perm]) - base).abs().mean().item()
+    finally:
+        if was_training:
+            model.train()
+    ratio = d_buf / d_obs if d_obs > 0 else (math.inf if d_buf > 0 else 0.0)
+    return BufferUse(d_buf, d_obs, ratio, m, windows)
+
+
+def diagnostic_windows(
+    episodes: Sequence[EpisodeLike], cfg: PolicyConfig, obs_n: MinMaxNormalizer, act_n: MinMaxNormalizer
+) -> tuple[Tensor, Tensor]:
+    """Every window of ``episodes``, normalised: ``obs (N, T_o, C_o)``, ``actions (N, f, C_a)``."""
+    win = build_windows(episodes, cfg)
+    o, a = win.gather(torch.arange(len(win)))
+    return obs_n.normalize(o), act_n.normalize(a)
+
+
+def last_episodes(n_episodes: int) -> int:
+    """How many of the last episodes the diagnostic uses when none are held out: 10%, >= 1."""
+    return max(1, math.ceil(0.1 * n_episodes))
+
+
+def _plural(k: int, word: str) -> str:
+    return f"{k} {word}{'s' if k != 1 else ''}"
+
+
+def run_diagnostic(
+    model: Denoiser,
+    cfg: PolicyConfig,
+    episodes: Sequence[EpisodeLike],
+    obs_n: MinMaxNormalizer,
+    act_n: MinMaxNormalizer,
+    *,
+    windows: str,
+    n: int = 256,
+    seed: int = 0,
+) -> tuple[dict[str, Any], list[str]]:
+    """The diagnostic as ``rnrdp-train`` runs it on ``episodes``' windows (described by
+    ``windows`` in the line, e.g. "windows of 3 held-out episodes"): ``(provenance entry,
+    report lines)``; a warning line follows when the network ignores its buffer."""
+    if cfg.kind != "rnrdp":
+        note = "Diffusion Policy has no relay buffer"
+        return {"skipped": note}, [f"buffer use: skipped ({note})"]
+    o, a = diagnostic_windows(episodes, cfg, obs_n, act_n)
+    if o.shape[0] < 2:
+        note = f"only {o.shape[0]} window(s) to measure"
+        return {"skipped": note}, [f"buffer use: skipped ({note})"]
+    use = buffer_sensitivity(model, cfg, o, a, n=n, seed=seed, windows=windows)
+    lines = [use.line()]
+    if use.warning():
+        lines.append(use.warning())
+    return use.to_dict(), lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m rnrdp.train.diagnostics", description=__doc__.split("\n\n")[0])
+    p.add_argument("--ckpt", required=True, help="an RNR-DP checkpoint")
+    p.add_argument("--data", required=True, help="its demonstrations (any rnrdp-train --data format)")
+    p.add_argument("--last-episodes", type=int, help="measure on the last K episodes (default: 10%%, >= 1)")
+    p.add_argument("-n", type=int, default=256, help="windows to measure")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    from rnrdp.checkpoint import CheckpointError, build_policy, load_checkpoint
+    from rnrdp.data import DatasetError, load_demos
+
+    try:
+        ck = load_checkpoint(args.ckpt)
+        demos = load_demos(args.data)
+        pol = build_policy(ck, compile=False)
+    except (CheckpointError, DatasetError) as e:
+        print(f"diagnostics: error: {e}", file=sys.stderr)
+        return 2
+    if ck.config.kind != "rnrdp":
+        print("diagnostics: error: Diffusion Policy has no relay buffer; pass an RNR-DP checkpoint", file=sys.stderr)
+        return 2
+    eps = demos.episodes
+    k = args.last_episodes or last_episodes(len(eps))
+    what = f"windows of the last {_plural(k, 'episode')} of {args.data}"
+    if demos.sha256 and demos.sha256 == ck.provenance.get("data_sha256"):  # the checkpoint's own demos
+        held = int(ck.provenance.get("holdout_episodes") or 0)
+        what += ", held out of training" if k <= held else ", trained on"
+    _, lines = run_diagnostic(
+        pol.model, ck.config, eps[-k:], ck.obs_normalizer, ck.action_normalizer, windows=what, n=args.n, seed=args.seed
+    )
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
