@@ -252,6 +252,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perturb", type=float, default=0.0,
                         help="DART-style: execute the expert's action plus N(0, PERTURB^2) noise, record the clean "
                              "action (default 0: none)")
+    from .learnability import add_check_arguments  # --check, --check-minutes, --check-seeds
+
+    add_check_arguments(parser)
 
 
 def run(args) -> int:
@@ -280,6 +283,10 @@ def run(args) -> int:
         print(f"only {len(kept)} of {n} requested episodes succeeded within "
               f"{max_attempts} attempts", file=sys.stderr)
         return 2
+    if getattr(args, "check", False):  # learnability check on the dataset just written
+        from .learnability import check_after_write
+
+        return check_after_write(args, path, task)
     return 0
 
 
