@@ -12,7 +12,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ITERS=${ITERS:-6000}
-RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/expert-v0}
+RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 STACKCUBE=${STACKCUBE:-data/stackcube/trajectory.state.pd_ee_delta_pos.physx_cpu.h5}
 COMMON=(--iters "$ITERS" --batch-size 64 --lr 5e-4 --down-dims 32,64,128 --device cpu --ckpt-every 500 --no-progress "$@")
 export OMP_NUM_THREADS=1

@@ -25,7 +25,7 @@ def test_demos_train_serve_client(tmp_path):
     demos = tmp_path / "demos"
     run([str(BIN / "rnrdp-demos"), "adroit", "--env", "Relocate", "--n", "2", "--seed", "0", "--out", str(demos),
          "--no-progress"])
-    dataset = demos / "rnrdp" / "relocate" / "expert-v0"
+    dataset = demos / "rnrdp" / "relocate" / "observed-v0"
     ds = load_demos(dataset)
     assert len(ds) == 2 and ds.env_id == "AdroitHandRelocate-v1" and (ds.obs_dim, ds.act_dim) == (39, 30)
 

@@ -42,16 +42,32 @@ TASKS = {
     "Relocate": dict(
         env_id="AdroitHandRelocate-v1",
         max_steps=400,
-        dataset_id="rnrdp/relocate/expert-v0",
-        expert="rnrdp_sim.demos.adroit_relocate:RelocateExpert",
+        experts={
+            "observed": "rnrdp_sim.demos.adroit_relocate:RelocateObsExpert",
+            "timed": "rnrdp_sim.demos.adroit_relocate:RelocateTimedExpert",
+        },
     ),
     "Door": dict(
         env_id="AdroitHandDoor-v1",
         max_steps=300,
-        dataset_id="rnrdp/door/expert-v0",
-        expert="rnrdp_sim.demos.adroit_door:DoorExpert",
+        experts={
+            "observed": "rnrdp_sim.demos.adroit_door:DoorObsExpert",
+            "timed": "rnrdp_sim.demos.adroit_door:DoorTimedExpert",
+        },
     ),
 }
+# ``observed``: actions are a pure function of the current observation (learnable);
+# ``timed``: the first experts, phases on step counters and hidden command integrators
+# (kept as the hard-to-clone baseline of the learnability check).
+EXPERTS = ("observed", "timed")
+DEFAULT_EXPERT = "observed"
+for _name, _cfg in TASKS.items():
+    _cfg["expert"] = _cfg["experts"][DEFAULT_EXPERT]
+
+
+def dataset_id_for(task: str, expert: str = DEFAULT_EXPERT) -> str:
+    """``rnrdp/<task>/<expert>-v0``: the two experts' demos never share a dataset id."""
+    return f"rnrdp/{task.lower()}/{expert}-v0"
 
 
 def _load_expert_class(spec: str):
@@ -159,7 +175,8 @@ def _datasets_path(out: Optional[str]):
 
 
 def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
-                  overwrite: bool = False, description: Optional[str] = None) -> Path:
+                  overwrite: bool = False, description: Optional[str] = None,
+                  expert: str = DEFAULT_EXPERT) -> Path:
     """Write successful ``episodes`` as a Minari dataset; return its directory."""
     import minari
     from minari.storage import get_dataset_path
@@ -179,7 +196,9 @@ def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
                 buffer=[ep.to_buffer() for ep in episodes],
                 env=env,  # its spec (id, max_episode_steps) goes into the metadata
                 eval_env=env.spec,
-                algorithm_name="rnrdp scripted IK expert (successful episodes only)",
+                # the expert's module:Class is named here so that tools reading the
+                # dataset (rnrdp-demos check) can rebuild the expert that made it
+                algorithm_name=f"rnrdp scripted expert {cfg['experts'][expert]} ({expert}; successful episodes only)",
                 author="rnrdp",
                 code_permalink="rnrdp: sim_clients/demos/adroit.py (rnrdp_sim.demos.adroit)",
                 description=description
@@ -195,7 +214,8 @@ def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
 # Driver
 # ----------------------------------------------------------------------------
 def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = False,
-            expert_factory: Optional[Callable] = None, progress: bool = True, perturb: float = 0.0):
+            expert_factory: Optional[Callable] = None, progress: bool = True, perturb: float = 0.0,
+            expert: str = DEFAULT_EXPERT):
     """Run seeds ``seed, seed+1, ...``.
 
     ``eval_only``: exactly ``n`` seeds, nothing recorded.  Otherwise: until
@@ -205,7 +225,7 @@ def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = F
 
     env = make_task_env(task)
     if expert_factory is None:
-        cls = _load_expert_class(TASKS[task]["expert"])
+        cls = _load_expert_class(TASKS[task]["experts"][expert])
         expert_factory = lambda env, s: cls(env)  # noqa: E731
     limit = n if eval_only else max_attempts
     kept, attempts, succ = [], 0, 0
@@ -244,8 +264,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="give up after this many seeds (default 3*n + 10)")
     parser.add_argument("--eval-only", action="store_true",
                         help="only measure the success rate over n seeds; write nothing")
+    parser.add_argument("--expert", choices=EXPERTS, default=DEFAULT_EXPERT,
+                        help="observed (default): actions a pure function of the observation, learnable; "
+                             "timed: the first expert (step-counter phases, hidden integrators), a hard-to-clone baseline")
     parser.add_argument("--dataset-id", default=None,
-                        help="Minari dataset id (default rnrdp/<task>/expert-v0)")
+                        help="Minari dataset id (default rnrdp/<task>/<expert>-v0)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing dataset with the same id")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
@@ -265,9 +288,9 @@ def run(args) -> int:
     if not 0.0 <= perturb <= 1.0:
         raise SystemExit(f"--perturb must be in [0, 1] (a noise std in action units), got {perturb}")
     kept, st = collect(task, n, int(args.seed), int(max_attempts), eval_only=args.eval_only,
-                       progress=not getattr(args, "no_progress", False), perturb=perturb)
+                       progress=not getattr(args, "no_progress", False), perturb=perturb, expert=args.expert)
     rate = st["successes"] / max(st["attempts"], 1)
-    print(f"{TASKS[task]['env_id']}: success rate {rate:.1%} "
+    print(f"{TASKS[task]['env_id']} ({args.expert} expert): success rate {rate:.1%} "
           f"({st['successes']}/{st['attempts']} attempts, seeds {args.seed}.."
           f"{int(args.seed) + st['attempts'] - 1}), "
           f"{st['sec_per_episode']:.2f} s per episode ({st['seconds']:.1f} s total)")
@@ -276,8 +299,9 @@ def run(args) -> int:
     if not kept:
         print("no successful episode: nothing written", file=sys.stderr)
         return 1
-    dataset_id = args.dataset_id or TASKS[task]["dataset_id"]
-    path = write_dataset(kept, st["env"], dataset_id, args.out, task, overwrite=args.overwrite)
+    dataset_id = args.dataset_id or dataset_id_for(task, args.expert)
+    path = write_dataset(kept, st["env"], dataset_id, args.out, task, overwrite=args.overwrite,
+                         expert=args.expert)
     print(f"wrote {len(kept)} successful episodes to {path} (dataset id {dataset_id})")
     if len(kept) < n:
         print(f"only {len(kept)} of {n} requested episodes succeeded within "

@@ -1,19 +1,29 @@
-"""Scripted feedback expert for ``AdroitHandRelocate-v1``.
+"""Scripted experts for ``AdroitHandRelocate-v1``.
 
-Phases (switched on time and on the measured state, never on hidden info
-beyond the simulator state the observation already encodes):
+:class:`RelocateObsExpert` (the default, ``rnrdp-demos adroit --expert observed``) acts on
+the observation alone: ``act(obs)`` is a pure function of the current 39-dim observation
+(30 hand/arm joint positions, palm-ball, palm-target and ball-target vectors), so a
+policy that sees it can in principle reproduce every action.  Each step it
 
-1. ``reach``:   move the grasp site above the ball, palm level, fingers
-   slightly curled and the thumb swung under the palm.
-2. ``descend``: lower the palm onto the ball (the arm tilts forward with
-   ARRx while the wrist extends, keeping the palm level).
-3. ``close``:   curl the fingers and thumb around the ball.
-4. ``carry``:   lift and move so the *ball* goes to the target (closed loop on
-   the ball-to-target vector), then hold it there.
+* recovers the palm (forward kinematics of the observed joints), the ball and the target;
+* picks its phase from that state: *reach* (over the ball, the hover height shrinking with
+  the horizontal distance, so reaching and descending are one continuous move), *close*
+  (palm at the grasp point, or fingers already part-closed near it), *carry* (fingers
+  wrapped round the ball, or the ball lifted in the hand): lift, then drive the ball to
+  the target;
+* solves IK from the observed joints to a point a few cm along the way, and limits the
+  joint step; fingers move a bounded step from their observed position toward the open or
+  closed shape, gripping harder as the observed closure grows;
+* adds gravity compensation computed at the observed joints and zero velocity.
 
-Arm and wrist joint targets come from IK on a private model copy; controls
-are gravity compensated (see ``adroit_common``).  Targets are rate limited so
-the actions are smooth.
+No timer, no integrator, no warm start: nothing it uses is hidden from the policy, and a
+dropped ball is simply reached for again.
+
+:class:`RelocateTimedExpert` is the first expert, kept as the hard-to-clone baseline for the
+learnability comparison (``rnrdp-demos check``): it switches phase on step counters and acts
+through rate-limited command integrators, none of which the observation shows, so policies
+trained on its demos cannot tell "step 39 of descend" from "step 40" (an MLP that fits its
+actions to 3e-5 succeeds in 1 of 20 closed-loop episodes).
 """
 
 from __future__ import annotations
@@ -32,7 +42,7 @@ RF = [16, 17, 18, 19]
 LF = [20, 21, 22, 23, 24]
 TH = [25, 26, 27, 28, 29]
 
-DEFAULT_PARAMS = dict(
+TIMED_PARAMS = dict(
     # grasp-site offset from the ball centre at the grasp (world frame)
     gx=0.0, gy=-0.02, gz=0.0,
     hover=0.07,          # height above the grasp point while reaching
@@ -51,13 +61,32 @@ DEFAULT_PARAMS = dict(
 )
 
 
-class RelocateExpert:
+class RelocateTimedExpert:
+    """The timed expert (phases on step counters, command integrators).
+
+    Scripted feedback expert for ``AdroitHandRelocate-v1``.
+    
+    Phases (switched on time and on the measured state, never on hidden info
+    beyond the simulator state the observation already encodes):
+    
+    1. ``reach``:   move the grasp site above the ball, palm level, fingers
+       slightly curled and the thumb swung under the palm.
+    2. ``descend``: lower the palm onto the ball (the arm tilts forward with
+       ARRx while the wrist extends, keeping the palm level).
+    3. ``close``:   curl the fingers and thumb around the ball.
+    4. ``carry``:   lift and move so the *ball* goes to the target (closed loop on
+       the ball-to-target vector), then hold it there.
+    
+    Arm and wrist joint targets come from IK on a private model copy; controls
+    are gravity compensated (see ``adroit_common``).  Targets are rate limited so
+    the actions are smooth.
+    """
     def __init__(self, env, params: dict | None = None):
         self.env = env
         u = env.unwrapped
         self.u = u
         self.m = u.model
-        self.p = dict(DEFAULT_PARAMS)
+        self.p = dict(TIMED_PARAMS)
         if params:
             self.p.update(params)
         self.ik = KinematicIK(self.m, "S_grasp", "palm", range(8))
@@ -79,13 +108,7 @@ class RelocateExpert:
         self.carry_goal = None
 
     def _hand_target(self, fingers, thumb):
-        h = np.zeros(22)
-        mcp, pip, dip = fingers
-        for f in (FF, MF, RF):
-            h[f[1] - 8], h[f[2] - 8], h[f[3] - 8] = mcp, pip, dip
-        h[LF[2] - 8], h[LF[3] - 8], h[LF[4] - 8] = mcp, pip, dip
-        h[TH[0] - 8:TH[4] - 8 + 1] = thumb
-        return h
+        return _hand_shape(fingers, thumb)
 
     def act(self, obs):
         p, d, u = self.p, self.u.data, self.u
@@ -139,3 +162,143 @@ class RelocateExpert:
         self.phase = phase
         self.t_phase = 0
 
+
+
+# ----------------------------------------------------------------------------
+# The observation-driven expert (default)
+# ----------------------------------------------------------------------------
+OBS_PARAMS = dict(
+    # grasp-site offset from the ball centre at the grasp (world frame)
+    gx=0.0, gy=-0.02, gz=0.0,
+    hover=0.07,          # height over the grasp point while far from it
+    hover_slope=2.0,     # hover height per metre of horizontal distance (reach and descend are one move)
+    close_r=0.025,       # start closing within this distance of the grasp point ...
+    close_hold_r=0.05,   # ... and keep closing within this one once the fingers are part-closed
+    hold_r=0.08,         # a wrapped or lifted ball within this distance counts as held
+    rest_z=0.035,        # ball centre height on the table
+    lift_z=0.10,         # lift the ball to this height before heading for the target
+    lead=0.03,           # IK target: this far along the way to the goal
+    ik_iters=8,
+    dq_max=0.02,         # per-step limit on the arm/wrist joint targets (rad or m)
+    f_pre=(0.15, 0.1, 0.1), f_close=(1.2, 1.2, 1.0),
+    th_pre=(0.3, 0.6, 0.0, 0.0, 0.0), th_close=(0.6, 1.2, 0.2, 0.5, -0.6),
+    # finger step from the observed position toward the target shape, rad: opening,
+    # closing, and gripping (reached as the observed closure grows from 0.4 to 0.7)
+    open_rate=0.08, close_rate=0.25, grip_rate=1.0,
+    max_norm_step=0.3,   # ... never more than this fraction of a joint's control half-range
+    kp_arm=(300.0, 300.0, 300.0, 150.0, 150.0, 0.0, 5.0, 5.0),
+)
+
+REACH, CLOSE, CARRY = "reach", "close", "carry"
+
+
+def _cap(v: np.ndarray, n_max: float) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v * (n_max / n) if n > n_max else v
+
+
+class RelocateObsExpert:
+    """Relocate expert whose action is a pure function of the current observation.
+
+    ``obs (39,)``: ``[0:30]`` arm, wrist and finger joint positions, ``[30:33]`` palm - ball,
+    ``[33:36]`` palm - target, ``[36:39]`` ball - target.  ``act(obs) -> (30,)`` float32 in
+    [-1, 1].  The env is read only for its model (kinematics, actuator constants).
+    """
+
+    def __init__(self, env, params: dict | None = None):
+        import mujoco
+
+        self._mj = mujoco
+        self.m = env.unwrapped.model
+        self.p = dict(OBS_PARAMS)
+        if params:
+            self.p.update(params)
+        p = self.p
+        self.ik = KinematicIK(self.m, "S_grasp", "palm", range(8))
+        self.arm = ServoMap(self.m, range(8), range(8))
+        self.hand = ServoMap(self.m, range(8, 30), range(8, 30))
+        self._grav = mujoco.MjData(self.m)  # gravity at the observed joints, zero velocity
+        _, self.R0 = self.ik.fk(np.zeros(self.m.nq))
+        self.pre = _hand_shape(p["f_pre"], p["th_pre"])
+        self.closed = _hand_shape(p["f_close"], p["th_close"])
+        span = self.closed - self.pre
+        self._flex = np.abs(span) > 0.2  # joints whose position says how closed the hand is
+        lo, hi = self.m.actuator_ctrlrange[8:30, 0], self.m.actuator_ctrlrange[8:30, 1]
+        self._hand_step_cap = p["max_norm_step"] * 0.5 * (hi - lo)
+        self.last_phase = None  # for inspection only: act() never reads it
+
+    def reset(self, obs) -> None:  # nothing to remember between steps
+        self.last_phase = None
+
+    def closure(self, q_hand: np.ndarray) -> float:
+        """How far the observed fingers are from the open shape toward the closed one."""
+        f = self._flex
+        return float(np.clip(np.mean((q_hand[f] - self.pre[f]) / (self.closed - self.pre)[f]), 0.0, 1.5))
+
+    def _gravity(self, q: np.ndarray) -> np.ndarray:
+        d = self._grav
+        d.qpos[:] = 0.0
+        d.qpos[:30] = q
+        d.qvel[:] = 0.0
+        self._mj.mj_fwdPosition(self.m, d)
+        self._mj.mj_rne(self.m, d, 0, d.qfrc_bias)
+        return d.qfrc_bias[:30].copy()
+
+    def plan(self, obs) -> tuple[str, np.ndarray, np.ndarray, float]:
+        """``(phase, grasp-site goal (3,), hand shape goal (22,), finger step (rad))``."""
+        p = self.p
+        q = np.asarray(obs[:30], dtype=float)
+        q_full = np.zeros(self.m.nq)
+        q_full[:30] = q
+        palm, _ = self.ik.fk(q_full)
+        ball = palm - obs[30:33]
+        target = palm - obs[33:36]
+        grasp_pt = ball + np.array([p["gx"], p["gy"], p["gz"]])
+        err = grasp_pt - palm
+        dist, dxy = float(np.linalg.norm(err)), float(np.linalg.norm(err[:2]))
+        c = self.closure(q[8:30])
+        lifted = ball[2] > p["rest_z"] + 0.015
+        # the grip tightens continuously with the observed closure, so the switch from
+        # closing to carrying does not jump the finger commands
+        grip = p["close_rate"] + (p["grip_rate"] - p["close_rate"]) * float(np.clip((c - 0.4) / 0.3, 0.0, 1.0))
+        if dist < p["hold_r"] and (c > 0.6 or lifted):
+            if ball[2] < p["lift_z"]:  # lift first, drifting toward the target
+                goal = palm + np.array([0.0, 0.0, p["lift_z"] - ball[2]])
+                goal[:2] += 0.3 * (target - ball)[:2]
+            else:
+                goal = palm + (target - ball)
+            return CARRY, goal, self.closed, grip
+        if dist < p["close_r"] or (c > 0.25 and dist < p["close_hold_r"]):
+            return CLOSE, grasp_pt, self.closed, grip
+        hover = min(p["hover"], p["hover_slope"] * max(dxy - 0.01, 0.0))
+        return REACH, grasp_pt + np.array([0.0, 0.0, hover]), self.pre, p["open_rate"]
+
+    def act(self, obs) -> np.ndarray:
+        p = self.p
+        q = np.asarray(obs[:30], dtype=float)
+        phase, goal, hand_goal, hand_step = self.plan(obs)
+        self.last_phase = phase
+        q_full = np.zeros(self.m.nq)
+        q_full[:30] = q
+        palm, _ = self.ik.fk(q_full)
+        # IK from the observed joints (no warm start) toward a point a little way along
+        q_ik = self.ik.solve(q_full, palm + _cap(goal - palm, p["lead"]), self.R0, iters=p["ik_iters"])
+        q_arm = q[:8] + np.clip(q_ik[:8] - q[:8], -p["dq_max"], p["dq_max"])
+        grav = self._gravity(q)
+        ctrl = np.zeros(30)
+        ctrl[:8] = (self.arm.k * q_arm + grav[:8] + np.asarray(p["kp_arm"]) * (q_arm - q[:8])) / self.arm.gain
+        step = np.minimum(hand_step, self._hand_step_cap)
+        q_hand = q[8:30] + np.clip(hand_goal - q[8:30], -step, step)
+        ctrl[8:] = (self.hand.k * q_hand + grav[8:30]) / self.hand.gain
+        return ctrl_to_action(self.m, ctrl)
+
+
+def _hand_shape(fingers, thumb) -> np.ndarray:
+    """Hand joint targets ``(22,)`` (actuators 8..29) for an (MCP, PIP, DIP) finger shape."""
+    h = np.zeros(22)
+    mcp, pip, dip = fingers
+    for f in (FF, MF, RF):
+        h[f[1] - 8], h[f[2] - 8], h[f[3] - 8] = mcp, pip, dip
+    h[LF[2] - 8], h[LF[3] - 8], h[LF[4] - 8] = mcp, pip, dip
+    h[TH[0] - 8:TH[4] - 8 + 1] = thumb
+    return h

@@ -44,12 +44,12 @@ ExpertArg = Union[None, str, Callable]
 def resolve_dataset(path: Union[str, Path], task: Optional[str] = None) -> Path:
     """The dataset at ``path``: a Minari dataset directory, its ``main_data.hdf5``, or a
     datasets root (``--out`` of ``rnrdp-demos adroit``) holding ``task``'s default id."""
-    from .adroit import TASKS
+    from .adroit import dataset_id_for
 
     p = Path(path)
     if p.is_dir() and not (p / "data" / "main_data.hdf5").is_file() and not (p / "main_data.hdf5").is_file():
-        if task is not None and (p / TASKS[task]["dataset_id"] / "data" / "main_data.hdf5").is_file():
-            return p / TASKS[task]["dataset_id"]
+        if task is not None and (p / dataset_id_for(task) / "data" / "main_data.hdf5").is_file():
+            return p / dataset_id_for(task)
     return p
 
 
@@ -413,10 +413,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _task_for(data: Path) -> str:
     from rnrdp.data import load_demos
 
-    from .adroit import TASKS
+    from .adroit import TASKS, dataset_id_for
 
     if data.is_dir() and not (data / "data" / "main_data.hdf5").is_file():
-        found = [t for t in TASKS if (data / TASKS[t]["dataset_id"] / "data" / "main_data.hdf5").is_file()]
+        found = [t for t in TASKS if (data / dataset_id_for(t) / "data" / "main_data.hdf5").is_file()]
         if len(found) == 1:
             return found[0]
         if found:

@@ -15,7 +15,9 @@ minari = pytest.importorskip("minari")
 h5py = pytest.importorskip("h5py")
 
 from rnrdp_sim.demos import adroit  # noqa: E402
-from rnrdp_sim.demos.adroit_relocate import RelocateExpert  # noqa: E402
+from rnrdp_sim.demos.adroit_relocate import RelocateObsExpert, RelocateTimedExpert  # noqa: E402
+
+RelocateExpert = RelocateObsExpert  # the default expert
 
 
 class IdleExpert:
@@ -41,15 +43,51 @@ def test_relocate_expert_succeeds_and_is_deterministic():
     np.testing.assert_array_equal(np.stack(a.actions), np.stack(b.actions))
     acts = np.stack(a.actions)
     assert np.all(np.abs(acts) <= 1.0)
-    # smooth enough to imitate: no large jumps between consecutive actions
-    assert np.abs(np.diff(acts, axis=0)).max() < 0.15
+    # smooth enough to imitate: the one jump is the fingers starting to close on the ball
+    jumps = np.abs(np.diff(acts, axis=0))
+    assert jumps.max() < 0.35 and (jumps > 0.15).sum() < 40
 
 
-def test_door_expert_one_episode():
-    from rnrdp_sim.demos.adroit_door import DoorExpert
+@pytest.mark.parametrize("seed", [11, 57])
+def test_relocate_observed_expert_succeeds(seed):
+    env = adroit.make_task_env("Relocate")
+    ep = adroit.rollout(env, RelocateObsExpert(env), seed=seed)
+    assert ep.success
+
+
+def test_relocate_observed_expert_is_a_function_of_the_observation():
+    """Same observation, same action: on fresh experts, and after other observations in
+    between (no timer, integrator or warm start carries over)."""
+    env = adroit.make_task_env("Relocate")
+    ep = adroit.rollout(env, RelocateObsExpert(env), seed=5)
+    obs = np.stack(ep.observations)
+    probe = [0, 120, 200, 330]  # reach, grasp, carry, hold: several phases
+    a = RelocateObsExpert(env)
+    first = [a.act(obs[t]) for t in probe]
+    b = RelocateObsExpert(env)
+    for t in range(0, len(obs), 7):
+        b.act(obs[t])
+    again = [b.act(obs[t]) for t in reversed(probe)][::-1]
+    for x, y in zip(first, again):
+        np.testing.assert_array_equal(x, y)
+    # and it really reads the observation: moving the ball changes the action
+    moved = obs[0].copy()
+    moved[30:33] += np.array([0.05, -0.05, 0.0])
+    assert np.abs(a.act(moved) - first[0]).max() > 1e-3
+    # the recorded demo actions are exactly what the expert computes from the observations
+    np.testing.assert_array_equal(np.stack(ep.actions)[probe], np.stack(first))
+
+
+def test_relocate_timed_expert_still_succeeds():
+    env = adroit.make_task_env("Relocate")
+    assert adroit.rollout(env, RelocateTimedExpert(env), seed=3).success
+
+
+def test_door_timed_expert_one_episode():
+    from rnrdp_sim.demos.adroit_door import DoorTimedExpert
 
     env = adroit.make_task_env("Door")
-    ep = adroit.rollout(env, DoorExpert(env), seed=1)
+    ep = adroit.rollout(env, DoorTimedExpert(env), seed=1)
     assert ep.success and len(ep.actions) == 300
     assert np.stack(ep.observations).shape == (301, 39)
     assert np.stack(ep.actions).shape == (300, 28)

@@ -28,7 +28,7 @@ def demos_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("demos")
     kept, st = adroit.collect("Relocate", n=3, seed=0, max_attempts=6, progress=False)
     assert len(kept) == 3
-    adroit.write_dataset(kept, st["env"], adroit.TASKS["Relocate"]["dataset_id"], str(root), "Relocate")
+    adroit.write_dataset(kept, st["env"], adroit.dataset_id_for("Relocate"), str(root), "Relocate")
     return root
 
 
