@@ -172,7 +172,10 @@ def diagnostic_windows(
     episodes: Sequence[EpisodeLike], cfg: PolicyConfig, obs_n: MinMaxNormalizer, act_n: MinMaxNormalizer
 ) -> tuple[Tensor, Tensor]:
     """Every window of ``episodes``, normalised: ``obs (N, T_o, C_o)``, ``actions (N, f, C_a)``."""
-    win = build_windows(episodes, cfg)
+    try:
+        win = build_windows(episodes, cfg)
+    except ValueError:  # no non-empty episodes: nothing to measure
+        return torch.zeros(0, cfg.obs_horizon, cfg.obs_dim), torch.zeros(0, cfg.horizon, cfg.action_dim)
     o, a = win.gather(torch.arange(len(win)))
     return obs_n.normalize(o), act_n.normalize(a)
 

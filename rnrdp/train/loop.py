@@ -279,6 +279,13 @@ def train(
                 f"--resume: {rpath} was trained with --norm-min-range {saved_floor or 0} "
                 f"but this run asks for {tcfg.norm_min_range or 0}; pass --norm-min-range {saved_floor or 0}"
             )
+        # Holding out other episodes would change the windows the saved index stream walks.
+        saved_out = int(st.get("holdout_episodes", 0))
+        if saved_out != k_out:
+            raise TrainError(
+                f"--resume: {rpath} was trained with --holdout-episodes {saved_out} "
+                f"but this run asks for {k_out}; pass --holdout-episodes {saved_out}"
+            )
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["lr_scheduler"])
@@ -321,6 +328,7 @@ def train(
             {
                 "config": cfg.to_json(),
                 "norm_min_range": tcfg.norm_min_range,
+                "holdout_episodes": k_out,
                 "iter": it,
                 "loss_avg": loss_avg,
                 "seconds": t_spent,

@@ -259,6 +259,10 @@ def test_held_out_episodes_are_not_trained_on(tmp_path):
     assert any("60 windows of 2 held-out episodes" in x for x in lines)
     with pytest.raises(TrainError, match="no episodes to train on"):
         _train(tmp_path, precision="fp32", holdout_episodes=6)
+    cfg = PolicyConfig(kind="rnrdp", obs_dim=3, action_dim=3, action_horizon=4, **TINY)
+    tcfg = TrainConfig(iters=5, batch_size=8, warmup_steps=1, diag_windows=0, precision="fp32", holdout_episodes=1)
+    with pytest.raises(TrainError, match="--holdout-episodes 2"):  # the stream walks other windows
+        train(cfg, tcfg, toy_episodes(), out, device="cpu", resume=True, progress=False, log=None)
 
 
 def test_dp_training_notes_the_skip(tmp_path):
