@@ -3,6 +3,7 @@
     rnrdp-client --env Relocate --server http://127.0.0.1:8000 --episodes 100 --seed 0
     rnrdp-client --env StackCube --server zenoh --realtime --rate 5 10 20 --out runs/sc
     rnrdp-client --compare runs/a/report.json runs/b/report.json
+    rnrdp-client --ckpt checkpoints/relocate-dp.pt:ddim8 --episodes 50   # in process, no server
 """
 
 from __future__ import annotations
@@ -49,6 +50,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--list-models", action="store_true", help="print the server's models and exit")
+    p.add_argument("--ckpt", default=None, metavar="PATH[:SAMPLER]",
+                   help="no server: run the checkpoint in this process, all episodes in lock-step and batched "
+                        "(quick scoring; no latency is measured). DP takes a sampler: PATH:ddpm, PATH:ddim8")
+    p.add_argument("--init", choices=("ladder", "noise"), default=None,
+                   help="with --ckpt, RNR-DP: laddering (default) or pure-noise start")
+    p.add_argument("--json", default=None, metavar="PATH", help="with --ckpt: also write the result here")
     p.add_argument("--compare", nargs="+", metavar="REPORT", help="print reports (or run folders) side by side")
     p.add_argument("--png", default=None, metavar="PATH", help="with --compare: also plot success and deadline misses to PATH")
     return p
@@ -86,6 +93,37 @@ def _progress(total: int, desc: str, disable: bool):
     except ImportError:  # pragma: no cover - tqdm is a declared dependency
         return None
     return tqdm(total=total, desc=desc, unit="ep", disable=disable, file=sys.stderr, dynamic_ncols=True)
+
+
+def _run_inprocess(args) -> int:
+    import json
+
+    from rnrdp_sim.envs import EnvUnavailable
+    from rnrdp_sim.inprocess import evaluate_checkpoint, parse_ckpt_arg
+
+    path, sampler = parse_ckpt_arg(args.ckpt)
+    if args.episodes < 1:
+        _err("--episodes must be >= 1")
+        return EXIT_USAGE
+    try:
+        from rnrdp.checkpoint import CheckpointError
+    except ImportError as e:
+        _err(f"--ckpt runs the policy here and needs torch and rnrdp ({e}); install '.[core]'")
+        return EXIT_UNAVAILABLE
+    try:
+        r = evaluate_checkpoint(path, args.env, episodes=args.episodes, seed=args.seed, sampler=sampler,
+                                init=args.init, max_steps=args.max_steps, progress=not args.no_progress)
+    except (CheckpointError, ValueError, OSError) as e:
+        _err(str(e).splitlines()[0] if str(e) else type(e).__name__)
+        return EXIT_USAGE
+    except EnvUnavailable as e:
+        _err(str(e))
+        return EXIT_UNAVAILABLE
+    print(r.line())
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(r.to_dict(), indent=1))
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -131,8 +169,13 @@ def _main(argv: Sequence[str] | None) -> int:
             return EXIT_SERVER
         return 0
 
+    if args.ckpt:
+        return _run_inprocess(args)
+    if args.init or args.json:
+        _err("--init and --json go with --ckpt")
+        return EXIT_USAGE
     if not args.env:
-        _err("--env is required (or --compare / --list-models)")
+        _err("--env is required (or --compare / --list-models / --ckpt)")
         return EXIT_USAGE
     for name in ("episodes", "sessions"):
         if getattr(args, name) < 1:

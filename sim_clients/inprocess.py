@@ -1,0 +1,169 @@
+"""Evaluate a checkpoint in this process, without a server: ``rnrdp-client --ckpt PATH``.
+
+All episodes run in lock-step, one env each, and every control step is ONE batched
+``Policy.act`` over the episodes still running, exactly as the batching server would
+serve them as concurrent sessions (a session's actions do not depend on its batch).  It
+is the quick way to score a checkpoint during a study: 50 Relocate episodes cost about as
+much as 400 batched forwards instead of 20,000 round trips.  Latency is not measured here
+(there is no transport); ``rnrdp-client --server`` is the deployment-faithful path.
+
+Episode ``i`` resets its env with seed ``seed + i`` and its policy session with the same
+seed, as ``rnrdp-client --server`` does.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    model: str
+    env_id: str
+    episodes: int
+    successes: int
+    returns: list[float]
+    first_success: list[int | None]
+    nfe_per_action: float
+    seconds: float
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / max(self.episodes, 1)
+
+    def to_dict(self) -> dict[str, Any]:
+        from rnrdp_sim.metrics import wilson_interval
+
+        lo, hi = wilson_interval(self.successes, self.episodes)
+        return {
+            "model": self.model,
+            "env_id": self.env_id,
+            "mode": "in-process lock-step",
+            "episodes": self.episodes,
+            "successes": self.successes,
+            "success_rate": self.success_rate,
+            "success_ci95": [lo, hi],
+            "return_mean": float(np.mean(self.returns)) if self.returns else None,
+            "first_success": self.first_success,
+            "nfe_per_action": self.nfe_per_action,
+            "seconds": self.seconds,
+        }
+
+    def line(self) -> str:
+        d = self.to_dict()
+        lo, hi = d["success_ci95"]
+        return (f"{self.model} on {self.env_id}: success {self.successes}/{self.episodes} "
+                f"({self.success_rate:.0%}, 95% CI {lo:.0%}-{hi:.0%}), return {d['return_mean']:.1f}, "
+                f"{self.nfe_per_action:g} NFE/action, {self.seconds:.0f} s in process")
+
+
+def parse_ckpt_arg(spec: str) -> tuple[str, str | None]:
+    """``PATH`` or ``PATH:SAMPLER`` (DP: ``ddpm``, ``ddim8``, ...) -> (path, sampler)."""
+    path, sep, sampler = spec.rpartition(":")
+    if sep and sampler and "/" not in sampler and not sampler.endswith(".pt"):
+        return path, sampler
+    return spec, None
+
+
+def evaluate_checkpoint(
+    ckpt: str,
+    env_name: str | None = None,
+    *,
+    episodes: int = 50,
+    seed: int = 1000,
+    sampler: str | None = None,
+    init: str | None = None,
+    max_steps: int | None = None,
+    batch: int | None = None,
+    progress: bool = True,
+) -> EvalResult:
+    """Run ``episodes`` closed-loop episodes of the checkpoint's policy in its env.
+
+    ``sampler`` (DP only): ``ddpm`` / ``ddimN`` as for ``rnrdp-serve``; ``init`` (RNR-DP):
+    ``ladder`` or ``noise``.  ``batch``: episodes per lock-step group (default: all)."""
+    import torch
+
+    from rnrdp.checkpoint import build_policy, load_checkpoint
+    from rnrdp_sim.envs import make_env, resolve_env
+
+    ck = load_checkpoint(ckpt)
+    kwargs: dict[str, Any] = {}
+    if sampler is not None:
+        if ck.config.kind != "dp":
+            raise ValueError(f"{ckpt} is an RNR-DP checkpoint: a sampler ({sampler!r}) applies to DP only")
+        kwargs.update(_sampler_kwargs(sampler))
+    if init is not None:
+        if ck.config.kind != "rnrdp":
+            raise ValueError(f"{ckpt} is a DP checkpoint: --init applies to RNR-DP only")
+        kwargs["init"] = init
+    policy = build_policy(ck, device="cpu", compile=True, **kwargs)
+    spec = resolve_env(env_name or ck.config.env_id, max_episode_steps=max_steps or ck.config.max_episode_steps)
+    name = f"{ck.config.task.lower()}-{ck.config.kind}" + (f"-{sampler}" if sampler else "")
+    batch = batch or episodes
+    successes, returns, firsts = 0, [], []
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc=f"{name} in process", unit="ep")
+    try:
+        for start in range(0, episodes, batch):
+            seeds = list(range(seed + start, seed + min(episodes, start + batch)))
+            res = _run_group(policy, spec, make_env, seeds, torch)
+            for ok, ret, first in res:
+                successes += ok
+                returns.append(ret)
+                firsts.append(first)
+            if bar is not None:
+                bar.update(len(seeds))
+                bar.set_postfix(success=f"{successes}/{len(returns)}")
+    finally:
+        if bar is not None:
+            bar.close()
+    return EvalResult(name, spec.env_id, episodes, successes, returns, firsts,
+                      float(policy.nfe_per_action()), time.perf_counter() - t0)
+
+
+def _sampler_kwargs(sampler: str) -> dict[str, Any]:
+    if sampler == "ddpm":
+        return {"sampler": "ddpm"}
+    if sampler.startswith("ddim") and sampler[4:].isdigit():
+        return {"sampler": "ddim", "num_inference_steps": int(sampler[4:])}
+    raise ValueError(f"unknown sampler {sampler!r}: ddpm or ddimN (e.g. ddim8)")
+
+
+def _run_group(policy, spec, make_env, seeds: Sequence[int], torch) -> list[tuple[bool, float, int | None]]:
+    envs = [make_env(spec) for _ in seeds]
+    try:
+        obs = np.stack([e.reset(s) for e, s in zip(envs, seeds)])
+        state = policy.new_state(list(seeds))
+        n = len(seeds)
+        done = np.zeros(n, bool)
+        ok = np.zeros(n, bool)
+        ret = np.zeros(n)
+        first: list[int | None] = [None] * n
+        t = 0
+        while not done.all():
+            # finished episodes keep a row in the batch (their actions are dropped), so the
+            # running ones keep their state rows in place
+            actions, _ = policy.act(state, torch.from_numpy(obs.astype(np.float32)))
+            actions = actions.numpy()
+            for i, env in enumerate(envs):
+                if done[i]:
+                    continue
+                out = env.step(actions[i])
+                obs[i] = out.obs
+                ret[i] += out.reward
+                if out.success and not ok[i]:
+                    ok[i], first[i] = True, t
+                done[i] = out.terminated or out.truncated
+            t += 1
+        return [(bool(ok[i]), float(ret[i]), first[i]) for i in range(n)]
+    finally:
+        for e in envs:
+            e.close()

@@ -1,0 +1,60 @@
+"""``rnrdp-client --ckpt``: in-process, batched, lock-step evaluation of a checkpoint.
+
+The in-process path must give exactly what the served path gives for the same seeds: a
+session's actions are a function of its seed and observations, not of the batch or the
+transport."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("gymnasium_robotics")
+pytest.importorskip("torch")
+
+from rnrdp_sim.inprocess import evaluate_checkpoint, parse_ckpt_arg  # noqa: E402
+
+from .conftest import run_cli  # noqa: E402
+
+
+def test_parse_ckpt_arg():
+    assert parse_ckpt_arg("a/b.pt") == ("a/b.pt", None)
+    assert parse_ckpt_arg("a/b.pt:ddim8") == ("a/b.pt", "ddim8")
+    assert parse_ckpt_arg("C:/x/b.pt") == ("C:/x/b.pt", None)
+
+
+def test_inprocess_matches_the_server_and_batching_changes_nothing(ckpt_dir, server, tmp_path):
+    ckpt = ckpt_dir / "relocate.pt"
+    whole = evaluate_checkpoint(str(ckpt), "Relocate", episodes=3, seed=40, max_steps=25, progress=False)
+    ones = evaluate_checkpoint(str(ckpt), "Relocate", episodes=3, seed=40, max_steps=25, batch=1, progress=False)
+    assert whole.episodes == 3 and len(whole.returns) == 3
+    # batch of 3 vs three batches of 1: the same episodes up to float rounding in the batched matmuls
+    assert whole.returns == pytest.approx(ones.returns, rel=1e-5)
+    r = run_cli(["--env", "Relocate", "--server", server.http, "--model", "relocate", "--episodes", "3",
+                 "--seed", "40", "--max-steps", "25", "--no-plots", "--no-progress", "--out", str(tmp_path / "srv")])
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((tmp_path / "srv" / "report.json").read_text())
+    served = [e["return"] for e in rep["runs"][0]["episodes"]]
+    assert served == pytest.approx(whole.returns, rel=1e-5)
+
+
+def test_cli_prints_one_line_and_writes_json(ckpt_dir, tmp_path):
+    out = tmp_path / "r.json"
+    r = run_cli(["--ckpt", f"{ckpt_dir / 'relocate_dp.pt'}:ddim8", "--episodes", "2", "--max-steps", "20",
+                 "--no-progress", "--json", str(out)])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "relocate-dp-ddim8 on AdroitHandRelocate-v1: success" in r.stdout
+    d = json.loads(out.read_text())
+    assert d["episodes"] == 2 and 0 <= d["successes"] <= 2 and d["nfe_per_action"] == pytest.approx(1.0)
+
+
+def test_cli_errors_are_one_line(ckpt_dir, tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    for args in (["--ckpt", str(bad)], ["--ckpt", f"{ckpt_dir / 'relocate.pt'}:ddim8"],
+                 ["--ckpt", f"{ckpt_dir / 'relocate_dp.pt'}:fast"]):
+        r = run_cli(args + ["--episodes", "1", "--max-steps", "2", "--no-progress"])
+        assert r.returncode != 0
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "Dense" not in ln]
+        assert len(lines) == 1 and lines[0].startswith("rnrdp-client: "), r.stderr
