@@ -169,12 +169,13 @@ class RelocateTimedExpert:
 # ----------------------------------------------------------------------------
 OBS_PARAMS = dict(
     # grasp-site offset from the ball centre at the grasp (world frame)
-    gx=0.0, gy=-0.02, gz=0.0,
+    gx=0.0, gy=-0.02, gz=-0.015,  # a little below the centre: a deeper, firmer grasp
     hover=0.07,          # height over the grasp point while far from it
     hover_slope=2.0,     # hover height per metre of horizontal distance (reach and descend are one move)
     close_r=0.025,       # start closing within this distance of the grasp point ...
     close_hold_r=0.05,   # ... and keep closing within this one once the fingers are part-closed
-    hold_r=0.08,         # a wrapped or lifted ball within this distance counts as held
+    grasp_r=0.04,        # fingers wrapped and the ball this close: it is in the hand
+    hold_r=0.08,         # a lifted ball this close is still in the hand (it shifts as it is carried)
     rest_z=0.035,        # ball centre height on the table
     lift_z=0.10,         # lift the ball to this height before heading for the target
     lead=0.03,           # IK target: this far along the way to the goal
@@ -183,9 +184,12 @@ OBS_PARAMS = dict(
     f_pre=(0.15, 0.1, 0.1), f_close=(1.2, 1.2, 1.0),
     th_pre=(0.3, 0.6, 0.0, 0.0, 0.0), th_close=(0.6, 1.2, 0.2, 0.5, -0.6),
     # finger step from the observed position toward the target shape, rad: opening,
-    # closing, and gripping (reached as the observed closure grows from 0.4 to 0.7)
-    open_rate=0.08, close_rate=0.25, grip_rate=1.0,
-    max_norm_step=0.3,   # ... never more than this fraction of a joint's control half-range
+    # closing (never more than max_norm_step of a joint's control half-range, so the
+    # fingers start closing without a jump), and gripping: blended in as the observed
+    # closure grows from 0.4 to 0.7, a firm hold that the action noise of a learned
+    # policy does not shake loose
+    open_rate=0.08, close_rate=0.25, grip_rate=2.0,
+    max_norm_step=0.3,
     kp_arm=(300.0, 300.0, 300.0, 150.0, 150.0, 0.0, 5.0, 5.0),
 )
 
@@ -245,7 +249,7 @@ class RelocateObsExpert:
         return d.qfrc_bias[:30].copy()
 
     def plan(self, obs) -> tuple[str, np.ndarray, np.ndarray, float]:
-        """``(phase, grasp-site goal (3,), hand shape goal (22,), finger step (rad))``."""
+        """``(phase, grasp-site goal (3,), hand shape goal (22,), per-joint finger step (22,) rad)``."""
         p = self.p
         q = np.asarray(obs[:30], dtype=float)
         q_full = np.zeros(self.m.nq)
@@ -260,8 +264,9 @@ class RelocateObsExpert:
         lifted = ball[2] > p["rest_z"] + 0.015
         # the grip tightens continuously with the observed closure, so the switch from
         # closing to carrying does not jump the finger commands
-        grip = p["close_rate"] + (p["grip_rate"] - p["close_rate"]) * float(np.clip((c - 0.4) / 0.3, 0.0, 1.0))
-        if dist < p["hold_r"] and (c > 0.6 or lifted):
+        w = float(np.clip((c - 0.4) / 0.3, 0.0, 1.0))
+        grip = (1.0 - w) * np.minimum(p["close_rate"], self._hand_step_cap) + w * p["grip_rate"]
+        if (c > 0.6 and dist < p["grasp_r"]) or (lifted and dist < p["hold_r"]):
             if ball[2] < p["lift_z"]:  # lift first, drifting toward the target
                 goal = palm + np.array([0.0, 0.0, p["lift_z"] - ball[2]])
                 goal[:2] += 0.3 * (target - ball)[:2]
@@ -270,8 +275,10 @@ class RelocateObsExpert:
             return CARRY, goal, self.closed, grip
         if dist < p["close_r"] or (c > 0.25 and dist < p["close_hold_r"]):
             return CLOSE, grasp_pt, self.closed, grip
-        hover = min(p["hover"], p["hover_slope"] * max(dxy - 0.01, 0.0))
-        return REACH, grasp_pt + np.array([0.0, 0.0, hover]), self.pre, p["open_rate"]
+        # fingers still (part-)closed from a failed grasp: rise while they open, rather than
+        # press them onto the ball
+        hover = min(p["hover"], max(p["hover_slope"] * max(dxy - 0.01, 0.0), p["hover"] * min(1.0, 2.0 * c)))
+        return REACH, grasp_pt + np.array([0.0, 0.0, hover]), self.pre, np.minimum(p["open_rate"], self._hand_step_cap)
 
     def act(self, obs) -> np.ndarray:
         p = self.p
@@ -287,8 +294,7 @@ class RelocateObsExpert:
         grav = self._gravity(q)
         ctrl = np.zeros(30)
         ctrl[:8] = (self.arm.k * q_arm + grav[:8] + np.asarray(p["kp_arm"]) * (q_arm - q[:8])) / self.arm.gain
-        step = np.minimum(hand_step, self._hand_step_cap)
-        q_hand = q[8:30] + np.clip(hand_goal - q[8:30], -step, step)
+        q_hand = q[8:30] + np.clip(hand_goal - q[8:30], -hand_step, hand_step)
         ctrl[8:] = (self.hand.k * q_hand + grav[8:30]) / self.hand.gain
         return ctrl_to_action(self.m, ctrl)
 
