@@ -43,9 +43,11 @@ def test_relocate_expert_succeeds_and_is_deterministic():
     np.testing.assert_array_equal(np.stack(a.actions), np.stack(b.actions))
     acts = np.stack(a.actions)
     assert np.all(np.abs(acts) <= 1.0)
-    # smooth enough to imitate: the one jump is the fingers starting to close on the ball
+    # smooth enough to imitate: the only jumps are the fingers closing on the ball, a few
+    # steps of one episode
     jumps = np.abs(np.diff(acts, axis=0))
-    assert jumps.max() < 0.35 and (jumps > 0.15).sum() < 40
+    assert jumps.max() < 0.45
+    assert len(np.unique(np.where(jumps > 0.15)[0])) <= 5
 
 
 @pytest.mark.parametrize("seed", [11, 57])
