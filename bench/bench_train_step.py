@@ -176,7 +176,7 @@ def main(argv=None) -> dict:
             print(f"  {name:18s} first {v['first']:.4f}  last-10 train mean {v['train_last10']:.4f}  eval {v['eval']:.4f}")
         gap = abs(loss["bf16"]["eval"] - loss["fp32"]["eval"])
         noise = abs(loss["fp32 (other seed)"]["eval"] - loss["fp32"]["eval"])
-        print(f"  |bf16 - fp32| eval {gap:.4f}  vs  fp32 seed-to-seed {noise:.4f}")
+        print(f"  |bf16 - fp32| eval {gap:.1e}  vs  fp32 seed-to-seed {noise:.1e}")
         result["loss"] = loss
         result["eval_gap_bf16_fp32"] = gap
         result["eval_gap_fp32_seeds"] = noise
