@@ -9,6 +9,8 @@
 - an HDF5 file with top-level ``observations`` and ``actions``: D4RL flat.
 
 Anything else raises :class:`DatasetError` naming the file and the key it lacks.
+``find_dataset(path, env_id)`` first turns a Minari datasets root (what ``rnrdp-demos
+adroit --out DIR`` writes: ``DIR/rnrdp/<task>/<expert>-v0/``) into the one dataset below it.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 from .d4rl import is_d4rl_file, load_d4rl
 from .episodes import DatasetError, DemoSet, Episode, check_task, open_hdf5
 from .maniskill import json_path_for, load_maniskill
-from .minari import MAIN_DATA, is_minari_dir, load_minari
+from .minari import MAIN_DATA, find_minari_datasets, is_minari_dir, load_minari, minari_env_id
 
 __all__ = [
     "DatasetError",
@@ -26,6 +28,7 @@ __all__ = [
     "Episode",
     "check_task",
     "detect_format",
+    "find_dataset",
     "load_demos",
     "load_d4rl",
     "load_maniskill",
@@ -62,6 +65,31 @@ def detect_format(path: str | Path) -> str:
         f"{p}: key 'traj_0' / 'episode_0' / 'observations' is missing: not a ManiSkill, "
         f"Minari or D4RL file (top-level keys: {shown})"
     )
+
+
+def find_dataset(path: str | Path, env_id: str | None = None) -> tuple[Path, str | None]:
+    """``(what to load, why)`` for ``path``: ``path`` itself (why None) unless it is a
+    directory that is not a dataset but a Minari datasets root.  Then the one dataset below
+    it, or the one recording ``env_id`` among several; ``why`` says which rule picked it.
+    Several candidates (or none) raise :class:`DatasetError` naming them."""
+    p = Path(path)
+    if not p.is_dir() or is_minari_dir(p):
+        return p, None
+    found = find_minari_datasets(p)
+    if not found:
+        return p, None  # detect_format says what a directory must hold
+    if len(found) == 1:
+        return found[0], f"the only Minari dataset under {p}"
+    names = ", ".join(str(d.relative_to(p)) for d in found)
+    if env_id is not None:
+        fitting = [d for d in found if minari_env_id(d) == env_id]
+        if len(fitting) == 1:
+            return fitting[0], f"the only Minari dataset for {env_id} under {p}"
+        if fitting:
+            names = ", ".join(str(d.relative_to(p)) for d in fitting)
+            raise DatasetError(f"{p} holds {len(fitting)} Minari datasets for {env_id}: {names}; pass one of them")
+        raise DatasetError(f"{p} holds {len(found)} Minari datasets, none for {env_id}: {names}; pass one of them")
+    raise DatasetError(f"{p} holds {len(found)} Minari datasets: {names}; pass one of them")
 
 
 _LOADERS = {"maniskill": load_maniskill, "minari": load_minari, "d4rl": load_d4rl}

@@ -26,7 +26,7 @@ import h5py
 
 from .episodes import DatasetError, DemoSet, Episode, open_hdf5, sha256_files, validate_array
 
-__all__ = ["MAIN_DATA", "METADATA", "resolve_minari_path", "is_minari_dir", "load_minari"]
+__all__ = ["MAIN_DATA", "METADATA", "resolve_minari_path", "is_minari_dir", "find_minari_datasets", "minari_env_id", "load_minari"]
 
 MAIN_DATA = "main_data.hdf5"
 METADATA = "metadata.json"
@@ -44,6 +44,36 @@ def resolve_minari_path(path: str | Path) -> Path | None:
 
 def is_minari_dir(path: str | Path) -> bool:
     return Path(path).is_dir() and resolve_minari_path(path) is not None
+
+
+def find_minari_datasets(root: str | Path, max_depth: int = 4) -> list[Path]:
+    """The Minari dataset directories below ``root`` (a ``$MINARI_DATASETS_PATH``-style
+    root holds ``NS/NAME-vK/data/main_data.hdf5``), sorted; at most ``max_depth`` levels
+    down, without looking inside a dataset."""
+    found: list[Path] = []
+
+    def walk(d: Path, depth: int) -> None:
+        try:
+            subs = sorted(c for c in d.iterdir() if c.is_dir() and not c.name.startswith("."))
+        except OSError:
+            return
+        for c in subs:
+            if is_minari_dir(c):
+                found.append(c)
+            elif depth < max_depth:
+                walk(c, depth + 1)
+
+    walk(Path(root), 1)
+    return found
+
+
+def minari_env_id(dataset: str | Path) -> str | None:
+    """The env id a Minari dataset directory records (None when it records none)."""
+    h5_path = resolve_minari_path(dataset)
+    if h5_path is None:
+        return None
+    with open_hdf5(h5_path) as h5:
+        return _read_env_id(h5_path, h5)[0]
 
 
 def _env_id_from_spec(spec, where: str) -> str | None:

@@ -188,3 +188,32 @@ def test_no_episodes(copy):
 def test_dir_without_data(tmp_path):
     with pytest.raises(DatasetError, match=r"data/main_data\.hdf5"):
         load_demos(tmp_path)
+
+
+def test_find_dataset_under_a_datasets_root(dataset, tmp_path):
+    """``rnrdp-demos adroit --out ROOT`` writes ROOT/rnrdp/<task>/<expert>-v0: the root is
+    accepted when it holds one dataset (or one for the env); several are named."""
+    from rnrdp.data import find_dataset
+
+    path, env_id = dataset
+    root = tmp_path / "root"
+    one = root / "rnrdp" / "relocate" / "observed-v0"
+    shutil.copytree(path, one)
+    assert find_dataset(root) == (one, f"the only Minari dataset under {root}")
+    assert find_dataset(one) == (one, None) and find_dataset(one / "data" / "main_data.hdf5")[1] is None
+    assert len(load_demos(find_dataset(root)[0]).episodes) == EPISODES
+    other = root / "rnrdp" / "door" / "observed-v0"
+    shutil.copytree(path, other)
+    meta = json.loads((other / "data" / "metadata.json").read_text())
+    meta["env_spec"] = json.dumps({**json.loads(meta["env_spec"]), "id": "SomethingElse-v0"})
+    (other / "data" / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=r"holds 2 Minari datasets: rnrdp/door/observed-v0, rnrdp/relocate/observed-v0;"):
+        find_dataset(root)
+    assert find_dataset(root, env_id) == (one, f"the only Minari dataset for {env_id} under {root}")
+    with pytest.raises(DatasetError, match="none for AdroitHandPen-v1"):
+        find_dataset(root, "AdroitHandPen-v1")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert find_dataset(empty) == (empty, None)
+    with pytest.raises(DatasetError, match="must be a Minari dataset"):
+        detect_format(empty)
