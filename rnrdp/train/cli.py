@@ -3,6 +3,12 @@
     rnrdp-train --data demos.h5 --task StackCube --policy rnrdp --out stackcube.pt \\
         [--iters N] [--batch-size B] [--device auto|cpu|cuda] [--resume] [overrides...]
         [--precision auto|fp32|bf16] [--norm-min-range 0.02] [--diag-windows 256] [--holdout-episodes K]
+        [--no-progress [--log-every N]]
+
+--data also takes a Minari datasets root (rnrdp-demos adroit --out DIR) holding one dataset,
+or one for the task's env id; the line "rnrdp-train: data: PATH (why)" says which was picked.
+--resume continues OUT.resume to a larger --iters with the same settings ("resuming from
+iteration N of M"); other settings are refused naming only the fields that differ.
 
 Prints the resolved precision at the start and a buffer-use line at the end (RNR-DP: how much
 the executed action moves when the relay buffer vs the observations are swapped, with a
@@ -20,45 +26,86 @@ import sys
 from rnrdp.config import ConfigError, PolicyConfig, TrainConfig, custom_task, get_task
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="rnrdp-train", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--data", required=True, help="ManiSkill .h5 (+ .json), Minari dataset dir/.hdf5, or D4RL-style .hdf5")
+class HelpFormatter(argparse.RawTextHelpFormatter):
+    """Help lines as written, each ending with the option's default; options whose default
+    is None or off say in their own help what happens without them."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        help = action.help or ""
+        d = action.default
+        if "%(default)" in help or d is None or d is False or d == argparse.SUPPRESS or not action.option_strings:
+            return help
+        return f"{help} (default: %(default)s)" if help else "default: %(default)s"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rnrdp-train", description=__doc__, formatter_class=HelpFormatter)
+    p.add_argument(
+        "--data", required=True,
+        help="ManiSkill .h5 (+ .json), Minari dataset dir/.hdf5, D4RL-style .hdf5, or a Minari datasets root\n"
+        "(e.g. rnrdp-demos adroit --out DIR) holding one dataset, or one for --task's env",
+    )
     p.add_argument("--task", required=True, help="paper task short name (Relocate, StackCube, ...) or env id")
     p.add_argument("--env-id", help="for a task outside the paper's tables: its env id (the task name is then free)")
-    p.add_argument("--policy", choices=["rnrdp", "dp"], default="rnrdp")
+    p.add_argument("--policy", choices=["rnrdp", "dp"], default="rnrdp", help="RNR-DP or Diffusion Policy")
     p.add_argument("--out", required=True, help="checkpoint path to write (e.g. relocate.pt)")
-    p.add_argument("--iters", type=int, default=10_000)
+    p.add_argument("--iters", type=int, default=10_000, help="total training iterations (with --resume: the new total)")
     p.add_argument("--batch-size", type=int, default=256, help="global batch (split across DDP ranks)")
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto = cuda when available, else cpu")
     p.add_argument(
         "--precision", default="auto", choices=["auto", "fp32", "bf16"],
         help="compute precision of forward + loss (bf16 autocast; weights, optimiser and EMA stay fp32).\n"
         "auto = bf16 on a CPU with AMX-BF16/AVX512-BF16 or a bf16 GPU, else fp32",
     )
-    p.add_argument("--resume", action="store_true", help="continue from OUT.resume")
-    p.add_argument("--max-episodes", type=int, default=None)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--resume", action="store_true",
+        help="continue from OUT.resume (written every --ckpt-every iterations and at the end) up to --iters",
+    )
+    p.add_argument("--max-episodes", type=int, default=None, help="train on the first N episodes only (default: all)")
+    p.add_argument(
+        "--no-progress", action="store_true",
+        help="no progress bar: plain 'iter N/M loss ... lr ... it/s' lines instead, every --log-every iterations",
+    )
+    p.add_argument(
+        "--log-every", type=int, default=0, metavar="N",
+        help="with --no-progress: a log line every N iterations (0 = every ~10%% of the run)",
+    )
     g = p.add_argument_group("policy overrides (default: the task preset)")
     g.add_argument("--buffer-size", "-f", type=int, dest="buffer_size", help="RNR-DP buffer capacity f")
     g.add_argument("--obs-horizon", type=int, help="T_o")
     g.add_argument("--pred-horizon", type=int, help="DP T_p")
     g.add_argument("--action-horizon", type=int, help="DP T_a")
-    g.add_argument("--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")), help="e.g. 64,128,256")
-    g.add_argument("--step-embed-dim", type=int)
-    g.add_argument("--prediction-type", choices=["epsilon", "sample"])
+    g.add_argument(
+        "--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")),
+        help="UNet channel widths, e.g. 64,128,256 (the paper's)",
+    )
+    g.add_argument("--step-embed-dim", type=int, help="noise-level embedding width (default: 64, the paper's)")
+    g.add_argument("--prediction-type", choices=["epsilon", "sample"], help="what the network predicts (default: epsilon)")
     g.add_argument(
         "--full-res-skip", action="store_true", default=None,
         help="add the UNet's full-resolution skip (off = Diffusion Policy's exact UNet); helps small models with wide actions",
     )
     g.add_argument("--control-mode", help="override the preset's control mode")
     t = p.add_argument_group("optimisation")
-    t.add_argument("--lr", type=float, default=1e-4)
-    t.add_argument("--warmup-steps", type=int, default=500)
-    t.add_argument("--schedule", choices=["mixture", "linear", "random"], default="mixture")
-    t.add_argument("--p-linear", type=float, default=0.4)
-    t.add_argument("--levels-per", choices=["sample", "batch"], default="sample")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--ckpt-every", type=int, default=1000)
+    t.add_argument("--lr", type=float, default=1e-4, help="peak AdamW learning rate")
+    t.add_argument(
+        "--warmup-steps", type=int, default=500,
+        help="linear LR warm-up iterations, then cosine decay to 0 at --iters (a warning when --iters is shorter)",
+    )
+    t.add_argument(
+        "--schedule", choices=["mixture", "linear", "random"], default="mixture",
+        help="RNR-DP per-slot noise levels: the paper's mixture of linear and random, or one of them",
+    )
+    t.add_argument("--p-linear", type=float, default=0.4, help="mixture: probability of the linear levels")
+    t.add_argument(
+        "--levels-per", choices=["sample", "batch"], default="sample",
+        help="mixture levels drawn per sample (paper Algorithm 2) or one vector per batch (the authors' release)",
+    )
+    t.add_argument("--seed", type=int, default=0, help="seed of the init, the index stream and the noise")
+    t.add_argument(
+        "--ckpt-every", type=int, default=1000, metavar="N",
+        help="write the checkpoint and OUT.resume every N iterations (0 = only at the end)",
+    )
     t.add_argument(
         "--norm-min-range", type=float, default=0.02, metavar="M",
         help="floor on each obs/action dimension's normalisation range: narrower spans are widened about\n"
@@ -73,20 +120,30 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     d.add_argument(
         "--holdout-episodes", type=int, default=0, metavar="K",
-        help="keep the last K episodes out of training and measure on them (default 0: train on all,\n"
+        help="keep the last K episodes out of training and measure on them (0: train on all,\n"
         "measure on the last 10%% of the training episodes, and say so)",
     )
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from rnrdp.data import DatasetError, check_task, load_demos
+    from rnrdp.data import DatasetError, check_task, find_dataset, load_demos
     from rnrdp.train.loop import TrainError, train
 
+    rank0 = int(os.environ.get("RANK", "0")) == 0
     try:
+        if args.log_every < 0:
+            raise ConfigError(f"--log-every must be >= 0, got {args.log_every}")
         task = custom_task(args.task, args.env_id) if args.env_id else get_task(args.task)
-        demos = load_demos(args.data, max_episodes=args.max_episodes)
+        data, why = find_dataset(args.data, env_id=task.env_id)
+        if why and rank0:
+            print(f"rnrdp-train: data: {data} ({why})", flush=True)
+        demos = load_demos(data, max_episodes=args.max_episodes)
         control_mode = args.control_mode or task.control_mode
         check_task(demos, task.env_id, control_mode)
         cfg = PolicyConfig.for_task(
@@ -122,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, DatasetError) as e:
         print(f"rnrdp-train: error: {e}", file=sys.stderr)
         return 2
-    data_info = {"data_file": str(args.data), "data_sha256": demos.sha256, "data_env_id": demos.env_id}
+    data_info = {"data_file": str(data), "data_sha256": demos.sha256, "data_env_id": demos.env_id}
     try:
         summary = train(
             cfg,
@@ -133,11 +190,13 @@ def main(argv: list[str] | None = None) -> int:
             resume=args.resume,
             data_info=data_info,
             progress=not args.no_progress,
+            log=lambda line: print(line, flush=True),
+            log_every=args.log_every or None,
         )
     except TrainError as e:
         print(f"rnrdp-train: error: {e}", file=sys.stderr)
         return 2
-    if int(os.environ.get("RANK", "0")) == 0:
+    if rank0:
         print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds", "precision", "buffer_use")}))
     return 0
 

@@ -198,6 +198,76 @@ def resume_path(out: Path) -> Path:
     return out.with_name(out.name + ".resume")
 
 
+# Settings a resumed run must share with the saved one (the optimiser, LR schedule, EMA,
+# index stream, noise levels and normalisers continue from the saved state); iters may
+# grow, and ckpt_every, log_every, precision and diag_windows may change.
+RESUME_FIXED = (
+    "batch_size", "lr", "betas", "weight_decay", "warmup_steps", "ema_power", "ema_max_decay",
+    "schedule", "p_linear", "levels_per", "seed", "norm_min_range", "holdout_episodes",
+)
+# rnrdp-train's flag for a setting, where it has one (for the hint of a refused resume).
+SETTING_FLAGS = {
+    "kind": "--policy", "env_id": "--env-id", "control_mode": "--control-mode", "obs_horizon": "--obs-horizon",
+    "buffer_size": "-f", "pred_horizon": "--pred-horizon", "action_horizon": "--action-horizon",
+    "prediction_type": "--prediction-type", "step_embed_dim": "--step-embed-dim", "down_dims": "--down-dims",
+    "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup-steps", "schedule": "--schedule",
+    "p_linear": "--p-linear", "levels_per": "--levels-per", "seed": "--seed", "norm_min_range": "--norm-min-range",
+    "holdout_episodes": "--holdout-episodes",
+}
+
+
+def _shown(name: str, v: Any) -> str:
+    if name == "norm_min_range" and v is None:
+        return "0"  # no floor, as --norm-min-range 0 asks for it
+    if isinstance(v, (list, tuple)):
+        return ",".join(_shown(name, x) for x in v)
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def resume_mismatch(saved: dict[str, Any], now: dict[str, Any], where: Path) -> str | None:
+    """One line naming each setting that differs between ``saved`` and ``now`` (same keys
+    compared, plain JSON-like values), with the flags that restore the saved ones; None
+    when they agree."""
+    diff = [k for k in saved if k in now and saved[k] != now[k]]
+    if not diff:
+        return None
+    parts = [f"{k} {_shown(k, saved[k])} (saved) vs {_shown(k, now[k])} (now)" for k in diff]
+    fix = [f"{SETTING_FLAGS[k]} {_shown(k, saved[k])}" for k in diff if k in SETTING_FLAGS]
+    if "full_res_skip" in diff and saved["full_res_skip"]:
+        fix.append("--full-res-skip")
+    hint = f"pass {' '.join(fix)} to continue it, or" if fix else "pass the saved settings to continue it, or"
+    return f"--resume: settings differ from {where}: {', '.join(parts)}; {hint} train into another --out"
+
+
+def load_resume(rpath: Path, cfg: PolicyConfig, tcfg: TrainConfig) -> dict[str, Any]:
+    """The training state at ``rpath`` after checking that this run may continue it: the same
+    policy config and optimisation settings (TrainError naming only the fields that differ)
+    and an ``iters`` beyond the saved iteration (TrainError: it would rewind)."""
+    if not rpath.is_file():
+        raise TrainError(f"--resume: no training state at {rpath} (train without --resume first)")
+    try:
+        st = torch.load(rpath, map_location="cpu", weights_only=True)
+        saved_cfg = json.loads(st["config"])
+        it = int(st["iter"])
+    except Exception as e:  # noqa: BLE001 - a truncated or foreign file
+        raise TrainError(f"--resume: {rpath} is not an rnrdp-train state ({type(e).__name__}: {e})") from None
+    if "train_config" in st:
+        saved_t = {k: v for k, v in json.loads(st["train_config"]).items() if k in RESUME_FIXED}
+    else:  # files from before the full settings were saved
+        saved_t = {"norm_min_range": st.get("norm_min_range"), "holdout_episodes": int(st.get("holdout_episodes", 0))}
+    now_t = json.loads(json.dumps(asdict(tcfg)))
+    msg = resume_mismatch({**saved_cfg, **saved_t}, {**cfg.to_dict(), **now_t}, rpath)
+    if msg:
+        raise TrainError(msg)
+    if tcfg.iters < it:
+        raise TrainError(f"{rpath} is at iteration {it}, --iters {tcfg.iters} would rewind it; pass --iters > {it}")
+    if tcfg.iters == it:
+        raise TrainError(f"{rpath} is already at iteration {it} = --iters; pass --iters > {it} to train on")
+    return st
+
+
 def train(
     cfg: PolicyConfig,
     tcfg: TrainConfig,
@@ -209,11 +279,14 @@ def train(
     data_info: dict[str, Any] | None = None,
     progress: bool = True,
     log: Callable[[str], None] | None = print,
+    log_every: int | None = None,
 ) -> dict[str, Any]:
     """Train and write the EMA checkpoint to ``out``; returns a summary dict.
 
     ``log`` receives the run's few report lines (precision at the start, buffer use at the
-    end) on rank 0; None silences them."""
+    end) on rank 0; None silences them.  Without the progress bar (``progress=False``) it
+    also gets a plain line every ``log_every`` iterations (None or 0: every ~10% of the
+    run) and at the end: ``iter 500/8000 loss 0.2134 lr 4.9e-04 2.1 it/s``."""
     out = Path(out)
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -227,6 +300,16 @@ def train(
             log(line)
 
     say(f"rnrdp-train: precision {precision} ({why}); master weights, optimiser and EMA fp32")
+    if tcfg.iters < tcfg.warmup_steps:
+        say(
+            f"rnrdp-train: warning: --iters {tcfg.iters} is shorter than --warmup-steps {tcfg.warmup_steps}: the "
+            f"learning rate never leaves warm-up (it peaks at {tcfg.lr * tcfg.iters / tcfg.warmup_steps:.1e}, "
+            f"not --lr {tcfg.lr:g}); pass --warmup-steps {max(1, tcfg.iters // 10)} or more --iters"
+        )
+    rpath = resume_path(out)
+    st = load_resume(rpath, cfg, tcfg) if resume else None
+    if st is not None:
+        say(f"rnrdp-train: resuming from iteration {int(st['iter'])} of {tcfg.iters} ({rpath})")
 
     # Held-out episodes (the last ones) are only measured by the buffer-use diagnostic.
     k_out = tcfg.holdout_episodes
@@ -257,35 +340,7 @@ def train(
     buffer_use: dict[str, Any] | None = None
     losses: list[float] = []
 
-    rpath = resume_path(out)
-    if resume:
-        if not rpath.is_file():
-            raise TrainError(f"--resume: no training state at {rpath}")
-        st = torch.load(rpath, map_location="cpu", weights_only=True)
-        saved_cfg = PolicyConfig.from_dict(json.loads(st["config"]))
-        if saved_cfg != cfg:
-            diff = [
-                f"{k} {getattr(saved_cfg, k)!r} vs {getattr(cfg, k)!r}"
-                for k in saved_cfg.to_dict()
-                if getattr(saved_cfg, k) != getattr(cfg, k)
-            ]
-            raise TrainError(f"--resume: {rpath} was trained with a different config ({'; '.join(diff)})")
-        # The normalisers are refitted from the data on resume: a different floor would change
-        # what the network's inputs and targets mean half-way through.  Files from before the
-        # floor existed were trained without one.
-        saved_floor = st.get("norm_min_range")
-        if saved_floor != tcfg.norm_min_range:
-            raise TrainError(
-                f"--resume: {rpath} was trained with --norm-min-range {saved_floor or 0} "
-                f"but this run asks for {tcfg.norm_min_range or 0}; pass --norm-min-range {saved_floor or 0}"
-            )
-        # Holding out other episodes would change the windows the saved index stream walks.
-        saved_out = int(st.get("holdout_episodes", 0))
-        if saved_out != k_out:
-            raise TrainError(
-                f"--resume: {rpath} was trained with --holdout-episodes {saved_out} "
-                f"but this run asks for {k_out}; pass --holdout-episodes {saved_out}"
-            )
+    if st is not None:
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["lr_scheduler"])
@@ -327,6 +382,7 @@ def train(
         atomic_torch_save(
             {
                 "config": cfg.to_json(),
+                "train_config": json.dumps(asdict(tcfg)),
                 "norm_min_range": tcfg.norm_min_range,
                 "holdout_episodes": k_out,
                 "iter": it,
@@ -345,8 +401,11 @@ def train(
     bar = tqdm(
         total=tcfg.iters, initial=start, disable=not (progress and info.is_main), desc=f"train {cfg.kind}", unit="it"
     )
+    every = log_every or max(1, round(tcfg.iters / 10))
+    plain = not progress and log is not None and info.is_main
     model.train()
     t0 = time.perf_counter()
+    t_line, it_line = t0, start
     for it in range(start, tcfg.iters):
         idx = stream.take(tcfg.batch_size)[info.rank :: info.world]
         obs, actions = win.gather(idx[:local_batch])
@@ -363,6 +422,11 @@ def train(
         if (it + 1) % tcfg.log_every == 0 or it + 1 == tcfg.iters:
             bar.set_postfix(loss=f"{loss_avg:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
         bar.update(1)
+        if plain and ((it + 1) % every == 0 or it + 1 == tcfg.iters):
+            now = time.perf_counter()
+            rate = (it + 1 - it_line) / max(now - t_line, 1e-9)
+            t_line, it_line = now, it + 1
+            say(f"iter {it + 1}/{tcfg.iters} loss {loss_avg:.4f} lr {sched.get_last_lr()[0]:.1e} {rate:.3g} it/s")
         if tcfg.ckpt_every and (it + 1) % tcfg.ckpt_every == 0 and it + 1 < tcfg.iters:
             t_spent += time.perf_counter() - t0
             t0 = time.perf_counter()

@@ -1,0 +1,162 @@
+"""``rnrdp-train`` as a new user meets it: defaults in --help, the warm-up warning, resume's
+refusals and its start line, one-line errors, a Minari datasets root as --data, and plain
+log lines under --no-progress (issue 12)."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from rnrdp.checkpoint import load_checkpoint
+from rnrdp.train import cli
+
+TINY = ["--down-dims", "16,32,64", "--step-embed-dim", "16", "-f", "6", "--precision", "fp32", "--diag-windows", "0",
+        "--batch-size", "8", "--device", "cpu", "--no-progress"]
+
+
+def write_minari(ds, env_id: str, n: int = 3, T: int = 30, seed: int = 0) -> None:
+    """A dataset in Minari's on-disk layout (``ds/data/main_data.hdf5`` + ``metadata.json``)."""
+    rng = np.random.default_rng(seed)
+    (ds / "data").mkdir(parents=True)
+    with h5py.File(ds / "data" / "main_data.hdf5", "w") as h5:
+        for i in range(n):
+            g = h5.create_group(f"episode_{i}")
+            g["observations"] = rng.normal(size=(T + 1, 3)).astype(np.float32)
+            g["actions"] = rng.uniform(-1, 1, size=(T, 2)).astype(np.float32)
+    (ds / "data" / "metadata.json").write_text(json.dumps({"env_spec": json.dumps({"id": env_id})}))
+
+
+@pytest.fixture
+def data(tmp_path):
+    ds = tmp_path / "demos" / "toy-v0"
+    write_minari(ds, "Toy-v0")
+    return ds
+
+
+def base(data, out, *extra):
+    return ["--data", str(data), "--task", "toy", "--env-id", "Toy-v0", "--out", str(out), *TINY, *extra]
+
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rnrdp-train: error: ") and "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+def test_help_names_each_default(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.parse_args(["--help"])
+    assert e.value.code == 0
+    text = re.sub(r"\s+", " ", capsys.readouterr().out)
+    for flag, default in [("--iters", "10000"), ("--batch-size", "256"), ("--device", "auto"), ("--lr", "0.0001"),
+                          ("--warmup-steps", "500"), ("--schedule", "mixture"), ("--p-linear", "0.4"),
+                          ("--levels-per", "sample"), ("--seed", "0"), ("--ckpt-every", "1000"), ("--policy", "rnrdp"),
+                          ("--precision", "auto"), ("--norm-min-range", "0.02"), ("--diag-windows", "256"),
+                          ("--holdout-episodes", "0"), ("--log-every", "0")]:
+        assert re.search(re.escape(flag) + r"\b.*?\(default: " + re.escape(default) + r"\)", text), flag
+
+
+def test_every_option_has_help_and_shows_its_default():
+    import argparse
+
+    parser = cli.build_parser()
+    fmt = cli.HelpFormatter("rnrdp-train")
+    for a in parser._actions:
+        if isinstance(a, argparse._HelpAction):
+            continue
+        assert a.help, a.option_strings
+        if a.default is not None and a.default is not False:  # the rest (presets, flags that are off) say so in their help
+            assert fmt._get_help_string(a).endswith("(default: %(default)s)"), a.option_strings
+
+
+def test_short_run_warns_about_the_warmup(tmp_path, data, capsys):
+    assert cli.main(base(data, tmp_path / "a.pt", "--iters", "3", "--warmup-steps", "500")) == 0
+    out = capsys.readouterr().out
+    warn = [x for x in out.splitlines() if "warning" in x]
+    assert len(warn) == 1 and "--iters 3" in warn[0] and "--warmup-steps 500" in warn[0]
+    assert cli.main(base(data, tmp_path / "b.pt", "--iters", "3", "--warmup-steps", "2")) == 0
+    assert "warning" not in capsys.readouterr().out
+
+
+def test_resume_states_where_it_starts_and_refuses_to_rewind(tmp_path, data, capsys):
+    out = tmp_path / "r.pt"
+    assert cli.main(base(data, out, "--iters", "4", "--warmup-steps", "1")) == 0
+    capsys.readouterr()
+    rp = f"{out}.resume"
+    assert cli.main(base(data, out, "--iters", "2", "--warmup-steps", "1", "--resume")) == 2
+    assert one_line_error(capsys) == (
+        f"rnrdp-train: error: {rp} is at iteration 4, --iters 2 would rewind it; pass --iters > 4"
+    )
+    assert cli.main(base(data, out, "--iters", "4", "--warmup-steps", "1", "--resume")) == 2
+    assert "pass --iters > 4" in one_line_error(capsys)
+    assert load_checkpoint(out).provenance["iterations"] == 4  # nothing rewritten
+    assert torch.load(rp, weights_only=True)["iter"] == 4
+    assert cli.main(base(data, out, "--iters", "6", "--warmup-steps", "1", "--resume")) == 0
+    printed = capsys.readouterr().out
+    assert f"rnrdp-train: resuming from iteration 4 of 6 ({rp})" in printed.splitlines()
+    assert load_checkpoint(out).provenance["iterations"] == 6
+
+
+def test_resume_with_other_settings_names_only_the_differences(tmp_path, data, capsys):
+    out = tmp_path / "s.pt"
+    assert cli.main(base(data, out, "--iters", "2", "--warmup-steps", "1", "--lr", "5e-4")) == 0
+    capsys.readouterr()
+    argv = base(data, out, "--iters", "4", "--warmup-steps", "1", "--lr", "1e-3", "--resume")
+    argv[argv.index("-f") + 1] = "4"
+    assert cli.main(argv) == 2
+    err = one_line_error(capsys)
+    assert err.startswith(f"rnrdp-train: error: --resume: settings differ from {out}.resume: ")
+    assert "buffer_size 6 (saved) vs 4 (now)" in err and "lr 0.0005 (saved) vs 0.001 (now)" in err
+    assert "pass -f 6 --lr 0.0005 to continue it" in err
+    assert "PolicyConfig" not in err and "warmup" not in err and "obs_dim" not in err
+    # settings that may change on resume (precision, checkpoint period, diagnostic) do not count
+    argv = base(data, out, "--iters", "3", "--warmup-steps", "1", "--lr", "5e-4", "--resume", "--ckpt-every", "7")
+    assert cli.main(argv) == 0
+
+
+def test_one_line_errors_for_missing_state_and_cuda(tmp_path, data, capsys, monkeypatch):
+    assert cli.main(base(data, tmp_path / "none.pt", "--iters", "2", "--resume")) == 2
+    assert "no training state at" in one_line_error(capsys)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    argv = base(data, tmp_path / "c.pt", "--iters", "2")
+    argv[argv.index("--device") + 1] = "cuda"
+    assert cli.main(argv) == 2
+    assert "CUDA is not available" in one_line_error(capsys)
+    assert cli.main(base(data, tmp_path / "c.pt", "--iters", "2", "--log-every", "-1")) == 2
+    assert "--log-every" in one_line_error(capsys)
+
+
+def test_data_accepts_a_minari_datasets_root(tmp_path, capsys):
+    root = tmp_path / "demos"
+    write_minari(root / "rnrdp" / "toy" / "observed-v0", "Toy-v0")
+    out = tmp_path / "m.pt"
+    assert cli.main(base(root, out, "--iters", "1", "--warmup-steps", "1")) == 0
+    picked = root / "rnrdp" / "toy" / "observed-v0"
+    assert f"rnrdp-train: data: {picked} (the only Minari dataset under {root})" in capsys.readouterr().out
+    assert load_checkpoint(out).provenance["data_file"] == str(picked)
+    # another env's dataset beside it: --task's env id still picks one
+    write_minari(root / "rnrdp" / "other" / "observed-v0", "Other-v0", seed=1)
+    assert cli.main(base(root, out, "--iters", "1", "--warmup-steps", "1")) == 0
+    assert "the only Minari dataset for Toy-v0 under" in capsys.readouterr().out
+    # two for the same env: both named, nothing trained
+    write_minari(root / "rnrdp" / "toy" / "timed-v0", "Toy-v0", seed=2)
+    assert cli.main(base(root, tmp_path / "n.pt", "--iters", "1")) == 2
+    err = one_line_error(capsys)
+    assert "2 Minari datasets for Toy-v0" in err and "rnrdp/toy/observed-v0" in err and "rnrdp/toy/timed-v0" in err
+    assert not (tmp_path / "n.pt").exists()
+
+
+def test_no_progress_prints_periodic_plain_lines(tmp_path, data, capsys):
+    assert cli.main(base(data, tmp_path / "p.pt", "--iters", "20", "--warmup-steps", "1")) == 0
+    lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("iter ")]
+    assert [x.split()[1] for x in lines] == [f"{i}/20" for i in range(2, 21, 2)]  # every 10%
+    for x in lines:
+        assert re.fullmatch(r"iter \d+/20 loss \d+\.\d{4} lr \d\.\de[-+]\d\d [\d.e+]+ it/s", x), x
+    assert cli.main(base(data, tmp_path / "q.pt", "--iters", "7", "--warmup-steps", "1", "--log-every", "3")) == 0
+    lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("iter ")]
+    assert [x.split()[1] for x in lines] == ["3/7", "6/7", "7/7"]
