@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import logging
 import os
 import signal
@@ -66,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
              "per value (1,8: re-plan every step and every 8); a value other than the checkpoint's adds -ta<T_a> to the name",
     )
     p.add_argument("--init", choices=("ladder", "noise"), default="ladder", help="RNR-DP buffer initialisation (default ladder)")
-    p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
+    p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N (default: auto)")
     p.add_argument(
         "--cpu-shards", type=int, default=None,
         help="CPU: split a batched forward into up to N shards run in parallel, one per core (default: the core count)",
@@ -139,6 +140,62 @@ def _host_port(s: str) -> tuple[str, int]:
     if not sep or not port.isdigit():
         raise SpecError(f"--http expects HOST:PORT, got {s!r}")
     return (host.strip("[]") or "127.0.0.1"), int(port)
+
+
+def resolve_device(value: str) -> str:
+    """``--device`` -> a torch device string (``auto``: ``cuda`` when available, else ``cpu``);
+    SpecError for anything else, or for CUDA where this torch has none."""
+    import torch
+
+    v = value.strip().lower()
+    if v == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(v)
+    except (RuntimeError, ValueError, TypeError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise SpecError(f"--device expects auto, cpu, cuda or cuda:N, got {value!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch is a CPU-only build" if torch.version.cuda is None else "no CUDA device is visible"
+            raise SpecError(f"--device {value}: CUDA is not available ({why}); use --device cpu")
+        n = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= n:
+            raise SpecError(f"--device {value}: this machine has {n} CUDA device{'s' if n != 1 else ''} (cuda:0..cuda:{n - 1})")
+    return v
+
+
+def _listen_error(addr: str, e: OSError) -> SpecError:
+    if e.errno == errno.EADDRINUSE:
+        why = "the port is in use (another rnrdp-serve?); pick another port, or port 0 for any free one"
+    else:
+        why = e.strerror or str(e)
+    return SpecError(f"--http {addr}: cannot listen there: {why}")
+
+
+def bind_http(addr: str) -> socket.socket:
+    """A socket bound to ``--http HOST:PORT`` (port 0: any free one), made before any model
+    loads so that a busy port is reported at once (SpecError).  Until :func:`listen_http`
+    connections to it are refused, as before the server is up."""
+    host, port = _host_port(addr)
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)  # proto set: asyncio then sets TCP_NODELAY
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise _listen_error(addr, e) from None
+    sock.set_inheritable(True)
+    return sock
+
+
+def listen_http(sock: socket.socket, addr: str) -> None:
+    try:
+        sock.listen(2048)
+    except OSError as e:  # another process bound the port too and listened first
+        raise _listen_error(addr, e) from None
 
 
 def load_models(
@@ -215,14 +272,8 @@ def main(argv: list[str] | None = None) -> int:
 def _serve(args) -> int:
     import torch
 
-    from rnrdp.checkpoint import CheckpointError
-
-    from rnrdp_server.engine import Engine
-
     sys.setswitchinterval(max(args.switch_interval_ms, 0.05) / 1000.0)
-    device = args.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = resolve_device(args.device)
     shards = args.cpu_shards if args.cpu_shards is not None else usable_cores()
     # Parallelism comes from shards (see the engine); each forward runs on one intra-op thread.
     torch.set_num_threads(args.torch_threads or 1)
@@ -242,6 +293,19 @@ def _serve(args) -> int:
     )
     if args.no_http and not args.zenoh:
         raise SpecError("nothing to serve on: --no-http without --zenoh")
+    sock = None if args.no_http else bind_http(args.http)  # a busy port is said before the models load
+    try:
+        return _serve_models(args, cfg, specs, device, sock)
+    finally:
+        if sock is not None:
+            sock.close()
+
+
+def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, sock: socket.socket | None) -> int:
+    from rnrdp.checkpoint import CheckpointError
+
+    from rnrdp_server.engine import Engine
+
     try:
         models = load_models(
             specs, args.dp_samplers, device, args.init, compile=not args.no_compile,
@@ -279,14 +343,10 @@ def _serve(args) -> int:
 
             from rnrdp_server.http_app import build_app
 
-            host, port = _host_port(args.http)
-            family = socket.AF_INET6 if ":" in host else socket.AF_INET
-            sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)  # proto set: asyncio then sets TCP_NODELAY
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            sock.bind((host, port))
-            sock.listen(2048)
-            sock.set_inheritable(True)
+            host, _ = _host_port(args.http)
+            family = sock.family
             port = sock.getsockname()[1]
+            listen_http(sock, args.http)
             app = build_app(engine)
             config = uvicorn.Config(
                 app,

@@ -6,9 +6,12 @@ dependency injection, no pydantic on the hot path.  The FastAPI route of the sam
 exists for the OpenAPI schema and serves the identical handler when the fast path is off
 (``ServeConfig.fast_path=False``).
 
-Content negotiation: bodies are msgpack (``application/msgpack``, the default) or JSON
-(``application/json``).  A reply uses the format named by ``Accept`` if it names one of
-the two, else the request's format; bodiless GET/DELETE replies default to JSON.
+Content negotiation: bodies are msgpack (``application/msgpack``) or JSON
+(``application/json``), named by Content-Type; a body under any other Content-Type, or
+none, is refused with 415.  A reply uses the format named by ``Accept`` if it names one of
+the two, else the request's format; a request without a usable Content-Type (bodiless
+GET/DELETE/POST, or a refused one such as curl's default form encoding) is answered in
+JSON, readable in a terminal.
 """
 
 from __future__ import annotations
@@ -50,14 +53,15 @@ def _media_of(value: str | None) -> str | None:
 
 
 def request_format(content_type: str | None) -> str:
-    """Format of a request body; a missing Content-Type means msgpack."""
-    if not content_type:
-        return MSGPACK
+    """Format of a request body: ``msgpack`` or ``json``; ApiError 415 for any other
+    Content-Type or none."""
     f = _media_of(content_type)
     if f is None:
+        got = f"Content-Type {content_type!r} is not supported" if content_type else "the request has no Content-Type"
         raise ApiError(
             "unsupported_media_type",
-            f"Content-Type {content_type!r} is not supported; send application/msgpack or application/json",
+            f"{got}; send the body as application/msgpack or application/json "
+            "(curl: -H 'Content-Type: application/json')",
         )
     return f
 
@@ -237,11 +241,8 @@ class ActFastPath:
             elif k == b"content-length":
                 clen = v.decode("latin-1")
         close = False
-        try:
-            fmt_in = request_format(ctype)
-        except ApiError:
-            fmt_in = MSGPACK
-        fmt_out = reply_format(accept, fmt_in)
+        fmt_in = _media_of(ctype)
+        fmt_out = reply_format(accept, fmt_in or JSON)
 
         async def run():
             nonlocal close
@@ -250,10 +251,10 @@ class ActFastPath:
             except ApiError as e:
                 close = getattr(e, "close", False)
                 raise
-            request_format(ctype)
+            fmt = request_format(ctype)
             if not valid_id(sid):
                 raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
-            return await api.act_body(sid, body, fmt_in)
+            return await api.act_body(sid, body, fmt)
 
         status, data, media = await api.handle("act", fmt_out, run(), t0)
         headers = [(b"content-type", media.encode()), (b"content-length", str(len(data)).encode())]
@@ -302,12 +303,10 @@ def build_app(engine: Engine) -> Any:
     async def body_of(request: Request) -> bytes:
         return await read_limited(request.stream(), request.headers.get("content-length"), api.limit)
 
-    def formats(request: Request, default: str = JSON) -> tuple[str, str]:
-        ctype = request.headers.get("content-type")
-        try:
-            fin = request_format(ctype) if ctype else default
-        except ApiError:
-            fin = default
+    def formats(request: Request) -> tuple[str, str]:
+        """(body format, reply format); a body without a usable Content-Type is refused
+        (request_format) before it is decoded, and the reply is then JSON."""
+        fin = _media_of(request.headers.get("content-type")) or JSON
         return fin, reply_format(request.headers.get("accept"), fin)
 
     def respond(status: int, data: bytes, media: str) -> Response:
@@ -357,7 +356,7 @@ def build_app(engine: Engine) -> Any:
     )
     async def act(request: Request, session_id: str = _SID):
         t0 = time.perf_counter()
-        fin, fout = formats(request, MSGPACK)
+        fin, fout = formats(request)
 
         async def run():
             body = await body_of(request)
@@ -377,7 +376,7 @@ def build_app(engine: Engine) -> Any:
     )
     async def create(request: Request):
         t0 = time.perf_counter()
-        fin, fout = formats(request, MSGPACK)
+        fin, fout = formats(request)
 
         async def run():
             msg = await optional_msg(request, fin)
@@ -396,7 +395,7 @@ def build_app(engine: Engine) -> Any:
     )
     async def reset(request: Request, session_id: str = _SID):
         t0 = time.perf_counter()
-        fin, fout = formats(request, MSGPACK)
+        fin, fout = formats(request)
 
         async def run():
             msg = await optional_msg(request, fin)

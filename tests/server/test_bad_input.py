@@ -164,6 +164,32 @@ def test_unsupported_media_type(raw, victim, code_of):
     victim.check()
 
 
+@pytest.mark.parametrize("path", ["/session/curl1/act", "/session", "/session/curl1/reset"])
+@pytest.mark.parametrize("ctype", ["application/x-www-form-urlencoded", None], ids=["curl-form", "none"])
+def test_a_body_without_a_usable_content_type_gets_a_json_415(raw, victim, code_of, path, ctype):
+    """curl -d sends application/x-www-form-urlencoded and Accept */*: the 415 must read in a
+    terminal.  A body with no Content-Type at all is refused the same way."""
+    body = b'{"obs": [0, 0, 0, 0, 0]}'
+    st, rep, rtype = raw.request("POST", path, body, {"Content-Type": ctype, "Accept": "*/*"})
+    assert st == 415 and rtype == "application/json", (st, rtype, rep)
+    assert code_of(rep) == "unsupported_media_type"
+    assert "application/msgpack" in rep["error"]["message"] and "application/json" in rep["error"]["message"]
+    st, rep, rtype = raw.request("POST", path, body, {"Content-Type": ctype, "Accept": None})
+    assert st == 415 and rtype == "application/json"
+    victim.check()
+
+
+def test_bodiless_posts_need_no_content_type(raw, code_of):
+    st, rep, rtype = raw.request("POST", "/session", None, {"Content-Type": None, "Accept": None})
+    assert st == 400 and rtype == "application/json" and code_of(rep) == "model_required"  # several served
+    st, rep, _ = raw.json("POST", "/session", {"model": "tiny-rnrdp"})
+    assert st == 201
+    sid = rep["session_id"]
+    st, rep, _ = raw.request("POST", f"/session/{sid}/reset", None, {"Content-Type": None, "Accept": None})
+    assert st == 200 and rep["session_id"] == sid
+    assert raw.request("DELETE", f"/session/{sid}", None, {"Content-Type": None, "Accept": None})[0] == 200
+
+
 @pytest.mark.parametrize("sid", ["a b", "x" * 129, "semi;colon", "star*", "trailing-newline\n", "caf\u00e9"])
 def test_invalid_session_ids(raw, victim, code_of, sid):
     from urllib.parse import quote

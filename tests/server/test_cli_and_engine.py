@@ -103,6 +103,52 @@ def test_cli_reports_bad_arguments(tmp_path, capsys):
         assert flag in help_text
 
 
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rnrdp-serve: error: ") and "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+def test_cli_device_errors_are_one_line(ckpts, capsys, monkeypatch):
+    base = ["--ckpt", ckpts["rnrdp"], "--http", "127.0.0.1:0"]
+    assert main([*base, "--device", "gpu"]) == 2
+    assert "--device expects auto, cpu, cuda or cuda:N, got 'gpu'" in _one_line(capsys)
+    assert main([*base, "--device", "mps"]) == 2
+    assert "got 'mps'" in _one_line(capsys)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert main([*base, "--device", "cuda"]) == 2
+    assert "--device cuda: CUDA is not available" in _one_line(capsys)
+    assert main([*base, "--device", "cuda:1"]) == 2
+    assert "use --device cpu" in _one_line(capsys)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
+def test_serve_device_cuda_on_a_cpu_torch_exits_in_one_line(ckpts):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "rnrdp_server.cli", "--ckpt", ckpts["rnrdp"], "--device", "cuda",
+                        "--http", "127.0.0.1:0"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip().startswith("rnrdp-serve: error: --device cuda: CUDA is not available"), r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_cli_busy_port_is_reported_before_the_models_load(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as busy:
+        busy.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        # the checkpoint does not even exist: the port is checked first
+        assert main(["--ckpt", str(tmp_path / "missing.pt"), "--http", f"127.0.0.1:{port}"]) == 2
+        err = _one_line(capsys)
+        assert f"--http 127.0.0.1:{port}: cannot listen there: the port is in use" in err
+        assert "checkpoint" not in err
+
+
 # -- engine --------------------------------------------------------------------------------
 class Waiter:
     def __init__(self):
