@@ -8,6 +8,7 @@ error codes.
 from rnrdp_client.client import PolicyClient, list_models
 from rnrdp_client.errors import (
     BadRequest,
+    ClientClosed,
     ModelNotFound,
     RnrdpError,
     ServerError,
@@ -21,6 +22,7 @@ __all__ = [
     "PolicyClient",
     "list_models",
     "RnrdpError",
+    "ClientClosed",
     "ServerUnavailable",
     "ServerReplyError",
     "BadRequest",

@@ -51,6 +51,7 @@ import numpy as np
 from rnrdp_client import wire
 from rnrdp_client.errors import (
     BadRequest,
+    ClientClosed,
     ModelNotFound,
     RnrdpError,
     ServerReplyError,
@@ -61,7 +62,7 @@ from rnrdp_client.errors import (
 from rnrdp_client.http11 import ConnectionClosed, Http11Connection, Response
 from rnrdp_client.protocol import DEFAULT_PREFIX, key_create, key_healthz, key_models, key_session, valid_id
 
-__all__ = ["PolicyClient", "list_models", "connect"]
+__all__ = ["PolicyClient", "list_models", "connect", "check_server"]
 
 WAITS = ("auto", "spin", "block")
 AUTO_SPIN_S = 0.05  # "auto" polls this long, then sleeps (a DP re-plan may take far longer)
@@ -441,14 +442,26 @@ class ZenohTransport:
             pass
 
 
+def check_server(server: str) -> None:
+    """ValueError unless ``server`` is a server string :func:`connect` takes; a bare
+    ``HOST:PORT`` is told to add ``http://`` (or to use ``zenoh:``)."""
+    if server.startswith(("http://", "https://")) or server == "zenoh" or server.startswith("zenoh:"):
+        return
+    if "://" not in server:
+        raise ValueError(
+            f"server {server!r} has no scheme: add http:// (http://{server}) for HTTP, "
+            f"or use zenoh / zenoh:ENDPOINT (e.g. zenoh:tcp/{server}) for Zenoh"
+        )
+    raise ValueError(f"server must be http://HOST:PORT, https://HOST:PORT, zenoh or zenoh:ENDPOINT, got {server!r}")
+
+
 def connect(server: str, timeout_s: float = 10.0, wait: str = "auto", **zenoh_kw: Any):
     """The transport for a server string (see the module docstring)."""
+    check_server(server)
     if server.startswith(("http://", "https://")):
         return HttpTransport(server, timeout_s, wait)
-    if server == "zenoh" or server.startswith("zenoh:"):
-        endpoints = [e for e in server[6:].split(",") if e] if server.startswith("zenoh:") else []
-        return ZenohTransport(endpoints, timeout_s, wait=wait, **zenoh_kw)
-    raise ValueError(f"server must be http://HOST:PORT, zenoh or zenoh:ENDPOINT, got {server!r}")
+    endpoints = [e for e in server[6:].split(",") if e] if server.startswith("zenoh:") else []
+    return ZenohTransport(endpoints, timeout_s, wait=wait, **zenoh_kw)
 
 
 def _zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast) -> dict:
@@ -562,11 +575,18 @@ class PolicyClient:
                 return m
         raise ModelNotFound(404, "unknown_model", f"model {model!r} is not served; served: {names}")
 
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ClientClosed(
+                f"this PolicyClient (session {self.session_id}) is closed; make a new PolicyClient to go on"
+            )
+
     # -- session ops ------------------------------------------------------------------------
     def create(self, first_obs: Any = None) -> dict:
         """Create the session on the server now; with ``first_obs`` it ladders on it, so
         the first :meth:`act` costs one NFE.  An existing session of this id is reset."""
         with self._lock:
+            self._check_open()
             msg: dict[str, Any] = {"session_id": self.session_id, "model": self.model, "seed": self.seed}
             if first_obs is not None:
                 msg["obs"] = _obs_payload(first_obs)
@@ -590,8 +610,10 @@ class PolicyClient:
 
     def act(self, obs: Any) -> np.ndarray:
         """The action (``(action_dim,)`` float32) for the newest observation ``obs``: a state
-        vector, or a dict of arrays holding ``"state"``."""
+        vector, or a dict of arrays holding ``"state"``.  After :meth:`close`:
+        :class:`ClientClosed`."""
         with self._lock:
+            self._check_open()
             payload = _obs_payload(obs)
             t0 = time.perf_counter()
             recovered, extra_nfe = False, 0
@@ -635,6 +657,7 @@ class PolicyClient:
         """Start a new episode: fresh buffer and history (same seed unless given).  With
         ``first_obs`` it ladders at once."""
         with self._lock:
+            self._check_open()
             if seed is not None:
                 self.seed = int(seed)
             if not self._live:
@@ -652,14 +675,17 @@ class PolicyClient:
     def info(self) -> dict:
         """The server's summary of this session (``GET /session/{id}``)."""
         with self._lock:
+            self._check_open()
             return self._t.get(self.model, self.session_id)
 
     def health(self) -> dict:
         with self._lock:
+            self._check_open()
             return self._t.health()
 
     def close(self) -> None:
-        """Delete the session on the server (best effort) and close the connection."""
+        """Delete the session on the server (best effort) and close the connection; the
+        client cannot be used after it (:class:`ClientClosed`)."""
         with self._lock:
             if self._closed:
                 return

@@ -9,6 +9,10 @@ class RnrdpError(Exception):
     """Base class of every error the client raises."""
 
 
+class ClientClosed(RnrdpError):
+    """The PolicyClient was closed (its session deleted): make a new one to go on."""
+
+
 class ServerUnavailable(RnrdpError):
     """The server could not be reached (connection refused, timeout, no Zenoh queryable)."""
 

@@ -130,6 +130,39 @@ def test_errors(server):
     assert issubclass(SessionLost, RnrdpError) and issubclass(BadRequest, RnrdpError)
 
 
+def test_act_after_close_raises_and_opens_no_session(server):
+    from rnrdp_client import ClientClosed
+    from rnrdp_client.client import connect
+
+    pc = PolicyClient(server.http, seed=4)
+    pc.act(np.zeros(4))
+    sid, model = pc.session_id, pc.model
+    pc.close()
+    pc.close()  # idempotent
+    probe = connect(server.http)
+    try:
+        with pytest.raises(SessionLost):  # close() deleted it
+            probe.get(model, sid)
+        for call in (lambda: pc.act(np.zeros(4)), lambda: pc.create(), lambda: pc.reset(first_obs=np.zeros(4)),
+                     pc.info, pc.health):
+            with pytest.raises(ClientClosed, match=f"session {sid}\\) is closed; make a new PolicyClient"):
+                call()
+        with pytest.raises(SessionLost):  # and nothing opened it again
+            probe.get(model, sid)
+    finally:
+        probe.close()
+    assert issubclass(ClientClosed, RnrdpError)
+
+
+@pytest.mark.parametrize("bad", ["127.0.0.1:28000", "localhost"])
+def test_a_server_without_a_scheme_is_told_to_add_one(bad):
+    with pytest.raises(ValueError, match=rf"server '{bad}' has no scheme: add http:// \(http://{bad}\).*zenoh:") as ei:
+        PolicyClient(bad)
+    assert "\n" not in str(ei.value)
+    with pytest.raises(ValueError, match="no scheme"):
+        list_models(bad)
+
+
 def test_server_unavailable_names_the_url():
     port = free_port()
     url = f"http://127.0.0.1:{port}"
@@ -200,7 +233,8 @@ def test_recovery_after_server_restart(ckpt, make_server, server_args, transport
 
 
 def test_public_names():
-    for name in ("PolicyClient", "list_models", "ServerUnavailable", "SessionLost", "BadRequest", "ModelNotFound"):
+    for name in ("PolicyClient", "list_models", "ServerUnavailable", "SessionLost", "BadRequest", "ModelNotFound",
+                 "ClientClosed"):
         assert hasattr(rnrdp_client, name)
 
 
