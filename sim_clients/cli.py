@@ -155,18 +155,31 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.list_models:
         try:
             from rnrdp_client import list_models
+            from rnrdp_client.client import check_server
         except ImportError as e:
             _err(f"the client library is missing ({e}); install it with pip install -e '.[client]'")
             return EXIT_UNAVAILABLE
         try:
-            for m in list_models(args.server):
-                print({k: m.get(k) for k in ("name", "kind", "env_id", "control_mode", "obs_dim", "action_dim",
-                                             "nfe_per_action", "sampler")})
+            check_server(args.server)
+        except ValueError as e:
+            _err(f"--server: {e}")
+            return EXIT_USAGE
+        try:
+            models = list_models(args.server)
         except Exception as e:  # noqa: BLE001
             if not _is_server_error(e):
                 raise
             _err(_server_error_message(args.server, e))
             return EXIT_SERVER
+        from rnrdp_sim.report import format_table
+
+        def cell(v: Any) -> str:
+            return "-" if v is None or v == "" else f"{v:g}" if isinstance(v, float) else str(v)
+
+        rows = [[cell(m.get("name")), cell(m.get("kind")), cell(m.get("env_id")), cell(m.get("control_mode")),
+                 f"{cell(m.get('obs_dim'))}/{cell(m.get('action_dim'))}", cell(m.get("nfe_per_action")),
+                 cell(m.get("sampler"))] for m in models]
+        print(format_table(["model", "kind", "env id", "control mode", "obs/act", "NFE/action", "sampler"], rows))
         return 0
 
     if args.ckpt:
@@ -203,9 +216,15 @@ def _main(argv: Sequence[str] | None) -> int:
 
     try:
         from rnrdp_client import PolicyClient, list_models
+        from rnrdp_client.client import check_server
     except ImportError as e:
         _err(f"the client library rnrdp_client is missing ({e}); install it with pip install -e '.[client]'")
         return EXIT_UNAVAILABLE
+    try:
+        check_server(args.server)
+    except ValueError as e:
+        _err(f"--server: {e}")
+        return EXIT_USAGE
 
     n_workers = min(args.sessions, args.episodes)
     envs: list = []

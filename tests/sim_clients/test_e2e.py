@@ -252,5 +252,6 @@ def test_four_concurrent_sessions(server, tmp_path):
 def test_list_models_over_zenoh(server):
     r = run_cli(["--list-models", "--server", server.zenoh])
     assert r.returncode == 0, r.stderr
-    for name in ("relocate", "relocate_dp", "door", "stackcube", "pusht"):
-        assert f"'name': '{name}'" in r.stdout
+    rows = {line.split()[0]: line.split() for line in r.stdout.splitlines()[2:]}  # a table: header, rule, rows
+    assert set(rows) == {"relocate", "relocate_dp", "door", "stackcube", "pusht"}, r.stdout
+    assert rows["relocate"][1:3] == ["rnrdp", "AdroitHandRelocate-v1"] and rows["relocate_dp"][1] == "dp"
