@@ -244,7 +244,8 @@ def resume_mismatch(saved: dict[str, Any], now: dict[str, Any], where: Path) -> 
 def load_resume(rpath: Path, cfg: PolicyConfig, tcfg: TrainConfig) -> dict[str, Any]:
     """The training state at ``rpath`` after checking that this run may continue it: the same
     policy config and optimisation settings (TrainError naming only the fields that differ)
-    and an ``iters`` beyond the saved iteration (TrainError: it would rewind)."""
+    and an ``iters`` not below the saved iteration (TrainError: it would rewind; equal is a
+    finished run, which trains no further and is saved again)."""
     if not rpath.is_file():
         raise TrainError(f"--resume: no training state at {rpath} (train without --resume first)")
     try:
@@ -263,8 +264,6 @@ def load_resume(rpath: Path, cfg: PolicyConfig, tcfg: TrainConfig) -> dict[str, 
         raise TrainError(msg)
     if tcfg.iters < it:
         raise TrainError(f"{rpath} is at iteration {it}, --iters {tcfg.iters} would rewind it; pass --iters > {it}")
-    if tcfg.iters == it:
-        raise TrainError(f"{rpath} is already at iteration {it} = --iters; pass --iters > {it} to train on")
     return st
 
 
@@ -309,7 +308,8 @@ def train(
     rpath = resume_path(out)
     st = load_resume(rpath, cfg, tcfg) if resume else None
     if st is not None:
-        say(f"rnrdp-train: resuming from iteration {int(st['iter'])} of {tcfg.iters} ({rpath})")
+        done = " (nothing left to train)" if int(st["iter"]) == tcfg.iters else ""
+        say(f"rnrdp-train: resuming from iteration {int(st['iter'])} of {tcfg.iters} ({rpath}){done}")
 
     # Held-out episodes (the last ones) are only measured by the buffer-use diagnostic.
     k_out = tcfg.holdout_episodes

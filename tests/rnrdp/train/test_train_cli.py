@@ -92,10 +92,12 @@ def test_resume_states_where_it_starts_and_refuses_to_rewind(tmp_path, data, cap
     assert one_line_error(capsys) == (
         f"rnrdp-train: error: {rp} is at iteration 4, --iters 2 would rewind it; pass --iters > 4"
     )
-    assert cli.main(base(data, out, "--iters", "4", "--warmup-steps", "1", "--resume")) == 2
-    assert "pass --iters > 4" in one_line_error(capsys)
     assert load_checkpoint(out).provenance["iterations"] == 4  # nothing rewritten
     assert torch.load(rp, weights_only=True)["iter"] == 4
+    # resuming a finished run (scripts that always pass --resume) trains nothing and succeeds
+    assert cli.main(base(data, out, "--iters", "4", "--warmup-steps", "1", "--resume")) == 0
+    assert "resuming from iteration 4 of 4" in capsys.readouterr().out
+    assert load_checkpoint(out).provenance["iterations"] == 4
     assert cli.main(base(data, out, "--iters", "6", "--warmup-steps", "1", "--resume")) == 0
     printed = capsys.readouterr().out
     assert f"rnrdp-train: resuming from iteration 4 of 6 ({rp})" in printed.splitlines()
