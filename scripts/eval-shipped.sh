@@ -2,10 +2,11 @@
 # Measures the shipped checkpoints with rnrdp-client: for each task, RNR-DP, DP-DDPM and
 # DP-DDIM-8 (one DP checkpoint served with two samplers), EPISODES episodes with fixed seeds,
 # in lock-step and in --realtime mode, then prints the table the README shows.
-#   TASKS="stackcube relocate" EPISODES=100 SESSIONS=4 bash scripts/eval-shipped.sh
+#   TASKS="stackcube relocate door" EPISODES=100 SESSIONS=4 MODES="sync realtime" bash scripts/eval-shipped.sh
+# (lock-step outcomes equal the in-process ones: rnrdp-client --ckpt, much faster for DP-DDPM)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-TASKS=${TASKS:-"stackcube relocate"}
+TASKS=${TASKS:-"stackcube relocate door"}
 EPISODES=${EPISODES:-100}
 SESSIONS=${SESSIONS:-4}
 MODES=${MODES:-"sync realtime"}
@@ -18,6 +19,7 @@ for task in $TASKS; do
   case $task in
     stackcube) ENV_NAME=StackCube ;;
     relocate) ENV_NAME=Relocate ;;
+    door) ENV_NAME=Door ;;
     *) echo "unknown task $task" >&2; exit 2 ;;
   esac
   PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')

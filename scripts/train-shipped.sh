@@ -5,19 +5,21 @@
 #   rnrdp-demos adroit --env Door --n 100 --seed 0 --out data/adroit
 # Settings (reduced from the paper to fit a CPU budget; recorded in each checkpoint), the same
 # for RNR-DP and DP so that they compare at one model size and budget:
-#   UNet down dims 32-64-128 with the full-resolution skip, step embedding 64, epsilon
-#   prediction, RNR-DP f = 56 (inside the paper's 48-100), DP T_p = 16 / T_a = 8, batch 64,
+#   UNet down dims 32-64-128 with the full-resolution skip, step embedding 64, sample
+#   prediction (at this budget epsilon prediction does not learn the observation
+#   conditioning: README, "What the study found"), RNR-DP f = 56 (inside the paper's
+#   48-100), DP T_p = 16 / T_a = 8, batch 64,
 #   lr 5e-4 (500 warm-up steps, cosine), EMA, ITERS iterations, bf16 autocast where the CPU
 #   has AMX/AVX512-BF16 (--precision auto), normaliser range floor 0.02 (the default).
 # The StackCube pair predates this recipe: see README, Shipped checkpoints.
 # Pass --resume to continue interrupted runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ITERS=${ITERS:-8000}
+ITERS=${ITERS:-4000}
 RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 COMMON=(--iters "$ITERS" --batch-size 64 --lr 5e-4 --down-dims 32,64,128 --full-res-skip
-        --prediction-type epsilon --precision auto --device cpu --ckpt-every 500 --no-progress "$@")
+        --prediction-type sample --precision auto --device cpu --ckpt-every 500 --no-progress "$@")
 export OMP_NUM_THREADS=1
 mkdir -p checkpoints/logs
 train() {  # name data task policy [extra...]

@@ -19,7 +19,10 @@ SHIPPED = {
     "stackcube-dp": ("StackCube-v1", "pd_ee_delta_pos", "dp", 48, 4),
     "relocate-rnrdp": ("AdroitHandRelocate-v1", None, "rnrdp", 39, 30),
     "relocate-dp": ("AdroitHandRelocate-v1", None, "dp", 39, 30),
+    "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
+    "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
 }
+ADROIT = ("relocate-rnrdp", "relocate-dp", "door-rnrdp", "door-dp")
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
@@ -35,7 +38,23 @@ def test_metadata_size_and_provenance(name):
         assert (c.obs_horizon, c.pred_horizon, c.action_horizon) == (2, 16, 8)
 
 
-@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("stackcube", "StackCube")])
+@pytest.mark.parametrize("name", ADROIT)
+def test_adroit_recipe_is_recorded(name):
+    """The Adroit pairs share one recipe (scripts/train-shipped.sh), the normaliser floor is
+    in the checkpoint, and every RNR-DP carries its buffer-use measurement."""
+    ck = load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
+    c, prov = ck.config, ck.provenance
+    assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
+    assert prov["iterations"] == 4000 and prov["train_config"]["batch_size"] == 64
+    assert ck.obs_normalizer.min_range == pytest.approx(0.02)
+    if c.kind == "rnrdp":
+        assert c.buffer_size == 56
+        bu = prov["buffer_use"]
+        # sample prediction: the action follows the observations far more than the buffer
+        assert bu["obs_change"] > 5 * bu["buffer_change"] > 0
+
+
+@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("stackcube", "StackCube")])
 def test_short_episode_through_the_server(tmp_path, task, env):
     envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
     args = ["--ckpt", str(ROOT / "checkpoints" / f"{task}-rnrdp.pt"), "--ckpt", str(ROOT / "checkpoints" / f"{task}-dp.pt"),
