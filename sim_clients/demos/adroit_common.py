@@ -162,3 +162,22 @@ def smooth_toward(cur: np.ndarray, goal: np.ndarray, max_step: float, alpha: flo
     if n > max_step:
         delta *= max_step / n
     return cur + delta
+
+
+# Hand joints counted from the first finger joint (the same layout in every Adroit task):
+# first, middle, ring finger (4 each: J3 abduction, J2 MCP, J1 PIP, J0 DIP), little finger
+# (5: metacarpal first) and thumb (5).
+_HAND_FF, _HAND_MF, _HAND_RF = (0, 1, 2, 3), (4, 5, 6, 7), (8, 9, 10, 11)
+_HAND_LF, _HAND_TH = (12, 13, 14, 15, 16), (17, 18, 19, 20, 21)
+
+
+def hand_shape(fingers, thumb) -> np.ndarray:
+    """Finger joint targets ``(22,)`` for an ``(MCP, PIP, DIP)`` finger shape and five thumb
+    angles; abduction and the little finger's metacarpal stay at 0."""
+    h = np.zeros(22)
+    mcp, pip, dip = fingers
+    for f in (_HAND_FF, _HAND_MF, _HAND_RF):
+        h[f[1]], h[f[2]], h[f[3]] = mcp, pip, dip
+    h[_HAND_LF[2]], h[_HAND_LF[3]], h[_HAND_LF[4]] = mcp, pip, dip
+    h[_HAND_TH[0]:_HAND_TH[4] + 1] = thumb
+    return h

@@ -51,7 +51,7 @@ import copy
 import mujoco
 import numpy as np
 
-from .adroit_common import KinematicIK, ServoMap, ctrl_to_action, rot_y, rot_z, smooth_toward
+from .adroit_common import KinematicIK, ServoMap, ctrl_to_action, hand_shape, rot_y, rot_z, smooth_toward
 
 ENV_ID = "AdroitHandDoor-v1"
 MAX_STEPS = 300
@@ -130,13 +130,7 @@ class DoorTimedExpert:
         self.grip0 = self.handle0 + off  # S_grasp at the grip, latch closed
 
     def _hand_target(self, fingers, thumb):
-        h = np.zeros(22)
-        mcp, pip, dip = fingers
-        for f in (FF, MF, RF):
-            h[f[1] - 6], h[f[2] - 6], h[f[3] - 6] = mcp, pip, dip
-        h[LF[2] - 6], h[LF[3] - 6], h[LF[4] - 6] = mcp, pip, dip
-        h[TH[0] - 6:TH[4] - 6 + 1] = thumb
-        return h
+        return hand_shape(fingers, thumb)
 
     def _grip_pose(self, phi, theta):
         """S_grasp position and palm rotation for latch angle phi, door angle theta."""
@@ -346,13 +340,7 @@ class DoorObsExpert:
 
     @staticmethod
     def _hand_target(fingers, thumb):
-        h = np.zeros(22)
-        mcp, pip, dip = fingers
-        for f in (FF, MF, RF):
-            h[f[1] - 6], h[f[2] - 6], h[f[3] - 6] = mcp, pip, dip
-        h[LF[2] - 6], h[LF[3] - 6], h[LF[4] - 6] = mcp, pip, dip
-        h[TH[0] - 6:TH[4] - 6 + 1] = thumb
-        return h
+        return hand_shape(fingers, thumb)
 
     def _observe(self, obs):
         """Full qpos, door-frame position and gravity from one observation."""

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .adroit_common import KinematicIK, ServoMap, ctrl_to_action, rot_x, smooth_toward
+from .adroit_common import KinematicIK, ServoMap, ctrl_to_action, hand_shape, rot_x, smooth_toward
 
 ENV_ID = "AdroitHandRelocate-v1"
 MAX_STEPS = 400
@@ -108,7 +108,7 @@ class RelocateTimedExpert:
         self.carry_goal = None
 
     def _hand_target(self, fingers, thumb):
-        return _hand_shape(fingers, thumb)
+        return hand_shape(fingers, thumb)
 
     def act(self, obs):
         p, d, u = self.p, self.u.data, self.u
@@ -223,8 +223,8 @@ class RelocateObsExpert:
         self.hand = ServoMap(self.m, range(8, 30), range(8, 30))
         self._grav = mujoco.MjData(self.m)  # gravity at the observed joints, zero velocity
         _, self.R0 = self.ik.fk(np.zeros(self.m.nq))
-        self.pre = _hand_shape(p["f_pre"], p["th_pre"])
-        self.closed = _hand_shape(p["f_close"], p["th_close"])
+        self.pre = hand_shape(p["f_pre"], p["th_pre"])
+        self.closed = hand_shape(p["f_close"], p["th_close"])
         span = self.closed - self.pre
         self._flex = np.abs(span) > 0.2  # joints whose position says how closed the hand is
         lo, hi = self.m.actuator_ctrlrange[8:30, 0], self.m.actuator_ctrlrange[8:30, 1]
@@ -298,13 +298,3 @@ class RelocateObsExpert:
         ctrl[8:] = (self.hand.k * q_hand + grav[8:30]) / self.hand.gain
         return ctrl_to_action(self.m, ctrl)
 
-
-def _hand_shape(fingers, thumb) -> np.ndarray:
-    """Hand joint targets ``(22,)`` (actuators 8..29) for an (MCP, PIP, DIP) finger shape."""
-    h = np.zeros(22)
-    mcp, pip, dip = fingers
-    for f in (FF, MF, RF):
-        h[f[1] - 8], h[f[2] - 8], h[f[3] - 8] = mcp, pip, dip
-    h[LF[2] - 8], h[LF[3] - 8], h[LF[4] - 8] = mcp, pip, dip
-    h[TH[0] - 8:TH[4] - 8 + 1] = thumb
-    return h
