@@ -190,6 +190,43 @@ class PolicyConfig:
 
 
 @dataclass(frozen=True)
+class TrainSize:
+    """A whole training recipe under one name (``rnrdp-train --size``); each field is what the
+    matching flag takes when it is not given.  ``buffer_size`` None = the task preset's f;
+    it applies to RNR-DP only (DP keeps its preset T_p / T_a)."""
+
+    name: str
+    buffer_size: int | None
+    down_dims: tuple[int, ...]
+    full_res_skip: bool
+    prediction_type: str
+    batch_size: int
+    iters: int
+    lr: float
+
+    def describe(self, kind: str, f: int | None = None) -> str:
+        """``UNet 32-64-128 + full-res skip, f = 56, batch 64, 4000 iterations, lr 5e-4,
+        sample prediction`` (``f``: the f actually used, for a preset one)."""
+        unet = "UNet " + "-".join(str(d) for d in self.down_dims) + (" + full-res skip" if self.full_res_skip else "")
+        if kind == "rnrdp":
+            fv = self.buffer_size if self.buffer_size is not None else f
+            horizon = f"f = {fv}" + ("" if self.buffer_size is not None else " (task preset)")
+        else:
+            horizon = "T_p / T_a from the task preset"
+        lr = f"{self.lr:.0e}".replace("e-0", "e-")
+        return (f"{unet}, {horizon}, batch {self.batch_size}, {self.iters} iterations, lr {lr}, "
+                f"{self.prediction_type} prediction")
+
+
+# ``cpu``: the recipe of the shipped Adroit checkpoints (scripts/train-shipped.sh), about
+# 15-20 minutes on one CPU core.  ``paper``: the paper's sizes (GPU-sized; ~1 s/iteration here).
+TRAIN_SIZES: dict[str, TrainSize] = {
+    "cpu": TrainSize("cpu", 56, (32, 64, 128), True, "sample", 64, 4000, 5e-4),
+    "paper": TrainSize("paper", None, (64, 128, 256), False, "epsilon", 256, 10_000, 1e-4),
+}
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings (paper Table 9 and REFERENCE.md), validated like PolicyConfig."""
 

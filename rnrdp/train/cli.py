@@ -1,10 +1,15 @@
 """``rnrdp-train``: demonstrations to checkpoint.
 
     rnrdp-train --data demos.h5 --task StackCube --policy rnrdp --out stackcube.pt \\
-        [--iters N] [--batch-size B] [--device auto|cpu|cuda] [--resume] [overrides...]
+        [--size auto|cpu|paper] [--iters N] [--batch-size B] [--device auto|cpu|cuda] [--resume] [overrides...]
         [--precision auto|fp32|bf16] [--norm-min-range 0.02] [--diag-windows 256] [--holdout-episodes K]
-        [--no-progress [--log-every N]]
+        [--no-progress [--log-every N]] [--debug]
 
+--size picks the recipe every size flag left out takes: cpu (the shipped Adroit checkpoints':
+UNet 32-64-128 + full-res skip, RNR-DP f = 56, batch 64, 4000 iterations, lr 5e-4, sample
+prediction) or paper (task preset f, UNet 64-128-256, batch 256, 10000 iterations, lr 1e-4,
+epsilon); auto = cpu without CUDA, paper with it.  The choice is the first line printed.
+Errors are one line on stderr (exit 2); --debug shows the traceback instead.
 --data also takes a Minari datasets root (rnrdp-demos adroit --out DIR) holding one dataset,
 or one for the task's env id; the line "rnrdp-train: data: PATH (why)" says which was picked.
 --resume continues OUT.resume to a larger --iters with the same settings ("resuming from
@@ -23,7 +28,7 @@ import json
 import os
 import sys
 
-from rnrdp.config import ConfigError, PolicyConfig, TrainConfig, custom_task, get_task
+from rnrdp.config import TRAIN_SIZES, ConfigError, PolicyConfig, TrainConfig, TrainSize, custom_task, get_task
 
 
 class HelpFormatter(argparse.RawTextHelpFormatter):
@@ -49,8 +54,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-id", help="for a task outside the paper's tables: its env id (the task name is then free)")
     p.add_argument("--policy", choices=["rnrdp", "dp"], default="rnrdp", help="RNR-DP or Diffusion Policy")
     p.add_argument("--out", required=True, help="checkpoint path to write (e.g. relocate.pt)")
-    p.add_argument("--iters", type=int, default=10_000, help="total training iterations (with --resume: the new total)")
-    p.add_argument("--batch-size", type=int, default=256, help="global batch (split across DDP ranks)")
+    p.add_argument(
+        "--size", choices=["auto", "cpu", "paper"], default="auto",
+        help="the recipe the flags below default to (each flag given wins):\n"
+        "  cpu   = UNet 32-64-128 + full-res skip, RNR-DP f = 56, batch 64, 4000 iterations, lr 5e-4,\n"
+        "          sample prediction (the shipped Adroit checkpoints; ~15-20 min on one CPU core)\n"
+        "  paper = the paper's: task preset f, UNet 64-128-256, batch 256, 10000 iterations, lr 1e-4,\n"
+        "          epsilon prediction (GPU-sized)\n"
+        "  auto  = cpu without CUDA (or with --device cpu), paper with it; printed at start",
+    )
+    p.add_argument(
+        "--iters", type=int, default=None,
+        help="total training iterations, with --resume the new total (default: --size's, 4000 cpu / 10000 paper)",
+    )
+    p.add_argument(
+        "--batch-size", type=int, default=None,
+        help="global batch, split across DDP ranks (default: --size's, 64 cpu / 256 paper)",
+    )
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="auto = cuda when available, else cpu")
     p.add_argument(
         "--precision", default="auto", choices=["auto", "fp32", "bf16"],
@@ -70,27 +90,36 @@ def build_parser() -> argparse.ArgumentParser:
         "--log-every", type=int, default=0, metavar="N",
         help="with --no-progress: a log line every N iterations (0 = every ~10%% of the run)",
     )
-    g = p.add_argument_group("policy overrides (default: the task preset)")
-    g.add_argument("--buffer-size", "-f", type=int, dest="buffer_size", help="RNR-DP buffer capacity f")
+    p.add_argument("--debug", action="store_true", help="on an error, show the traceback instead of the one-line message")
+    g = p.add_argument_group("policy overrides (default: --size's recipe, then the task preset)")
+    g.add_argument(
+        "--buffer-size", "-f", type=int, dest="buffer_size",
+        help="RNR-DP buffer capacity f (default: --size's, 56 cpu / the task preset paper)",
+    )
     g.add_argument("--obs-horizon", type=int, help="T_o")
     g.add_argument("--pred-horizon", type=int, help="DP T_p")
     g.add_argument("--action-horizon", type=int, help="DP T_a")
     g.add_argument(
         "--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")),
-        help="UNet channel widths, e.g. 64,128,256 (the paper's)",
+        help="UNet channel widths (default: --size's, 32,64,128 cpu / 64,128,256 paper)",
     )
     g.add_argument("--step-embed-dim", type=int, help="noise-level embedding width (default: 64, the paper's)")
-    g.add_argument("--prediction-type", choices=["epsilon", "sample"], help="what the network predicts (default: epsilon)")
     g.add_argument(
-        "--full-res-skip", action="store_true", default=None,
-        help="add the UNet's full-resolution skip (off = Diffusion Policy's exact UNet); helps small models with wide actions",
+        "--prediction-type", choices=["epsilon", "sample"],
+        help="what the network predicts (default: --size's, sample cpu / epsilon paper)",
+    )
+    g.add_argument(
+        "--full-res-skip", action=argparse.BooleanOptionalAction, default=None,
+        help="add the UNet's full-resolution skip (off = Diffusion Policy's exact UNet); helps small models with\n"
+        "wide actions (default: --size's, on for cpu, off for paper)",
     )
     g.add_argument("--control-mode", help="override the preset's control mode")
     t = p.add_argument_group("optimisation")
-    t.add_argument("--lr", type=float, default=1e-4, help="peak AdamW learning rate")
+    t.add_argument("--lr", type=float, default=None, help="peak AdamW learning rate (default: --size's, 5e-4 cpu / 1e-4 paper)")
     t.add_argument(
         "--warmup-steps", type=int, default=500,
-        help="linear LR warm-up iterations, then cosine decay to 0 at --iters (a warning when --iters is shorter)",
+        help="linear LR warm-up iterations, then cosine decay to 0 at --iters (when --iters is shorter:\n"
+        "scaled down to --iters // 10, at least 1, with a warning)",
     )
     t.add_argument(
         "--schedule", choices=["mixture", "linear", "random"], default="mixture",
@@ -130,16 +159,69 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return build_parser().parse_args(argv)
 
 
+# The flags a --size sets when they are not given, as (attribute, flag, TrainSize field).
+SIZE_FLAGS = (
+    ("buffer_size", "-f", "buffer_size"), ("down_dims", "--down-dims", "down_dims"),
+    ("full_res_skip", "--[no-]full-res-skip", "full_res_skip"), ("prediction_type", "--prediction-type", "prediction_type"),
+    ("batch_size", "--batch-size", "batch_size"), ("iters", "--iters", "iters"), ("lr", "--lr", "lr"),
+)
+
+
+def resolve_size(size: str, device: str, cuda_available: bool) -> tuple[TrainSize, str]:
+    """``--size`` -> (the recipe, why): auto is cpu without CUDA or with --device cpu, paper with it."""
+    if size != "auto":
+        return TRAIN_SIZES[size], "requested"
+    if device == "cpu":
+        return TRAIN_SIZES["cpu"], "--device cpu"
+    if device == "cuda":
+        return TRAIN_SIZES["paper"], "--device cuda"
+    return (TRAIN_SIZES["paper"], "CUDA available") if cuda_available else (TRAIN_SIZES["cpu"], "no CUDA")
+
+
+def apply_size(args: argparse.Namespace, size: TrainSize) -> list[str]:
+    """Fill every size-set flag left out with the recipe's value (f only for RNR-DP: DP keeps
+    its preset T_p / T_a); returns the flags that were given, which win."""
+    given = []
+    for attr, flag, field in SIZE_FLAGS:
+        if getattr(args, attr) is not None:
+            given.append(flag)
+        elif attr != "buffer_size" or args.policy == "rnrdp":
+            setattr(args, attr, getattr(size, field))
+    return given
+
+
+def size_line(size: TrainSize, why: str, kind: str, preset_f: int, given: list[str]) -> str:
+    """``rnrdp-train: size cpu (no CUDA): UNet 32-64-128 + full-res skip, f = 56, ...; override
+    any of them with its flag`` (and which flags were given, when some were)."""
+    line = f"rnrdp-train: size {size.name} ({why}): {size.describe(kind, preset_f)}; override any of them with its flag"
+    if given:
+        line += f" (given here: {', '.join(given)})"
+    return line
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    import torch
+
     from rnrdp.data import DatasetError, check_task, find_dataset, load_demos
     from rnrdp.train.loop import TrainError, train
 
     rank0 = int(os.environ.get("RANK", "0")) == 0
+
+    def fail(e: Exception) -> int:
+        if args.debug:  # the traceback, as Python prints it
+            raise e
+        print(f"rnrdp-train: error: {e}", file=sys.stderr)
+        return 2
+
     try:
         if args.log_every < 0:
             raise ConfigError(f"--log-every must be >= 0, got {args.log_every}")
         task = custom_task(args.task, args.env_id) if args.env_id else get_task(args.task)
+        size, size_why = resolve_size(args.size, args.device, torch.cuda.is_available())
+        given = apply_size(args, size)
+        if rank0:
+            print(size_line(size, size_why, args.policy, task.buffer_size, given), flush=True)
         data, why = find_dataset(args.data, env_id=task.env_id)
         if why and rank0:
             print(f"rnrdp-train: data: {data} ({why})", flush=True)
@@ -177,8 +259,7 @@ def main(argv: list[str] | None = None) -> int:
             holdout_episodes=args.holdout_episodes,
         )
     except (ConfigError, DatasetError) as e:
-        print(f"rnrdp-train: error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     data_info = {"data_file": str(data), "data_sha256": demos.sha256, "data_env_id": demos.env_id}
     try:
         summary = train(
@@ -194,8 +275,7 @@ def main(argv: list[str] | None = None) -> int:
             log_every=args.log_every or None,
         )
     except TrainError as e:
-        print(f"rnrdp-train: error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     if rank0:
         print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds", "precision", "buffer_use")}))
     return 0

@@ -299,11 +299,13 @@ def train(
             log(line)
 
     say(f"rnrdp-train: precision {precision} ({why}); master weights, optimiser and EMA fp32")
+    warmup = tcfg.warmup_steps
     if tcfg.iters < tcfg.warmup_steps:
+        warmup = max(1, tcfg.iters // 10)
         say(
-            f"rnrdp-train: warning: --iters {tcfg.iters} is shorter than --warmup-steps {tcfg.warmup_steps}: the "
-            f"learning rate never leaves warm-up (it peaks at {tcfg.lr * tcfg.iters / tcfg.warmup_steps:.1e}, "
-            f"not --lr {tcfg.lr:g}); pass --warmup-steps {max(1, tcfg.iters // 10)} or more --iters"
+            f"rnrdp-train: warning: --iters {tcfg.iters} is shorter than --warmup-steps {tcfg.warmup_steps}: "
+            f"warm-up scaled down to {warmup} step{'s' if warmup != 1 else ''} (a tenth of the run) so that the "
+            f"learning rate reaches --lr {tcfg.lr:g}; pass --warmup-steps below --iters to choose it"
         )
     rpath = resume_path(out)
     st = load_resume(rpath, cfg, tcfg) if resume else None
@@ -332,7 +334,7 @@ def train(
     model = build_model(cfg).to(dev)
     schedule = make_schedule(cfg.num_train_steps).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, tcfg.warmup_steps, tcfg.iters))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, warmup, tcfg.iters))
     ema = EMA(model, tcfg.ema_power, tcfg.ema_max_decay) if info.is_main else None
     stream = IndexStream(len(win), tcfg.seed)
     gen = torch.Generator().manual_seed(tcfg.seed * 1_000 + info.rank)
@@ -364,6 +366,7 @@ def train(
             "iterations": it,
             "final_loss": loss_avg,
             "train_config": asdict(tcfg),
+            "warmup_steps_used": warmup,
             "precision": precision,
             "num_samples": len(win),
             "num_episodes": len(train_eps),

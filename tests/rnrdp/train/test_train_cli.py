@@ -53,12 +53,15 @@ def test_help_names_each_default(capsys):
         cli.parse_args(["--help"])
     assert e.value.code == 0
     text = re.sub(r"\s+", " ", capsys.readouterr().out)
-    for flag, default in [("--iters", "10000"), ("--batch-size", "256"), ("--device", "auto"), ("--lr", "0.0001"),
+    for flag, default in [("--size", "auto"), ("--device", "auto"),
                           ("--warmup-steps", "500"), ("--schedule", "mixture"), ("--p-linear", "0.4"),
                           ("--levels-per", "sample"), ("--seed", "0"), ("--ckpt-every", "1000"), ("--policy", "rnrdp"),
                           ("--precision", "auto"), ("--norm-min-range", "0.02"), ("--diag-windows", "256"),
                           ("--holdout-episodes", "0"), ("--log-every", "0")]:
         assert re.search(re.escape(flag) + r"\b.*?\(default: " + re.escape(default) + r"\)", text), flag
+    # the size-set flags name both sizes' values
+    for flag, cpu, paper in [("--iters", "4000", "10000"), ("--batch-size", "64", "256"), ("--lr", "5e-4", "1e-4")]:
+        assert re.search(re.escape(flag) + r"\b.*?\(default: --size's, " + cpu + " cpu / " + paper + r" paper\)", text), flag
 
 
 def test_every_option_has_help_and_shows_its_default():
@@ -74,11 +77,20 @@ def test_every_option_has_help_and_shows_its_default():
             assert fmt._get_help_string(a).endswith("(default: %(default)s)"), a.option_strings
 
 
-def test_short_run_warns_about_the_warmup(tmp_path, data, capsys):
-    assert cli.main(base(data, tmp_path / "a.pt", "--iters", "3", "--warmup-steps", "500")) == 0
+def test_short_run_scales_the_warmup_down_and_says_so(tmp_path, data, capsys):
+    argv = base(data, tmp_path / "a.pt", "--iters", "20", "--warmup-steps", "500", "--lr", "1e-3", "--log-every", "1")
+    assert cli.main(argv) == 0
     out = capsys.readouterr().out
     warn = [x for x in out.splitlines() if "warning" in x]
-    assert len(warn) == 1 and "--iters 3" in warn[0] and "--warmup-steps 500" in warn[0]
+    assert len(warn) == 1, out
+    assert "--iters 20 is shorter than --warmup-steps 500: warm-up scaled down to 2 steps" in warn[0]
+    lrs = [float(x.split()[5]) for x in out.splitlines() if x.startswith("iter ")]
+    assert len(lrs) == 20 and max(lrs) > 0.9e-3  # reaches --lr (unscaled it would peak at 20/500 of it)
+    prov = load_checkpoint(tmp_path / "a.pt").provenance
+    assert prov["warmup_steps_used"] == 2 and prov["train_config"]["warmup_steps"] == 500  # as asked, for --resume
+    assert cli.main(base(data, tmp_path / "c.pt", "--iters", "3", "--warmup-steps", "500")) == 0
+    assert "scaled down to 1 step " in capsys.readouterr().out  # iters // 10, at least 1
+    assert load_checkpoint(tmp_path / "c.pt").provenance["warmup_steps_used"] == 1
     assert cli.main(base(data, tmp_path / "b.pt", "--iters", "3", "--warmup-steps", "2")) == 0
     assert "warning" not in capsys.readouterr().out
 
@@ -162,3 +174,88 @@ def test_no_progress_prints_periodic_plain_lines(tmp_path, data, capsys):
     assert cli.main(base(data, tmp_path / "q.pt", "--iters", "7", "--warmup-steps", "1", "--log-every", "3")) == 0
     lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("iter ")]
     assert [x.split()[1] for x in lines] == ["3/7", "6/7", "7/7"]
+
+
+# -- --size -------------------------------------------------------------------------------
+
+def test_size_auto_follows_the_device():
+    from rnrdp.config import TRAIN_SIZES
+
+    assert cli.resolve_size("auto", "auto", False) == (TRAIN_SIZES["cpu"], "no CUDA")
+    assert cli.resolve_size("auto", "auto", True) == (TRAIN_SIZES["paper"], "CUDA available")
+    assert cli.resolve_size("auto", "cpu", True) == (TRAIN_SIZES["cpu"], "--device cpu")
+    assert cli.resolve_size("auto", "cuda", False) == (TRAIN_SIZES["paper"], "--device cuda")
+    assert cli.resolve_size("paper", "cpu", False) == (TRAIN_SIZES["paper"], "requested")
+    assert cli.resolve_size("cpu", "cuda", True) == (TRAIN_SIZES["cpu"], "requested")
+
+
+def size_argv(data, out, *extra):
+    """No size-set flag but --iters and --batch-size (to keep the run tiny)."""
+    return ["--data", str(data), "--task", "toy", "--env-id", "Toy-v0", "--out", str(out), "--iters", "1",
+            "--batch-size", "4", "--warmup-steps", "1", "--precision", "fp32", "--diag-windows", "0", "--no-progress",
+            *extra]
+
+
+def test_size_cpu_is_the_shipped_recipe_printed_first(tmp_path, data, capsys, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    out = tmp_path / "cpu.pt"
+    assert cli.main(size_argv(data, out)) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first == (
+        "rnrdp-train: size cpu (no CUDA): UNet 32-64-128 + full-res skip, f = 56, batch 64, 4000 iterations, "
+        "lr 5e-4, sample prediction; override any of them with its flag (given here: --batch-size, --iters)"
+    )
+    ck = load_checkpoint(out)
+    c, t = ck.config, ck.provenance["train_config"]
+    # scripts/train-shipped.sh: --down-dims 32,64,128 --full-res-skip --prediction-type sample --lr 5e-4, -f 56
+    assert (c.buffer_size, c.down_dims, c.full_res_skip, c.prediction_type) == (56, (32, 64, 128), True, "sample")
+    assert t["lr"] == 5e-4 and (t["iters"], t["batch_size"]) == (1, 4)  # the given flags win
+
+
+def test_size_paper_and_explicit_flags_win(tmp_path, data, capsys):
+    out = tmp_path / "paper.pt"
+    argv = size_argv(data, out, "--size", "paper", "--policy", "dp", "--lr", "3e-4", "--full-res-skip")
+    assert cli.main(argv) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith(
+        "rnrdp-train: size paper (requested): UNet 64-128-256, T_p / T_a from the task preset, batch 256, "
+        "10000 iterations, lr 1e-4, epsilon prediction; override any of them with its flag"
+    ), first
+    assert first.endswith("(given here: --[no-]full-res-skip, --batch-size, --iters, --lr)"), first
+    ck = load_checkpoint(out)
+    c = ck.config
+    assert (c.down_dims, c.prediction_type, c.full_res_skip) == ((64, 128, 256), "epsilon", True)
+    assert c.buffer_size == 32 and ck.provenance["train_config"]["lr"] == 3e-4  # DP: f stays the preset's
+    # cpu with its skip turned off and f given
+    out2 = tmp_path / "cpu2.pt"
+    assert cli.main(size_argv(data, out2, "--size", "cpu", "--no-full-res-skip", "-f", "6")) == 0
+    assert "size cpu (requested)" in capsys.readouterr().out
+    c2 = load_checkpoint(out2).config
+    assert (c2.full_res_skip, c2.buffer_size, c2.down_dims) == (False, 6, (32, 64, 128))
+
+
+def test_paper_size_says_the_preset_f():
+    from rnrdp.config import TRAIN_SIZES, get_task
+
+    line = cli.size_line(TRAIN_SIZES["paper"], "CUDA available", "rnrdp", get_task("Door").buffer_size, [])
+    assert line == (
+        "rnrdp-train: size paper (CUDA available): UNet 64-128-256, f = 74 (task preset), batch 256, "
+        "10000 iterations, lr 1e-4, epsilon prediction; override any of them with its flag"
+    )
+
+
+def test_debug_shows_the_traceback(tmp_path, data, capsys):
+    from rnrdp.config import ConfigError
+    from rnrdp.train.loop import TrainError
+
+    with pytest.raises(TrainError, match="no training state"):
+        cli.main(base(data, tmp_path / "none.pt", "--iters", "2", "--resume", "--debug"))
+    argv = base(data, tmp_path / "x.pt", "--iters", "2", "--debug")
+    argv[argv.index("--task") + 1], argv[argv.index("--env-id") + 1] = "Nope", "Nope-v0"
+    del argv[argv.index("--env-id"): argv.index("--env-id") + 2]
+    with pytest.raises(ConfigError, match="unknown task"):
+        cli.main(argv)
+    capsys.readouterr()
+    argv.remove("--debug")
+    assert cli.main(argv) == 2
+    assert "unknown task 'Nope'" in one_line_error(capsys)
