@@ -3,21 +3,23 @@
 ::
 
     rnrdp-serve --ckpt relocate.pt [--ckpt door.pt ...] [--ckpt NAME=PATH[:SAMPLER] ...]
-                [--dp-samplers ddpm,ddim8] [--dp-action-horizon 1,8]
+                [--dp-samplers ddim8 | ddpm,ddim8] [--dp-action-horizon 1,8]
                 [--http HOST:PORT | --no-http] [--zenoh] [--zenoh-mode peer|client]
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
                 [--device auto|cpu|cuda[:N]] [--init ladder|noise] [--cpu-shards N] [--min-shard 4] [--torch-threads N]
                 [--max-batch 32] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-compile] [--no-inline] [--max-sessions 10000]
                 [--session-ttl-s 600] [--max-body-bytes 4194304]
-                [--debug-forward-delay-ms 0]
+                [--debug-forward-delay-ms 0] [--debug]
 
 Model specs (``--ckpt``) are described in :mod:`rnrdp_server.config`.  Once everything
 listens the server prints one line to stdout::
 
     rnrdp-serve ready http=http://127.0.0.1:8000 zenoh=rnrdp models=relocate-rnrdp,...
 
-``--http HOST:0`` picks a free port (the ready line names it).
+``--http HOST:0`` picks a free port (the ready line names it).  DP checkpoints are served with
+DDIM-8 unless told otherwise (``--dp-samplers ddpm,ddim8`` adds DDPM).  Errors are one line on
+stderr (exit 2); ``--debug`` shows the traceback instead.
 ``--debug-forward-delay-ms MS`` is a **test hook**: every forward sleeps MS milliseconds
 more, to exercise real-time clients against a slow policy.  Never use it in production.
 """
@@ -55,12 +57,18 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=(
             "model specs: --ckpt [NAME=]PATH[:SAMPLER]; SAMPLER = ddpm | ddimN (DP only).\n"
+            "  --ckpt dp.pt                            serves <task>-dp-ddim8 (the default sampler)\n"
             "  --ckpt dp.pt --dp-samplers ddpm,ddim8   serves <task>-dp-ddpm and <task>-dp-ddim8 from one file\n"
-            "  --ckpt fast=dp.pt:ddim8                 serves 'fast' with DDIM-8"
+            "  --ckpt fast=dp.pt:ddim8                 serves 'fast' with DDIM-8\n"
+            "errors are one line on stderr (exit 2); --debug shows the traceback instead"
         ),
     )
     p.add_argument("--ckpt", action="append", required=True, metavar="[NAME=]PATH[:SAMPLER]", help="checkpoint to serve (repeatable)")
-    p.add_argument("--dp-samplers", default="ddpm", help="samplers for DP checkpoints given without one (default: ddpm)")
+    p.add_argument(
+        "--dp-samplers", default="ddim8",
+        help="samplers for DP checkpoints given without one (default: ddim8, 8 NFEs per plan; "
+             "ddpm,ddim8 adds the 100-NFE DDPM sampler beside it)",
+    )
     p.add_argument(
         "--dp-action-horizon", default=None, metavar="T_A[,T_A...]",
         help="DP: actions executed per plan (T_a) instead of each checkpoint's own; a list serves every DP model once "
@@ -68,20 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--init", choices=("ladder", "noise"), default="ladder", help="RNR-DP buffer initialisation (default ladder)")
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N (default: auto)")
-    p.add_argument(
-        "--cpu-shards", type=int, default=None,
-        help="CPU: split a batched forward into up to N shards run in parallel, one per core (default: the core count)",
-    )
-    p.add_argument(
-        "--min-shard", type=int, default=ServeConfig().min_shard,
-        help=f"sessions per shard, at least (default {ServeConfig().min_shard}; smaller batches run as one forward)",
-    )
-    p.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads per forward (default 1 on CPU)")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"), help="default: info")
+    p.add_argument("--debug", action="store_true", help="on an error, show the traceback instead of the one-line message")
     g = p.add_argument_group("HTTP")
     g.add_argument("--http", default="127.0.0.1:8000", metavar="HOST:PORT", help="listen address (default 127.0.0.1:8000; port 0 = any free)")
     g.add_argument("--no-http", action="store_true", help="do not serve HTTP")
     g.add_argument("--access-log", action="store_true", help="log every HTTP request")
-    g.add_argument("--no-fast-path", action="store_true", help="serve acts through FastAPI's router too (slower; same behaviour)")
     z = p.add_argument_group("Zenoh")
     z.add_argument("--zenoh", action="store_true", help="serve the API as Zenoh queryables")
     z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer", help="peer (default) or client of a router")
@@ -102,25 +102,37 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"an idle worker waits this long for a fuller batch, at least (default {d.max_wait_ms:g})",
     )
     b.add_argument(
-        "--max-wait-frac", type=float, default=d.max_wait_frac,
-        help=f"... or this fraction of the last forward's time, when longer (default {d.max_wait_frac:g}; 0 = off)",
-    )
-    b.add_argument(
         "--no-compile", action="store_true",
         help="run forwards through the PyTorch modules (default: their frozen TorchScript graphs, same results, faster)",
-    )
-    b.add_argument(
-        "--no-inline", action="store_true",
-        help="always hand acts to the model worker thread (default: a lone session's one-NFE Zenoh act runs on the thread that got it)",
     )
     b.add_argument("--max-sessions", type=int, default=d.max_sessions, help=f"default {d.max_sessions}")
     b.add_argument("--session-ttl-s", type=float, default=d.session_ttl_s, help=f"evict sessions idle this long (default {d.session_ttl_s:g})")
     b.add_argument("--max-body-bytes", type=int, default=d.max_body_bytes, help=f"default {d.max_body_bytes}")
-    b.add_argument("--switch-interval-ms", type=float, default=1.0, help="Python thread switch interval (default 1 ms)")
-    b.add_argument(
-        "--debug-forward-delay-ms", type=float, default=0.0, help="TEST HOOK: sleep this long inside every forward (default 0)"
+    a = p.add_argument_group("advanced (tuning and test hooks; the defaults suit most machines)")
+    a.add_argument(
+        "--cpu-shards", type=int, default=None,
+        help="CPU: split a batched forward into up to N shards run in parallel, one per core (default: the core count)",
     )
-    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    a.add_argument(
+        "--min-shard", type=int, default=d.min_shard,
+        help=f"sessions per shard, at least (default {d.min_shard}; smaller batches run as one forward)",
+    )
+    a.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads per forward (default 1 on CPU)")
+    a.add_argument(
+        "--max-wait-frac", type=float, default=d.max_wait_frac,
+        help=f"an idle worker waits for a fuller batch up to this fraction of the last forward's time, when longer "
+             f"than --max-wait-ms (default {d.max_wait_frac:g}; 0 = off)",
+    )
+    a.add_argument(
+        "--no-inline", action="store_true",
+        help="always hand acts to the model worker thread (default: a lone session's one-NFE Zenoh act runs on the thread that got it)",
+    )
+    a.add_argument("--no-fast-path", action="store_true", help="serve HTTP acts through FastAPI's router too (slower; same behaviour)")
+    a.add_argument("--switch-interval-ms", type=float, default=1.0, help="Python thread switch interval (default 1 ms)")
+    a.add_argument(
+        "--debug-forward-delay-ms", type=float, default=0.0,
+        help="TEST HOOK: sleep this long inside every forward, to try clients against a slow policy (default 0; never in production)",
+    )
     return p
 
 
@@ -265,6 +277,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return _serve(args)
     except (SpecError, ValueError) as e:
+        if args.debug:  # the traceback, as Python prints it
+            raise
         print(f"rnrdp-serve: error: {e}", file=sys.stderr)
         return 2
 

@@ -12,7 +12,7 @@ Each ``--ckpt`` takes ``[NAME=]PATH[:SAMPLER]``:
   ``relocate-dp-ddim8``).
 * ``SAMPLER`` -- Diffusion Policy checkpoints only: ``ddpm`` (all train steps) or
   ``ddimN`` (DDIM with ``N`` steps, e.g. ``ddim8``).  Without it the checkpoint is served
-  once per sampler of ``--dp-samplers`` (default ``ddpm``), so one checkpoint can be
+  once per sampler of ``--dp-samplers`` (default ``ddim8``), so one checkpoint can be
   served as several models side by side::
 
       rnrdp-serve --ckpt dp.pt --dp-samplers ddpm,ddim8        # pushcube-dp-ddpm, pushcube-dp-ddim8

@@ -149,6 +149,42 @@ def test_cli_busy_port_is_reported_before_the_models_load(tmp_path, capsys):
         assert "checkpoint" not in err
 
 
+ADVANCED = {"--switch-interval-ms", "--no-fast-path", "--debug-forward-delay-ms", "--min-shard", "--cpu-shards",
+            "--torch-threads", "--max-wait-frac", "--no-inline"}
+
+
+def test_help_puts_the_advanced_knobs_in_their_own_group():
+    p = build_parser()
+    groups = {g.title: {a.option_strings[0] for a in g._group_actions} for g in p._action_groups}
+    adv = [t for t in groups if t and t.startswith("advanced")]
+    assert len(adv) == 1 and groups[adv[0]] == ADVANCED
+    for title, flags in groups.items():
+        if title != adv[0]:
+            assert not flags & ADVANCED, title
+    assert all(a.help for a in p._actions)  # every option says what it does
+    text = p.format_help()
+    assert text.index("advanced (") > text.index("--max-body-bytes")  # after the everyday options
+
+
+def test_dp_is_served_with_ddim8_unless_told_otherwise(ckpts):
+    args = build_parser().parse_args(["--ckpt", ckpts["dp"]])
+    assert args.dp_samplers == "ddim8"
+    ms = load_models([parse_ckpt_spec(ckpts["dp"])], args.dp_samplers, "cpu", "ladder")
+    assert [m.name for m in ms] == ["tinydp-dp-ddim8"] and ms[0].policy.num_inference_steps == 8
+    args = build_parser().parse_args(["--ckpt", ckpts["dp"], "--dp-samplers", "ddpm,ddim8"])  # ddpm: one flag away
+    ms = load_models([parse_ckpt_spec(ckpts["dp"])], args.dp_samplers, "cpu", "ladder")
+    assert [m.name for m in ms] == ["tinydp-dp-ddpm", "tinydp-dp-ddim8"]
+
+
+def test_debug_shows_the_traceback(tmp_path, capsys):
+    with pytest.raises(SpecError, match="nothing to serve on"):
+        main(["--ckpt", "x.pt", "--no-http", "--debug"])
+    with pytest.raises(SpecError, match="--device expects"):
+        main(["--ckpt", "x.pt", "--device", "gpu", "--debug"])
+    assert main(["--ckpt", "x.pt", "--device", "gpu"]) == 2
+    assert _one_line(capsys).startswith("rnrdp-serve: error: --device expects")
+
+
 # -- engine --------------------------------------------------------------------------------
 class Waiter:
     def __init__(self):
