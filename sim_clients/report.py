@@ -172,27 +172,40 @@ def _fmt(v: Any, spec: str = ".2f") -> str:
     return str(v)
 
 
+def _pct(v: Any, spec: str = ".0f") -> str:
+    return "-" if v is None else f"{100 * v:{spec}}%"
+
+
+def column_names(reports: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
+    """Each report's column head: its model's name, with the report's label (its folder)
+    added where two reports share a model name."""
+    names = [str(rep.get("model", {}).get("name")) for _, rep in reports]
+    return [f"{n} ({label})" if names.count(n) > 1 else n for n, (label, _) in zip(names, reports)]
+
+
 def compare_rows(reports: Sequence[tuple[str, dict[str, Any]]]) -> tuple[list[str], list[list[str]]]:
-    """One column per (report, rate); one row per quantity."""
+    """One column per (report, rate), headed by the model's name; one row per quantity.
+    Success and deadline misses are percentages; the success interval is Wilson's 95%."""
     cols: list[str] = []
     data: list[dict[str, str]] = []
-    for label, rep in reports:
+    for name, (label, rep) in zip(column_names(reports), reports):
         for run in rep.get("runs", []):
             s = run["summary"]
             lat = s.get("latency_ms") or {}
             lo, hi = s.get("success_ci95") or (None, None)
-            rate = f" @{run['rate_hz']:g}Hz" if rep.get("mode") == "realtime" else ""
-            cols.append(label + rate)
+            realtime = rep.get("mode") == "realtime"
+            cols.append(name + (f" @ {run['rate_hz']:g} Hz" if realtime else ""))
             data.append(
                 {
                     "env": str(rep.get("env", {}).get("name")),
-                    "model": str(rep.get("model", {}).get("name")),
                     "policy kind": str(rep.get("policy_kind")),
+                    "report": label,
                     "transport": str(rep.get("transport")),
-                    "mode": str(rep.get("mode")) + rate,
+                    "mode": mode_label(rep) + (f" {run['rate_hz']:g} Hz" if realtime else ""),
                     "episodes": _fmt(s.get("episodes")),
-                    "success rate": f"{_fmt(s.get('success_rate'), '.3f')} [{_fmt(lo, '.3f')}, {_fmt(hi, '.3f')}]",
-                    "return": f"{_fmt(s.get('return_mean'))} ± {_fmt(s.get('return_std'))}",
+                    "success (95% CI)": f"{_pct(s.get('success_rate'))} "
+                    f"[{_fmt(None if lo is None else 100 * lo, '.0f')}, {_fmt(None if hi is None else 100 * hi, '.0f')}]",
+                    "return (mean ± std)": f"{_fmt(s.get('return_mean'))} ± {_fmt(s.get('return_std'))}",
                     "latency p50 ms": _fmt(lat.get("p50")),
                     "latency p95 ms": _fmt(lat.get("p95")),
                     "latency p99 ms": _fmt(lat.get("p99")),
@@ -201,7 +214,7 @@ def compare_rows(reports: Sequence[tuple[str, dict[str, Any]]]) -> tuple[list[st
                     f"{_fmt((s.get('transport_ms') or {}).get('p99'))}",
                     "server compute ms p50": _fmt((s.get("compute_ms") or {}).get("p50")),
                     "deadline ms": _fmt(s.get("deadline_ms"), "g"),
-                    "deadline-miss rate": _fmt(s.get("deadline_miss_rate"), ".4f"),
+                    "deadline-miss rate": _pct(s.get("deadline_miss_rate"), ".2f"),
                     "NFEs / action": _fmt(s.get("nfe_per_action"), ".3g"),
                     "server batch mean/max": f"{_fmt(s.get('batch_mean'), '.2f')} / {_fmt(s.get('batch_max'), 'g')}",
                     "warm-up ms (p50)": _fmt((s.get("warmup_ms") or {}).get("p50")),
@@ -248,25 +261,34 @@ def mode_label(rep: dict[str, Any]) -> str:
 
 def summary_entries(reports: Sequence[tuple[str, dict[str, Any]]]) -> list[dict[str, Any]]:
     """One entry per report for :func:`rnrdp_sim.plots.plot_success_bars`: its task, a
-    "model, mode" label and its pooled success and deadline-miss rates."""
+    "model, mode" label, its headline success and deadline-miss rates, its episode count,
+    and its round-trip p50 / p99 with the deadline they are judged against."""
     out = []
     for _, rep in reports:
+        runs = rep.get("runs") or [{}]
+        s = runs[0].get("summary") or {}
+        lat = rep.get("latency_ms") or {}
         out.append({
             "task": str(rep.get("env", {}).get("name")),
             "label": f"{rep.get('model', {}).get('name')}, {mode_label(rep)}",
             "success_rate": rep["success_rate"],
             "success_ci95": rep["success_ci95"],
             "deadline_miss_rate": rep.get("deadline_miss_rate") or 0.0,
+            "episodes": s.get("episodes", (rep.get("settings") or {}).get("episodes")),
+            "latency_p50": lat.get("p50"),
+            "latency_p99": lat.get("p99"),
+            "deadline_ms": runs[0].get("deadline_ms", s.get("deadline_ms")),
         })
     return out
 
 
 def compare(paths: Sequence[str | Path], png: str | Path | None = None) -> str:
-    """The side-by-side table; with ``png`` also a bar chart of success and deadline misses."""
+    """The side-by-side table; with ``png`` also a chart of success, deadline misses and
+    latency against the deadline (:func:`rnrdp_sim.plots.plot_success_bars`)."""
     reps = load_reports(paths)
     if png is not None:
         from rnrdp_sim import plots as P
 
-        P.plot_success_bars(summary_entries(reps), png, title="success and deadline misses, side by side")
+        P.plot_success_bars(summary_entries(reps), png, title="success, deadline misses and latency, side by side")
     header, rows = compare_rows(reps)
     return format_table(header, rows)

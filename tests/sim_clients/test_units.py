@@ -16,7 +16,9 @@ from rnrdp_sim.check import ModelMismatch, choose_model, env_problems  # noqa: E
 from rnrdp_sim.envs import EnvUnavailable, check_available, make_env, resolve_env  # noqa: E402
 from rnrdp_sim.metrics import latency_stats, wilson_interval  # noqa: E402
 from rnrdp_sim.plots import plot_success_bars  # noqa: E402
-from rnrdp_sim.report import RateRun, build_report, compare, load_reports, summary_entries, write_outputs  # noqa: E402
+from rnrdp_sim.report import (  # noqa: E402
+    RateRun, build_report, column_names, compare, load_reports, summary_entries, write_outputs,
+)
 from rnrdp_sim.runner import RunSpec, run_episode_realtime, run_episode_sync, run_episodes  # noqa: E402
 
 PNG_SIG = b"\x89PNG\r\n\x1a\n"
@@ -222,7 +224,13 @@ def test_report_plots_and_compare(tmp_path, relocate, capsys):
     assert got["steps_csv"]["rows"] == 27
     assert len((tmp_path / "steps.csv").read_text().splitlines()) == 28
     table = compare([tmp_path / "report.json", tmp_path])
-    assert "latency p99 ms" in table and "success rate" in table and table.count("0.333") >= 2
+    lines = table.splitlines()
+    assert "latency p99 ms" in table and "success (95% CI)" in table and table.count("33% [") == 2  # percent, CI named
+    assert lines[0].split()[0] == "fake" and "return (mean ± std)" in table
+    mode = next(x for x in lines if x.startswith("mode"))
+    assert mode.split()[1:] == ["lock-step", "lock-step"] and "sync" not in table
+    assert column_names([("a", {"model": {"name": "m"}}), ("b", {"model": {"name": "m"}}), ("c", {"model": {"name": "k"}})]) == [
+        "m (a)", "m (b)", "k"]  # headed by model, the folder added only where two share a name
 
 
 def test_success_vs_rate_plot(tmp_path, relocate):
@@ -253,7 +261,20 @@ def test_success_bars_from_reports(tmp_path, relocate):
     assert entries[0]["success_rate"] == pytest.approx(1 / 4) and entries[1]["success_rate"] == pytest.approx(1 / 2)
     lo, hi = entries[0]["success_ci95"]
     assert lo < 0.25 < hi
-    out = plot_success_bars(entries + [{**entries[0], "task": "Door", "success_rate": 0.0, "success_ci95": [1e-17, 0.4]}],
-                            tmp_path / "bars.png", title="t")
+    assert [e["episodes"] for e in entries] == [4, 2] and all(e["deadline_ms"] == 10.0 for e in entries)
+    assert all(0 < e["latency_p50"] <= e["latency_p99"] for e in entries)
+    zero = {**entries[0], "task": "Door", "success_rate": 0.0, "success_ci95": [1e-17, 0.4]}
+    out = plot_success_bars(entries + [zero], tmp_path / "bars.png", title="t")
     assert out["bars"] == 3 and out["tasks"] == ["Relocate", "Door"]
-    assert (tmp_path / "bars.png").read_bytes()[:8] == PNG_SIG
+    assert out["panels"] == ["success", "deadline misses", "latency"] and out["axes"] == 2 * 3  # a latency panel per task
+    with_latency = (tmp_path / "bars.png").read_bytes()
+    assert with_latency[:8] == PNG_SIG
+    # entries without latency (older callers): the two panels as before, a narrower image
+    bare = [{k: e[k] for k in ("task", "label", "success_rate", "success_ci95", "deadline_miss_rate")} for e in entries]
+    out2 = plot_success_bars(bare + [{**bare[0], "task": "Door", "success_rate": 0.0}], tmp_path / "bare.png", title="t")
+    assert out2["panels"] == ["success", "deadline misses"] and out2["axes"] == 2 * 2
+    assert png_width(tmp_path / "bare.png") < png_width(tmp_path / "bars.png")
+
+
+def png_width(path) -> int:
+    return int.from_bytes(Path(path).read_bytes()[16:20], "big")  # the IHDR chunk's width
