@@ -49,19 +49,31 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default runs/client/ENV-MODEL-TRANSPORT-MODE-TIME)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--list-models", action="store_true", help="print the server's models and exit")
+    p.add_argument("--list-models", action="store_true", help="print the server's models as a table (JSON with --json) and exit")
     p.add_argument("--ckpt", default=None, metavar="PATH[:SAMPLER]",
                    help="no server: run the checkpoint in this process, all episodes in lock-step and batched "
                         "(quick scoring; no latency is measured). DP takes a sampler: PATH:ddpm, PATH:ddim8")
     p.add_argument("--init", choices=("ladder", "noise"), default=None,
                    help="with --ckpt, RNR-DP: laddering (default) or pure-noise start")
-    p.add_argument("--json", default=None, metavar="PATH", help="with --ckpt: also write the result here")
+    p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
+                   help="with --ckpt: also write the result to PATH (no PATH: print it as JSON instead of the line); "
+                        "with --list-models: print the models as JSON")
     p.add_argument("--compare", nargs="+", metavar="REPORT", help="print reports (or run folders) side by side")
-    p.add_argument("--png", default=None, metavar="PATH", help="with --compare: also plot success and deadline misses to PATH")
+    p.add_argument("--png", default=None, metavar="PATH",
+                   help="with --compare: also plot to PATH, one row per task: success (%%, 95%% CI, episodes per bar), "
+                        "deadline misses (%%) and latency p50/p99 against the deadline")
+    p.add_argument("--debug", action="store_true", help="on an error, also show the traceback")
     return p
 
 
+_DEBUG = False  # --debug: _err also prints the traceback of the exception being handled
+
+
 def _err(msg: str) -> None:
+    if _DEBUG and sys.exc_info()[0] is not None:
+        import traceback
+
+        traceback.print_exc(file=sys.stderr)
     print(f"rnrdp-client: {msg}", file=sys.stderr, flush=True)
 
 
@@ -119,6 +131,9 @@ def _run_inprocess(args) -> int:
     except EnvUnavailable as e:
         _err(str(e))
         return EXIT_UNAVAILABLE
+    if args.json == "-":  # the result as JSON on stdout, in place of the line
+        print(json.dumps(r.to_dict(), indent=1))
+        return 0
     print(r.line())
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -135,7 +150,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    global _DEBUG
     args = _parser().parse_args(argv)
+    _DEBUG = args.debug
 
     if args.png and not args.compare:
         _err("--png goes with --compare")
@@ -171,6 +188,14 @@ def _main(argv: Sequence[str] | None) -> int:
                 raise
             _err(_server_error_message(args.server, e))
             return EXIT_SERVER
+        if args.json is not None:
+            if args.json != "-":
+                _err("--list-models --json prints to stdout; it takes no PATH")
+                return EXIT_USAGE
+            import json
+
+            print(json.dumps([dict(m) for m in models], indent=1, default=str))
+            return 0
         from rnrdp_sim.report import format_table
 
         def cell(v: Any) -> str:
@@ -184,8 +209,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
     if args.ckpt:
         return _run_inprocess(args)
-    if args.init or args.json:
-        _err("--init and --json go with --ckpt")
+    if args.init or args.json is not None:
+        _err("--init goes with --ckpt, --json with --ckpt or --list-models")
         return EXIT_USAGE
     if not args.env:
         _err("--env is required (or --compare / --list-models / --ckpt)")
@@ -282,7 +307,9 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> int:
-    from rnrdp_sim.report import RateRun, build_report, compare_rows, format_table, transport_of, write_outputs
+    from rnrdp_sim.report import (
+        RateRun, build_report, compare_rows, format_table, mode_label, transport_of, write_outputs,
+    )
     from rnrdp_sim.runner import RunAborted, RunSpec, run_episodes
 
     env0 = envs[0]
@@ -307,7 +334,7 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
         deadline_ms = 1000.0 / rate
         rs = RunSpec(episodes=args.episodes, seed=args.seed, max_steps=max_steps, sessions=args.sessions,
                      realtime=args.realtime, rate_hz=rate, deadline_ms=deadline_ms, timeout_s=args.timeout)
-        mode = f"rt {rate:g}Hz" if args.realtime else "lock-step"
+        mode = f"real-time {rate:g} Hz" if args.realtime else "lock-step"
         bar = _progress(args.episodes, f"{spec.name} {mode}", args.no_progress)
         lock = threading.Lock()
         tally = {"ok": 0, "n": 0}
@@ -340,18 +367,20 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
 
     model_info = {**meta, **seen_meta}
     env_info = env0.describe()
-    mode = "realtime" if args.realtime else "sync"
+    mode = "realtime" if args.realtime else "sync"  # report.json's value (older reports too); shown as mode_label()
     settings = {"episodes": args.episodes, "seed": args.seed, "sessions": args.sessions, "max_steps": max_steps,
                 "rates_hz": rates, "timeout_s": args.timeout, "realtime": args.realtime}
     report = build_report(env=env_info, model=model_info, server=args.server, mode=mode, runs=runs,
                           settings=settings, argv=list(argv) if argv is not None else sys.argv[1:])
     out = Path(args.out) if args.out else Path("runs") / "client" / (
-        f"{_slug(spec.name)}-{_slug(model_name)}-{transport_of(args.server)}-{mode}-{time.strftime('%Y%m%d-%H%M%S')}"
+        f"{_slug(spec.name)}-{_slug(model_name)}-{transport_of(args.server)}-{mode_label(report)}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
     write_outputs(report, runs, out, plots=not args.no_plots)
     header, rows = compare_rows([(out.name, report)])
     print(format_table(header, rows))
     print(f"report: {out / 'report.json'}")
+    for what, plot in report.get("plots", {}).items():
+        print(f"plot ({what.replace('_', ' ')}): {plot['path']}")
     return 0
 
 

@@ -42,3 +42,25 @@ def test_a_server_without_a_scheme_is_one_line(argv, capsys):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and err.startswith("rnrdp-client: --server: server '127.0.0.1:28000' has no scheme")
     assert "http://127.0.0.1:28000" in err and "zenoh:" in err
+
+
+def test_list_models_json_prints_json(monkeypatch, capsys):
+    import json
+
+    monkeypatch.setattr(rnrdp_client, "list_models", lambda server: MODELS)
+    assert main(["--list-models", "--json", "--server", "http://127.0.0.1:9"]) == 0
+    assert json.loads(capsys.readouterr().out) == MODELS
+    assert main(["--list-models", "--json", "x.json", "--server", "http://127.0.0.1:9"]) == EXIT_USAGE
+    assert "it takes no PATH" in capsys.readouterr().err
+
+
+def test_debug_adds_the_traceback(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert main(["--compare", str(bad)]) == EXIT_USAGE
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rnrdp-client: cannot compare: ") and "\n" not in err and "Traceback" not in err
+    assert main(["--compare", str(bad), "--debug"]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert err.startswith("Traceback (most recent call last):") and "ValueError" in err
+    assert err.strip().splitlines()[-1].startswith("rnrdp-client: cannot compare: ")
