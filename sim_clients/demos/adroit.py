@@ -303,6 +303,8 @@ def run(args) -> int:
     path = write_dataset(kept, st["env"], dataset_id, args.out, task, overwrite=args.overwrite,
                          expert=args.expert)
     print(f"wrote {len(kept)} successful episodes to {path} (dataset id {dataset_id})")
+    print(f"train on it: rnrdp-train --data {path} --task {task} --policy rnrdp --out {task.lower()}-rnrdp.pt"
+          f"  (--policy dp for Diffusion Policy; --size cpu|paper: rnrdp-train --help)")
     if len(kept) < n:
         print(f"only {len(kept)} of {n} requested episodes succeeded within "
               f"{max_attempts} attempts", file=sys.stderr)
