@@ -115,6 +115,7 @@ def test_dp_nfe_and_compare(server, tmp_path):
     r = run_cli(["--env", "Relocate", "--server", server.http, "--model", "relocate_dp", "--episodes", "1",
                  "--max-steps", "17", "--out", str(out), "--no-progress"])
     assert r.returncode == 0, r.stderr[-3000:]
+    assert f"plot (timeline): {out / 'latency_timeline.png'}" in r.stdout and f"plot (cdf): {out / 'latency_cdf.png'}" in r.stdout
     rep = load(out)
     assert rep["policy_kind"] == "dp"
     tl = rep["runs"][0]["timeline"]
