@@ -10,7 +10,7 @@ from rnrdp.config import PolicyConfig
 from rnrdp.normalizer import DEFAULT_MIN_RANGE, MinMaxNormalizer
 from rnrdp.policy import build_model
 
-SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "relocate-rnrdp.pt"
+SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "stackcube-rnrdp.pt"  # trained before the floor
 
 
 def _old_scale_offset(low, high):
@@ -153,8 +153,7 @@ def test_shipped_pre_floor_checkpoint_loads_without_a_floor():
     raw = torch.load(SHIPPED, weights_only=True)
     ck = load_checkpoint(SHIPPED)
     for key, n in [("obs_normalizer", ck.obs_normalizer), ("action_normalizer", ck.action_normalizer)]:
-        if "min_range" in raw[key]:
-            pytest.skip("the shipped checkpoint was retrained with a floor")
+        assert "min_range" not in raw[key]
         assert n.min_range is None
         scale, offset = _old_scale_offset(raw[key]["low"], raw[key]["high"])
         assert torch.equal(n.scale, scale) and torch.equal(n.offset, offset)
