@@ -48,7 +48,8 @@ def test_adroit_recipe_is_recorded(name):
     assert prov["iterations"] == 4000 and prov["train_config"]["batch_size"] == 64
     assert ck.obs_normalizer.min_range == pytest.approx(0.02)
     if c.kind == "rnrdp":
-        assert c.buffer_size == 56
+        # f = 32 for Relocate (54% against f = 56's 21% at this budget), 56 for Door
+        assert c.buffer_size == (32 if name.startswith("relocate") else 56)
         bu = prov["buffer_use"]
         # sample prediction: the action follows the observations far more than the buffer
         assert bu["obs_change"] > 5 * bu["buffer_change"] > 0
