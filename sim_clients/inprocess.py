@@ -95,7 +95,9 @@ def evaluate_checkpoint(
     if sampler is not None:
         if ck.config.kind != "dp":
             raise ValueError(f"{ckpt} is an RNR-DP checkpoint: a sampler ({sampler!r}) applies to DP only")
-        kwargs.update(_sampler_kwargs(sampler))
+        from rnrdp_server.config import parse_sampler  # the server's own sampler names
+
+        kwargs.update(parse_sampler(sampler).policy_kwargs())
     if init is not None:
         if ck.config.kind != "rnrdp":
             raise ValueError(f"{ckpt} is a DP checkpoint: --init applies to RNR-DP only")
@@ -127,14 +129,6 @@ def evaluate_checkpoint(
             bar.close()
     return EvalResult(name, spec.env_id, episodes, successes, returns, firsts,
                       float(policy.nfe_per_action()), time.perf_counter() - t0)
-
-
-def _sampler_kwargs(sampler: str) -> dict[str, Any]:
-    if sampler == "ddpm":
-        return {"sampler": "ddpm"}
-    if sampler.startswith("ddim") and sampler[4:].isdigit():
-        return {"sampler": "ddim", "num_inference_steps": int(sampler[4:])}
-    raise ValueError(f"unknown sampler {sampler!r}: ddpm or ddimN (e.g. ddim8)")
 
 
 def _run_group(policy, spec, make_env, seeds: Sequence[int], torch) -> list[tuple[bool, float, int | None]]:
