@@ -226,6 +226,9 @@ TRAIN_SIZES: dict[str, TrainSize] = {
 }
 
 
+LOSS_WEIGHTS = ("uniform", "min-snr")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings (paper Table 9 and REFERENCE.md), validated like PolicyConfig."""
@@ -241,6 +244,11 @@ class TrainConfig:
     schedule: str = "mixture"  # mixture | linear | random (RNR-DP per-slot levels)
     p_linear: float = 0.4
     levels_per: str = "sample"  # sample (paper Algorithm 2) | batch (authors' release)
+    # Per-element loss weight by noise level: "uniform" (the paper's plain MSE) or "min-snr"
+    # (Hang et al. 2023: the weight that makes the loss equal to an x0 loss weighted by
+    # min(SNR, snr_gamma)), which stops the nearly-pure-noise slots from dominating the loss.
+    loss_weight: str = "uniform"
+    snr_gamma: float = 5.0
     seed: int = 0
     ckpt_every: int = 1000
     log_every: int = 10
@@ -272,6 +280,10 @@ class TrainConfig:
             problems.append(f"levels_per={self.levels_per!r} (expected sample|batch)")
         if self.warmup_steps < 0:
             problems.append(f"warmup_steps={self.warmup_steps}")
+        if self.loss_weight not in LOSS_WEIGHTS:
+            problems.append(f"loss_weight={self.loss_weight!r} (expected {'|'.join(LOSS_WEIGHTS)})")
+        if not (math.isfinite(self.snr_gamma) and self.snr_gamma > 0):
+            problems.append(f"snr_gamma={self.snr_gamma} (expected > 0)")
         m = self.norm_min_range
         if m is not None and not (isinstance(m, (int, float)) and math.isfinite(m) and m > 0):
             problems.append(f"norm_min_range={m!r} (expected a number > 0, or None for no floor)")

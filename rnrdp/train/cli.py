@@ -130,6 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--levels-per", choices=["sample", "batch"], default="sample",
         help="mixture levels drawn per sample (paper Algorithm 2) or one vector per batch (the authors' release)",
     )
+    t.add_argument(
+        "--loss-weight", choices=["uniform", "min-snr"], default="uniform",
+        help="per-slot loss weight by noise level: uniform MSE (the paper's) or min-SNR-gamma, which keeps\n"
+        "the nearly-pure-noise slots from dominating and weights the slots about to run",
+    )
+    t.add_argument("--snr-gamma", type=float, default=5.0, help="min-snr: the SNR cap gamma")
     t.add_argument("--seed", type=int, default=0, help="seed of the init, the index stream and the noise")
     t.add_argument(
         "--ckpt-every", type=int, default=1000, metavar="N",
@@ -251,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             schedule=args.schedule,
             p_linear=args.p_linear,
             levels_per=args.levels_per,
+            loss_weight=args.loss_weight,
+            snr_gamma=args.snr_gamma,
             seed=args.seed,
             ckpt_every=args.ckpt_every,
             norm_min_range=args.norm_min_range or None,

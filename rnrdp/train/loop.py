@@ -173,7 +173,27 @@ def diffusion_loss(
     with torch.autocast(actions.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
         pred = model(noisy, levels, obs.flatten(1))
     target = noise if cfg.prediction_type == "epsilon" else actions
-    return F.mse_loss(pred.float(), target)
+    if tcfg.loss_weight == "uniform":
+        return F.mse_loss(pred.float(), target)
+    w = min_snr_weights(schedule, levels, cfg.prediction_type, tcfg.snr_gamma)
+    return ((pred.float() - target) ** 2 * w.unsqueeze(-1)).mean()
+
+
+def min_snr_weights(schedule, levels: Tensor, prediction_type: str, gamma: float) -> Tensor:
+    """Min-SNR-gamma weights, shaped like ``levels`` ``(B, L)``.
+
+    An x0 error at level t counts ``min(SNR_t, gamma)``; expressed on the predicted quantity
+    that is ``min(SNR, gamma)`` for sample prediction and ``min(SNR, gamma) / SNR`` for epsilon
+    (eps error = x0 error * SNR).  Normalised so that the mean weight over levels is 1, which
+    keeps the loss on the uniform loss's scale (the learning rate keeps its meaning).
+    """
+    ab = schedule.alphas_cumprod
+    snr = ab / (1 - ab)
+    w = snr.clamp(max=gamma)
+    if prediction_type == "epsilon":
+        w = w / snr
+    w = w / w.mean()
+    return w.to(levels.device)[levels]
 
 
 def file_digest(path: str | Path | None) -> str | None:
@@ -204,6 +224,7 @@ def resume_path(out: Path) -> Path:
 RESUME_FIXED = (
     "batch_size", "lr", "betas", "weight_decay", "warmup_steps", "ema_power", "ema_max_decay",
     "schedule", "p_linear", "levels_per", "seed", "norm_min_range", "holdout_episodes",
+    "loss_weight", "snr_gamma",
 )
 # rnrdp-train's flag for a setting, where it has one (for the hint of a refused resume).
 SETTING_FLAGS = {
@@ -212,7 +233,7 @@ SETTING_FLAGS = {
     "prediction_type": "--prediction-type", "step_embed_dim": "--step-embed-dim", "down_dims": "--down-dims",
     "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup-steps", "schedule": "--schedule",
     "p_linear": "--p-linear", "levels_per": "--levels-per", "seed": "--seed", "norm_min_range": "--norm-min-range",
-    "holdout_episodes": "--holdout-episodes",
+    "holdout_episodes": "--holdout-episodes", "loss_weight": "--loss-weight", "snr_gamma": "--snr-gamma",
 }
 
 
@@ -256,6 +277,7 @@ def load_resume(rpath: Path, cfg: PolicyConfig, tcfg: TrainConfig) -> dict[str, 
         raise TrainError(f"--resume: {rpath} is not an rnrdp-train state ({type(e).__name__}: {e})") from None
     if "train_config" in st:
         saved_t = {k: v for k, v in json.loads(st["train_config"]).items() if k in RESUME_FIXED}
+        saved_t.setdefault("loss_weight", "uniform")  # states from before the option trained uniform
     else:  # files from before the full settings were saved
         saved_t = {"norm_min_range": st.get("norm_min_range"), "holdout_episodes": int(st.get("holdout_episodes", 0))}
     now_t = json.loads(json.dumps(asdict(tcfg)))

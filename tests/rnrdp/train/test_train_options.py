@@ -270,3 +270,58 @@ def test_dp_training_notes_the_skip(tmp_path):
     out, summary = _train(tmp_path, kind="dp", precision="fp32", diag_windows=16, log=lines.append)
     assert load_checkpoint(out).provenance["buffer_use"] == {"skipped": "Diffusion Policy has no relay buffer"}
     assert "buffer use: skipped (Diffusion Policy has no relay buffer)" in lines
+
+
+# -- --loss-weight ------------------------------------------------------------------------
+
+def test_min_snr_weights_cap_the_clean_slots_and_fade_the_noisy_ones():
+    from rnrdp.schedule import make_schedule
+    from rnrdp.train.loop import min_snr_weights
+
+    s = make_schedule(32)
+    levels = torch.arange(32).expand(2, 32)
+    w = min_snr_weights(s, levels, "sample", 5.0)
+    assert w.shape == (2, 32)
+    assert torch.allclose(w.mean(), torch.tensor(1.0), atol=1e-5)  # normalised to the uniform scale
+    snr = s.alphas_cumprod / (1 - s.alphas_cumprod)
+    capped = snr >= 5.0
+    assert capped[0] and not capped[-1]
+    assert torch.allclose(w[0, capped], w[0, 0].expand(int(capped.sum())))  # every capped level weighs the same
+    assert w[0, -1] < 1e-3 * w[0, 0]  # the tail slot, nearly pure noise, barely counts
+    assert (w[0, 1:] <= w[0, :-1] + 1e-6).all()
+    # epsilon: x0-equivalent weighting, so it rises towards the noisy end instead
+    we = min_snr_weights(s, levels, "epsilon", 5.0)
+    assert we[0, -1] > we[0, 0] and torch.allclose(we.mean(), torch.tensor(1.0), atol=1e-5)
+
+
+def test_min_snr_loss_is_the_weighted_mse_and_trains(tmp_path):
+    from rnrdp.policy import build_model
+    from rnrdp.schedule import make_schedule
+    from rnrdp.train.loop import min_snr_weights
+
+    cfg = PolicyConfig(kind="rnrdp", obs_dim=3, action_dim=3, prediction_type="sample", **TINY)
+    model = build_model(cfg)
+    obs, act = torch.randn(4, 2, 3), torch.rand(4, 6, 3) * 2 - 1
+    args = (model, cfg)
+    uni = diffusion_loss(*args, TrainConfig(), make_schedule(6), obs, act, torch.Generator().manual_seed(1))
+    msnr = diffusion_loss(*args, TrainConfig(loss_weight="min-snr"), make_schedule(6), obs, act,
+                          torch.Generator().manual_seed(1))
+    assert not torch.isclose(uni, msnr)
+    # the same levels and noise by hand: the weighted mean of the squared errors
+    gen = torch.Generator().manual_seed(1)
+    from rnrdp.schedule import add_noise
+    from rnrdp.train.levels import rnrdp_levels
+
+    tc = TrainConfig()
+    levels = rnrdp_levels(4, 6, tc.schedule, tc.p_linear, tc.levels_per, gen)
+    noise = torch.randn(act.shape, generator=gen)
+    with torch.no_grad():
+        pred = model(add_noise(make_schedule(6), act, noise, levels), levels, obs.flatten(1))
+    w = min_snr_weights(make_schedule(6), levels, "sample", 5.0)
+    assert torch.isclose(msnr, ((pred - act) ** 2 * w[..., None]).mean(), rtol=1e-5)
+    with pytest.raises(ConfigError, match="loss_weight"):
+        TrainConfig(loss_weight="snr")
+    with pytest.raises(ConfigError, match="snr_gamma"):
+        TrainConfig(snr_gamma=0.0)
+    out, summary = _train(tmp_path, loss_weight="min-snr", iters=3)
+    assert load_checkpoint(out).provenance["train_config"]["loss_weight"] == "min-snr"
