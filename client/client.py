@@ -61,6 +61,8 @@ from rnrdp_client.errors import (
 )
 from rnrdp_client.http11 import ConnectionClosed, Http11Connection, Response
 from rnrdp_client.protocol import DEFAULT_PREFIX, key_create, key_healthz, key_models, key_session, valid_id
+from rnrdp_client.replicas import key_offer, key_replica_create, key_replica_session, merge_models, pick_replica
+from rnrdp_client.resilience import Attempts
 
 __all__ = ["PolicyClient", "list_models", "connect", "check_server"]
 
@@ -252,8 +254,16 @@ class HttpTransport:
         return resp.status, resp.body, resp.header("content-type")
 
     # API
-    def models(self) -> list[dict]:
-        return self.request("GET", "/models")["models"]
+    replica: str | None = None  # HTTP: a proxy routes by the session id, the client need not know
+
+    def place(self, model: str) -> str | None:
+        return None
+
+    def offers(self, model: str) -> list[dict]:
+        return []
+
+    def models(self, gather: bool = False) -> list[dict]:
+        return merge_models([self.request("GET", "/models")])
 
     def health(self) -> dict:
         return self.request("GET", "/healthz")
@@ -340,11 +350,12 @@ class ZenohTransport:
         except Exception as e:  # noqa: BLE001 - zenoh raises its own error type
             raise ServerUnavailable(self.url, f"cannot open a Zenoh session: {e}") from None
         self._queriers: dict[str, Any] = {}
+        self.replica: str | None = None  # the replica of this transport's session, once placed
         # Zenoh's default consolidation holds replies until the query is finalised; we take
         # the first reply, so let it through as soon as it arrives.
         self._no_consolidation = zenoh.ConsolidationMode.NONE
 
-    def _first_reply(self, replies, key: str) -> Any:
+    def _first_reply(self, replies, key: str, t0: float | None = None) -> Any:
         for r in replies:
             ok = r.ok
             if ok is not None:
@@ -362,10 +373,17 @@ class ZenohTransport:
             if isinstance(e, dict):
                 raise from_reply(int(e.get("status", 500)), e.get("code"), str(e.get("message", "")), self.url)
             raise ServerUnavailable(self.url, f"{key}: {data[:200].decode('utf-8', 'replace') or 'query failed'}")
-        raise ServerUnavailable(self.url, f"no queryable answered {key!r} within {self.timeout_s:g} s")
+        waited = time.perf_counter() - t0 if t0 is not None else self.timeout_s
+        if waited < 0.9 * self.timeout_s:  # the query ended early: nothing serves the key (say so, not "within 10 s")
+            raise ServerUnavailable(
+                self.url, f"no rnrdp server answered {key!r}: the query ended after {waited:.2f} s with no reply, "
+                "so nothing on this Zenoh network serves that key now"
+            )
+        raise ServerUnavailable(self.url, f"no reply to {key!r} within {self.timeout_s:g} s")
 
     def query(self, key: str, msg: Any = None, cache: bool = False) -> Any:
         payload = wire.encode(msg) if msg is not None else None
+        t0 = time.perf_counter()
         try:
             if cache:
                 q = self._queriers.get(key)
@@ -381,9 +399,9 @@ class ZenohTransport:
         except Exception as e:  # noqa: BLE001
             raise ServerUnavailable(self.url, f"{key}: {e}") from None
         if self.wait == "block":
-            return self._first_reply(replies, key)
+            return self._first_reply(replies, key, t0)
         with _Poll(self.wait, self.timeout_s + 1.0) as poll:  # the query's own timeout ends a "spin" wait
-            return self._first_reply(_polled_replies(replies, self._zenoh.ZError, poll.seconds), key)
+            return self._first_reply(_polled_replies(replies, self._zenoh.ZError, poll.seconds), key, t0)
 
     def _close_queriers(self) -> None:
         for q in self._queriers.values():
@@ -394,45 +412,85 @@ class ZenohTransport:
         self._queriers.clear()
 
     # API
-    def models(self) -> list[dict]:
-        """Every answering server's models (waits for the routes to settle)."""
-        z = self._zenoh
+    GATHER_SETTLE_S = 0.3  # gather=True: a replica set unchanged this long after the first answer is complete
+
+    def _all_replies(self, key: str, timeout_s: float) -> list[dict]:
+        """The decoded ok replies of every queryable that answers ``key``."""
+        out = []
+        for r in self.session.get(key, timeout=timeout_s, consolidation=self._no_consolidation):
+            if r.ok is not None:
+                try:
+                    body = wire.decode(r.ok.payload.to_bytes())
+                except wire.WireError:
+                    continue
+                if isinstance(body, dict):
+                    out.append(body)
+        return out
+
+    def models(self, gather: bool = False) -> list[dict]:
+        """The models of every answering server; waits (up to the timeout) until one answers.
+        With ``gather`` it then keeps asking until no new replica has answered for
+        ``GATHER_SETTLE_S``, so replicas whose routes are still being discovered are included."""
         key = key_models(self.prefix)
         deadline = time.monotonic() + self.timeout_s
         delay = 0.02
+        replies: dict[Any, dict] = {}
+        t_new = 0.0
         while True:
-            out: list[dict] = []
-            replies = self.session.get(key, timeout=min(self.timeout_s, 2.0), consolidation=z.ConsolidationMode.NONE)
-            for r in replies:
-                if r.ok is not None:
-                    try:
-                        out.extend(wire.decode(r.ok.payload.to_bytes()).get("models", []))
-                    except (wire.WireError, AttributeError):
-                        pass
-            if out:
-                return out
-            if time.monotonic() + delay > deadline:
+            for body in self._all_replies(key, min(self.timeout_s, 2.0)):
+                rid = body.get("replica_id", id(body))
+                if rid not in replies:
+                    replies[rid] = body
+                    t_new = time.monotonic()
+            now = time.monotonic()
+            if replies:
+                if not gather or now - t_new >= self.GATHER_SETTLE_S or now + delay > deadline:
+                    return merge_models(list(replies.values()))
+            elif now + delay > deadline:
                 raise ServerUnavailable(self.url, f"no rnrdp server answered {key!r} within {self.timeout_s:g} s")
             time.sleep(delay)
-            delay = min(delay * 2, 0.5)
+            delay = min(delay * 2, 0.1 if replies else 0.5)
+
+    # replicas (rnrdp_client.replicas): a session is placed once, then addressed to its replica
+    def offers(self, model: str) -> list[dict]:
+        """Every replica's offer for a new session of ``model`` (its load)."""
+        try:
+            return self._all_replies(key_offer(model, self.prefix), min(self.timeout_s, 2.0))
+        except Exception as e:  # noqa: BLE001 - zenoh raises its own error type
+            raise ServerUnavailable(self.url, f"{key_offer(model, self.prefix)}: {e}") from None
+
+    def place(self, model: str) -> str | None:
+        """The replica this session lives on, chosen now if not yet (fewest sessions);
+        ``None`` when no replica answers offers (a server older than replicas: the
+        unaddressed keys are used)."""
+        if self.replica is None:
+            best = pick_replica(self.offers(model))
+            self.replica = best["replica_id"] if best is not None else None
+        return self.replica
+
+    def _skey(self, model: str, sid: str, op: str) -> str:
+        if self.replica is not None:
+            return key_replica_session(model, self.replica, sid, op, self.prefix)
+        return key_session(model, sid, op, self.prefix)
 
     def health(self) -> dict:
         return self.query(key_healthz(self.prefix))
 
     def act(self, model: str, sid: str, msg: dict) -> dict:
-        return self.query(key_session(model, sid, "act", self.prefix), msg, cache=True)
+        return self.query(self._skey(model, sid, "act"), msg, cache=True)
 
     def create(self, model: str, msg: dict) -> dict:
-        return self.query(key_create(model, self.prefix), msg)
+        rid = self.place(model)
+        return self.query(key_replica_create(model, rid, self.prefix) if rid else key_create(model, self.prefix), msg)
 
     def reset(self, model: str, sid: str, msg: dict) -> dict:
-        return self.query(key_session(model, sid, "reset", self.prefix), msg)
+        return self.query(self._skey(model, sid, "reset"), msg)
 
     def get(self, model: str, sid: str) -> dict:
-        return self.query(key_session(model, sid, "get", self.prefix))
+        return self.query(self._skey(model, sid, "get"))
 
     def delete(self, model: str, sid: str) -> dict:
-        return self.query(key_session(model, sid, "delete", self.prefix))
+        return self.query(self._skey(model, sid, "delete"))
 
     def close(self) -> None:
         self._close_queriers()
@@ -486,10 +544,12 @@ def list_models(
     zenoh_config: str | None = None,
     zenoh_multicast: bool | None = None,
 ) -> list[dict]:
-    """Every model the server (or, over Zenoh, every answering server) serves."""
+    """Every model the server serves; over Zenoh, of every replica, waiting (at most
+    ``timeout_s``) for replicas still being discovered.  One entry per model name, with
+    ``replicas``: the ids of the replicas that serve it."""
     t = connect(server, timeout_s, **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast))
     try:
-        return t.models()
+        return t.models(gather=True)
     finally:
         t.close()
 
@@ -516,10 +576,23 @@ class PolicyClient:
 
     ``metadata`` is the model's ``/models`` entry, fetched when the client is made.
     ``last_timing`` after every act: ``rtt_ms`` (client round trip), ``queue_ms`` and
-    ``compute_ms`` (server), ``server_ms``, ``nfe``, ``step``, ``batch``.
+    ``compute_ms`` (server), ``server_ms``, ``nfe``, ``step``, ``batch``, ``replica_id``.
     ``wait`` is ``"auto"`` (poll, then sleep), ``"spin"`` or ``"block"`` (see the module docstring).
-    With ``auto_recover=True`` a lost session (evicted, or the server restarted) is
+
+    Sessions and replicas: without ``session_id`` the server names the session when it is
+    created (``<replica id>.<hex>``, see :mod:`rnrdp_client.replicas`), so ``session_id``
+    is ``None`` until the first :meth:`create` or :meth:`act`.  Over Zenoh the session is
+    created on the replica with the fewest sessions and every later request goes to that
+    replica alone (``replica_id``).
+
+    Faults: with ``auto_recover=True`` a lost session (evicted, or the server restarted) is
     created again and re-laddered on the current observation; ``recoveries`` counts it.
+    ``retry_s`` (default 30 with ``auto_recover``, else 0) retries a ``ServerUnavailable``
+    with backoff for up to that many seconds; a session the outage lost (the server
+    restarted, or its Zenoh replica is gone) is then re-created and re-laddered, and
+    ``outages`` records each outage a call rode out (seconds lost, attempts, whether the
+    session was re-created).  After ``retry_s`` the ``ServerUnavailable`` says how long
+    it tried.
     """
 
     def __init__(
@@ -531,6 +604,7 @@ class PolicyClient:
         timeout_s: float = 10.0,
         auto_recover: bool = False,
         *,
+        retry_s: float | None = None,
         wait: str = "auto",
         delete_on_close: bool = True,
         zenoh_mode: str | None = None,
@@ -542,13 +616,19 @@ class PolicyClient:
             raise ValueError(f"session_id {session_id!r} must match [A-Za-z0-9_.-]{{1,128}}")
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
             raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+        if retry_s is not None and not retry_s >= 0:
+            raise ValueError(f"retry_s must be >= 0, got {retry_s!r}")
         self.server = server
         self.seed = int(seed)
         self.timeout_s = timeout_s
         self.auto_recover = auto_recover
+        self.retry_s = float(retry_s) if retry_s is not None else (30.0 if auto_recover else 0.0)
         self.delete_on_close = delete_on_close
-        self.session_id = session_id or uuid.uuid4().hex
+        self.session_id: str | None = session_id
+        self._own_id = session_id is not None  # kept across re-creations; a server-named one is not
+        self._stale_id = False  # the server-named id of a lost session: the next create names a new one
         self.recoveries = 0
+        self.outages: list[dict] = []
         self.last_timing: dict[str, Any] = {}
         self._lock = threading.RLock()
         self._live = False  # the server is known to hold this session
@@ -556,7 +636,7 @@ class PolicyClient:
         self.wait = _check_wait(wait)
         self._t = connect(server, timeout_s, wait, **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast))
         try:
-            models = self._t.models()
+            models = self._retrying("models", self._t.models)
             self.metadata: dict = self._pick(models, model)
         except BaseException:
             self._t.close()
@@ -575,11 +655,69 @@ class PolicyClient:
                 return m
         raise ModelNotFound(404, "unknown_model", f"model {model!r} is not served; served: {names}")
 
+    @property
+    def replica_id(self) -> str | None:
+        """The replica holding the session: chosen by the client over Zenoh, named by the
+        last reply over HTTP."""
+        return self._t.replica or self._replica_seen
+
+    _replica_seen: str | None = None
+
     def _check_open(self) -> None:
         if self._closed:
             raise ClientClosed(
                 f"this PolicyClient (session {self.session_id}) is closed; make a new PolicyClient to go on"
             )
+
+    # -- faults -----------------------------------------------------------------------------
+    def _retrying(self, op: str, call, *args):
+        """``call(*args)``, ServerUnavailable retried for up to ``retry_s`` (an outage the
+        call rode out goes to ``outages``)."""
+        tries = Attempts(self.retry_s, op)
+        while True:
+            tries.begin()
+            try:
+                out = call(*args)
+            except ServerUnavailable as e:
+                tries.failed(e)
+                continue
+            self._note_outage(tries)
+            return out
+
+    def _note_outage(self, tries: Attempts) -> None:
+        o = tries.outage()
+        if o is not None:
+            self.outages.append(o)
+
+    def _forget_session(self) -> None:
+        """The server no longer holds the session: the next request places and creates it
+        again (a server-named id is named anew then; until then it names the lost one)."""
+        self._live = False
+        self._t.replica = None
+        self._stale_id = not self._own_id
+
+    def _replica_gone(self) -> list | None:
+        """Over Zenoh, after a failed request: the replicas that answer offers now, if the
+        session's replica is not among them (it stopped or was restarted: the session is
+        lost); ``None`` if it may still be there, or nobody answers."""
+        rid = self._t.replica
+        if rid is None:
+            return None
+        try:
+            alive = sorted({str(o.get("replica_id")) for o in self._t.offers(self.model)})
+        except ServerUnavailable:
+            return None
+        return alive if alive and rid not in alive else None
+
+    def _lost_with_replica(self, alive: list) -> SessionLost:
+        rid, sid = self._t.replica, self.session_id
+        self._forget_session()
+        return SessionLost(
+            404, "unknown_session",
+            f"replica {rid!r}, which held session {sid!r}, no longer answers (replicas now: {', '.join(alive)}); "
+            "create the session again (auto_recover=True or retry_s > 0 does it)",
+            self.server,
+        )
 
     # -- session ops ------------------------------------------------------------------------
     def create(self, first_obs: Any = None) -> dict:
@@ -587,17 +725,25 @@ class PolicyClient:
         the first :meth:`act` costs one NFE.  An existing session of this id is reset."""
         with self._lock:
             self._check_open()
-            msg: dict[str, Any] = {"session_id": self.session_id, "model": self.model, "seed": self.seed}
-            if first_obs is not None:
-                msg["obs"] = _obs_payload(first_obs)
-            try:
-                info = self._t.create(self.model, msg)
-            except BadRequest as e:
-                if e.code != "session_conflict":
-                    raise
-                info = self._t.reset(self.model, self.session_id, self._reset_msg(first_obs, self.seed))
-            self._live = True
-            return info
+            return self._retrying("create", self._create, first_obs)
+
+    def _create(self, first_obs: Any = None) -> dict:
+        msg: dict[str, Any] = {"model": self.model, "seed": self.seed}
+        if self.session_id is not None and not self._stale_id:
+            msg["session_id"] = self.session_id
+        if first_obs is not None:
+            msg["obs"] = _obs_payload(first_obs)
+        try:
+            info = self._t.create(self.model, msg)
+        except BadRequest as e:
+            if e.code != "session_conflict" or "session_id" not in msg:
+                raise
+            info = self._t.reset(self.model, self.session_id, self._reset_msg(first_obs, self.seed))
+        self.session_id = info.get("session_id", self.session_id)
+        self._stale_id = False
+        self._replica_seen = info.get("replica_id", self._replica_seen)
+        self._live = True
+        return info
 
     @staticmethod
     def _reset_msg(obs: Any, seed: int | None) -> dict:
@@ -617,20 +763,39 @@ class PolicyClient:
             payload = _obs_payload(obs)
             t0 = time.perf_counter()
             recovered, extra_nfe = False, 0
-            try:
-                reply = self._act(payload)
-            except SessionLost:
-                if not self.auto_recover:
-                    self._live = False
-                    raise
+            tries = Attempts(self.retry_s, "act")
+            while True:
+                tries.begin()
+                try:
+                    reply = self._act(payload)
+                    break
+                except SessionLost:
+                    # lost while the server was away (it restarted), or evicted / restarted unseen
+                    if not (self.auto_recover or (tries.failing and self.retry_s > 0)):
+                        self._forget_session()
+                        raise
+                except ServerUnavailable as e:
+                    gone = self._replica_gone()
+                    if not gone:
+                        tries.failed(e)  # sleeps, or raises after retry_s
+                        continue
+                    tries.note(e)
+                    if not (self.auto_recover or self.retry_s > 0):
+                        raise self._lost_with_replica(gone) from None
                 self.recoveries += 1
-                self._live = False
-                info = self.create(first_obs=obs)
-                extra_nfe = int(info.get("nfe", 0))
-                reply = self._act(payload)
+                tries.recreated = True
+                self._forget_session()
+                try:
+                    info = self._create(first_obs=obs)
+                except ServerUnavailable as e:
+                    tries.failed(e)
+                    continue
+                extra_nfe += int(info.get("nfe", 0))
                 recovered = True
+            self._note_outage(tries)
             rtt = (time.perf_counter() - t0) * 1e3
             timing = reply.get("timing") or {}
+            self._replica_seen = reply.get("replica_id", self._replica_seen)
             self.last_timing = {
                 "rtt_ms": rtt,
                 "queue_ms": timing.get("queue_ms"),
@@ -640,11 +805,14 @@ class PolicyClient:
                 "nfe": int(reply.get("nfe", 0)) + extra_nfe,
                 "step": int(reply.get("step", -1)),
                 "recovered": recovered,
+                "replica_id": self._replica_seen,
             }
             return np.array(reply["action"], dtype=np.float32)
 
     def _act(self, payload: Any) -> dict:
         msg: dict[str, Any] = {"obs": payload, "model": self.model}
+        if self.session_id is None or self._stale_id:
+            self._create()  # the server names it (and, over Zenoh, the least loaded replica holds it)
         if not self._live:
             msg["seed"] = self.seed
         else:
@@ -660,28 +828,38 @@ class PolicyClient:
             self._check_open()
             if seed is not None:
                 self.seed = int(seed)
-            if not self._live:
-                if first_obs is not None:
-                    return self.create(first_obs)
-                return None
-            try:
-                return self._t.reset(self.model, self.session_id, self._reset_msg(first_obs, seed))
-            except SessionLost:
-                self._live = False
-                if first_obs is not None:
-                    return self.create(first_obs)
-                return None
+            return self._retrying("reset", self._reset, seed, first_obs)
+
+    def _reset(self, seed: int | None, first_obs: Any) -> dict | None:
+        if not self._live:
+            if first_obs is not None:
+                return self._create(first_obs)
+            return None
+        try:
+            return self._t.reset(self.model, self.session_id, self._reset_msg(first_obs, seed))
+        except SessionLost:
+            pass
+        except ServerUnavailable:
+            if self._replica_gone() is None:
+                raise
+        # a new episode on a lost session: as good as a fresh one
+        self._forget_session()
+        if first_obs is not None:
+            return self._create(first_obs)
+        return None
 
     def info(self) -> dict:
         """The server's summary of this session (``GET /session/{id}``)."""
         with self._lock:
             self._check_open()
-            return self._t.get(self.model, self.session_id)
+            if self.session_id is None:
+                raise SessionLost(404, "unknown_session", "this client has not created its session yet (no create or act)")
+            return self._retrying("info", self._t.get, self.model, self.session_id)
 
     def health(self) -> dict:
         with self._lock:
             self._check_open()
-            return self._t.health()
+            return self._retrying("health", self._t.health)
 
     def close(self) -> None:
         """Delete the session on the server (best effort) and close the connection; the

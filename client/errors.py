@@ -62,6 +62,8 @@ class ServerError(ServerReplyError):
 
 def from_reply(status: int, code: str | None, message: str, url: str | None = None) -> ServerReplyError:
     code = code or f"http_{status}"
+    if code == "shutting_down":  # the server is going away: for the caller, as if already gone
+        return ServerUnavailable(url or "", f"[{status} {code}] {message}")  # type: ignore[return-value]
     if code in LOST_CODES:
         return SessionLost(status, code, message, url)
     if code in ("unknown_model", "model_required"):

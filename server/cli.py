@@ -37,6 +37,7 @@ import sys
 import threading
 
 from rnrdp_client.client import usable_cores
+from rnrdp_server.replica import check_replica_id, default_replica_id
 from rnrdp_server.config import (
     CkptSpec,
     ServeConfig,
@@ -76,6 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--init", choices=("ladder", "noise"), default="ladder", help="RNR-DP buffer initialisation (default ladder)")
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N (default: auto)")
+    p.add_argument(
+        "--replica-id", default=None, metavar="ID",
+        help="this server's name among replicas ([A-Za-z0-9_-], at most 64; default <host>-<pid>-<random>); "
+             "give each replica behind an HTTP proxy a fixed one",
+    )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"), help="default: info")
     p.add_argument("--debug", action="store_true", help="on an error, show the traceback instead of the one-line message")
     g = p.add_argument_group("HTTP")
@@ -304,6 +310,7 @@ def _serve(args) -> int:
         fast_path=not args.no_fast_path,
         shards=shards,
         min_shard=args.min_shard,
+        replica_id=check_replica_id(args.replica_id) if args.replica_id is not None else default_replica_id(),
     )
     if args.no_http and not args.zenoh:
         raise SpecError("nothing to serve on: --no-http without --zenoh")
@@ -347,7 +354,7 @@ def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, so
             zfront.start()
         names = ",".join(engine.runners)
         if args.no_http:
-            _ready(None, zfront, names, device)
+            _ready(None, zfront, names, device, engine.replica_id)
             stop = threading.Event()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
@@ -373,7 +380,7 @@ def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, so
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: server.request_exit())
             url_host = f"[{host}]" if family == socket.AF_INET6 else host
-            server_started = threading.Thread(target=_announce_when_started, args=(server, f"http://{url_host}:{port}", zfront, names, device), daemon=True)
+            server_started = threading.Thread(target=_announce_when_started, args=(server, f"http://{url_host}:{port}", zfront, names, device, engine.replica_id), daemon=True)
             server_started.start()
             server.run(sockets=[sock])
     finally:
@@ -411,22 +418,23 @@ def _UvicornServer(config):
     return _uvicorn_server_class()(config)
 
 
-def _announce_when_started(server, url: str, zfront, names: str, device: str) -> None:
+def _announce_when_started(server, url: str, zfront, names: str, device: str, replica: str) -> None:
     import time
 
     while not server.started:
         if server.should_exit:
             return
         time.sleep(0.01)
-    _ready(url, zfront, names, device)
+    _ready(url, zfront, names, device, replica)
 
 
-def _ready(url, zfront, names: str, device: str) -> None:
+def _ready(url, zfront, names: str, device: str, replica: str) -> None:
     parts = ["rnrdp-serve ready"]
     parts.append(f"http={url}" if url else "http=off")
     parts.append(f"zenoh={zfront.prefix}" if zfront is not None else "zenoh=off")
     parts.append(f"models={names}")
     parts.append(f"device={device}")
+    parts.append(f"replica={replica}")
     print(" ".join(parts), flush=True)
 
 

@@ -30,6 +30,7 @@ import re
 from dataclasses import dataclass
 
 from rnrdp_client.protocol import valid_name
+from rnrdp_client.replicas import valid_replica_id
 
 _SAMPLER_RE = re.compile(r"^(ddpm|ddim(\d+))$")
 
@@ -141,6 +142,7 @@ class ServeConfig:
     shards: int = 1  # CPU: a big forward is split into up to this many parallel shards
     min_shard: int = 4  # sessions per shard, at least
     inline: bool = True  # a lone session's one-NFE act runs on the transport thread that got it
+    replica_id: str = ""  # this server among replicas (rnrdp_server.replica); "" = a unique default
 
     def __post_init__(self) -> None:
         problems = []
@@ -160,6 +162,8 @@ class ServeConfig:
             problems.append(f"shards={self.shards} (>= 1)")
         if self.min_shard < 1:
             problems.append(f"min_shard={self.min_shard} (>= 1)")
+        if self.replica_id and not valid_replica_id(self.replica_id):
+            problems.append(f"replica_id={self.replica_id!r} ([A-Za-z0-9_-], at most 64 chars)")
         if self.debug_forward_delay_ms < 0:
             problems.append(f"debug_forward_delay_ms={self.debug_forward_delay_ms} (>= 0)")
         if problems:

@@ -33,6 +33,7 @@ neither batching nor the inline path changes results.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import threading
 import time
@@ -45,6 +46,7 @@ import numpy as np
 import torch
 
 from rnrdp_client.protocol import valid_id, valid_name
+from rnrdp_client.replicas import pinned_session_id, replica_of
 from rnrdp_server.config import ServeConfig
 from rnrdp_server.errors import ApiError
 from rnrdp_server.metrics import Metrics
@@ -136,6 +138,7 @@ class Session:
             "idle_s": round(time.monotonic() - self.last_used, 6),
             "state_bytes": int(st.nbytes()) if st is not None else 0,
             "obs_horizon": pol.cfg.obs_horizon,
+            "replica_id": self.runner.cfg.replica_id,
             **extra,
         }
 
@@ -194,6 +197,7 @@ class ModelRunner:
         self.metrics = metrics
         self.obs_dim = int(model.policy.cfg.obs_dim)
         self._meta = model.metadata()
+        self._meta["replica_id"] = cfg.replica_id
         self._cond = threading.Condition(threading.Lock())
         self._pending: collections.deque[Job] = collections.deque()
         self._recent: dict[str, Session] = {}  # sessions answered lately and not back yet
@@ -578,6 +582,7 @@ class ModelRunner:
             return
         t = time.perf_counter()
         now_mono = time.monotonic()
+        rid = self.cfg.replica_id
         replies = []
         for i, j in enumerate(jobs):
             s = j.session
@@ -587,6 +592,7 @@ class ModelRunner:
             body = {
                 "session_id": s.id,
                 "model": self.name,
+                "replica_id": rid,
                 "action": actions[i],
                 "step": step,
                 "nfe": j.nfe,
@@ -649,7 +655,13 @@ class Engine:
     def __init__(self, models: list[ServedModel], cfg: ServeConfig | None = None, metrics: Metrics | None = None):
         if not models:
             raise ValueError("at least one model must be served")
-        self.cfg = cfg or ServeConfig()
+        cfg = cfg or ServeConfig()
+        if not cfg.replica_id:
+            from rnrdp_server.replica import default_replica_id
+
+            cfg = dataclasses.replace(cfg, replica_id=default_replica_id())
+        self.cfg = cfg
+        self.replica_id = cfg.replica_id
         self.metrics = metrics or Metrics()
         self.runners: dict[str, ModelRunner] = {}
         for m in models:
@@ -713,7 +725,13 @@ class Engine:
                 f"session {sid!r} (model {model}) was evicted after being idle more than {self.cfg.session_ttl_s:g} s; "
                 "create it again",
             )
-        raise ApiError("unknown_session", f"no session {sid!r} on this server (never created, deleted, or the server restarted)")
+        owner = replica_of(sid)
+        where = ""
+        if owner not in (None, self.replica_id):  # a proxy sent it to the wrong replica (deploy/README.md)
+            where = f"; its id names replica {owner!r}, this is {self.replica_id!r}: route /session/{owner}.* there"
+        raise ApiError(
+            "unknown_session", f"no session {sid!r} on this server (never created, deleted, or the server restarted){where}"
+        )
 
     def _check_id(self, sid: Any) -> str:
         if not valid_id(sid):
@@ -766,7 +784,7 @@ class Engine:
 
     def create(self, msg: Any, done: Done) -> None:
         req = parse_create(msg)
-        sid = self._check_id(req.session_id) if req.session_id is not None else uuid.uuid4().hex
+        sid = self._check_id(req.session_id) if req.session_id is not None else pinned_session_id(self.replica_id)
         with self._lock:
             if sid in self._sessions:
                 raise ApiError("session_conflict", f"session {sid!r} already exists; reset it or pick another id")
@@ -814,10 +832,10 @@ class Engine:
             if s.busy:
                 raise ApiError("session_busy", f"session {sid!r} has a request in flight; delete it after the reply")
             self._drop(s)
-        return {"session_id": sid, "model": s.runner.name, "deleted": True, "step": s.step}
+        return {"session_id": sid, "model": s.runner.name, "deleted": True, "step": s.step, "replica_id": self.replica_id}
 
     def models(self) -> dict:
-        return {"models": [r.metadata for r in self.runners.values()], "default": self.default_model}
+        return {"models": [r.metadata for r in self.runners.values()], "default": self.default_model, "replica_id": self.replica_id}
 
     def model(self, name: str) -> dict:
         if not valid_name(name):
@@ -831,6 +849,7 @@ class Engine:
         return {
             "status": "ok" if self._running else "stopping",
             "instance": self.instance,
+            "replica_id": self.replica_id,
             "uptime_s": round(time.time() - self.started_at, 3),
             "models": list(self.runners),
             "sessions": n,

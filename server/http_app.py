@@ -32,6 +32,7 @@ from rnrdp_client.protocol import ERROR_CODES, ID_PATTERN, JSON_TYPES, MSGPACK_T
 from rnrdp_server import schemas
 from rnrdp_server.engine import Engine
 from rnrdp_server.errors import ApiError
+from rnrdp_server.replica import ReplicaHeader
 
 log = logging.getLogger("rnrdp_server.http")
 
@@ -481,4 +482,4 @@ def build_app(engine: Engine) -> Any:
         return doc
 
     app.openapi = openapi  # type: ignore[method-assign]
-    return ActFastPath(app, api) if engine.cfg.fast_path else app
+    return ReplicaHeader(ActFastPath(app, api) if engine.cfg.fast_path else app, engine.replica_id)

@@ -85,6 +85,7 @@ class ActReply(BaseModel):
     step: int = Field(description="Index of this action in the session's episode (0 for the first act)")
     nfe: int = Field(description="Network evaluations this request cost (RNR-DP: f first, then 1)")
     timing: Timing
+    replica_id: str = Field(description="The replica that holds the session / sent this reply (rnrdp-serve --replica-id)")
 
 
 class SessionSummary(BaseModel):
@@ -99,6 +100,7 @@ class SessionSummary(BaseModel):
     idle_s: float
     state_bytes: int
     obs_horizon: int
+    replica_id: str = Field(description="The replica that holds the session / sent this reply (rnrdp-serve --replica-id)")
     warmup_left: Optional[int] = None
     queue_left: Optional[int] = None
     denoise_step: Optional[int] = None
@@ -111,6 +113,7 @@ class DeleteReply(BaseModel):
     model: str
     deleted: bool
     step: int
+    replica_id: str = Field(description="The replica that holds the session / sent this reply (rnrdp-serve --replica-id)")
 
 
 class ModelInfo(BaseModel):
@@ -137,16 +140,19 @@ class ModelInfo(BaseModel):
     device: str
     compiled: bool = Field(False, description="forwards run through the network's frozen TorchScript graph")
     checkpoint: Optional[str] = None
+    replica_id: Optional[str] = Field(None, description="The replica that serves it")
 
 
 class ModelList(BaseModel):
     models: list[ModelInfo]
     default: Optional[str] = Field(None, description="The model used when a request names none (only with one model)")
+    replica_id: str = Field(description="The replica that holds the session / sent this reply (rnrdp-serve --replica-id)")
 
 
 class Health(BaseModel):
     status: Literal["ok", "stopping"]
     instance: str
+    replica_id: str = Field(description="The replica that holds the session / sent this reply (rnrdp-serve --replica-id)")
     uptime_s: float
     models: list[str]
     sessions: int
@@ -163,6 +169,7 @@ class ErrorInfo(BaseModel):
 
 class ErrorResponse(BaseModel):
     error: ErrorInfo
+    replica_id: Optional[str] = Field(None, description="Zenoh: the replica that refused (HTTP names it in X-Rnrdp-Replica)")
 
 
 COMPONENTS = [

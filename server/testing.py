@@ -83,6 +83,7 @@ class ServerProcess:
         self.env = env
         self.proc: subprocess.Popen | None = None
         self.http: str | None = None
+        self.replica: str | None = None
         self.ready_line: str | None = None
         self._log = tempfile.NamedTemporaryFile(prefix="rnrdp-serve-", suffix=".log", delete=False)
         self.log_path = self._log.name
@@ -120,6 +121,8 @@ class ServerProcess:
             if tok.startswith("http="):
                 v = tok[5:]
                 self.http = None if v == "off" else v
+            elif tok.startswith("replica="):
+                self.replica = tok[8:]
         return self
 
     def log_tail(self, n: int = 4000) -> str:

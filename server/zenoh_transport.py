@@ -24,6 +24,7 @@ from rnrdp_client import wire
 from rnrdp_client.protocol import DEFAULT_PREFIX, error_body
 from rnrdp_server.engine import Engine
 from rnrdp_server.errors import ApiError
+from rnrdp_server.replica import declare_zenoh
 
 log = logging.getLogger("rnrdp_server.zenoh")
 
@@ -75,7 +76,8 @@ class ZenohFrontend:
                 s.declare_queryable(f"{p}/{name}/metadata", self._static(lambda n=name: self.engine.model(n), "model"))
             )
             self._queryables.append(s.declare_queryable(f"{p}/{name}/session/**", self._session_cb(name)))
-        log.info("zenoh queryables declared under %s/", p)
+        declare_zenoh(self)
+        log.info("zenoh queryables declared under %s/ (replica %s)", p, self.engine.replica_id)
 
     def stop(self) -> None:
         for q in self._queryables:
@@ -112,6 +114,8 @@ class ZenohFrontend:
         timing = body.get("timing") if status < 400 else None
         if isinstance(timing, dict):
             timing["server_ms"] = (t1 - t0) * 1e3
+        if status >= 400:  # Zenoh has no headers: the error body names the replica
+            body = {**body, "replica_id": self.engine.replica_id}
         try:
             try:
                 data = wire.encode(body)
@@ -145,8 +149,10 @@ class ZenohFrontend:
 
         return cb
 
-    def _session_cb(self, model: str):
-        base = f"{self.prefix}/{model}/session/"
+    def _session_cb(self, model: str, base: str | None = None):
+        """The callback of a session key tree: ``base`` + ``create`` or ``<id>/<op>``
+        (default: the unaddressed ``<p>/<model>/session/``)."""
+        base = base or f"{self.prefix}/{model}/session/"
         engine = self.engine
 
         def cb(query) -> None:

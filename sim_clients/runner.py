@@ -104,8 +104,8 @@ def run_episode_sync(
     """Send the newest obs, wait for its action, apply it; the sim waits for the policy."""
     obs = env.reset(seed)
     res = EpisodeResult(index=index, seed=seed, session=session, success=False, ret=0.0, length=0, terminated=False)
-    res.session_id = getattr(client, "session_id", None)
     warmed = _warm_up(client, res, obs)
+    res.session_id = getattr(client, "session_id", None)  # after the warm-up: a server-named id exists from there
     for t in range(max_steps):
         if stop is not None and stop.is_set():
             break
@@ -233,8 +233,8 @@ def run_episode_realtime(
     period = 1.0 / float(rate_hz)
     obs = env.reset(seed)
     res = EpisodeResult(index=index, seed=seed, session=session, success=False, ret=0.0, length=0, terminated=False)
-    res.session_id = getattr(client, "session_id", None)
     _warm_up(client, res, obs)
+    res.session_id = getattr(client, "session_id", None)
     fl = _InFlight(client)
     try:
         # The robot waits for its first action before the clock starts.

@@ -240,7 +240,9 @@ def test_session_routes(raw, obs_seq, code_of):
     st, body, _ = raw.msg("POST", "/session", {"session_id": sid, "model": "tiny-rnrdp"})
     assert st == 409 and code_of(body) == "session_conflict"
     st, body, _ = raw.request("DELETE", f"/session/{sid}")
-    assert st == 200 and body == {"session_id": sid, "model": "tiny-rnrdp", "deleted": True, "step": 1}
+    rid = rep["replica_id"]  # every reply names the replica; a server-named id starts with it
+    assert sid.startswith(rid + ".") and info["replica_id"] == rid
+    assert st == 200 and body == {"session_id": sid, "model": "tiny-rnrdp", "deleted": True, "step": 1, "replica_id": rid}
     st, body, _ = raw.msg("POST", f"/session/{sid}/act", {"obs": obs[1], "create": False})
     assert st == 404 and code_of(body) == "unknown_session"
     for method, path in (("POST", f"/session/{sid}/reset"), ("DELETE", f"/session/{sid}"), ("GET", f"/session/{sid}")):

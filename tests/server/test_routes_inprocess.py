@@ -20,7 +20,8 @@ def apps(policies):
     out = {}
     engines = []
     for fast in (True, False):
-        eng = Engine([ServedModel("r", policies["tiny-rnrdp"])], ServeConfig(fast_path=fast, max_body_bytes=2048, max_wait_ms=0))
+        eng = Engine([ServedModel("r", policies["tiny-rnrdp"])], ServeConfig(fast_path=fast, max_body_bytes=2048, max_wait_ms=0,
+                                                                         replica_id="inproc"))
         eng.start(warmup=False)
         engines.append(eng)
         out[fast] = TestClient(build_app(eng))
@@ -82,5 +83,7 @@ def test_other_routes_in_process(apps):
     r = c.post("/session/p1/act", content=json.dumps({"obs": [0.0] * 5, "create": False}), headers={"content-type": "application/json"})
     assert r.status_code == 200 and r.json()["nfe"] == 1
     r = c.post("/session", content=b"", headers={"content-type": "application/msgpack"})
-    assert r.status_code == 201 and len(_decode(r)[1]["session_id"]) == 32
+    sid = _decode(r)[1]["session_id"]  # a server-named id is pinned to its replica: <replica>.<32 hex>
+    assert r.status_code == 201 and sid.startswith("inproc.") and len(sid) == len("inproc.") + 32
+    assert r.headers["x-rnrdp-replica"] == "inproc" and _decode(r)[1]["replica_id"] == "inproc"
     assert c.get("/openapi.json").status_code == 200
