@@ -379,7 +379,7 @@ class ZenohTransport:
                 self.url, f"no rnrdp server answered {key!r}: the query ended after {waited:.2f} s with no reply, "
                 "so nothing on this Zenoh network serves that key now"
             )
-        raise ServerUnavailable(self.url, f"no reply to {key!r} within {self.timeout_s:g} s")
+        raise ServerUnavailable(self.url, f"no reply within {self.timeout_s:g} s to {key!r}")
 
     def query(self, key: str, msg: Any = None, cache: bool = False) -> Any:
         payload = wire.encode(msg) if msg is not None else None

@@ -3,7 +3,8 @@ what the outage cost.
 
 :class:`Attempts` follows one client call through its failed attempts.  Each
 ``ServerUnavailable`` sleeps a backoff (50 ms doubling to 1 s) and tries again until
-``retry_s`` seconds have passed since the first failure began; then it raises a
+``retry_s`` seconds have passed since the first failure began (the last try on the
+deadline); then it raises a
 ``ServerUnavailable`` that says how long it tried, how often, and the last reason.
 :meth:`Attempts.outage` is the record a call that got through after all leaves in
 ``PolicyClient.outages``.
@@ -54,13 +55,13 @@ class Attempts:
         if self.retry_s <= 0:
             raise e
         spent = time.monotonic() - self._t_first
-        if spent + self._delay > self.retry_s:
+        if spent >= self.retry_s:
             raise ServerUnavailable(
                 e.url,
                 f"gave up after {spent:.1f} s and {self.n_failed} failed attempt{'s' if self.n_failed != 1 else ''} "
                 f"(retry_s={self.retry_s:g}); last: {e.reason}",
             ) from None
-        time.sleep(self._delay)
+        time.sleep(min(self._delay, self.retry_s - spent))  # the last attempt lands on the deadline
         self._delay = min(2 * self._delay, BACKOFF_MAX_S)
 
     def outage(self) -> dict | None:

@@ -43,6 +43,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="override the episode length (quick runs)")
     p.add_argument("--control-mode", default=None, help="override the env's control mode (ManiSkill)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
+    p.add_argument("--retry-s", type=float, default=30.0, metavar="S",
+                   help="ride out a server outage: retry an unreachable server with backoff for up to S seconds, then "
+                        "re-create and re-ladder the lost session and go on; the report counts the outages (default 30; 0: fail at once)")
     p.add_argument("--wait", choices=("auto", "spin", "block"), default="auto",
                    help="how the client waits for a reply: auto (default: poll up to 50 ms while a core is spare, then sleep), "
                         "spin (always poll: one busy core per waiting session) or block (always sleep)")
@@ -93,6 +96,20 @@ def _is_server_error(e: BaseException) -> bool:
         isinstance(e, (ConnectionError, TimeoutError, OSError))
         or mod.startswith(("rnrdp_client", "httpx", "httpcore", "zenoh"))
     )
+
+
+def _list_models(server: str, retry_s: float) -> list[dict]:
+    """``list_models``, an unreachable server retried for up to ``retry_s`` (it may be starting)."""
+    from rnrdp_client import ServerUnavailable, list_models
+    from rnrdp_client.resilience import Attempts
+
+    tries = Attempts(retry_s, "list_models")
+    while True:
+        tries.begin()
+        try:
+            return list_models(server)
+        except ServerUnavailable as e:
+            tries.failed(e)
 
 
 def _slug(s: Any) -> str:
@@ -171,7 +188,6 @@ def _main(argv: Sequence[str] | None) -> int:
 
     if args.list_models:
         try:
-            from rnrdp_client import list_models
             from rnrdp_client.client import check_server
         except ImportError as e:
             _err(f"the client library is missing ({e}); install it with pip install -e '.[client]'")
@@ -182,7 +198,7 @@ def _main(argv: Sequence[str] | None) -> int:
             _err(f"--server: {e}")
             return EXIT_USAGE
         try:
-            models = list_models(args.server)
+            models = _list_models(args.server, args.retry_s)
         except Exception as e:  # noqa: BLE001
             if not _is_server_error(e):
                 raise
@@ -222,6 +238,9 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.max_steps is not None and args.max_steps < 1:
         _err("--max-steps must be >= 1")
         return EXIT_USAGE
+    if not args.retry_s >= 0:
+        _err("--retry-s must be >= 0")
+        return EXIT_USAGE
     if args.rate and not args.realtime:
         _err("--rate needs --realtime (lock-step runs judge replies against the env's own control rate)")
         return EXIT_USAGE
@@ -240,7 +259,7 @@ def _main(argv: Sequence[str] | None) -> int:
         return EXIT_UNAVAILABLE
 
     try:
-        from rnrdp_client import PolicyClient, list_models
+        from rnrdp_client import PolicyClient
         from rnrdp_client.client import check_server
     except ImportError as e:
         _err(f"the client library rnrdp_client is missing ({e}); install it with pip install -e '.[client]'")
@@ -266,7 +285,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
         # 2. Which model, and does its declared env fit?
         try:
-            models = list_models(args.server)
+            models = _list_models(args.server, args.retry_s)
         except Exception as e:  # noqa: BLE001
             if not _is_server_error(e):
                 raise
@@ -308,7 +327,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
 def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> int:
     from rnrdp_sim.report import (
-        RateRun, build_report, compare_rows, format_table, mode_label, transport_of, write_outputs,
+        RateRun, build_report, compare_rows, format_table, mode_label, outage_line, outage_report, transport_of,
+        write_outputs,
     )
     from rnrdp_sim.runner import RunAborted, RunSpec, run_episodes
 
@@ -318,10 +338,14 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
     model_name = meta.get("name")
     seen_meta: dict[str, Any] = {}
     meta_lock = threading.Lock()
+    clients: list = []  # every session's client, for its outage record
 
     def make_client(session: int, seed: int):
-        c = PolicyClient(args.server, model=model_name, seed=seed, timeout_s=args.timeout, wait=args.wait)
+        # auto_recover: a session lost mid-run (evicted, or the server restarted) is re-created and re-laddered
+        c = PolicyClient(args.server, model=model_name, seed=seed, timeout_s=args.timeout, wait=args.wait,
+                         auto_recover=True, retry_s=args.retry_s)
         with meta_lock:
+            clients.append(c)
             if not seen_meta:
                 try:
                     seen_meta.update(dict(c.metadata))
@@ -332,8 +356,9 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
     runs: list[RateRun] = []
     for rate in rates:
         deadline_ms = 1000.0 / rate
+        # a real-time loop waits for a reply as long as the client may spend retrying
         rs = RunSpec(episodes=args.episodes, seed=args.seed, max_steps=max_steps, sessions=args.sessions,
-                     realtime=args.realtime, rate_hz=rate, deadline_ms=deadline_ms, timeout_s=args.timeout)
+                     realtime=args.realtime, rate_hz=rate, deadline_ms=deadline_ms, timeout_s=args.timeout + args.retry_s)
         mode = f"real-time {rate:g} Hz" if args.realtime else "lock-step"
         bar = _progress(args.episodes, f"{spec.name} {mode}", args.no_progress)
         lock = threading.Lock()
@@ -369,15 +394,18 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
     env_info = env0.describe()
     mode = "realtime" if args.realtime else "sync"  # report.json's value (older reports too); shown as mode_label()
     settings = {"episodes": args.episodes, "seed": args.seed, "sessions": args.sessions, "max_steps": max_steps,
-                "rates_hz": rates, "timeout_s": args.timeout, "realtime": args.realtime}
+                "rates_hz": rates, "timeout_s": args.timeout, "retry_s": args.retry_s, "realtime": args.realtime}
     report = build_report(env=env_info, model=model_info, server=args.server, mode=mode, runs=runs,
                           settings=settings, argv=list(argv) if argv is not None else sys.argv[1:])
+    report["outages"] = outage_report(clients)
     out = Path(args.out) if args.out else Path("runs") / "client" / (
         f"{_slug(spec.name)}-{_slug(model_name)}-{transport_of(args.server)}-{mode_label(report)}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
     write_outputs(report, runs, out, plots=not args.no_plots)
     header, rows = compare_rows([(out.name, report)])
     print(format_table(header, rows))
+    if report["outages"]["count"] or report["outages"]["recoveries"]:
+        print(outage_line(report["outages"]))
     print(f"report: {out / 'report.json'}")
     for what, plot in report.get("plots", {}).items():
         print(f"plot ({what.replace('_', ' ')}): {plot['path']}")

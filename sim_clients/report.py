@@ -30,6 +30,26 @@ def transport_of(server: str) -> str:
     return "zenoh" if server.strip().lower().startswith("zenoh") else "http"
 
 
+def outage_report(clients: Sequence[Any]) -> dict[str, Any]:
+    """The server outages a run's sessions rode out (``PolicyClient.outages``) and the
+    sessions re-created without one (``recoveries``, e.g. evicted): count, seconds lost,
+    and every event."""
+    from rnrdp_client.resilience import summarize_outages
+
+    events = []
+    for i, c in enumerate(clients):
+        for o in getattr(c, "outages", None) or []:
+            events.append({"client": i, **o})
+    events.sort(key=lambda o: o.get("started_at") or 0.0)
+    return {**summarize_outages(events), "recoveries": sum(int(getattr(c, "recoveries", 0) or 0) for c in clients),
+            "events": events}
+
+
+def outage_line(o: dict[str, Any]) -> str:
+    return (f"server outages ridden out: {o.get('count', 0)} ({o.get('seconds_lost', 0.0):.1f} s lost, "
+            f"{o.get('sessions_recreated', 0)} session(s) re-created and re-laddered; {o.get('recoveries', 0)} recoveries in all)")
+
+
 def build_report(
     *,
     env: dict[str, Any],
@@ -183,6 +203,12 @@ def column_names(reports: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
     return [f"{n} ({label})" if names.count(n) > 1 else n for n, (label, _) in zip(names, reports)]
 
 
+def _outages_cell(o: dict[str, Any] | None) -> str:
+    if not o:
+        return "-"  # a report from before outages were counted
+    return f"{o.get('count', 0)} ({o.get('seconds_lost', 0.0):.1f} s lost)"
+
+
 def compare_rows(reports: Sequence[tuple[str, dict[str, Any]]]) -> tuple[list[str], list[list[str]]]:
     """One column per (report, rate), headed by the model's name; one row per quantity.
     Success and deadline misses are percentages; the success interval is Wilson's 95%."""
@@ -219,6 +245,7 @@ def compare_rows(reports: Sequence[tuple[str, dict[str, Any]]]) -> tuple[list[st
                     "server batch mean/max": f"{_fmt(s.get('batch_mean'), '.2f')} / {_fmt(s.get('batch_max'), 'g')}",
                     "warm-up ms (p50)": _fmt((s.get("warmup_ms") or {}).get("p50")),
                     "first action ms": _fmt((s.get("first_action_ms") or {}).get("p50")),
+                    "server outages": _outages_cell(rep.get("outages")),
                 }
             )
     rows = list(data[0].keys()) if data else []
