@@ -184,25 +184,33 @@ def end_child(proc: subprocess.Popen, timeout: float = 10.0) -> None:
 
 class ZenohRouter:
     """A Zenoh router in a subprocess, listening on ``endpoint`` (multicast scouting off);
-    a context manager."""
+    a context manager.  ``config_file`` starts it from a JSON5 file (e.g.
+    ``deploy/zenoh-tls/router.json5``), ``overrides`` then sets ``{path: value}`` in it;
+    ``scheme`` ``tls`` listens with TLS (certificates from the file or the overrides)."""
 
-    def __init__(self, port: int | None = None):
+    def __init__(self, port: int | None = None, config_file: str | None = None, overrides: dict | None = None,
+                 scheme: str = "tcp"):
+        import json
+
         self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        listen = f"{scheme}/127.0.0.1:{self.port}"
+        self.endpoint = f"{scheme}/localhost:{self.port}" if scheme == "tls" else listen  # TLS checks the name
         self.proc: subprocess.Popen | None = None
+        over = {"mode": "router", "listen/endpoints": [listen], "scouting/multicast/enabled": False, **(overrides or {})}
+        self._setup = json.dumps({"file": config_file, "over": over})
 
     def __enter__(self) -> "ZenohRouter":
         code = (
-            "import sys, zenoh\n"
-            "c = zenoh.Config()\n"
-            "c.insert_json5('mode', '\"router\"')\n"
-            f"c.insert_json5('listen/endpoints', '[\"{self.endpoint}\"]')\n"
-            "c.insert_json5('scouting/multicast/enabled', 'false')\n"
+            "import json, sys, zenoh\n"
+            "setup = json.loads(sys.argv[1])\n"
+            "c = zenoh.Config.from_file(setup['file']) if setup['file'] else zenoh.Config()\n"
+            "for k, v in setup['over'].items():\n"
+            "    c.insert_json5(k, json.dumps(v))\n"
             "s = zenoh.open(c)\n"
             "print('up', flush=True)\n"
             "sys.stdin.read()\n"
         )
-        self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen([sys.executable, "-c", code, self._setup], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         if self.proc.stdout.readline().strip() != "up":
             self.__exit__()
             raise RuntimeError("the Zenoh router did not start")
@@ -211,3 +219,24 @@ class ZenohRouter:
     def __exit__(self, *exc) -> None:
         if self.proc is not None:
             end_child(self.proc)
+
+
+def make_test_pki(out: str | Path, certs: dict[str, str], ca_name: str = "rnrdp-test-ca") -> dict[str, tuple[str, str]]:
+    """A throwaway CA in ``out`` (``ca.pem``, ``ca.key``) and, per ``{stem: common name}``,
+    ``<stem>.pem`` / ``<stem>.key`` signed by it (valid for ``localhost`` and 127.0.0.1, two
+    days), made with ``openssl``.  Returns ``{"ca": (pem, key), stem: (pem, key), ...}``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=out)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", f"/CN={ca_name}")
+    files = {"ca": (str(out / "ca.pem"), str(out / "ca.key"))}
+    (out / "san.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    for stem, cn in certs.items():
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{stem}.key", "-out", f"{stem}.csr", "-subj", f"/CN={cn}")
+        run("x509", "-req", "-in", f"{stem}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", f"{stem}.pem",
+            "-days", "2", "-extfile", "san.ext")
+        files[stem] = (str(out / f"{stem}.pem"), str(out / f"{stem}.key"))
+    return files
