@@ -30,6 +30,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
 import json
+import subprocess
 import sys
 import threading
 import time
@@ -170,6 +171,10 @@ def main(argv=None) -> int:
     p.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "relocate-rnrdp.pt"))
     p.add_argument("--server-arg", action="append", default=[], help="extra rnrdp-serve argument (repeatable)")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the rows and settings here")
+    p.add_argument("--hog-at-s", type=float, default=None, metavar="T",
+                   help="a controlled interference: from T s into the run to its end, --hog-procs busy-loop processes "
+                        "compete for the cores (to check that the table tells a noisy neighbour from a server drift)")
+    p.add_argument("--hog-procs", type=int, default=1)
     args = p.parse_args(argv)
     if args.sessions < 1 or args.minutes <= 0 or args.interval_s <= 0:
         p.error("--sessions, --minutes and --interval-s must be positive")
@@ -199,12 +204,22 @@ def main(argv=None) -> int:
         snaps: list = []
         mon = threading.Thread(target=monitor, args=(srv.proc.pid, t0, t_end, 5.0, snaps), daemon=True)
         mon.start()
-        for th in threads:
-            th.join(seconds + 60)
+        hogs = []
+        if args.hog_at_s is not None:
+            time.sleep(max(0.0, args.hog_at_s))
+            hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.hog_procs)]
+        try:
+            for th in threads:
+                th.join(seconds + 60)
+        finally:
+            for h in hogs:
+                h.kill()
+                h.wait()
         mon.join(30)
         rows = intervals(recs, snaps, t0, seconds, args.interval_s)
+    hog = f"; {args.hog_procs} busy-loop process(es) from {args.hog_at_s:g} s" if args.hog_at_s is not None else ""
     print(f"soak: {args.sessions} sessions, {args.minutes:g} min, {args.transport}, {Path(args.ckpt).name}, "
-          f"{os.cpu_count()} cores; {sum(r['acts'] for r in rows)} acts, {len(errors)} errors")
+          f"{os.cpu_count()} cores; {sum(r['acts'] for r in rows)} acts, {len(errors)} errors{hog}")
     print_rows(rows, args.interval_s)
     if len(rows) >= 2 and rows[0]["acts"] and rows[-1]["acts"]:
         f, last = rows[0], rows[-1]

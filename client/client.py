@@ -67,6 +67,7 @@ from rnrdp_client.resilience import Attempts
 __all__ = ["PolicyClient", "list_models", "connect", "check_server"]
 
 WAITS = ("auto", "spin", "block")
+ZENOH_RECONNECT = {"period_init_ms": 250, "period_max_ms": 250, "period_increase_factor": 1.0}
 AUTO_SPIN_S = 0.05  # "auto" polls this long, then sleeps (a DP re-plan may take far longer)
 
 
@@ -345,6 +346,10 @@ class ZenohTransport:
         if multicast_scouting is None:
             multicast_scouting = not endpoints
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        if endpoints and config_file is None:
+            # a lost link to the endpoint is retried every 250 ms (Zenoh's default backs off
+            # from 1 s to 4 s: after a server restart the client would lose seconds more)
+            conf.insert_json5("connect/retry", json.dumps(ZENOH_RECONNECT))
         try:
             self.session = zenoh.open(conf)
         except Exception as e:  # noqa: BLE001 - zenoh raises its own error type
