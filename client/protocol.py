@@ -31,6 +31,8 @@ Zenoh key expressions (``<p>`` is the prefix, ``rnrdp`` unless configured)
 
 Query payloads and replies are the same msgpack messages as the HTTP bodies.  A
 failure is sent with ``query.reply_err`` and carries the same error body as HTTP.
+Several servers of one model are replicas: their ``offer`` and replica-addressed
+session keys are in :mod:`rnrdp_client.replicas`.
 
 Errors
 ======

@@ -219,8 +219,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
         rows = [[cell(m.get("name")), cell(m.get("kind")), cell(m.get("env_id")), cell(m.get("control_mode")),
                  f"{cell(m.get('obs_dim'))}/{cell(m.get('action_dim'))}", cell(m.get("nfe_per_action")),
-                 cell(m.get("sampler"))] for m in models]
-        print(format_table(["model", "kind", "env id", "control mode", "obs/act", "NFE/action", "sampler"], rows))
+                 cell(m.get("sampler")), cell(",".join(m.get("replicas") or []))] for m in models]
+        print(format_table(["model", "kind", "env id", "control mode", "obs/act", "NFE/action", "sampler", "replicas"], rows))
         return 0
 
     if args.ckpt:

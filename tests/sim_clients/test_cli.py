@@ -10,7 +10,8 @@ from rnrdp_sim.cli import EXIT_USAGE, main
 
 MODELS = [
     {"name": "relocate-rnrdp", "kind": "rnrdp", "env_id": "AdroitHandRelocate-v1", "control_mode": None, "obs_dim": 39,
-     "action_dim": 30, "nfe_per_action": 1, "sampler": None, "buffer_size": 84},
+     "action_dim": 30, "nfe_per_action": 1, "sampler": None, "buffer_size": 84,
+     "replicas": ["gpu1", "gpu2"]},
     {"name": "door-dp-ddpm", "kind": "dp", "env_id": "AdroitHandDoor-v1", "control_mode": None, "obs_dim": 39,
      "action_dim": 28, "nfe_per_action": 12.5, "sampler": "ddpm"},
     {"name": "stackcube-dp-ddim8", "kind": "dp", "env_id": "StackCube-v1", "control_mode": "pd_ee_delta_pos",
@@ -24,12 +25,12 @@ def test_list_models_prints_a_table(monkeypatch, capsys):
     assert main(["--list-models", "--server", "http://127.0.0.1:9"]) == 0
     assert seen == ["http://127.0.0.1:9"]
     lines = capsys.readouterr().out.rstrip("\n").splitlines()
-    assert lines[0].split() == ["model", "kind", "env", "id", "control", "mode", "obs/act", "NFE/action", "sampler"]
+    assert lines[0].split() == ["model", "kind", "env", "id", "control", "mode", "obs/act", "NFE/action", "sampler", "replicas"]
     assert set(lines[1].replace(" ", "")) == {"-"}
     assert [x.split() for x in lines[2:]] == [
-        ["relocate-rnrdp", "rnrdp", "AdroitHandRelocate-v1", "-", "39/30", "1", "-"],
-        ["door-dp-ddpm", "dp", "AdroitHandDoor-v1", "-", "39/28", "12.5", "ddpm"],
-        ["stackcube-dp-ddim8", "dp", "StackCube-v1", "pd_ee_delta_pos", "48/4", "1", "ddim8"],
+        ["relocate-rnrdp", "rnrdp", "AdroitHandRelocate-v1", "-", "39/30", "1", "-", "gpu1,gpu2"],
+        ["door-dp-ddpm", "dp", "AdroitHandDoor-v1", "-", "39/28", "12.5", "ddpm", "-"],
+        ["stackcube-dp-ddim8", "dp", "StackCube-v1", "pd_ee_delta_pos", "48/4", "1", "ddim8", "-"],
     ]
     assert not any(c in "".join(lines) for c in "{}'")  # no dict reprs
     col = lines[0].index("NFE/action")  # the columns line up under their headers
