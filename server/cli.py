@@ -37,7 +37,6 @@ import sys
 import threading
 
 from rnrdp_client.client import usable_cores
-from rnrdp_server.replica import check_replica_id, default_replica_id
 from rnrdp_server.config import (
     CkptSpec,
     ServeConfig,
@@ -47,6 +46,7 @@ from rnrdp_server.config import (
     parse_ckpt_spec,
     parse_samplers,
 )
+from rnrdp_server.replica import check_replica_id, default_replica_id
 
 log = logging.getLogger("rnrdp_server")
 

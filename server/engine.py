@@ -50,6 +50,7 @@ from rnrdp_client.replicas import pinned_session_id, replica_of
 from rnrdp_server.config import ServeConfig
 from rnrdp_server.errors import ApiError
 from rnrdp_server.metrics import Metrics
+from rnrdp_server.replica import default_replica_id
 from rnrdp_server.validate import check_obs, parse_act, parse_create, parse_reset
 
 log = logging.getLogger("rnrdp_server")
@@ -657,8 +658,6 @@ class Engine:
             raise ValueError("at least one model must be served")
         cfg = cfg or ServeConfig()
         if not cfg.replica_id:
-            from rnrdp_server.replica import default_replica_id
-
             cfg = dataclasses.replace(cfg, replica_id=default_replica_id())
         self.cfg = cfg
         self.replica_id = cfg.replica_id

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import shlex
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +12,7 @@ import numpy as np
 from rnrdp_client import PolicyClient
 from rnrdp_server.cli import build_parser
 from rnrdp_server.config import parse_ckpt_spec
+from rnrdp_server.replica import check_replica_id
 from rnrdp_server.testing import ServerProcess, ZenohRouter, make_checkpoint
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
@@ -49,6 +51,8 @@ def test_unit_command_line_parses_with_the_real_cli():
     assert specs[1].name == "relocate-dp-ddim8" and specs[1].sampler.suffix == "ddim8"
     assert args.http == "127.0.0.1:8000" and args.max_sessions == 10000
     assert Path(args.zenoh_config).name == "zenoh-client.json5"
+    # systemd's %l is the short host name: a fixed replica id per machine, valid as one
+    assert args.replica_id == "%l" and check_replica_id(socket.gethostname().split(".")[0])
     for name in ("relocate-rnrdp.pt", "relocate-dp.pt"):  # the shipped checkpoints it names
         assert (DEPLOY.parent / "checkpoints" / name).exists()
 
