@@ -122,6 +122,12 @@ def test_cli_device_errors_are_one_line(ckpts, capsys, monkeypatch):
     assert "use --device cpu" in _one_line(capsys)
 
 
+@pytest.mark.parametrize("rid", ["has.dot", "", "x" * 65, "sp ace"])
+def test_cli_bad_replica_id_is_one_line(ckpts, capsys, rid):
+    assert main(["--ckpt", ckpts["rnrdp"], "--http", "127.0.0.1:0", "--replica-id", rid]) == 2
+    assert f"--replica-id {rid!r} must match [A-Za-z0-9_-]{{1,64}}" in _one_line(capsys)
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch without CUDA")
 def test_serve_device_cuda_on_a_cpu_torch_exits_in_one_line(ckpts):
     import subprocess
