@@ -32,6 +32,10 @@ def _parser() -> argparse.ArgumentParser:
                    "StackCube-v0, TurnFaucet, PushChair) or a full env id")
     p.add_argument("--server", default="http://127.0.0.1:8000",
                    help="http://HOST:PORT, or zenoh / zenoh:ENDPOINT (e.g. zenoh:tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
+                   help="Zenoh: peer (default) or client of the router named by --server zenoh:ENDPOINT")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh JSON5 settings to start from, e.g. deploy/zenoh-tls/robot.json5 for a TLS router")
     p.add_argument("--model", default=None, help="served model name (default: the one that fits the env)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i for the env and its policy session")
@@ -98,7 +102,13 @@ def _is_server_error(e: BaseException) -> bool:
     )
 
 
-def _list_models(server: str, retry_s: float) -> list[dict]:
+def _zenoh_kw(args) -> dict[str, Any]:
+    """The PolicyClient / list_models keywords of --zenoh-mode and --zenoh-config (only those given)."""
+    kw = {"zenoh_mode": args.zenoh_mode, "zenoh_config": args.zenoh_config}
+    return {k: v for k, v in kw.items() if v is not None}
+
+
+def _list_models(server: str, retry_s: float, **zenoh_kw: Any) -> list[dict]:
     """``list_models``, an unreachable server retried for up to ``retry_s`` (it may be starting)."""
     from rnrdp_client import ServerUnavailable, list_models
     from rnrdp_client.resilience import Attempts
@@ -107,7 +117,7 @@ def _list_models(server: str, retry_s: float) -> list[dict]:
     while True:
         tries.begin()
         try:
-            return list_models(server)
+            return list_models(server, **zenoh_kw)
         except ServerUnavailable as e:
             tries.failed(e)
 
@@ -198,7 +208,7 @@ def _main(argv: Sequence[str] | None) -> int:
             _err(f"--server: {e}")
             return EXIT_USAGE
         try:
-            models = _list_models(args.server, args.retry_s)
+            models = _list_models(args.server, args.retry_s, **_zenoh_kw(args))
         except Exception as e:  # noqa: BLE001
             if not _is_server_error(e):
                 raise
@@ -285,7 +295,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
         # 2. Which model, and does its declared env fit?
         try:
-            models = _list_models(args.server, args.retry_s)
+            models = _list_models(args.server, args.retry_s, **_zenoh_kw(args))
         except Exception as e:  # noqa: BLE001
             if not _is_server_error(e):
                 raise
@@ -342,7 +352,7 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
 
     def make_client(session: int, seed: int):
         # auto_recover: a session lost mid-run (evicted, or the server restarted) is re-created and re-laddered
-        c = PolicyClient(args.server, model=model_name, seed=seed, timeout_s=args.timeout, wait=args.wait,
+        c = PolicyClient(args.server, model=model_name, seed=seed, timeout_s=args.timeout, wait=args.wait, **_zenoh_kw(args),
                          auto_recover=True, retry_s=args.retry_s)
         with meta_lock:
             clients.append(c)

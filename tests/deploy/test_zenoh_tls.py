@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -109,6 +111,12 @@ def test_mtls_and_access_control_keep_rogues_out(pki, tmp_path):
                 assert pc.replica_id == "real" and pc.last_timing["replica_id"] == "real"
                 assert pc.info()["replica_id"] == "real"
             assert not any(np.allclose(a, 0) for a in acts)  # the real policy's actions, not the rogue's zeros
+            # rnrdp-client takes the same settings
+            cli = subprocess.run([str(Path(sys.executable).parent / "rnrdp-client"), "--list-models", "--json",
+                                  "--server", f"zenoh:{ep}", "--zenoh-mode", "client", "--zenoh-config", str(confs["robot"])],
+                                 capture_output=True, text=True, timeout=120)
+            assert cli.returncode == 0, cli.stderr
+            assert [(m["name"], m["replicas"]) for m in json.loads(cli.stdout)] == [(MODEL, ["real"])]
             assert rogue.calls == []  # access control: a robot certificate may ask, never answer
             asked = [r.ok for r in rogue.session.get("rnrdp/models", timeout=5)]
             assert asked and wire.decode(asked[0].payload.to_bytes())["replica_id"] == "real"  # it is on the network
