@@ -56,6 +56,7 @@ from rnrdp_client.errors import (
     RnrdpError,
     ServerReplyError,
     ServerUnavailable,
+    SessionBusy,
     SessionLost,
     from_reply,
 )
@@ -779,6 +780,12 @@ class PolicyClient:
                     if not (self.auto_recover or (tries.failing and self.retry_s > 0)):
                         self._forget_session()
                         raise
+                except SessionBusy as e:
+                    if not tries.failing:
+                        raise
+                    # a retry after a timeout: the act that timed out is still running there
+                    tries.failed(ServerUnavailable(self._t.url, f"the timed-out act is still in flight ({e.message})"))
+                    continue
                 except ServerUnavailable as e:
                     gone = self._replica_gone()
                     if not gone:

@@ -121,3 +121,22 @@ def test_a_server_that_stays_down_ends_the_episode_after_retry_s(ckpt, server_ar
     else:
         assert "refused" in str(ei.value) or "connection lost" in str(ei.value)
     pc.close()
+
+
+def test_a_timed_out_act_is_retried_once_the_server_is_done_with_it(ckpt, server_args, obs_seq):
+    """A reply later than ``timeout_s`` is an outage too: the retry meets 409 session_busy
+    while the first act still runs, waits it out, and then gets the next action (the
+    timed-out one's action is lost with its reply: the step counter says so)."""
+    # laddering is 6 forwards of 100 ms more each (0.6 s), a relaying act one (0.1 s)
+    srv = ServerProcess(server_args(ckpt, 0, None, extra=["--debug-forward-delay-ms", "100"])).start()
+    try:
+        obs = obs_seq(2, seed=34)
+        with PolicyClient(srv.http, seed=2, timeout_s=0.35, retry_s=20) as pc:
+            pc.act(obs[0])  # times out while laddering, then is retried until the session is free
+            (o,) = pc.outages
+            assert "no reply within 0.35 s" in o["error"] and o["failed_attempts"] >= 2 and not o["session_recreated"]
+            assert pc.last_timing["step"] == 1 and pc.recoveries == 0
+            pc.act(obs[1])
+            assert pc.last_timing["step"] == 2 and len(pc.outages) == 1
+    finally:
+        assert srv.stop() == 0, srv.log_tail()
