@@ -16,6 +16,7 @@ from rnrdp_client.errors import (
     ServerUnavailable,
     SessionBusy,
     SessionLost,
+    Unauthorized,
 )
 
 __all__ = [
@@ -30,4 +31,5 @@ __all__ = [
     "SessionBusy",
     "SessionLost",
     "ServerError",
+    "Unauthorized",
 ]

@@ -18,6 +18,11 @@ Server strings: ``http://HOST:PORT`` (or https), ``zenoh`` (Zenoh defaults: peer
 multicast scouting) and ``zenoh:ENDPOINT[,ENDPOINT...]`` (connect there, scouting off),
 e.g. ``zenoh:tcp/127.0.0.1:7447``; ``zenoh_mode="client"`` talks through a router.
 
+API keys: ``api_key=`` (default: the ``RNRDP_API_KEY`` environment variable) is sent with
+every request, as ``Authorization: Bearer KEY`` over HTTP and in the query attachment
+over Zenoh; a server with ``--api-keys`` refuses requests without a known one
+(:class:`~rnrdp_client.errors.Unauthorized`).
+
 ``wait`` says how the calling thread waits for a reply:
 
 * ``"auto"`` (the default) polls for the first 50 ms of a call (``AUTO_SPIN_S``), then
@@ -61,15 +66,24 @@ from rnrdp_client.errors import (
     from_reply,
 )
 from rnrdp_client.http11 import ConnectionClosed, Http11Connection, Response
-from rnrdp_client.protocol import DEFAULT_PREFIX, key_create, key_healthz, key_models, key_session, valid_id
+from rnrdp_client.protocol import ATTACHMENT_KEY, DEFAULT_PREFIX, key_create, key_healthz, key_models, key_session, valid_id
 from rnrdp_client.replicas import key_offer, key_replica_create, key_replica_session, merge_models, pick_replica
 from rnrdp_client.resilience import Attempts
 
 __all__ = ["PolicyClient", "list_models", "connect", "check_server"]
 
+API_KEY_ENV = "RNRDP_API_KEY"
 WAITS = ("auto", "spin", "block")
 ZENOH_RECONNECT = {"period_init_ms": 250, "period_max_ms": 250, "period_increase_factor": 1.0}
 AUTO_SPIN_S = 0.05  # "auto" polls this long, then sleeps (a DP re-plan may take far longer)
+
+
+def resolve_api_key(api_key: str | None) -> str | None:
+    """``api_key``, else ``$RNRDP_API_KEY``, else ``None`` (no key sent)."""
+    key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
+    if key is not None and (not key or any(c.isspace() for c in key)):
+        raise ValueError("the API key is empty or has whitespace in it")  # never echo the key
+    return key or None
 
 
 def _check_wait(wait: str) -> str:
@@ -169,7 +183,7 @@ class HttpTransport:
 
     _HEADERS = {"Content-Type": wire.MSGPACK, "Accept": wire.MSGPACK}
 
-    def __init__(self, url: str, timeout_s: float, wait: str = "auto"):
+    def __init__(self, url: str, timeout_s: float, wait: str = "auto", api_key: str | None = None):
         u = urlsplit(url)
         if u.scheme not in ("http", "https") or not u.hostname:
             raise ValueError(f"not an HTTP server URL: {url!r}")
@@ -181,6 +195,9 @@ class HttpTransport:
         self.timeout_s = timeout_s
         # TLS may hold decrypted bytes the socket no longer shows as readable: no polling there
         self.wait = "block" if self.https else _check_wait(wait)
+        self._headers = dict(self._HEADERS)
+        if api_key is not None:
+            self._headers["Authorization"] = f"Bearer {api_key}"
         self._conn: Http11Connection | _TlsConnection | None = None
 
     def _new_conn(self):
@@ -213,7 +230,7 @@ class HttpTransport:
                     self._conn = self._new_conn()
                 conn = self._conn
                 try:
-                    conn.send(method, self.base + path, body, self._HEADERS)
+                    conn.send(method, self.base + path, body, self._headers)
                 except (BrokenPipeError, ConnectionResetError):
                     # the server may have refused the body early (413) and closed: read its reply
                     early = self._early_reply(conn, method)
@@ -318,6 +335,19 @@ def _polled_replies(handler, zerror: type, seconds: float):
     yield from handler
 
 
+def _zenoh_refusal(err, url: str) -> ServerReplyError | None:
+    """The error of a Zenoh error reply carrying the server's error body, else ``None``."""
+    data = err.payload.to_bytes() if err is not None else b""
+    try:
+        body = wire.decode(data) if data else None
+    except wire.WireError:
+        body = None
+    e = body.get("error") if isinstance(body, dict) else None
+    if isinstance(e, dict):
+        return from_reply(int(e.get("status", 500)), e.get("code"), str(e.get("message", "")), url)
+    return None
+
+
 class ZenohTransport:
     """Queries to the server's queryables (see :mod:`rnrdp_client.protocol`)."""
 
@@ -330,6 +360,7 @@ class ZenohTransport:
         multicast_scouting: bool | None = None,
         config_file: str | None = None,
         wait: str = "auto",
+        api_key: str | None = None,
     ):
         import json
 
@@ -355,6 +386,7 @@ class ZenohTransport:
             self.session = zenoh.open(conf)
         except Exception as e:  # noqa: BLE001 - zenoh raises its own error type
             raise ServerUnavailable(self.url, f"cannot open a Zenoh session: {e}") from None
+        self._attachment = wire.encode({ATTACHMENT_KEY: api_key}) if api_key is not None else None
         self._queriers: dict[str, Any] = {}
         self.replica: str | None = None  # the replica of this transport's session, once placed
         # Zenoh's default consolidation holds replies until the query is finalised; we take
@@ -369,15 +401,10 @@ class ZenohTransport:
                     return wire.decode(ok.payload.to_bytes())
                 except wire.WireError as e:
                     raise RnrdpError(f"{self.url} {key}: undecodable reply: {e}") from None
-            err = r.err
-            data = err.payload.to_bytes() if err is not None else b""
-            try:
-                body = wire.decode(data)
-            except wire.WireError:
-                body = None
-            e = body.get("error") if isinstance(body, dict) else None
-            if isinstance(e, dict):
-                raise from_reply(int(e.get("status", 500)), e.get("code"), str(e.get("message", "")), self.url)
+            err = _zenoh_refusal(r.err, self.url)
+            if err is not None:
+                raise err
+            data = r.err.payload.to_bytes() if r.err is not None else b""
             raise ServerUnavailable(self.url, f"{key}: {data[:200].decode('utf-8', 'replace') or 'query failed'}")
         waited = time.perf_counter() - t0 if t0 is not None else self.timeout_s
         if waited < 0.9 * self.timeout_s:  # the query ended early: nothing serves the key (say so, not "within 10 s")
@@ -399,9 +426,11 @@ class ZenohTransport:
                     q = self._queriers[key] = self.session.declare_querier(
                         key, timeout=self.timeout_s, consolidation=self._no_consolidation
                     )
-                replies = q.get(payload=payload)
+                replies = q.get(payload=payload, attachment=self._attachment)
             else:
-                replies = self.session.get(key, payload=payload, timeout=self.timeout_s, consolidation=self._no_consolidation)
+                replies = self.session.get(
+                    key, payload=payload, timeout=self.timeout_s, consolidation=self._no_consolidation, attachment=self._attachment
+                )
         except Exception as e:  # noqa: BLE001
             raise ServerUnavailable(self.url, f"{key}: {e}") from None
         if self.wait == "block":
@@ -421,9 +450,11 @@ class ZenohTransport:
     GATHER_SETTLE_S = 0.3  # gather=True: a replica set unchanged this long after the first answer is complete
 
     def _all_replies(self, key: str, timeout_s: float) -> list[dict]:
-        """The decoded ok replies of every queryable that answers ``key``."""
-        out = []
-        for r in self.session.get(key, timeout=timeout_s, consolidation=self._no_consolidation):
+        """The decoded ok replies of every queryable that answers ``key``.  None, but a
+        refusal with the server's error body (e.g. 401 for a missing API key): that error,
+        at once (waiting would not change it)."""
+        out, refusal = [], None
+        for r in self.session.get(key, timeout=timeout_s, consolidation=self._no_consolidation, attachment=self._attachment):
             if r.ok is not None:
                 try:
                     body = wire.decode(r.ok.payload.to_bytes())
@@ -431,6 +462,10 @@ class ZenohTransport:
                     continue
                 if isinstance(body, dict):
                     out.append(body)
+            elif refusal is None:
+                refusal = _zenoh_refusal(r.err, self.url)
+        if not out and refusal is not None:
+            raise refusal
         return out
 
     def models(self, gather: bool = False) -> list[dict]:
@@ -462,6 +497,8 @@ class ZenohTransport:
         """Every replica's offer for a new session of ``model`` (its load)."""
         try:
             return self._all_replies(key_offer(model, self.prefix), min(self.timeout_s, 2.0))
+        except RnrdpError:  # the replicas' own refusal (401): as it is
+            raise
         except Exception as e:  # noqa: BLE001 - zenoh raises its own error type
             raise ServerUnavailable(self.url, f"{key_offer(model, self.prefix)}: {e}") from None
 
@@ -519,13 +556,14 @@ def check_server(server: str) -> None:
     raise ValueError(f"server must be http://HOST:PORT, https://HOST:PORT, zenoh or zenoh:ENDPOINT, got {server!r}")
 
 
-def connect(server: str, timeout_s: float = 10.0, wait: str = "auto", **zenoh_kw: Any):
-    """The transport for a server string (see the module docstring)."""
+def connect(server: str, timeout_s: float = 10.0, wait: str = "auto", api_key: str | None = None, **zenoh_kw: Any):
+    """The transport for a server string (see the module docstring); ``api_key`` goes
+    with every request."""
     check_server(server)
     if server.startswith(("http://", "https://")):
-        return HttpTransport(server, timeout_s, wait)
+        return HttpTransport(server, timeout_s, wait, api_key=api_key)
     endpoints = [e for e in server[6:].split(",") if e] if server.startswith("zenoh:") else []
-    return ZenohTransport(endpoints, timeout_s, wait=wait, **zenoh_kw)
+    return ZenohTransport(endpoints, timeout_s, wait=wait, api_key=api_key, **zenoh_kw)
 
 
 def _zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast) -> dict:
@@ -549,11 +587,15 @@ def list_models(
     zenoh_prefix: str | None = None,
     zenoh_config: str | None = None,
     zenoh_multicast: bool | None = None,
+    api_key: str | None = None,
 ) -> list[dict]:
     """Every model the server serves; over Zenoh, of every replica, waiting (at most
     ``timeout_s``) for replicas still being discovered.  One entry per model name, with
-    ``replicas``: the ids of the replicas that serve it."""
-    t = connect(server, timeout_s, **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast))
+    ``replicas``: the ids of the replicas that serve it.  ``api_key``: as for
+    :class:`PolicyClient` (default ``$RNRDP_API_KEY``)."""
+    t = connect(
+        server, timeout_s, api_key=resolve_api_key(api_key), **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast)
+    )
     try:
         return t.models(gather=True)
     finally:
@@ -596,9 +638,6 @@ class PolicyClient:
     ``retry_s`` (default 30 with ``auto_recover``, else 0) retries a ``ServerUnavailable``
     with backoff for up to that many seconds; a session the outage lost (the server
     restarted, or its Zenoh replica is gone) is then re-created and re-laddered, and
-    ``outages`` records each outage a call rode out (seconds lost, attempts, whether the
-    session was re-created).  After ``retry_s`` the ``ServerUnavailable`` says how long
-    it tried.
     """
 
     def __init__(
@@ -617,6 +656,7 @@ class PolicyClient:
         zenoh_prefix: str | None = None,
         zenoh_config: str | None = None,
         zenoh_multicast: bool | None = None,
+        api_key: str | None = None,
     ):
         if session_id is not None and not valid_id(session_id):
             raise ValueError(f"session_id {session_id!r} must match [A-Za-z0-9_.-]{{1,128}}")
@@ -640,7 +680,10 @@ class PolicyClient:
         self._live = False  # the server is known to hold this session
         self._closed = False
         self.wait = _check_wait(wait)
-        self._t = connect(server, timeout_s, wait, **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast))
+        self._t = connect(
+            server, timeout_s, wait, api_key=resolve_api_key(api_key),
+            **_zenoh_kw(zenoh_mode, zenoh_prefix, zenoh_config, zenoh_multicast),
+        )
         try:
             models = self._retrying("models", self._t.models)
             self.metadata: dict = self._pick(models, model)

@@ -37,6 +37,10 @@ class BadRequest(ServerReplyError):
     """The server refused the request (4xx); its message names the problem."""
 
 
+class Unauthorized(BadRequest):
+    """The server runs with API keys and refused this client's (missing or unknown) key."""
+
+
 class ModelNotFound(BadRequest):
     """No such model is served (or several are and none was named)."""
 
@@ -66,6 +70,8 @@ def from_reply(status: int, code: str | None, message: str, url: str | None = No
         return ServerUnavailable(url or "", f"[{status} {code}] {message}")  # type: ignore[return-value]
     if code in LOST_CODES:
         return SessionLost(status, code, message, url)
+    if code == "unauthorized":
+        return Unauthorized(status, code, message, url)
     if code in ("unknown_model", "model_required"):
         return ModelNotFound(status, code, message, url)
     if code == "session_busy":

@@ -34,6 +34,13 @@ failure is sent with ``query.reply_err`` and carries the same error body as HTTP
 Several servers of one model are replicas: their ``offer`` and replica-addressed
 session keys are in :mod:`rnrdp_client.replicas`.
 
+API keys
+========
+
+A server started with ``--api-keys`` wants a key on every request but health: over HTTP
+the header ``Authorization: Bearer KEY``, over Zenoh the query *attachment*, the msgpack
+map ``{"api_key": KEY}`` (:data:`ATTACHMENT_KEY`; at most :data:`MAX_ATTACHMENT_BYTES`).
+
 Errors
 ======
 
@@ -59,6 +66,7 @@ JSON_TYPES = ("application/json",)
 # code -> (HTTP status, meaning)
 ERROR_CODES: dict[str, tuple[int, str]] = {
     "malformed_body": (400, "the body is not a valid msgpack/JSON message or not a map"),
+    "unauthorized": (401, "the API key is missing or unknown (the server runs with --api-keys)"),
     "invalid_request": (422, "a field is missing, unknown, or has the wrong type"),
     "invalid_obs": (422, "the observation has the wrong shape or dtype, or holds NaN/Inf"),
     "invalid_id": (422, "a session id or model name outside [A-Za-z0-9_.-]"),
@@ -68,6 +76,7 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "session_evicted": (410, "the session was evicted after being idle longer than the TTL"),
     "session_busy": (409, "another request of the same session is in flight"),
     "session_conflict": (409, "the session exists with another model or seed, or already exists on create"),
+    "body_timeout": (408, "the body did not arrive within the server's body-read timeout"),
     "body_too_large": (413, "the body is larger than the server's limit"),
     "unsupported_media_type": (415, "Content-Type is neither msgpack nor JSON"),
     "too_many_sessions": (429, "the server holds its maximum number of sessions"),
@@ -76,6 +85,10 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "internal_error": (500, "the model failed on this request"),
     "shutting_down": (503, "the server is stopping"),
 }
+
+# The Zenoh query attachment that carries an API key: {ATTACHMENT_KEY: KEY}, msgpack.
+ATTACHMENT_KEY = "api_key"
+MAX_ATTACHMENT_BYTES = 4096
 
 # Codes after which the session is gone and must be re-created (SessionLost in the client).
 LOST_CODES = ("unknown_session", "session_evicted")

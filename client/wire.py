@@ -56,6 +56,11 @@ JSON
     use the ndarray map above with ``data`` as a base64 string.  JSON replies carry
     arrays as nested lists (floats as JSON numbers).
 
+Nesting
+    Maps and arrays nest at most :data:`MAX_DEPTH` (32) levels deep, the message itself
+    being level 1 (a decoded ndarray counts as a leaf).  A deeper message is refused with
+    :class:`NestingError` before anything walks it recursively.
+
 Errors
     :func:`decode` raises :class:`WireError` (a ``ValueError``) naming the problem for
     any body that is not a valid message.
@@ -74,6 +79,8 @@ import numpy as np
 
 __all__ = [
     "WireError",
+    "NestingError",
+    "MAX_DEPTH",
     "MSGPACK",
     "JSON",
     "NDARRAY_KEY",
@@ -91,6 +98,7 @@ MSGPACK = "application/msgpack"
 JSON = "application/json"
 NDARRAY_KEY = "__ndarray__"
 MAX_NDIM = 32
+MAX_DEPTH = 32
 
 # Canonical little-endian dtype strings (numpy's dtype.str) of the whitelist.
 ALLOWED_DTYPES: dict[str, np.dtype] = {
@@ -120,6 +128,31 @@ _ALLOWED_KINDS = set("biuf")
 
 class WireError(ValueError):
     """A message that cannot be encoded or decoded under the wire spec."""
+
+
+class NestingError(WireError):
+    """A well-formed message nested deeper than :data:`MAX_DEPTH`."""
+
+
+def _too_deep(depth: int | None = None) -> NestingError:
+    got = f"{depth} levels" if depth is not None else "deeper than the parser's stack"
+    return NestingError(f"message nests maps/arrays {got} deep; at most {MAX_DEPTH} levels are allowed")
+
+
+def check_depth(obj: Any, limit: int = MAX_DEPTH) -> None:
+    """:class:`NestingError` when ``obj`` nests maps/lists deeper than ``limit``.
+
+    Iterative, so it cannot itself overflow the stack; the per-act message (a flat map of
+    an ndarray and scalars) costs one pass over a handful of values."""
+    stack = [(obj, 1)]
+    while stack:
+        o, d = stack.pop()
+        if d > limit:
+            raise _too_deep(d)
+        children = o.values() if isinstance(o, dict) else o
+        for c in children:
+            if isinstance(c, (dict, list)):
+                stack.append((c, d + 1))
 
 
 # -- ndarrays ------------------------------------------------------------------------------
@@ -230,7 +263,7 @@ def decode(data: bytes | bytearray | memoryview) -> Any:
     if len(data) == 0:
         raise WireError("empty body: expected one msgpack message")
     try:
-        return msgpack.unpackb(
+        obj = msgpack.unpackb(
             data,
             raw=False,
             use_list=True,
@@ -242,10 +275,15 @@ def decode(data: bytes | bytearray | memoryview) -> Any:
         raise
     except msgpack.ExtraData:
         raise WireError("body holds more than one msgpack message") from None
+    except msgpack.StackError:  # deeper than the C parser's own stack (about 1000 levels)
+        raise _too_deep() from None
     except (ValueError, TypeError, msgpack.UnpackException, RecursionError) as e:
         raise WireError(f"body is not a valid msgpack message ({type(e).__name__}: {e})") from None
     except Exception as e:  # noqa: BLE001 - any parser failure is a bad body
         raise WireError(f"body is not a valid msgpack message ({type(e).__name__})") from None
+    if isinstance(obj, (dict, list)):
+        check_depth(obj)
+    return obj
 
 
 # -- JSON ----------------------------------------------------------------------------------
@@ -286,8 +324,13 @@ def decode_json(data: bytes | bytearray | memoryview) -> Any:
     if len(data) == 0:
         raise WireError("empty body: expected one JSON document")
     try:
-        return json.loads(bytes(data), object_hook=_json_hook, parse_constant=_no_constants)
+        obj = json.loads(bytes(data), object_hook=_json_hook, parse_constant=_no_constants)
     except WireError:
         raise
-    except (ValueError, RecursionError) as e:
+    except RecursionError:  # deeper than Python's stack
+        raise _too_deep() from None
+    except ValueError as e:
         raise WireError(f"body is not valid JSON ({e})") from None
+    if isinstance(obj, (dict, list)):
+        check_depth(obj)
+    return obj

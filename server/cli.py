@@ -9,7 +9,8 @@
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
                 [--device auto|cpu|cuda[:N]] [--init ladder|noise] [--cpu-shards N] [--min-shard 4] [--torch-threads N]
                 [--max-batch 32] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-compile] [--no-inline] [--max-sessions 10000]
-                [--session-ttl-s 600] [--max-body-bytes 4194304]
+                [--session-ttl-s 600] [--max-body-bytes 4194304] [--body-timeout-s 10]
+                [--api-keys FILE] [--max-sessions-per-key N]
                 [--debug-forward-delay-ms 0] [--debug]
 
 Model specs (``--ckpt``) are described in :mod:`rnrdp_server.config`.  Once everything
@@ -20,6 +21,9 @@ listens the server prints one line to stdout::
 ``--http HOST:0`` picks a free port (the ready line names it).  DP checkpoints are served with
 DDIM-8 unless told otherwise (``--dp-samplers ddpm,ddim8`` adds DDPM).  Errors are one line on
 stderr (exit 2); ``--debug`` shows the traceback instead.
+``--api-keys FILE`` (or ``RNRDP_API_KEYS_FILE``) turns on API keys (:mod:`rnrdp_server.auth`);
+SIGHUP re-reads the file.  Without it the server is open to anyone who can reach it and
+says so once at start.
 ``--debug-forward-delay-ms MS`` is a **test hook**: every forward sleeps MS milliseconds
 more, to exercise real-time clients against a slow policy.  Never use it in production.
 """
@@ -37,6 +41,7 @@ import sys
 import threading
 
 from rnrdp_client.client import usable_cores
+from rnrdp_server.auth import ENV_VAR, KeyRing
 from rnrdp_server.config import (
     CkptSpec,
     ServeConfig,
@@ -113,7 +118,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--max-sessions", type=int, default=d.max_sessions, help=f"default {d.max_sessions}")
     b.add_argument("--session-ttl-s", type=float, default=d.session_ttl_s, help=f"evict sessions idle this long (default {d.session_ttl_s:g})")
-    b.add_argument("--max-body-bytes", type=int, default=d.max_body_bytes, help=f"default {d.max_body_bytes}")
+    b.add_argument(
+        "--max-body-bytes", type=int, default=d.max_body_bytes,
+        help=f"largest HTTP body or Zenoh payload (default {d.max_body_bytes}); 413 beyond it",
+    )
+    b.add_argument(
+        "--body-timeout-s", type=float, default=d.body_timeout_s,
+        help=f"an HTTP body must arrive within this long, else 408 and the connection is closed (default {d.body_timeout_s:g})",
+    )
+    s = p.add_argument_group("security")
+    s.add_argument(
+        "--api-keys", default=os.environ.get(ENV_VAR) or None, metavar="FILE",
+        help=f"NAME:KEY a line: every request but /healthz needs a key, and a session belongs to the key that made it; "
+             f"SIGHUP re-reads it (default: ${ENV_VAR}; without: open to anyone)",
+    )
+    s.add_argument(
+        "--max-sessions-per-key", type=int, default=None, metavar="N",
+        help="sessions one API key may hold (429 beyond; without --api-keys all clients count as one) (default: no limit)",
+    )
     a = p.add_argument_group("advanced (tuning and test hooks; the defaults suit most machines)")
     a.add_argument(
         "--cpu-shards", type=int, default=None,
@@ -306,6 +328,8 @@ def _serve(args) -> int:
         max_sessions=args.max_sessions,
         session_ttl_s=args.session_ttl_s,
         max_body_bytes=args.max_body_bytes,
+        body_timeout_s=args.body_timeout_s,
+        max_sessions_per_key=args.max_sessions_per_key,
         debug_forward_delay_ms=args.debug_forward_delay_ms,
         fast_path=not args.no_fast_path,
         shards=shards,
@@ -314,15 +338,27 @@ def _serve(args) -> int:
     )
     if args.no_http and not args.zenoh:
         raise SpecError("nothing to serve on: --no-http without --zenoh")
+    keys = _key_ring(args.api_keys)  # a bad keys file is said before the models load
     sock = None if args.no_http else bind_http(args.http)  # a busy port is said before the models load
     try:
-        return _serve_models(args, cfg, specs, device, sock)
+        return _serve_models(args, cfg, specs, device, sock, keys)
     finally:
         if sock is not None:
             sock.close()
 
 
-def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, sock: socket.socket | None) -> int:
+def _key_ring(path: str | None) -> KeyRing:
+    """The API keys; SIGHUP re-reads them.  Without a file: one warning, an open server."""
+    keys = KeyRing(path)
+    if keys.enabled:
+        log.info("API keys: %d from %s (SIGHUP re-reads it)", len(keys.names()), path)
+    else:
+        log.warning("no --api-keys: the server is open, any client that reaches it may use, reset or delete any session")
+    signal.signal(signal.SIGHUP, lambda *_: keys.reload())
+    return keys
+
+
+def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, sock: socket.socket | None, keys: KeyRing) -> int:
     from rnrdp.checkpoint import CheckpointError
 
     from rnrdp_server.engine import Engine
@@ -350,7 +386,7 @@ def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, so
                 multicast_scouting=_multicast(args),
                 config_file=args.zenoh_config,
             )
-            zfront = ZenohFrontend(engine, zconf, prefix=args.zenoh_prefix)
+            zfront = ZenohFrontend(engine, zconf, prefix=args.zenoh_prefix, keys=keys)
             zfront.start()
         names = ",".join(engine.runners)
         if args.no_http:
@@ -368,7 +404,7 @@ def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, so
             family = sock.family
             port = sock.getsockname()[1]
             listen_http(sock, args.http)
-            app = build_app(engine)
+            app = build_app(engine, keys)
             config = uvicorn.Config(
                 app,
                 log_level=args.log_level if args.log_level != "info" else "warning",

@@ -134,8 +134,10 @@ class ServeConfig:
     max_wait_ms: float = 2.0  # how long an idle worker waits for the rest of a batch, at least
     max_wait_frac: float = 0.15  # ... or this fraction of the last forward's time, if longer
     max_sessions: int = 10_000
+    max_sessions_per_key: int | None = None  # sessions one API key (or, open, everyone) may hold
     session_ttl_s: float = 600.0  # idle sessions are evicted after this long
-    max_body_bytes: int = 4 * 1024 * 1024
+    max_body_bytes: int = 4 * 1024 * 1024  # HTTP bodies and Zenoh payloads
+    body_timeout_s: float = 10.0  # an HTTP body must arrive within this long
     debug_forward_delay_ms: float = 0.0  # test hook: sleep inside every forward
     max_tombstones: int = 100_000  # evicted ids remembered (their acts get 410)
     fast_path: bool = True  # serve POST /session/{id}/act below FastAPI (same behaviour)
@@ -154,6 +156,10 @@ class ServeConfig:
             problems.append(f"max_wait_frac={self.max_wait_frac} (in [0, 1])")
         if self.max_sessions < 1:
             problems.append(f"max_sessions={self.max_sessions} (>= 1)")
+        if self.max_sessions_per_key is not None and self.max_sessions_per_key < 1:
+            problems.append(f"max_sessions_per_key={self.max_sessions_per_key} (>= 1)")
+        if self.body_timeout_s <= 0:
+            problems.append(f"body_timeout_s={self.body_timeout_s} (> 0)")
         if self.session_ttl_s <= 0:
             problems.append(f"session_ttl_s={self.session_ttl_s} (> 0)")
         if self.max_body_bytes < 64:

@@ -85,9 +85,18 @@ class ServedModel:
         return m
 
 
+def table_key(sid: str, owner: str | None) -> str:
+    """The session table's key: ids are per owner, so two API keys may each hold a session
+    ``robot1`` and neither can reach, or learn of, the other's (ids and key names cannot
+    hold ``/``)."""
+    return sid if owner is None else f"{owner}/{sid}"
+
+
 class Session:
     __slots__ = (
         "id",
+        "owner",
+        "key",
         "runner",
         "seed",
         "state",
@@ -101,8 +110,10 @@ class Session:
         "next_forwards",
     )
 
-    def __init__(self, sid: str, runner: "ModelRunner", seed: int):
+    def __init__(self, sid: str, runner: "ModelRunner", seed: int, owner: str | None = None):
         self.id = sid
+        self.owner = owner  # the API key name that created it (None: open server)
+        self.key = table_key(sid, owner)
         self.runner = runner
         self.seed = seed
         self.state = None  # created lazily by the worker (torch work stays off the transports)
@@ -302,7 +313,7 @@ class ModelRunner:
         with self._cond:
             if self._stopping:
                 raise ApiError("shutting_down", "the server is stopping")
-            self._recent.pop(s.id, None)
+            self._recent.pop(s.key, None)
             self._seq += 1
             job.seq = self._seq
             now = time.perf_counter()
@@ -562,7 +573,7 @@ class ModelRunner:
         s.t_done = time.perf_counter()
         s.next_forwards = None  # unknown until the inline path works it out
         with self._cond:  # an inline run and the worker both get here
-            self._recent[s.id] = s
+            self._recent[s.key] = s
             self._done_by_worker(j)
         s.busy = False  # before replying: the client may send its next act at once
 
@@ -673,8 +684,9 @@ class Engine:
         self.instance = uuid.uuid4().hex[:12]
         self.started_at = time.time()
         self._lock = threading.Lock()
-        self._sessions: dict[str, Session] = {}
+        self._sessions: dict[str, Session] = {}  # by table_key(id, owner)
         self._tombstones: collections.OrderedDict[str, tuple[str, float]] = collections.OrderedDict()
+        self._owned: collections.Counter[str | None] = collections.Counter()  # sessions per owner
         self._janitor_stop = threading.Event()
         self._janitor = threading.Thread(target=self._janitor_loop, name="rnrdp-janitor", daemon=True)
         self._g_sessions = {n: self.metrics.child(self.metrics.sessions, n) for n in self.runners}
@@ -712,22 +724,24 @@ class Engine:
             raise ApiError("unknown_model", f"unknown model {model!r}; served: {', '.join(self.runners)}")
         return r
 
-    def _lookup(self, sid: str) -> Session:
-        """Caller holds the lock."""
-        s = self._sessions.get(sid)
+    def _lookup(self, sid: str, owner: str | None) -> Session:
+        """Caller holds the lock.  Another owner's session is looked up under another key:
+        it is unknown here, exactly like an id never created."""
+        key = table_key(sid, owner)
+        s = self._sessions.get(key)
         if s is not None:
             return s
-        if sid in self._tombstones:
-            model, t = self._tombstones[sid]
+        if key in self._tombstones:
+            model, t = self._tombstones[key]
             raise ApiError(
                 "session_evicted",
                 f"session {sid!r} (model {model}) was evicted after being idle more than {self.cfg.session_ttl_s:g} s; "
                 "create it again",
             )
-        owner = replica_of(sid)
+        home = replica_of(sid)  # (not the API key owner: the replica the id names)
         where = ""
-        if owner not in (None, self.replica_id):  # a proxy sent it to the wrong replica (deploy/README.md)
-            where = f"; its id names replica {owner!r}, this is {self.replica_id!r}: route /session/{owner}.* there"
+        if home not in (None, self.replica_id):  # a proxy sent it to the wrong replica (deploy/README.md)
+            where = f"; its id names replica {home!r}, this is {self.replica_id!r}: route /session/{home}.* there"
         raise ApiError(
             "unknown_session", f"no session {sid!r} on this server (never created, deleted, or the server restarted){where}"
         )
@@ -737,7 +751,7 @@ class Engine:
             raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
         return sid
 
-    def _new_session(self, sid: str, runner: ModelRunner, seed: int) -> Session:
+    def _new_session(self, sid: str, runner: ModelRunner, seed: int, owner: str | None) -> Session:
         """Caller holds the lock."""
         if len(self._sessions) >= self.cfg.max_sessions:
             raise ApiError(
@@ -745,33 +759,48 @@ class Engine:
                 f"the server holds {len(self._sessions)} sessions, its limit (--max-sessions {self.cfg.max_sessions}); "
                 "delete idle sessions or retry later",
             )
-        s = Session(sid, runner, seed)
+        quota = self.cfg.max_sessions_per_key
+        if quota is not None and self._owned[owner] >= quota:
+            who = "this API key" if owner is not None else "anonymous clients (no --api-keys)"
+            raise ApiError(
+                "too_many_sessions",
+                f"{who} holds {self._owned[owner]} sessions, its limit (--max-sessions-per-key {quota}); "
+                "delete idle sessions or retry later",
+            )
+        s = Session(sid, runner, seed, owner)
         self._churn += 1
-        self._sessions[sid] = s
-        self._tombstones.pop(sid, None)
+        self._sessions[s.key] = s
+        self._owned[owner] += 1
+        self._tombstones.pop(s.key, None)
         self._g_sessions[runner.name].inc()
         return s
 
     def _drop(self, s: Session) -> None:
         """Caller holds the lock."""
-        if self._sessions.pop(s.id, None) is not None:
+        if self._sessions.pop(s.key, None) is not None:
             self._churn += 1
+            self._owned[s.owner] -= 1
+            if not self._owned[s.owner]:
+                del self._owned[s.owner]
             self._g_sessions[s.runner.name].dec()
 
     # -- API ------------------------------------------------------------------------------
-    def act(self, sid: str, msg: Any, done: Done, inline: bool = False) -> None:
+    def act(self, sid: str, msg: Any, done: Done, inline: bool = False, owner: str | None = None) -> None:
         """``inline``: the caller's thread may run the act itself (see :meth:`ModelRunner.submit`);
-        only for transports whose threads may be held for one forward."""
+        only for transports whose threads may be held for one forward.  ``owner``, here and
+        in every session operation: the API key name of the request (``None``: open server);
+        sessions of other owners are invisible to it."""
         self._check_id(sid)
         req = parse_act(msg)
         with self._lock:
-            s = self._sessions.get(sid)
+            key = table_key(sid, owner)
+            s = self._sessions.get(key)
             if s is None:
-                if sid in self._tombstones or not req.create:
-                    self._lookup(sid)  # raises evicted / unknown
+                if key in self._tombstones or not req.create:
+                    self._lookup(sid, owner)  # raises evicted / unknown
                 runner = self._runner(req.model)
                 obs = runner_obs(runner, req.obs)
-                s = self._new_session(sid, runner, 0 if req.seed is None else req.seed)
+                s = self._new_session(sid, runner, 0 if req.seed is None else req.seed, owner)
             else:
                 self._check_same(s, req.model, req.seed)
                 obs = runner_obs(s.runner, req.obs)
@@ -781,15 +810,15 @@ class Engine:
             s.last_used = time.monotonic()
         self._submit(s, Job("act", s, obs, done), inline)
 
-    def create(self, msg: Any, done: Done) -> None:
+    def create(self, msg: Any, done: Done, owner: str | None = None) -> None:
         req = parse_create(msg)
         sid = self._check_id(req.session_id) if req.session_id is not None else pinned_session_id(self.replica_id)
         with self._lock:
-            if sid in self._sessions:
+            if table_key(sid, owner) in self._sessions:
                 raise ApiError("session_conflict", f"session {sid!r} already exists; reset it or pick another id")
             runner = self._runner(req.model)
             obs = runner_obs(runner, req.obs) if req.obs is not None else None
-            s = self._new_session(sid, runner, 0 if req.seed is None else req.seed)
+            s = self._new_session(sid, runner, 0 if req.seed is None else req.seed, owner)
             if obs is not None:
                 s.busy = True
         if obs is None:
@@ -797,11 +826,11 @@ class Engine:
             return
         self._submit(s, Job("prime", s, obs, _with_status(done, 201)))
 
-    def reset(self, sid: str, msg: Any, done: Done) -> None:
+    def reset(self, sid: str, msg: Any, done: Done, owner: str | None = None) -> None:
         self._check_id(sid)
         req = parse_reset(msg)
         with self._lock:
-            s = self._lookup(sid)
+            s = self._lookup(sid, owner)
             if s.busy:
                 raise ApiError("session_busy", f"session {sid!r} has a request in flight; reset it after the reply")
             obs = runner_obs(s.runner, req.obs) if req.obs is not None else None
@@ -818,16 +847,22 @@ class Engine:
             return
         self._submit(s, Job("prime", s, obs, done, fresh=True))
 
-    def get(self, sid: str) -> dict:
+    def get(self, sid: str, owner: str | None = None) -> dict:
         self._check_id(sid)
         with self._lock:
-            s = self._lookup(sid)
+            s = self._lookup(sid, owner)
             return s.summary()
 
-    def delete(self, sid: str) -> dict:
+    def sessions(self, owner: str | None = None) -> dict:
+        """The summaries of ``owner``'s sessions (on an open server: every session)."""
+        with self._lock:
+            mine = [s.summary() for s in self._sessions.values() if s.owner == owner]
+        return {"sessions": mine}
+
+    def delete(self, sid: str, owner: str | None = None) -> dict:
         self._check_id(sid)
         with self._lock:
-            s = self._lookup(sid)
+            s = self._lookup(sid, owner)
             if s.busy:
                 raise ApiError("session_busy", f"session {sid!r} has a request in flight; delete it after the reply")
             self._drop(s)
@@ -897,7 +932,7 @@ class Engine:
             victims = [s for s in self._sessions.values() if not s.busy and now - s.last_used > ttl]
             for s in victims:
                 self._drop(s)
-                self._tombstones[s.id] = (s.runner.name, time.time())
+                self._tombstones[s.key] = (s.runner.name, time.time())
                 self._c_evicted[s.runner.name].inc()
                 n += 1
             while len(self._tombstones) > self.cfg.max_tombstones:

@@ -1,8 +1,9 @@
-"""The one exception type a request is refused with."""
+"""The one exception type a request is refused with, and the refusal of a bad body."""
 
 from __future__ import annotations
 
 from rnrdp_client.protocol import ERROR_CODES, error_body
+from rnrdp_client.wire import NestingError, WireError
 
 
 class ApiError(Exception):
@@ -16,3 +17,11 @@ class ApiError(Exception):
 
     def body(self) -> dict:
         return error_body(self.code, self.message, self.status)
+
+
+def body_error(e: WireError) -> ApiError:
+    """The refusal of an undecodable body: 422 ``invalid_request`` for one nested too deep
+    (well-formed, but more than the API takes), 400 ``malformed_body`` for the rest."""
+    if isinstance(e, NestingError):
+        return ApiError("invalid_request", str(e))
+    return ApiError("malformed_body", str(e))

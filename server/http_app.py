@@ -12,11 +12,18 @@ none, is refused with 415.  A reply uses the format named by ``Accept`` if it na
 the two, else the request's format; a request without a usable Content-Type (bodiless
 GET/DELETE/POST, or a refused one such as curl's default form encoding) is answered in
 JSON, readable in a terminal.
+
+With API keys (:mod:`rnrdp_server.auth`) :class:`AuthGate`, outermost, refuses every
+request but ``GET /healthz`` that lacks ``Authorization: Bearer KEY`` of a known key (401)
+and puts the key's name in the scope; the session routes act for that owner only.  A body
+must arrive within ``--body-timeout-s`` (408, connection closed), so half-sent bodies do
+not hold connections.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from typing import Any
@@ -30,8 +37,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from rnrdp_client import wire
 from rnrdp_client.protocol import ERROR_CODES, ID_PATTERN, JSON_TYPES, MSGPACK_TYPES, NAME_PATTERN, error_body, valid_id
 from rnrdp_server import schemas
+from rnrdp_server.auth import KeyRing, bearer_token
 from rnrdp_server.engine import Engine
-from rnrdp_server.errors import ApiError
+from rnrdp_server.errors import ApiError, body_error
 from rnrdp_server.replica import ReplicaHeader
 
 log = logging.getLogger("rnrdp_server.http")
@@ -84,7 +92,7 @@ def decode(data: bytes, fmt: str) -> Any:
     try:
         return wire.decode(data) if fmt == MSGPACK else wire.decode_json(data)
     except wire.WireError as e:
-        raise ApiError("malformed_body", str(e)) from None
+        raise body_error(e) from None
 
 
 def _too_large(n: int, limit: int) -> ApiError:
@@ -104,14 +112,16 @@ DRAIN_FACTOR = 4  # a body up to 4x the limit is read and discarded so the 413 r
 DRAIN_SECONDS = 5.0
 
 
-async def read_limited(chunks, content_length: str | None, limit: int) -> bytes:
-    """The body from the async iterator ``chunks``, at most ``limit`` bytes.
+async def read_limited(chunks, content_length: str | None, limit: int, timeout_s: float | None = None) -> bytes:
+    """The body from the async iterator ``chunks``, at most ``limit`` bytes, within
+    ``timeout_s`` seconds (``None``: no deadline).
 
     Too large: ``ApiError(body_too_large)``.  A declared Content-Length over the limit is
     refused before the body is read.  A moderately oversized body (up to
     ``DRAIN_FACTOR x limit``) is drained, never stored, so the client gets the 413 on a
     connection that stays usable; anything larger closes the connection
-    (``err.close = True``).
+    (``err.close = True``).  Not all there in time: ``ApiError(body_timeout)``, 408, and
+    the connection is closed (what is left of the body may never come).
     """
     declared = _content_length(content_length)
     cap = DRAIN_FACTOR * limit
@@ -120,13 +130,23 @@ async def read_limited(chunks, content_length: str | None, limit: int) -> bytes:
         err.close = declared > cap or not await _drain(chunks, cap)
         raise err
     parts, n = [], 0
-    async for chunk in chunks:
-        n += len(chunk)
-        if n > limit:
-            err = _too_large(n if declared is None else declared, limit)
-            err.close = not await _drain(chunks, cap - n)
-            raise err
-        parts.append(chunk)
+    try:
+        async with asyncio.timeout(timeout_s) if timeout_s is not None else contextlib.nullcontext():
+            async for chunk in chunks:
+                n += len(chunk)
+                if n > limit:
+                    break
+                parts.append(chunk)
+    except TimeoutError:
+        err = ApiError(
+            "body_timeout", f"the body did not arrive within {timeout_s:g} s (--body-timeout-s; {n} bytes came)"
+        )
+        err.close = True
+        raise err from None
+    if n > limit:  # the drain has its own budget, outside the body deadline
+        err = _too_large(n if declared is None else declared, limit)
+        err.close = not await _drain(chunks, cap - n)
+        raise err
     return parts[0] if len(parts) == 1 else b"".join(parts)
 
 
@@ -172,12 +192,13 @@ class Api:
     def __init__(self, engine: Engine):
         self.engine = engine
         self.limit = engine.cfg.max_body_bytes
+        self.body_timeout_s = engine.cfg.body_timeout_s
         self.metrics = engine.metrics
 
-    async def call_async(self, op: str, fn, *args) -> tuple[int, dict]:
-        """Run an engine method that answers through a ``done`` callback."""
+    async def call_async(self, op: str, fn, *args, **kw) -> tuple[int, dict]:
+        """Run an engine method that answers through a ``done`` callback (after ``args``)."""
         fut, done = _future_done(asyncio.get_running_loop())
-        fn(*args, done)
+        fn(*args, done, **kw)
         return await fut
 
     async def handle(self, op: str, fmt: str, coro_or_fn, t0: float) -> tuple[int, bytes, str]:
@@ -205,9 +226,58 @@ class Api:
         self.metrics.observe_request("http", op, status, t1 - t0)
         return status, data, _MEDIA[fmt]
 
-    async def act_body(self, sid: str, body: bytes, fmt_in: str) -> tuple[int, dict]:
+    async def act_body(self, sid: str, body: bytes, fmt_in: str, owner: str | None) -> tuple[int, dict]:
         msg = decode(body, fmt_in)
-        return await self.call_async("act", self.engine.act, sid, msg)
+        return await self.call_async("act", self.engine.act, sid, msg, owner=owner)
+
+
+OWNER = "rnrdp.owner"  # the scope entry AuthGate fills: the API key name (None: open server)
+OPEN_PATHS = ("/healthz",)
+
+
+def _owner(scope) -> str | None:
+    return scope.get(OWNER)
+
+
+class AuthGate:
+    """ASGI wrapper: with API keys, a request to anything but :data:`OPEN_PATHS` needs
+    ``Authorization: Bearer KEY`` of a known key; refused with 401 ``unauthorized`` before
+    its body is read.  The key's name goes into the scope for the routes."""
+
+    def __init__(self, app, keys: KeyRing, metrics):
+        self.app = app
+        self.keys = keys
+        self.metrics = metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        auth = accept = ctype = None
+        for k, v in scope["headers"]:
+            if k == b"authorization":
+                auth = v.decode("latin-1")
+            elif k == b"accept":
+                accept = v.decode("latin-1")
+            elif k == b"content-type":
+                ctype = v.decode("latin-1")
+        try:
+            scope[OWNER] = self.keys.owner(bearer_token(auth))
+        except ApiError as e:
+            fmt = reply_format(accept, _media_of(ctype) or JSON)
+            data = encode(e.body(), fmt)
+            headers = [
+                (b"content-type", _MEDIA[fmt].encode()),
+                (b"content-length", str(len(data)).encode()),
+                (b"www-authenticate", b'Bearer realm="rnrdp"'),
+                (b"connection", b"close"),  # its body, if any, is never read
+            ]
+            await send({"type": "http.response.start", "status": e.status, "headers": headers})
+            await send({"type": "http.response.body", "body": data})
+            self.metrics.observe_request("http", "auth", e.status, time.perf_counter() - t0)
+            return
+        await self.app(scope, receive, send)
 
 
 def error_response(err: ApiError, fmt: str, close: bool = False) -> Response:
@@ -248,14 +318,14 @@ class ActFastPath:
         async def run():
             nonlocal close
             try:
-                body = await read_limited(_asgi_chunks(receive), clen, api.limit)
+                body = await read_limited(_asgi_chunks(receive), clen, api.limit, api.body_timeout_s)
             except ApiError as e:
                 close = getattr(e, "close", False)
                 raise
             fmt = request_format(ctype)
             if not valid_id(sid):
                 raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
-            return await api.act_body(sid, body, fmt)
+            return await api.act_body(sid, body, fmt, _owner(scope))
 
         status, data, media = await api.handle("act", fmt_out, run(), t0)
         headers = [(b"content-type", media.encode()), (b"content-length", str(len(data)).encode())]
@@ -288,8 +358,10 @@ _SID = Path(pattern=ID_PATTERN, description="Session id ([A-Za-z0-9_.-], at most
 _NAME = Path(pattern=NAME_PATTERN, description="Model name")
 
 
-def build_app(engine: Engine) -> Any:
-    """The ASGI application (FastAPI wrapped by the act fast path unless disabled)."""
+def build_app(engine: Engine, keys: KeyRing | None = None) -> Any:
+    """The ASGI application: FastAPI wrapped by the act fast path unless disabled, and by
+    :class:`AuthGate` when ``keys`` hold any."""
+    keys = keys or KeyRing()
     api = Api(engine)
     app = FastAPI(
         title="rnrdp policy server",
@@ -302,7 +374,7 @@ def build_app(engine: Engine) -> Any:
     app.state.engine = engine
 
     async def body_of(request: Request) -> bytes:
-        return await read_limited(request.stream(), request.headers.get("content-length"), api.limit)
+        return await read_limited(request.stream(), request.headers.get("content-length"), api.limit, api.body_timeout_s)
 
     def formats(request: Request) -> tuple[str, str]:
         """(body format, reply format); a body without a usable Content-Type is refused
@@ -335,7 +407,9 @@ def build_app(engine: Engine) -> Any:
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "invalid_request")
-        return error_response(ApiError(code, str(exc.detail), exc.status_code), formats(request)[1])
+        resp = error_response(ApiError(code, str(exc.detail), exc.status_code), formats(request)[1])
+        resp.headers.update(exc.headers or {})  # 405: Allow names the route's methods
+        return resp
 
     @app.exception_handler(Exception)
     async def _crash(request: Request, exc: Exception):
@@ -351,7 +425,7 @@ def build_app(engine: Engine) -> Any:
             "f NFEs, later acts 1; a DP session's act costs K NFEs once per T_a acts, 0 otherwise."
         ),
         response_model=schemas.ActReply,
-        responses={200: _both("ActReply", "The action"), **_errors(400, 404, 409, 410, 413, 415, 422, 429, 500, 503)},
+        responses={200: _both("ActReply", "The action"), **_errors(400, 404, 408, 409, 410, 413, 415, 422, 429, 500, 503)},
         openapi_extra=_body("ActRequest", True),
         tags=["sessions"],
     )
@@ -362,7 +436,7 @@ def build_app(engine: Engine) -> Any:
         async def run():
             body = await body_of(request)
             request_format(request.headers.get("content-type"))
-            return await api.act_body(session_id, body, fin)
+            return await api.act_body(session_id, body, fin, _owner(request.scope))
 
         return respond(*await api.handle("act", fout, run(), t0))
 
@@ -371,7 +445,7 @@ def build_app(engine: Engine) -> Any:
         status_code=201,
         summary="Create a session (optionally laddering on a first observation)",
         response_model=schemas.SessionSummary,
-        responses={201: _both("SessionSummary", "The new session"), **_errors(400, 404, 409, 413, 415, 422, 429, 500, 503)},
+        responses={201: _both("SessionSummary", "The new session"), **_errors(400, 404, 408, 409, 413, 415, 422, 429, 500, 503)},
         openapi_extra=_body("CreateRequest", False),
         tags=["sessions"],
     )
@@ -381,7 +455,7 @@ def build_app(engine: Engine) -> Any:
 
         async def run():
             msg = await optional_msg(request, fin)
-            return await api.call_async("create", engine.create, msg)
+            return await api.call_async("create", engine.create, msg, owner=_owner(request.scope))
 
         return respond(*await api.handle("create", fout, run(), t0))
 
@@ -390,7 +464,7 @@ def build_app(engine: Engine) -> Any:
         summary="Start a new episode in the session",
         description="Fresh relay buffer / chunk queue and observation history; same seed unless given.  With obs it ladders at once.",
         response_model=schemas.SessionSummary,
-        responses={200: _both("SessionSummary", "The reset session"), **_errors(400, 404, 409, 410, 413, 415, 422, 500, 503)},
+        responses={200: _both("SessionSummary", "The reset session"), **_errors(400, 404, 408, 409, 410, 413, 415, 422, 500, 503)},
         openapi_extra=_body("ResetRequest", False),
         tags=["sessions"],
     )
@@ -400,7 +474,7 @@ def build_app(engine: Engine) -> Any:
 
         async def run():
             msg = await optional_msg(request, fin)
-            return await api.call_async("reset", engine.reset, session_id, msg)
+            return await api.call_async("reset", engine.reset, session_id, msg, owner=_owner(request.scope))
 
         return respond(*await api.handle("reset", fout, run(), t0))
 
@@ -413,7 +487,21 @@ def build_app(engine: Engine) -> Any:
     )
     async def get_session(request: Request, session_id: str = _SID):
         t0 = time.perf_counter()
-        return respond(*await api.handle("get", formats(request)[1], lambda: engine.get(session_id), t0))
+        owner = _owner(request.scope)
+        return respond(*await api.handle("get", formats(request)[1], lambda: engine.get(session_id, owner), t0))
+
+    @app.get(
+        "/session",
+        summary="The caller's sessions",
+        description="Summaries of the sessions of the caller's API key (on a server without keys: every session).",
+        response_model=schemas.SessionList,
+        responses={200: _both("SessionList", "The sessions")},
+        tags=["sessions"],
+    )
+    async def list_sessions(request: Request):
+        t0 = time.perf_counter()
+        owner = _owner(request.scope)
+        return respond(*await api.handle("sessions", formats(request)[1], lambda: engine.sessions(owner), t0))
 
     @app.delete(
         "/session/{session_id}",
@@ -424,7 +512,8 @@ def build_app(engine: Engine) -> Any:
     )
     async def delete_session(request: Request, session_id: str = _SID):
         t0 = time.perf_counter()
-        return respond(*await api.handle("delete", formats(request)[1], lambda: engine.delete(session_id), t0))
+        owner = _owner(request.scope)
+        return respond(*await api.handle("delete", formats(request)[1], lambda: engine.delete(session_id, owner), t0))
 
     @app.get(
         "/models",
@@ -478,8 +567,11 @@ def build_app(engine: Engine) -> Any:
             comps.setdefault(name, sch)
         for name in ("HTTPValidationError", "ValidationError"):
             comps.pop(name, None)
+        schemas.fit_to_server(doc, engine.models()["models"], secured=keys.enabled, open_paths=OPEN_PATHS)
         app.openapi_schema = doc
         return doc
 
     app.openapi = openapi  # type: ignore[method-assign]
-    return ReplicaHeader(ActFastPath(app, api) if engine.cfg.fast_path else app, engine.replica_id)
+    out = ActFastPath(app, api) if engine.cfg.fast_path else app
+    out = AuthGate(out, keys, engine.metrics) if keys.enabled else out
+    return ReplicaHeader(out, engine.replica_id)

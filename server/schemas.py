@@ -3,7 +3,9 @@
 The hot path never builds them: requests are checked by :mod:`rnrdp_server.validate`
 on the decoded message, replies are plain dicts encoded once.  These models only give
 ``/openapi.json`` an exact description of both media types (msgpack and JSON), which is
-what a schema fuzzer checks the server against.
+what a schema fuzzer checks the server against.  :func:`fit_to_server` narrows the
+generic schema to one server (its model names and observation size, its API keys), so
+that what the schema admits is what that server accepts.
 """
 
 from __future__ import annotations
@@ -19,7 +21,12 @@ from rnrdp_client.wire import ALLOWED_DTYPES
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
 Seed = Optional[int]
-_seed_field = dict(ge=INT64_MIN, le=INT64_MAX, description="Noise-stream seed of the session (default 0)")
+_seed_field = dict(
+    ge=INT64_MIN, le=INT64_MAX,
+    description="Noise-stream seed of the session (default 0); an integer (a float is taken only when integral, e.g. 7.0)",
+)
+FLOAT32_MAX = 3.4028234663852886e38  # obs values must fit in float32
+_OBS_NUMBER = {"type": "number", "minimum": -FLOAT32_MAX, "maximum": FLOAT32_MAX}
 
 DTypeName = Literal[tuple(ALLOWED_DTYPES)]  # type: ignore[valid-type]
 
@@ -32,7 +39,11 @@ class NdArray(BaseModel):
     ndarray: Literal[True] = Field(alias="__ndarray__")
     dtype: DTypeName  # type: ignore[valid-type]
     shape: list[int] = Field(max_length=32, json_schema_extra={"items": {"type": "integer", "minimum": 0}})
-    data: str = Field(description="raw little-endian C-order element bytes (msgpack bin; base64 in JSON)")
+    data: str = Field(
+        description="raw little-endian C-order element bytes (msgpack bin; base64 in JSON); their number must be "
+                    "exactly prod(shape) * itemsize(dtype) (e.g. shape [39], <f4: 156 bytes), else the body is refused",
+        json_schema_extra={"contentEncoding": "base64", "pattern": "^[A-Za-z0-9+/]*={0,2}$"},
+    )
 
 
 Vector = Union[list[float], NdArray]
@@ -42,7 +53,10 @@ class ObsMap(BaseModel):
     """Named observation arrays; state policies read ``state`` (other keys, e.g. camera
     images, are accepted and ignored)."""
 
-    model_config = ConfigDict(extra="allow")
+    model_config = ConfigDict(
+        extra="allow",
+        json_schema_extra={"additionalProperties": {"anyOf": [{"type": "array"}, {"$ref": "#/components/schemas/NdArray"}]}},
+    )
     state: Vector
 
 
@@ -106,6 +120,10 @@ class SessionSummary(BaseModel):
     denoise_step: Optional[int] = None
     nfe: Optional[int] = Field(None, description="create/reset: NFEs spent laddering on the given obs")
     timing: Optional[Timing] = None
+
+
+class SessionList(BaseModel):
+    sessions: list[SessionSummary] = Field(description="The caller's sessions (every session on a server without API keys)")
 
 
 class DeleteReply(BaseModel):
@@ -181,6 +199,7 @@ COMPONENTS = [
     Timing,
     ActReply,
     SessionSummary,
+    SessionList,
     DeleteReply,
     ModelInfo,
     ModelList,
@@ -198,3 +217,57 @@ def component_schemas() -> dict:
 
 def ref(name: str) -> dict:
     return {"$ref": f"#/components/schemas/{name}"}
+
+
+def _obs_arrays(prop: dict):
+    """The plain-list alternatives of an ``obs`` / ``state`` property."""
+    return [alt for alt in prop.get("anyOf", [prop]) if alt.get("type") == "array"]
+
+
+def fit_to_server(doc: dict, models: list[dict], secured: bool = False, open_paths: tuple[str, ...] = ()) -> None:
+    """Narrow the OpenAPI document ``doc`` in place to a server serving ``models`` (its
+    ``/models`` entries):
+
+    * ``model`` is one of the served names; nullable and optional only with one model
+      (with several, a request without it is refused as ``model_required``);
+    * list observations hold numbers that fit in float32, and exactly ``obs_dim`` of them
+      when every model has the same ``obs_dim``;
+    * ``secured`` (API keys): a bearer scheme on every operation but ``open_paths``, which
+      may then answer 401.
+    """
+    comps = doc["components"]["schemas"]
+    names = [m["name"] for m in models]
+    one = len(names) == 1
+    named = {"type": "string", "enum": names}
+    for req in ("ActRequest", "CreateRequest"):
+        sch = comps[req]
+        desc = sch["properties"]["model"].get("description", "Model name")
+        if one:
+            sch["properties"]["model"] = {"anyOf": [named, {"type": "null"}], "default": None, "description": desc}
+        else:
+            sch["properties"]["model"] = {**named, "description": desc + " (required: this server serves several)"}
+            sch.setdefault("required", []).append("model")
+    dims = {m["obs_dim"] for m in models}
+    props = [comps[r]["properties"]["obs"] for r in ("ActRequest", "CreateRequest", "ResetRequest")]
+    props.append(comps["ObsMap"]["properties"]["state"])
+    for prop in props:
+        for arr in _obs_arrays(prop):
+            arr["items"] = dict(_OBS_NUMBER)
+            if len(dims) == 1:
+                arr["minItems"] = arr["maxItems"] = next(iter(dims))
+    if not secured:
+        return
+    doc["components"].setdefault("securitySchemes", {})["bearer"] = {
+        "type": "http", "scheme": "bearer", "description": "An API key of the server's --api-keys file",
+    }
+    unauthorized = {
+        "description": "Error: unauthorized (missing or unknown API key)",
+        "content": {t: {"schema": ref("ErrorResponse")} for t in ("application/msgpack", "application/json")},
+    }
+    for path, ops in doc.get("paths", {}).items():
+        for op in ops.values():
+            if path in open_paths:
+                op["security"] = []
+            else:
+                op["security"] = [{"bearer": []}]
+                op.setdefault("responses", {})["401"] = unauthorized

@@ -61,8 +61,11 @@ def _as_map(msg: Any, allowed: set[str], what: str, empty_ok: bool) -> dict:
 def _seed(v: Any) -> int | None:
     if v is None:
         return None
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)  # JSON Schema's integer includes 7.0, and JSON writers may send it so
     if not isinstance(v, int) or isinstance(v, bool):
-        raise ApiError("invalid_request", f"'seed' must be an integer, got {type(v).__name__}")
+        what = repr(v) if isinstance(v, float) else type(v).__name__
+        raise ApiError("invalid_request", f"'seed' must be an integer, got {what}")
     if not _INT64_MIN <= v <= _INT64_MAX:
         raise ApiError("invalid_request", f"'seed' {v} does not fit in a signed 64-bit integer")
     return v
@@ -129,6 +132,11 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
             a = np.asarray(obs)
         except (ValueError, TypeError):
             raise ApiError("invalid_obs", "obs list is ragged or not numeric") from None
+        if a.dtype == object and all(type(x) in (int, float) for x in obs):
+            try:  # ints beyond int64 (a JSON writer's 1e30 written out as an integer)
+                a = np.asarray(obs, dtype=np.float64)
+            except OverflowError:
+                raise ApiError("invalid_obs", "obs holds an integer beyond float32's range") from None
         if a.dtype == object:
             raise ApiError("invalid_obs", "obs list is ragged or holds non-numbers")
     else:

@@ -7,6 +7,10 @@ the request to the engine.  A lone session's one-NFE act runs right on the callb
 thread (the engine's inline path: no hand-off to the worker and back), so that thread is
 held for at most one forward; laddering, Diffusion Policy re-plans and batches go to the
 model worker, which replies when the action is ready.
+
+With API keys (:mod:`rnrdp_server.auth`) every queryable but health wants the key in the
+query's attachment; a session belongs to the key that made it.  A payload is measured
+against ``--max-body-bytes`` before any of it is copied or decoded.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ import zenoh
 
 from rnrdp_client import wire
 from rnrdp_client.protocol import DEFAULT_PREFIX, error_body
+from rnrdp_server.auth import KeyRing, attachment_key
 from rnrdp_server.engine import Engine
-from rnrdp_server.errors import ApiError
+from rnrdp_server.errors import ApiError, body_error
 from rnrdp_server.replica import declare_zenoh
 
 log = logging.getLogger("rnrdp_server.zenoh")
@@ -53,8 +58,10 @@ def make_config(
 
 
 class ZenohFrontend:
-    def __init__(self, engine: Engine, conf: "zenoh.Config", prefix: str = DEFAULT_PREFIX):
+    def __init__(self, engine: Engine, conf: "zenoh.Config", prefix: str = DEFAULT_PREFIX, keys: KeyRing | None = None):
         self.engine = engine
+        self.keys = keys or KeyRing()
+        self.limit = engine.cfg.max_body_bytes
         self.conf = conf
         self.prefix = prefix.strip("/")
         self.session = None
@@ -70,7 +77,7 @@ class ZenohFrontend:
         self.session = zenoh.open(self.conf)
         p, s = self.prefix, self.session
         self._queryables.append(s.declare_queryable(f"{p}/models", self._static(lambda: self.engine.models(), "models")))
-        self._queryables.append(s.declare_queryable(f"{p}/healthz", self._static(self.engine.health, "healthz")))
+        self._queryables.append(s.declare_queryable(f"{p}/healthz", self._static(self.engine.health, "healthz", open_=True)))
         for name in self.engine.runners:
             self._queryables.append(
                 s.declare_queryable(f"{p}/{name}/metadata", self._static(lambda n=name: self.engine.model(n), "model"))
@@ -135,10 +142,29 @@ class ZenohFrontend:
                 pass
         self._metrics.observe_request("zenoh", op, status, t1 - t0)
 
-    def _static(self, fn, op: str):
+    def _owner(self, query) -> str | None:
+        """The API key name of ``query`` (``None`` on an open server); ApiError 401."""
+        if not self.keys.enabled:
+            return None
+        att = query.attachment
+        return self.keys.owner(attachment_key(att.to_bytes() if att is not None else None))
+
+    def _payload(self, query) -> bytes:
+        """The query's payload, refused (413) before it is copied when over the limit."""
+        payload = query.payload
+        if payload is None:
+            return b""
+        n = len(payload)
+        if n > self.limit:
+            raise ApiError("body_too_large", f"payload of {n} bytes exceeds the limit of {self.limit} bytes (--max-body-bytes)")
+        return payload.to_bytes()
+
+    def _static(self, fn, op: str, open_: bool = False):
         def cb(query) -> None:
             t0 = time.perf_counter()
             try:
+                if not open_:
+                    self._owner(query)
                 status, body = 200, fn()
             except ApiError as e:
                 status, body = e.status, e.body()
@@ -159,35 +185,37 @@ class ZenohFrontend:
             t0 = time.perf_counter()
             op = "session"
             try:
+                owner = self._owner(query)  # before the payload is looked at
                 key = str(query.key_expr)
                 rest = key[len(base) :] if key.startswith(base) else ""
                 parts = rest.split("/")
-                payload = query.payload
-                data = payload.to_bytes() if payload is not None else b""
+                data = self._payload(query)
                 msg = _decode(data) if data else None
                 if parts == ["create"]:
                     op = "create"
                     msg = _with_model(msg, model)
-                    engine.create(msg, lambda st, b: self._answer(query, "create", st, b, t0))
+                    engine.create(msg, lambda st, b: self._answer(query, "create", st, b, t0), owner=owner)
                     return
                 if len(parts) != 2:
                     raise ApiError("not_found", f"no operation at key {key!r}; expected {base}<id>/(act|reset|get|delete)")
                 sid, op = parts
                 if op == "act":
-                    engine.act(sid, _with_model(msg, model), lambda st, b: self._answer(query, "act", st, b, t0), inline=True)
+                    engine.act(
+                        sid, _with_model(msg, model), lambda st, b: self._answer(query, "act", st, b, t0), inline=True, owner=owner
+                    )
                     return
                 # the session must belong to the key's model
                 if op == "reset":
-                    self._check_model(sid, model)
-                    engine.reset(sid, msg, lambda st, b: self._answer(query, "reset", st, b, t0))
+                    self._check_model(sid, model, owner)
+                    engine.reset(sid, msg, lambda st, b: self._answer(query, "reset", st, b, t0), owner=owner)
                     return
                 if op == "get":
-                    self._check_model(sid, model)
-                    self._answer(query, op, 200, engine.get(sid), t0)
+                    self._check_model(sid, model, owner)
+                    self._answer(query, op, 200, engine.get(sid, owner), t0)
                     return
                 if op == "delete":
-                    self._check_model(sid, model)
-                    self._answer(query, op, 200, engine.delete(sid), t0)
+                    self._check_model(sid, model, owner)
+                    self._answer(query, op, 200, engine.delete(sid, owner), t0)
                     return
                 raise ApiError("not_found", f"unknown operation {op!r}; expected act, reset, get or delete")
             except ApiError as e:
@@ -198,8 +226,8 @@ class ZenohFrontend:
 
         return cb
 
-    def _check_model(self, sid: str, model: str) -> None:
-        info = self.engine.get(sid)  # raises unknown / evicted / invalid id
+    def _check_model(self, sid: str, model: str, owner: str | None) -> None:
+        info = self.engine.get(sid, owner)  # raises unknown / evicted / invalid id
         if info["model"] != model:
             raise ApiError("session_conflict", f"session {sid!r} belongs to model {info['model']!r}, not {model!r}")
 
@@ -208,7 +236,7 @@ def _decode(data: bytes) -> Any:
     try:
         return wire.decode(data)
     except wire.WireError as e:
-        raise ApiError("malformed_body", str(e)) from None
+        raise body_error(e) from None
 
 
 def _with_model(msg: Any, model: str) -> Any:
