@@ -5,6 +5,7 @@ Not used by the server itself.
 
 from __future__ import annotations
 
+import collections
 import os
 import shutil
 import signal
@@ -85,6 +86,7 @@ class ServerProcess:
         self.http: str | None = None
         self.replica: str | None = None
         self.ready_line: str | None = None
+        self.stdout_tail: collections.deque[str] = collections.deque(maxlen=2000)
         self._log = tempfile.NamedTemporaryFile(prefix="rnrdp-serve-", suffix=".log", delete=False)
         self.log_path = self._log.name
 
@@ -102,9 +104,10 @@ class ServerProcess:
                 if line.startswith("rnrdp-serve ready"):
                     line_box.append(line.strip())
                     break
-            # keep draining so the child never blocks on a full pipe
-            for _ in self.proc.stdout:
-                pass
+            # keep draining so the child never blocks on a full pipe (the last lines are
+            # kept: uvicorn's access log goes to stdout)
+            for line in self.proc.stdout:
+                self.stdout_tail.append(line)
 
         t = threading.Thread(target=reader, daemon=True)
         t.start()

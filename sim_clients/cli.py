@@ -50,6 +50,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--retry-s", type=float, default=30.0, metavar="S",
                    help="ride out a server outage: retry an unreachable server with backoff for up to S seconds, then "
                         "re-create and re-ladder the lost session and go on; the report counts the outages (default 30; 0: fail at once)")
+    p.add_argument("--api-key", default=None, metavar="KEY",
+                   help="API key for a server run with --api-keys (default: $RNRDP_API_KEY, which keeps it out of "
+                        "the process list); never written to the report")
     p.add_argument("--wait", choices=("auto", "spin", "block"), default="auto",
                    help="how the client waits for a reply: auto (default: poll up to 50 ms while a core is spare, then sleep), "
                         "spin (always poll: one busy core per waiting session) or block (always sleep)")
@@ -86,6 +89,9 @@ def _err(msg: str) -> None:
 
 def _server_error_message(server: str, e: BaseException) -> str:
     s = f"{type(e).__name__}: {e}".strip()
+    if getattr(e, "code", None) == "unauthorized":
+        return (f"the policy server at {server} refused this client's API key ({getattr(e, 'message', e)}); "
+                "pass --api-key KEY or set RNRDP_API_KEY")
     hint = ""
     if server.lower().startswith("http"):
         hint = f"\nIs rnrdp-serve running with --http {re.sub(r'^https?://', '', server).rstrip('/')}?"
@@ -108,8 +114,9 @@ def _zenoh_kw(args) -> dict[str, Any]:
     return {k: v for k, v in kw.items() if v is not None}
 
 
-def _list_models(server: str, retry_s: float, **zenoh_kw: Any) -> list[dict]:
-    """``list_models``, an unreachable server retried for up to ``retry_s`` (it may be starting)."""
+def _list_models(server: str, retry_s: float, **kw: Any) -> list[dict]:
+    """``list_models`` (``kw``: its keywords), an unreachable server retried for up to
+    ``retry_s`` (it may be starting)."""
     from rnrdp_client import ServerUnavailable, list_models
     from rnrdp_client.resilience import Attempts
 
@@ -117,9 +124,16 @@ def _list_models(server: str, retry_s: float, **zenoh_kw: Any) -> list[dict]:
     while True:
         tries.begin()
         try:
-            return list_models(server, **zenoh_kw)
+            return list_models(server, **kw)
         except ServerUnavailable as e:
             tries.failed(e)
+
+
+def redact_argv(argv: list[str], secret: str | None) -> list[str]:
+    """``argv`` with the API key ``secret`` (however the option was spelled) replaced, for the report."""
+    if not secret:
+        return argv
+    return [a.replace(secret, "***") for a in argv]
 
 
 def _slug(s: Any) -> str:
@@ -208,7 +222,7 @@ def _main(argv: Sequence[str] | None) -> int:
             _err(f"--server: {e}")
             return EXIT_USAGE
         try:
-            models = _list_models(args.server, args.retry_s, **_zenoh_kw(args))
+            models = _list_models(args.server, args.retry_s, api_key=args.api_key, **_zenoh_kw(args))
         except Exception as e:  # noqa: BLE001
             if not _is_server_error(e):
                 raise
@@ -295,7 +309,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
         # 2. Which model, and does its declared env fit?
         try:
-            models = _list_models(args.server, args.retry_s, **_zenoh_kw(args))
+            models = _list_models(args.server, args.retry_s, api_key=args.api_key, **_zenoh_kw(args))
         except Exception as e:  # noqa: BLE001
             if not _is_server_error(e):
                 raise
@@ -353,7 +367,7 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
     def make_client(session: int, seed: int):
         # auto_recover: a session lost mid-run (evicted, or the server restarted) is re-created and re-laddered
         c = PolicyClient(args.server, model=model_name, seed=seed, timeout_s=args.timeout, wait=args.wait, **_zenoh_kw(args),
-                         auto_recover=True, retry_s=args.retry_s)
+                         auto_recover=True, retry_s=args.retry_s, api_key=args.api_key)
         with meta_lock:
             clients.append(c)
             if not seen_meta:
@@ -406,7 +420,7 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
     settings = {"episodes": args.episodes, "seed": args.seed, "sessions": args.sessions, "max_steps": max_steps,
                 "rates_hz": rates, "timeout_s": args.timeout, "retry_s": args.retry_s, "realtime": args.realtime}
     report = build_report(env=env_info, model=model_info, server=args.server, mode=mode, runs=runs,
-                          settings=settings, argv=list(argv) if argv is not None else sys.argv[1:])
+                          settings=settings, argv=redact_argv(list(argv) if argv is not None else sys.argv[1:], args.api_key))
     report["outages"] = outage_report(clients)
     out = Path(args.out) if args.out else Path("runs") / "client" / (
         f"{_slug(spec.name)}-{_slug(model_name)}-{transport_of(args.server)}-{mode_label(report)}-{time.strftime('%Y%m%d-%H%M%S')}"

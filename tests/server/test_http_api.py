@@ -300,4 +300,6 @@ def test_openapi_declares_both_media_types_and_errors(raw):
                          ("/healthz", "get"), ("/metrics", "get")):
         assert method in paths[path], (path, method)
     assert "HTTPValidationError" not in comps
-    assert comps["ActRequest"]["required"] == ["obs"]
+    # this server serves three models: a request must name one of them (fit_to_server)
+    assert comps["ActRequest"]["required"] == ["obs", "model"]
+    assert comps["ActRequest"]["properties"]["model"]["enum"] == ["tiny-rnrdp", "tinydp-dp-ddpm", "tinydp-dp-ddim8"]
