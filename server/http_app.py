@@ -201,9 +201,11 @@ class Api:
         fn(*args, done, **kw)
         return await fut
 
-    async def handle(self, op: str, fmt: str, coro_or_fn, t0: float) -> tuple[int, bytes, str]:
+    async def handle(self, op: str, fmt: str, coro_or_fn, t0: float) -> tuple[int, bytes, str, bool]:
         """Run ``coro_or_fn`` (an awaitable or a callable returning a body) and encode the
-        reply or the ApiError it raised; records metrics."""
+        reply or the ApiError it raised; records metrics.  The last item: whether the
+        connection must close after the reply (a body that was not read to its end)."""
+        close = False
         try:
             if asyncio.iscoroutine(coro_or_fn):
                 status, body = await coro_or_fn
@@ -211,6 +213,7 @@ class Api:
                 status, body = 200, coro_or_fn()
         except ApiError as e:
             status, body = e.status, e.body()
+            close = getattr(e, "close", False)
         except Exception as e:  # noqa: BLE001 - never let one request take the server down
             log.exception("%s failed", op)
             status, body = 500, error_body("internal_error", f"{type(e).__name__}: {e}")
@@ -224,7 +227,7 @@ class Api:
             log.exception("could not encode %s reply", op)
             status, data = 500, encode(error_body("internal_error", f"reply encoding failed: {e}"), fmt)
         self.metrics.observe_request("http", op, status, t1 - t0)
-        return status, data, _MEDIA[fmt]
+        return status, data, _MEDIA[fmt], close
 
     async def act_body(self, sid: str, body: bytes, fmt_in: str, owner: str | None) -> tuple[int, dict]:
         msg = decode(body, fmt_in)
@@ -311,23 +314,17 @@ class ActFastPath:
                 accept = v.decode("latin-1")
             elif k == b"content-length":
                 clen = v.decode("latin-1")
-        close = False
         fmt_in = _media_of(ctype)
         fmt_out = reply_format(accept, fmt_in or JSON)
 
         async def run():
-            nonlocal close
-            try:
-                body = await read_limited(_asgi_chunks(receive), clen, api.limit, api.body_timeout_s)
-            except ApiError as e:
-                close = getattr(e, "close", False)
-                raise
+            body = await read_limited(_asgi_chunks(receive), clen, api.limit, api.body_timeout_s)
             fmt = request_format(ctype)
             if not valid_id(sid):
                 raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
             return await api.act_body(sid, body, fmt, _owner(scope))
 
-        status, data, media = await api.handle("act", fmt_out, run(), t0)
+        status, data, media, close = await api.handle("act", fmt_out, run(), t0)
         headers = [(b"content-type", media.encode()), (b"content-length", str(len(data)).encode())]
         if close:
             headers.append((b"connection", b"close"))
@@ -352,6 +349,16 @@ def _errors(*codes: int) -> dict:
 def _body(schema_name: str, required: bool) -> dict:
     ref = schemas.ref(schema_name)
     return {"requestBody": {"required": required, "content": {wire.MSGPACK: {"schema": ref}, wire.JSON: {"schema": ref}}}}
+
+
+def _allowed_methods(app, path: str) -> list[str]:
+    """Every method some route of ``app`` takes at ``path`` (the 405 reply's ``Allow``)."""
+    out: set[str] = set()
+    for route in app.routes:
+        regex, methods = getattr(route, "path_regex", None), getattr(route, "methods", None)
+        if regex is not None and methods and regex.match(path):
+            out |= set(methods)
+    return sorted(out)
 
 
 _SID = Path(pattern=ID_PATTERN, description="Session id ([A-Za-z0-9_.-], at most 128 chars)")
@@ -382,8 +389,8 @@ def build_app(engine: Engine, keys: KeyRing | None = None) -> Any:
         fin = _media_of(request.headers.get("content-type")) or JSON
         return fin, reply_format(request.headers.get("accept"), fin)
 
-    def respond(status: int, data: bytes, media: str) -> Response:
-        return Response(data, status_code=status, media_type=media)
+    def respond(status: int, data: bytes, media: str, close: bool = False) -> Response:
+        return Response(data, status_code=status, media_type=media, headers={"connection": "close"} if close else None)
 
     async def optional_msg(request: Request, fin: str) -> Any:
         body = await body_of(request)
@@ -408,7 +415,9 @@ def build_app(engine: Engine, keys: KeyRing | None = None) -> Any:
     async def _http_error(request: Request, exc: StarletteHTTPException):
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "invalid_request")
         resp = error_response(ApiError(code, str(exc.detail), exc.status_code), formats(request)[1])
-        resp.headers.update(exc.headers or {})  # 405: Allow names the route's methods
+        resp.headers.update(exc.headers or {})
+        if exc.status_code == 405:  # Starlette's Allow names the first matching route's methods only
+            resp.headers["allow"] = ", ".join(_allowed_methods(app, request.url.path))
         return resp
 
     @app.exception_handler(Exception)

@@ -17,6 +17,7 @@ from pydantic.json_schema import models_json_schema
 
 from rnrdp_client.protocol import ERROR_CODES, ID_PATTERN, NAME_PATTERN
 from rnrdp_client.wire import ALLOWED_DTYPES
+from rnrdp_server.validate import OBS_ABS_MAX
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
@@ -25,8 +26,7 @@ _seed_field = dict(
     ge=INT64_MIN, le=INT64_MAX,
     description="Noise-stream seed of the session (default 0); an integer (a float is taken only when integral, e.g. 7.0)",
 )
-FLOAT32_MAX = 3.4028234663852886e38  # obs values must fit in float32
-_OBS_NUMBER = {"type": "number", "minimum": -FLOAT32_MAX, "maximum": FLOAT32_MAX}
+_OBS_NUMBER = {"type": "number", "minimum": -OBS_ABS_MAX, "maximum": OBS_ABS_MAX}
 
 DTypeName = Literal[tuple(ALLOWED_DTYPES)]  # type: ignore[valid-type]
 
@@ -230,7 +230,7 @@ def fit_to_server(doc: dict, models: list[dict], secured: bool = False, open_pat
 
     * ``model`` is one of the served names; nullable and optional only with one model
       (with several, a request without it is refused as ``model_required``);
-    * list observations hold numbers that fit in float32, and exactly ``obs_dim`` of them
+    * list observations hold numbers within ``OBS_ABS_MAX``, and exactly ``obs_dim`` of them
       when every model has the same ``obs_dim``;
     * ``secured`` (API keys): a bearer scheme on every operation but ``open_paths``, which
       may then answer 401.

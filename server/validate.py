@@ -16,6 +16,10 @@ from rnrdp_server.errors import ApiError
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 _NUMERIC = set("biuf")
 _F32 = np.dtype(np.float32)
+# Observation values beyond this are refused: far past any sensor's range, and where a
+# network's float32 arithmetic starts to overflow (about 1e20 on the shipped sizes: the
+# action comes out NaN and the session's buffer with it).
+OBS_ABS_MAX = 1e9
 
 ACT_FIELDS = {"obs", "model", "seed", "create"}
 CREATE_FIELDS = {"obs", "model", "seed", "session_id"}
@@ -122,8 +126,9 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
         # The per-act fast path (what every client sends): two cheap numpy calls instead
         # of several ufuncs, each of which costs tens of microseconds with caches cold
         # after a forward.  The (double) sum of float32 values cannot overflow, so it is
-        # finite exactly when every element is.
-        if math.isfinite(sum(obs.tolist())):
+        # finite exactly when every element is (min/max alone would let a NaN through).
+        v = obs.tolist()
+        if math.isfinite(sum(v)) and -OBS_ABS_MAX <= min(v) and max(v) <= OBS_ABS_MAX:
             return obs.copy()  # writable: the decoded array is a view on the message bytes
     if isinstance(obs, np.ndarray):
         a = obs
@@ -153,5 +158,11 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
         raise ApiError(
             "invalid_obs",
             f"obs holds NaN/Inf (or values beyond float32) at index {bad[:8].tolist()}{'...' if bad.size > 8 else ''}",
+        )
+    big = np.abs(a32) > OBS_ABS_MAX
+    if big.any():
+        bad = np.flatnonzero(big)
+        raise ApiError(
+            "invalid_obs", f"obs holds values beyond +-{OBS_ABS_MAX:g} at index {bad[:8].tolist()}{'...' if bad.size > 8 else ''}"
         )
     return a32

@@ -126,3 +126,23 @@ def test_json_side():
         wire.decode_json(b"{")
     with pytest.raises(WireError):
         wire.encode_json({"a": np.array(["s"])})
+
+
+def test_nesting_limit_counts_levels_and_never_recurses():
+    def nest(depth):  # depth levels: the outer map, then lists
+        inner = []
+        for _ in range(depth - 2):
+            inner = [inner]
+        return {"a": inner}
+
+    for codec, dec in ((wire.encode, wire.decode), (wire.encode_json, wire.decode_json)):
+        assert dec(codec(nest(wire.MAX_DEPTH))) == nest(wire.MAX_DEPTH)
+        with pytest.raises(wire.NestingError, match=f"33 levels deep; at most {wire.MAX_DEPTH}"):
+            dec(codec(nest(33)))
+    # deeper than msgpack's C parser and than Python's recursion limit: the same error
+    with pytest.raises(wire.NestingError):
+        wire.decode(b"\x91" * 100_000 + b"\x90")
+    with pytest.raises(wire.NestingError):
+        wire.decode_json(b"[" * 100_000 + b"]" * 100_000)
+    wire.check_depth([[0] * 1000] * 100)  # wide is fine
+    assert issubclass(wire.NestingError, wire.WireError)
