@@ -2,8 +2,9 @@
 
 import torch
 
+from rnrdp import noise
 from rnrdp.relay import RelayPolicy
-from rnrdp.schedule import ddpm_step
+from rnrdp.schedule import predict_x0
 from rnrdp.state import RelayState
 
 
@@ -24,36 +25,62 @@ def test_levels_shapes_and_laddering_cost(relay_policy):
 
 
 def test_head_is_clean_after_laddering(relay_policy):
-    """After laddering the buffer follows the linear schedule: its head is a clean action,
-    i.e. within the normalised action range, and relaying it again yields a consistent
-    action with a deterministic (noise-free) final step."""
+    """Laddering is f relay steps on the first observation, the head of the last one kept:
+    replayed by hand from the session's noise stream, the served head is slot 0 of that
+    f-th step, which sits at level 0, so it is the network's clean prediction and does not
+    depend on the step's noise at all."""
     p = relay_policy
+    f, ca = p.cfg.buffer_size, p.cfg.action_dim
+    obs = torch.randn(1, p.cfg.obs_dim, generator=torch.Generator().manual_seed(4))
+    fresh = p.new_state(3)
+    buf, counter = fresh.buffer.clone(), fresh.counter.clone()
     st = p.new_state(3)
-    p.observe(st, torch.zeros(1, p.cfg.obs_dim))
+    p.observe(st, obs)
+    forwards = 0
     while bool(p.needs_forward(st)):
         p.forward(st)
-    assert st.has_head.item() and st.warmup.item() == 0
-    assert st.head.abs().max() <= 1.0 + 1e-6  # clean samples are clipped to [-1, 1]
-    # slot 0 of the next step gets no noise: the step at level 0 is deterministic
-    out1 = ddpm_step(p.schedule, torch.zeros_like(st.buffer), st.buffer, p.levels[None], torch.randn_like(st.buffer))
-    out2 = ddpm_step(p.schedule, torch.zeros_like(st.buffer), st.buffer, p.levels[None], torch.randn_like(st.buffer))
-    torch.testing.assert_close(out1[:, 0], out2[:, 0])
+        forwards += 1
+    assert forwards == f and st.has_head.item() and st.warmup.item() == 0
+    cond = st.obs.flatten(1)
+    for _ in range(f):  # step noise first, then the tail's, as the policy draws them
+        step_noise = noise.draw(st.seed, counter, (f, ca))
+        tail = noise.draw(st.seed, counter + 1, (1, ca))
+        counter = counter + 2
+        last_buf, out = buf, p.relay_step(buf, cond, step_noise)
+        buf = torch.cat([out[:, 1:], tail], dim=1)
+    torch.testing.assert_close(st.head, out[:, 0])
+    torch.testing.assert_close(st.buffer, buf)
+    assert st.counter.item() == counter.item()
+    # clean: the network's x0 prediction for slot 0, whatever noise the step draws
+    eps = p.net(last_buf, p.levels[None], cond)
+    x0 = predict_x0(p.schedule, eps, last_buf, p.levels[None], p.cfg.prediction_type)
+    torch.testing.assert_close(st.head, x0[:, 0])
+    other = p.relay_step(last_buf, cond, 10 * torch.randn_like(last_buf))
+    torch.testing.assert_close(other[:, 0], st.head)
+    assert not torch.allclose(other[:, 1:], out[:, 1:])  # the noisy slots do take the step noise
 
 
 def test_relay_shift_pushes_fresh_noise_at_tail(relay_policy):
+    """One relay step after laddering: the new buffer is the denoised old one shifted left
+    by a slot (each slot one level less noisy), with the session's next N(0, I) draw at the
+    tail and the denoised slot 0 as the head."""
     p = relay_policy
+    f, ca = p.cfg.buffer_size, p.cfg.action_dim
     st = p.new_state(0)
     p.act(st, torch.zeros(1, p.cfg.obs_dim))
-    before = st.buffer.clone()
-    p.observe(st, torch.zeros(1, p.cfg.obs_dim))
-    step_noise_counter = st.counter.clone()
+    before, c0 = st.buffer.clone(), st.counter.clone()
+    p.observe(st, torch.ones(1, p.cfg.obs_dim))
+    cond = st.obs.flatten(1)
     p.forward(st)
-    out = p.relay_step(before, st.obs.flatten(1), torch.zeros_like(before))
-    # slots 0..f-2 of the new buffer are the denoised slots 1..f-1 of the old one
-    assert st.buffer.shape == before.shape
-    assert not torch.allclose(st.buffer[:, -1], before[:, -1])
-    assert st.counter.item() == step_noise_counter.item() + 2  # step noise + tail noise
-    assert torch.isfinite(out).all()
+    step_noise = noise.draw(st.seed, c0, (f, ca))
+    tail = noise.draw(st.seed, c0 + 1, (1, ca))
+    out = p.relay_step(before, cond, step_noise)
+    torch.testing.assert_close(st.buffer[:, :-1], out[:, 1:])
+    torch.testing.assert_close(st.buffer[:, -1:], tail)
+    torch.testing.assert_close(st.head, out[:, 0])
+    assert st.counter.item() == c0.item() + 2  # step noise + tail noise
+    # the tail is fresh: neither the old tail nor the step's noise
+    assert not torch.allclose(tail, before[:, -1:]) and not torch.allclose(tail[:, 0], step_noise[:, -1])
 
 
 def test_pure_noise_init_costs_one_nfe(policy_factory):

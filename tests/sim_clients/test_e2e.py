@@ -243,11 +243,13 @@ def test_four_concurrent_sessions(server, tmp_path):
     assert [e["seed"] for e in eps] == [0, 1, 2, 3]
     assert len({e["session"] for e in eps}) == 4
     ids = [e["session_id"] for e in eps]
-    assert None in ids or len(set(ids)) == 4
+    assert all(isinstance(i, str) and i for i in ids) and len(set(ids)) == 4, ids  # one server session each
     per = run["summary"]["per_session_latency_ms"]
     assert len(per) == 4 and all(v["n"] == 10 for v in per.values())
     assert run["summary"]["steps"] == 40
-    assert run["summary"]["batch_max"] >= 1
+    # concurrent: the server put acts of different sessions into one forward (a lone
+    # session's batch is 1; the four ladder together at the start, f forwards each)
+    assert run["summary"]["batch_max"] >= 2, run["summary"]
 
 
 def test_list_models_over_zenoh(server):
