@@ -204,6 +204,8 @@ def unpack_ndarray(m: dict[Any, Any], *, data_b64: bool = False) -> np.ndarray:
     dt = _ALIASES[dtype]
     if not isinstance(shape, (list, tuple)) or len(shape) > MAX_NDIM:
         raise WireError(f"ndarray shape must be a list of at most {MAX_NDIM} ints, got {shape!r}")
+    if data_b64:  # JSON: 39.0 is the integer 39 there (as JSON Schema has it)
+        shape = [int(d) if isinstance(d, float) and d.is_integer() else d for d in shape]
     n = 1
     for d in shape:
         if not isinstance(d, int) or isinstance(d, bool) or d < 0:

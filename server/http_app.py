@@ -397,7 +397,10 @@ def build_app(engine: Engine, keys: KeyRing | None = None) -> Any:
         if not body:
             return None
         request_format(request.headers.get("content-type"))
-        return decode(body, fin)
+        msg = decode(body, fin)
+        if msg is None:  # a body that says null is not the absent body (which means "no options")
+            raise ApiError("malformed_body", "the body is null; send a map (msgpack map / JSON object) or no body at all")
+        return msg
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError):

@@ -228,8 +228,9 @@ def fit_to_server(doc: dict, models: list[dict], secured: bool = False, open_pat
     """Narrow the OpenAPI document ``doc`` in place to a server serving ``models`` (its
     ``/models`` entries):
 
-    * ``model`` is one of the served names; nullable and optional only with one model
-      (with several, a request without it is refused as ``model_required``);
+    * ``model`` is one of the served names.  Creating a session needs it when several are
+      served (``model_required``); an act may leave it out, or null, as the session it acts
+      on may exist already, so there it stays optional and nullable;
     * list observations hold numbers within ``OBS_ABS_MAX``, and exactly ``obs_dim`` of them
       when every model has the same ``obs_dim``;
     * ``secured`` (API keys): a bearer scheme on every operation but ``open_paths``, which
@@ -242,7 +243,7 @@ def fit_to_server(doc: dict, models: list[dict], secured: bool = False, open_pat
     for req in ("ActRequest", "CreateRequest"):
         sch = comps[req]
         desc = sch["properties"]["model"].get("description", "Model name")
-        if one:
+        if one or req == "ActRequest":
             sch["properties"]["model"] = {"anyOf": [named, {"type": "null"}], "default": None, "description": desc}
         else:
             sch["properties"]["model"] = {**named, "description": desc + " (required: this server serves several)"}

@@ -133,6 +133,8 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
     if isinstance(obs, np.ndarray):
         a = obs
     elif isinstance(obs, list):
+        if any(type(x) is bool for x in obs):  # numpy would take True as 1.0; the schema says numbers
+            raise ApiError("invalid_obs", "obs list holds booleans; expected numbers")
         try:
             a = np.asarray(obs)
         except (ValueError, TypeError):
@@ -159,7 +161,7 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
             "invalid_obs",
             f"obs holds NaN/Inf (or values beyond float32) at index {bad[:8].tolist()}{'...' if bad.size > 8 else ''}",
         )
-    big = np.abs(a32) > OBS_ABS_MAX
+    big = np.abs(a) > OBS_ABS_MAX  # before the cast: float32 rounds 1000000001 to 1e9
     if big.any():
         bad = np.flatnonzero(big)
         raise ApiError(

@@ -300,6 +300,10 @@ def test_openapi_declares_both_media_types_and_errors(raw):
                          ("/healthz", "get"), ("/metrics", "get")):
         assert method in paths[path], (path, method)
     assert "HTTPValidationError" not in comps
-    # this server serves three models: a request must name one of them (fit_to_server)
-    assert comps["ActRequest"]["required"] == ["obs", "model"]
-    assert comps["ActRequest"]["properties"]["model"]["enum"] == ["tiny-rnrdp", "tinydp-dp-ddpm", "tinydp-dp-ddim8"]
+    # this server serves three models: a create must name one of them, an act may leave it
+    # out (for a session that exists) (fit_to_server)
+    names = ["tiny-rnrdp", "tinydp-dp-ddpm", "tinydp-dp-ddim8"]
+    assert comps["ActRequest"]["required"] == ["obs"]
+    assert comps["ActRequest"]["properties"]["model"]["anyOf"] == [{"type": "string", "enum": names}, {"type": "null"}]
+    assert comps["CreateRequest"]["required"] == ["model"]
+    assert comps["CreateRequest"]["properties"]["model"]["enum"] == names and "anyOf" not in comps["CreateRequest"]["properties"]["model"]
