@@ -57,6 +57,18 @@ def test_unit_command_line_parses_with_the_real_cli():
         assert (DEPLOY.parent / "checkpoints" / name).exists()
 
 
+def test_env_file_turns_on_api_keys_and_reload_rereads_them(monkeypatch):
+    """systemd exports the env file's RNRDP_API_KEYS_FILE to the server, which reads it
+    itself; ExecReload sends the SIGHUP that re-reads the file."""
+    env = _env_file(DEPLOY / "rnrdp-serve.env")
+    assert env["RNRDP_API_KEYS_FILE"] == "/etc/rnrdp/api-keys"
+    monkeypatch.setenv("RNRDP_API_KEYS_FILE", env["RNRDP_API_KEYS_FILE"])
+    args = build_parser().parse_args(_exec_start(env)[1:])
+    assert args.api_keys == "/etc/rnrdp/api-keys"
+    unit = (DEPLOY / "rnrdp-serve.service").read_text()
+    assert "ExecReload=/bin/kill -HUP $MAINPID" in unit
+
+
 def test_zenoh_file_serves_through_a_router(tmp_path):
     import zenoh
 

@@ -259,6 +259,20 @@ def test_rnrdp_client_api_key_flag(keyed, capsys):
     assert err.count("\n") == 1 and "Traceback" not in err
 
 
+def test_openapi_declares_the_bearer_scheme(keyed, raw_for):
+    raw = raw_for(keyed.http)
+    try:
+        st, doc, _ = raw.msg("GET", "/openapi.json", headers=bearer("alice"))
+    finally:
+        raw.close()
+    assert st == 200 and doc["components"]["securitySchemes"]["bearer"]["scheme"] == "bearer"
+    assert doc["paths"]["/healthz"]["get"]["security"] == [] and "401" not in doc["paths"]["/healthz"]["get"]["responses"]
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            if path != "/healthz":
+                assert op["security"] == [{"bearer": []}] and "401" in op["responses"], (method, path)
+
+
 # -- Zenoh ---------------------------------------------------------------------------------
 def test_zenoh_refuses_without_a_known_key(keyed, zs, code_of):
     keys = [key_models(), "rnrdp/tiny-rnrdp/metadata", key_create("tiny-rnrdp"),
