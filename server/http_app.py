@@ -257,30 +257,32 @@ class AuthGate:
             await self.app(scope, receive, send)
             return
         t0 = time.perf_counter()
-        auth = accept = ctype = None
-        for k, v in scope["headers"]:
-            if k == b"authorization":
-                auth = v.decode("latin-1")
-            elif k == b"accept":
-                accept = v.decode("latin-1")
-            elif k == b"content-type":
-                ctype = v.decode("latin-1")
+        auth, accept, ctype = _header_values(scope, (b"authorization", b"accept", b"content-type"))
         try:
             scope[OWNER] = self.keys.owner(bearer_token(auth))
         except ApiError as e:
             fmt = reply_format(accept, _media_of(ctype) or JSON)
-            data = encode(e.body(), fmt)
-            headers = [
-                (b"content-type", _MEDIA[fmt].encode()),
-                (b"content-length", str(len(data)).encode()),
-                (b"www-authenticate", b'Bearer realm="rnrdp"'),
-                (b"connection", b"close"),  # its body, if any, is never read
-            ]
-            await send({"type": "http.response.start", "status": e.status, "headers": headers})
-            await send({"type": "http.response.body", "body": data})
+            # connection: close, as its body (if any) is never read
+            extra = ((b"www-authenticate", b'Bearer realm="rnrdp"'), (b"connection", b"close"))
+            await _send_reply(send, e.status, encode(e.body(), fmt), _MEDIA[fmt], extra)
             self.metrics.observe_request("http", "auth", e.status, time.perf_counter() - t0)
             return
         await self.app(scope, receive, send)
+
+
+def _header_values(scope, names: tuple[bytes, ...]) -> list[str | None]:
+    """The values of the request headers ``names`` (lowercase), ``None`` where absent."""
+    out: list[str | None] = [None] * len(names)
+    for k, v in scope["headers"]:
+        if k in names:
+            out[names.index(k)] = v.decode("latin-1")
+    return out
+
+
+async def _send_reply(send, status: int, data: bytes, media: str, extra=()) -> None:
+    headers = [(b"content-type", media.encode()), (b"content-length", str(len(data)).encode()), *extra]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": data})
 
 
 def error_response(err: ApiError, fmt: str, close: bool = False) -> Response:
@@ -306,14 +308,7 @@ class ActFastPath:
     async def _act(self, scope, receive, send, sid: str) -> None:
         t0 = time.perf_counter()
         api = self.api
-        ctype = accept = clen = None
-        for k, v in scope["headers"]:
-            if k == b"content-type":
-                ctype = v.decode("latin-1")
-            elif k == b"accept":
-                accept = v.decode("latin-1")
-            elif k == b"content-length":
-                clen = v.decode("latin-1")
+        ctype, accept, clen = _header_values(scope, (b"content-type", b"accept", b"content-length"))
         fmt_in = _media_of(ctype)
         fmt_out = reply_format(accept, fmt_in or JSON)
 
@@ -325,11 +320,7 @@ class ActFastPath:
             return await api.act_body(sid, body, fmt, _owner(scope))
 
         status, data, media, close = await api.handle("act", fmt_out, run(), t0)
-        headers = [(b"content-type", media.encode()), (b"content-length", str(len(data)).encode())]
-        if close:
-            headers.append((b"connection", b"close"))
-        await send({"type": "http.response.start", "status": status, "headers": headers})
-        await send({"type": "http.response.body", "body": data})
+        await _send_reply(send, status, data, media, ((b"connection", b"close"),) if close else ())
 
 
 # -- FastAPI app ---------------------------------------------------------------------------
