@@ -3,7 +3,7 @@
 The file (``rnrdp-serve --api-keys FILE``, or ``RNRDP_API_KEYS_FILE``) holds one
 ``NAME:KEY`` a line; blank lines and lines starting with ``#`` are skipped.  ``NAME``
 (``[A-Za-z0-9_.-]``, at most 64 chars) is who owns the sessions made with ``KEY``; ``KEY``
-is everything after the first colon, with no whitespace in it.  Every name and every key
+is everything after the first colon: printable ASCII, no whitespace.  Every name and every key
 appears once.  The server re-reads the file on SIGHUP (:meth:`KeyRing.reload`); a file
 that no longer parses leaves the keys in use unchanged.
 
@@ -62,6 +62,8 @@ def parse_keys(text: str, source: str) -> tuple[tuple[bytes, str], ...]:
             raise KeysFileError(f"{where}: key {name!r} is empty")
         if any(c.isspace() for c in key):
             raise KeysFileError(f"{where}: key {name!r} has whitespace in it")
+        if not (key.isascii() and key.isprintable()):  # it travels in an HTTP header
+            raise KeysFileError(f"{where}: key {name!r} has characters outside printable ASCII")
         if name in names:
             raise KeysFileError(f"{where}: key name {name!r} appears twice")
         d = _digest(key)

@@ -84,6 +84,7 @@ def test_keys_file_lines_comments_and_errors():
         "ok:k0\nbad name:k1\n": "line 2: key name 'bad name'",
         "alice:\n": "line 1: key 'alice' is empty",
         "alice:k 1\n": "line 1: key 'alice' has whitespace",
+        "alice:k\u00e91\n": "line 1: key 'alice' has characters outside printable ASCII",
         "alice:k1\nalice:k2\n": "line 2: key name 'alice' appears twice",
         "alice:samekey\nbob:samekey\n": "line 2: key 'bob' is the same key",
         "# only comments\n\n": "holds no NAME:KEY line",

@@ -16,6 +16,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from conftest import ROOT, run_cli, sim_env, start_server  # noqa: E402
+from rnrdp_server.testing import ServerProcess, free_port  # noqa: E402
 
 PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
@@ -178,6 +179,34 @@ def test_realtime_against_slowed_server(ckpt_dir, tmp_path):
     check_png(out / "success_vs_rate.png")
     assert rep["plots"]["success_vs_rate"]["points"] == 2
     assert rep["plots"]["timeline"]["held"] == ep["held_actions"]
+
+
+def test_api_key_over_http_and_zenoh_and_kept_out_of_the_report(ckpt_dir, tmp_path):
+    """Against a keyed server: --api-key (or RNRDP_API_KEY) runs the episodes on both
+    transports; without it the client stops with one line; the key is in no output file."""
+    key = "sim-4c1f9e07b2a6d8"
+    keys = tmp_path / "keys"
+    keys.write_text(f"robot:{key}\n")
+    keys.chmod(0o600)
+    zep = f"tcp/127.0.0.1:{free_port()}"  # (start_server's Zenoh readiness probe has no key)
+    srv = ServerProcess(["--ckpt", f"relocate={ckpt_dir / 'relocate.pt'}", "--http", "127.0.0.1:0", "--zenoh",
+                         "--zenoh-listen", zep, "--api-keys", str(keys)], env=sim_env()).start()
+    try:
+        base = ["--env", "Relocate", "--episodes", "1", "--max-steps", "4", "--no-progress", "--no-plots"]
+        r = run_cli([*base, "--server", srv.http, "--out", str(tmp_path / "nokey")])
+        assert r.returncode != 0 and "refused this client's API key" in r.stderr and "Traceback" not in r.stderr
+        r = run_cli([*base, "--server", srv.http, "--api-key", key, "--out", str(tmp_path / "http")])
+        assert r.returncode == 0, r.stderr[-3000:]
+        r = run_cli([*base, "--server", f"zenoh:{zep}", "--out", str(tmp_path / "zenoh")],
+                    env={**sim_env(), "RNRDP_API_KEY": key})
+        assert r.returncode == 0, r.stderr[-3000:]
+    finally:
+        srv.stop()
+    for run in ("http", "zenoh"):
+        assert load(tmp_path / run)["runs"][0]["summary"]["steps"] == 4
+        for f in (tmp_path / run).iterdir():
+            assert key not in f.read_text(errors="replace"), f
+    assert "--api-key" in load(tmp_path / "http")["argv"] and "***" in load(tmp_path / "http")["argv"]
 
 
 def test_mismatch_refused(server, tmp_path):
