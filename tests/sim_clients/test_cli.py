@@ -21,7 +21,7 @@ MODELS = [
 
 def test_list_models_prints_a_table(monkeypatch, capsys):
     seen = []
-    monkeypatch.setattr(rnrdp_client, "list_models", lambda server: seen.append(server) or MODELS)
+    monkeypatch.setattr(rnrdp_client, "list_models", lambda server, **kw: seen.append(server) or MODELS)
     assert main(["--list-models", "--server", "http://127.0.0.1:9"]) == 0
     assert seen == ["http://127.0.0.1:9"]
     lines = capsys.readouterr().out.rstrip("\n").splitlines()
@@ -48,7 +48,7 @@ def test_a_server_without_a_scheme_is_one_line(argv, capsys):
 def test_list_models_json_prints_json(monkeypatch, capsys):
     import json
 
-    monkeypatch.setattr(rnrdp_client, "list_models", lambda server: MODELS)
+    monkeypatch.setattr(rnrdp_client, "list_models", lambda server, **kw: MODELS)
     assert main(["--list-models", "--json", "--server", "http://127.0.0.1:9"]) == 0
     assert json.loads(capsys.readouterr().out) == MODELS
     assert main(["--list-models", "--json", "x.json", "--server", "http://127.0.0.1:9"]) == EXIT_USAGE
