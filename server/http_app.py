@@ -253,6 +253,9 @@ class AuthGate:
         self.metrics = metrics
 
     async def __call__(self, scope, receive, send):
+        if scope["type"] == "websocket":  # none are served; none get past the gate either
+            await send({"type": "websocket.close", "code": 1008})
+            return
         if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
             await self.app(scope, receive, send)
             return

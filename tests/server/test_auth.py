@@ -260,6 +260,18 @@ def test_rnrdp_client_api_key_flag(keyed, capsys):
     assert err.count("\n") == 1 and "Traceback" not in err
 
 
+def test_a_websocket_upgrade_gets_nowhere(keyed):
+    import socket
+    from urllib.parse import urlsplit
+
+    u = urlsplit(keyed.http)
+    with socket.create_connection((u.hostname, u.port), timeout=30) as s:
+        s.sendall(b"GET /session HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+        head = s.recv(4096)
+    assert head.split(b"\r\n", 1)[0] in (b"HTTP/1.1 403 Forbidden", b"HTTP/1.1 401 Unauthorized"), head[:200]
+
+
 def test_openapi_declares_the_bearer_scheme(keyed, raw_for):
     raw = raw_for(keyed.http)
     try:
