@@ -8,6 +8,7 @@ HTTP routes
 ``POST   /session/{id}/act``    one observation in, one action out
 ``POST   /session/{id}/reset``  restart the session's episode (same seed by default)
 ``GET    /session/{id}``        state summary
+``GET    /session``             the caller's sessions (with API keys: its key's only)
 ``DELETE /session/{id}``        drop the session
 ``GET    /models``              every served model's metadata
 ``GET    /models/{name}``       one model's metadata

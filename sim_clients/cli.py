@@ -194,6 +194,15 @@ def _main(argv: Sequence[str] | None) -> int:
     global _DEBUG
     args = _parser().parse_args(argv)
     _DEBUG = args.debug
+    try:
+        from rnrdp_client.client import resolve_api_key
+
+        resolve_api_key(args.api_key)  # --api-key, else $RNRDP_API_KEY: a bad one is a usage error
+    except ImportError:
+        pass  # the commands that need the client library say so themselves
+    except ValueError as e:
+        _err(f"--api-key / RNRDP_API_KEY: {e}")
+        return EXIT_USAGE
 
     if args.png and not args.compare:
         _err("--png goes with --compare")

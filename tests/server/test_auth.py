@@ -258,6 +258,9 @@ def test_rnrdp_client_api_key_flag(keyed, capsys):
     err = capsys.readouterr().err
     assert rc != 0 and "refused this client's API key" in err and "--api-key" in err
     assert err.count("\n") == 1 and "Traceback" not in err
+    rc = client_main(["--list-models", "--server", keyed.http, "--api-key", "two words"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "whitespace" in err and err.count("\n") == 1 and "two words" not in err
 
 
 def test_a_websocket_upgrade_gets_nowhere(keyed):
