@@ -218,9 +218,9 @@ def engine(policies, request):
     eng.stop()
 
 
-def _act(eng, sid, obs, **kw):
+def _act(eng, sid, obs, owner=None, **kw):
     w = Waiter()
-    eng.act(sid, {"obs": obs, **kw}, w)
+    eng.act(sid, {"obs": obs, **kw}, w, owner=owner)
     return w
 
 
@@ -351,6 +351,26 @@ def test_engine_eviction(policies):
         w = Waiter()
         eng.create({"session_id": "old"}, w)
         assert w.get()[0] == 201  # an explicit create revives the id
+    finally:
+        eng.stop()
+
+
+def test_engine_eviction_is_per_owner(policies):
+    """An evicted session's 410 goes to its owner only; any other owner sees the id as never
+    made (404) and may create its own under it."""
+    eng = Engine([ServedModel("r", policies["tiny-rnrdp"])], ServeConfig(session_ttl_s=0.05, max_wait_ms=0))
+    eng.start(warmup=False)
+    try:
+        assert _act(eng, "old", np.zeros(5, np.float32), owner="alice").get()[0] == 200
+        deadline = time.monotonic() + 5
+        while eng.session_count() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for owner, code in (("alice", "session_evicted"), ("bob", "unknown_session"), (None, "unknown_session")):
+            with pytest.raises(ApiError) as ei:
+                eng.get("old", owner)
+            assert ei.value.code == code, owner
+        assert _act(eng, "old", np.zeros(5, np.float32), owner="bob").get()[0] == 200  # bob's own
+        assert [x["session_id"] for x in eng.sessions("bob")["sessions"]] == ["old"] and eng.sessions("alice")["sessions"] == []
     finally:
         eng.stop()
 
