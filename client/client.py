@@ -79,8 +79,8 @@ AUTO_SPIN_S = 0.05  # "auto" polls this long, then sleeps (a DP re-plan may take
 
 
 def resolve_api_key(api_key: str | None) -> str | None:
-    """``api_key``, else ``$RNRDP_API_KEY``, else ``None`` (no key sent)."""
-    key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
+    """``api_key``, else ``$RNRDP_API_KEY`` (set and not empty), else ``None`` (no key sent)."""
+    key = api_key if api_key is not None else (os.environ.get(API_KEY_ENV) or None)
     if key is not None and (not key or any(c.isspace() for c in key) or not (key.isascii() and key.isprintable())):
         # (never echo the key)
         raise ValueError("the API key is empty, or has whitespace or characters outside printable ASCII in it")
