@@ -246,6 +246,9 @@ def test_policy_client_sends_its_key_and_reads_the_environment(keyed, monkeypatc
         assert pc.info()["step"] == 1
     with pytest.raises(ValueError, match="whitespace"):
         PolicyClient(keyed.http, api_key="has space")
+    monkeypatch.setenv("RNRDP_API_KEY", "")  # set but empty: no key, so refused by the server
+    with pytest.raises(Unauthorized):
+        PolicyClient(keyed.http)
 
 
 def test_rnrdp_client_api_key_flag(keyed, capsys):
