@@ -4,6 +4,7 @@
   worker thread per served model; transport-neutral API.
 * :mod:`rnrdp_server.http_app` -- HTTP (FastAPI schema + a lean ASGI path for acts).
 * :mod:`rnrdp_server.zenoh_transport` -- the same API as Zenoh queryables.
+* :mod:`rnrdp_server.auth` -- API keys: the keys file, who a key belongs to, 401s.
 * :mod:`rnrdp_server.validate`, :mod:`rnrdp_server.schemas` -- request checks and the
   OpenAPI models; :mod:`rnrdp_server.metrics` -- Prometheus.
 * :mod:`rnrdp_server.config`, :mod:`rnrdp_server.cli` -- ``--ckpt`` specs, limits, the CLI.
