@@ -20,7 +20,6 @@ import hmac
 import logging
 import os
 import stat
-import threading
 from typing import Any
 
 from rnrdp_client import wire
@@ -94,8 +93,10 @@ class KeyRing:
 
     def __init__(self, path: str | None = None):
         self.path = path
+        # Replaced whole, never mutated: a request sees the old ring or the new one.  No
+        # lock: reloads run in the SIGHUP handler, on the main thread, one after another
+        # (a lock would deadlock a second SIGHUP arriving during a reload).
         self._keys: tuple[tuple[bytes, str], ...] = ()
-        self._lock = threading.Lock()  # one reload at a time; readers take the tuple as it is
         if path is not None:
             self._keys = read_keys(path)
             _warn_if_readable_by_others(path)
@@ -113,13 +114,12 @@ class KeyRing:
         if self.path is None:
             log.warning("SIGHUP: no --api-keys file to re-read; the server stays open")
             return False
-        with self._lock:
-            try:
-                keys = read_keys(self.path)
-            except KeysFileError as e:
-                log.error("SIGHUP: %s; keeping the %d key(s) in use", e, len(self._keys))
-                return False
-            self._keys = keys  # one assignment: a request sees the old ring or the new one
+        try:
+            keys = read_keys(self.path)
+        except KeysFileError as e:
+            log.error("SIGHUP: %s; keeping the %d key(s) in use", e, len(self._keys))
+            return False
+        self._keys = keys
         log.info("SIGHUP: re-read %s: %d key(s) (%s)", self.path, len(keys), ", ".join(n for _, n in keys))
         return True
 

@@ -376,6 +376,30 @@ def test_sighup_rereads_the_keys_file(ckpts, tmp_path, raw_for):
         assert srv.stop() == 0, srv.log_tail()
 
 
+def test_sighup_rereads_the_keys_file_of_a_zenoh_only_server(ckpts, tmp_path):
+    """Without HTTP the main thread waits on an event instead of running uvicorn's loop:
+    the signal must get through there too."""
+    path = tmp_path / "keys"
+    keys_file(path, {"alice": KEYS["alice"]})
+    zep = f"tcp/127.0.0.1:{free_port()}"
+    srv = ServerProcess(["--ckpt", ckpts["rnrdp"], "--no-http", "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", zep,
+                         "--api-keys", str(path), "--torch-threads", "1"]).start()
+    url = f"zenoh:{zep}"
+    try:
+        assert list_models(url, api_key=KEYS["alice"])
+        keys_file(path, {"bob": KEYS["bob"]})
+        os.kill(srv.proc.pid, signal.SIGHUP)
+        deadline = time.monotonic() + 20
+        while "SIGHUP: re-read" not in srv.log_tail():
+            assert time.monotonic() < deadline, srv.log_tail()
+            time.sleep(0.05)
+        assert list_models(url, api_key=KEYS["bob"])
+        with pytest.raises(Unauthorized):
+            list_models(url, api_key=KEYS["alice"])
+    finally:
+        assert srv.stop() == 0, srv.log_tail()
+
+
 def test_an_open_server_warns_once_at_start(server):
     text = server.log_tail(10_000_000)
     assert text.count("no --api-keys: the server is open") == 1, text[-2000:]
