@@ -12,10 +12,12 @@ words), so a generated ndarray is refused though the schema admits it.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
 import sys
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -64,10 +66,12 @@ def test_schemathesis_finds_no_server_error_and_no_schema_mismatch(target, tmp_p
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-8000:]
     # it ran: every operation of the schema, hundreds of requests
+    req = urllib.request.Request(f"{srv.http}/openapi.json", headers=dict([headers[1].split(": ", 1)]) if headers else {})
+    ops = sum(len(v) for v in json.loads(urllib.request.urlopen(req, timeout=30).read())["paths"].values())
     lines = [line.strip() for line in out.splitlines()]
     selected = next(x for x in lines if x.startswith("Selected:")).split()[-1]
     tested = next(x for x in lines if x.startswith("Tested:")).split()[-1]
-    assert selected == "10/10" and tested == "10", (selected, tested)
+    assert selected == f"{ops}/{ops}" and tested == str(ops), (selected, tested, ops)
     counts = re.search(r"(\d+) generated, (\d+) passed", out)
     assert counts and int(counts.group(1)) > 300 and counts.group(1) == counts.group(2), out[-3000:]
     log = srv.log_tail(10_000_000)
