@@ -2,7 +2,8 @@
 
 * :mod:`rnrdp_server.engine` -- sessions (one ``B = 1`` policy state each) and one batching
   worker thread per served model; transport-neutral API.
-* :mod:`rnrdp_server.http_app` -- HTTP (FastAPI schema + a lean ASGI path for acts).
+* :mod:`rnrdp_server.http_app` -- HTTP (FastAPI schema + a lean ASGI path for acts);
+  :mod:`rnrdp_server.http_conn` -- the deadline on request heads, under uvicorn.
 * :mod:`rnrdp_server.zenoh_transport` -- the same API as Zenoh queryables.
 * :mod:`rnrdp_server.auth` -- API keys: the keys file, who a key belongs to, 401s.
 * :mod:`rnrdp_server.validate`, :mod:`rnrdp_server.schemas` -- request checks and the

@@ -124,7 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument(
         "--body-timeout-s", type=float, default=d.body_timeout_s,
-        help=f"an HTTP body must arrive within this long, else 408 and the connection is closed (default {d.body_timeout_s:g})",
+        help=f"an HTTP request head, and then its body, must each arrive within this long, else the connection is "
+             f"closed (a late body gets a 408 first) (default {d.body_timeout_s:g})",
     )
     s = p.add_argument_group("security")
     s.add_argument(
@@ -399,6 +400,7 @@ def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, so
             import uvicorn
 
             from rnrdp_server.http_app import build_app
+            from rnrdp_server.http_conn import head_timeout_protocol
 
             host, _ = _host_port(args.http)
             family = sock.family
@@ -407,6 +409,7 @@ def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, so
             app = build_app(engine, keys)
             config = uvicorn.Config(
                 app,
+                http=head_timeout_protocol(cfg.body_timeout_s),  # heads get the body's deadline too
                 log_level=args.log_level if args.log_level != "info" else "warning",
                 access_log=args.access_log,
                 timeout_keep_alive=75,

@@ -1,6 +1,6 @@
 """Bounded inputs on a real ``rnrdp-serve`` (HTTP and Zenoh): the nesting limit (422, not a
-500 RecursionError), the Zenoh payload limit checked before decoding, the HTTP body-read
-timeout, and an OpenAPI schema that admits what this server accepts.
+500 RecursionError), the Zenoh payload limit checked before decoding, the HTTP head and
+body-read timeouts, and an OpenAPI schema that admits what this server accepts.
 
 A watched session acts between the bad requests and must get exactly the actions it
 would have got without them.
@@ -163,9 +163,15 @@ def _half_sent(base: str, path: str, body: bytes, send: int) -> socket.socket:
 
 
 def _read_until_closed(s: socket.socket) -> bytes:
+    """What the server sent before it closed.  A server closing with unread bytes of ours
+    in its buffer (a trickle still coming) resets the connection, which may drop its reply
+    on our side: then what came before the reset."""
     data = b""
     while True:
-        chunk = s.recv(65536)
+        try:
+            chunk = s.recv(65536)
+        except ConnectionResetError:
+            return data
         if not chunk:
             return data
         data += chunk
@@ -213,7 +219,61 @@ def test_a_trickled_body_is_cut_off_too(bounded):
     finally:
         stop.set()
         s.close()
-    assert data.startswith(b"HTTP/1.1 408") and time.monotonic() - t0 < 20
+    assert time.monotonic() - t0 < 20  # cut off, not held until the trickle ends
+    assert data.startswith(b"HTTP/1.1 408") or data == b"", data[:200]  # (b"": the reply lost to the reset)
+
+
+def _connect(base: str) -> socket.socket:
+    u = urlsplit(base)
+    return socket.create_connection((u.hostname, u.port), timeout=30)
+
+
+def test_a_request_head_that_never_completes_is_closed(bounded, watched):
+    """Nothing sent, half a head, or a head trickled a byte every 0.2 s: each connection is
+    closed once the deadline passes, and everyone else is served meanwhile."""
+    head = b"POST /session HTTP/1.1\r\nHost: x\r\nContent-Type: application/msgpack\r\nContent-Length: 1\r\n\r\n"
+    t0 = time.monotonic()
+    silent = [_connect(bounded.http) for _ in range(10)]
+    halves = [_connect(bounded.http) for _ in range(10)]
+    for s in halves:
+        s.sendall(head[:30])
+    trickled = _connect(bounded.http)
+    stop = threading.Event()
+
+    def trickle():
+        for i in range(len(head) - 1):
+            if stop.wait(0.2):
+                return
+            try:
+                trickled.sendall(head[i:i + 1])
+            except OSError:
+                return
+
+    threading.Thread(target=trickle, daemon=True).start()
+    try:
+        watched()
+        got = [_read_until_closed(s) for s in silent + halves + [trickled]]
+        waited = time.monotonic() - t0
+    finally:
+        stop.set()
+        for s in silent + halves + [trickled]:
+            s.close()
+    assert got == [b""] * len(got)  # closed, with nothing to answer: there was no request yet
+    assert BODY_TIMEOUT_S * 0.9 <= waited < BODY_TIMEOUT_S + 20, waited
+    watched()
+
+
+def test_a_kept_alive_connection_may_idle_between_requests(bounded, raw_for):
+    """The head deadline runs from a request's first byte, not from the last reply."""
+    raw = raw_for(bounded.http)
+    try:
+        assert raw.json("GET", "/healthz")[0] == 200
+        time.sleep(BODY_TIMEOUT_S * 2)
+        conn_before = raw.conn.sock
+        assert raw.json("GET", "/healthz")[0] == 200
+        assert raw.conn.sock is conn_before  # the same connection served both
+    finally:
+        raw.close()
 
 
 def test_seed_is_an_integer_and_an_integral_float_is_that_integer(bounded, raw_for, code_of):
