@@ -162,6 +162,23 @@ def _half_sent(base: str, path: str, body: bytes, send: int) -> socket.socket:
     return s
 
 
+def _trickle(s: socket.socket, data: bytes) -> threading.Event:
+    """Send ``data`` a byte every 0.2 s from a thread; set the event to stop it."""
+    stop = threading.Event()
+
+    def run():
+        for i in range(len(data)):
+            if stop.wait(0.2):
+                return
+            try:
+                s.sendall(data[i:i + 1])
+            except OSError:
+                return
+
+    threading.Thread(target=run, daemon=True).start()
+    return stop
+
+
 def _read_until_closed(s: socket.socket) -> bytes:
     """What the server sent before it closed.  A server closing with unread bytes of ours
     in its buffer (a trickle still coming) resets the connection, which may drop its reply
@@ -200,19 +217,7 @@ def test_a_trickled_body_is_cut_off_too(bounded):
     """A byte every 0.2 s never lets the deadline restart: the body as a whole must arrive in time."""
     body = wire.encode({"obs": GOOD})
     s = _half_sent(bounded.http, "/session/trickle/act", body, 1)
-    stop = threading.Event()
-
-    def trickle():
-        for i in range(1, len(body) - 1):
-            if stop.wait(0.2):
-                return
-            try:
-                s.sendall(body[i:i + 1])
-            except OSError:
-                return
-
-    t = threading.Thread(target=trickle, daemon=True)
-    t.start()
+    stop = _trickle(s, body[1:-1])  # never the last byte
     t0 = time.monotonic()
     try:
         data = _read_until_closed(s)
@@ -238,18 +243,7 @@ def test_a_request_head_that_never_completes_is_closed(bounded, watched):
     for s in halves:
         s.sendall(head[:30])
     trickled = _connect(bounded.http)
-    stop = threading.Event()
-
-    def trickle():
-        for i in range(len(head) - 1):
-            if stop.wait(0.2):
-                return
-            try:
-                trickled.sendall(head[i:i + 1])
-            except OSError:
-                return
-
-    threading.Thread(target=trickle, daemon=True).start()
+    stop = _trickle(trickled, head[:-1])
     try:
         watched()
         got = [_read_until_closed(s) for s in silent + halves + [trickled]]
