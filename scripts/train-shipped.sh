@@ -7,9 +7,10 @@
 # for RNR-DP and DP so that they compare at one model size and budget:
 #   UNet down dims 32-64-128 with the full-resolution skip, step embedding 64, sample
 #   prediction (at this budget epsilon prediction does not learn the observation
-#   conditioning: README, "What the study found"), RNR-DP f = 32 for Relocate
-#   (54% of 100 episodes against 21% at f = 56 with this budget) and 56 for Door, DP T_p = 16 /
-#   T_a = 8, batch 64,
+#   conditioning: README, "What the study found"), RNR-DP f = 24 with min-SNR loss weighting
+#   for Relocate (67% of 100 episodes; 63% / 65% at f = 32 / 16 weighted, 54% at f = 32
+#   unweighted, 21% at f = 56) and f = 56 unweighted for Door, DP T_p = 16 / T_a = 8
+#   unweighted (min-SNR gave DP 71% against 73%), batch 64,
 #   lr 5e-4 (500 warm-up steps, cosine), EMA, ITERS iterations, bf16 autocast where the CPU
 #   has AMX/AVX512-BF16 (--precision auto), normaliser range floor 0.02 (the default).
 # The StackCube pair predates this recipe: see README, Shipped checkpoints.
@@ -31,7 +32,7 @@ train() {  # name data task policy [extra...]
 }
 LANE=${LANE:-all}
 if [ "$LANE" = all ] || [ "$LANE" = relocate ]; then
-  ( train relocate-rnrdp "$RELOCATE" Relocate rnrdp --buffer-size 32 ) &
+  ( train relocate-rnrdp "$RELOCATE" Relocate rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train relocate-dp "$RELOCATE" Relocate dp ) &
   wait
 fi
