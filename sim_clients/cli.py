@@ -439,6 +439,8 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
     print(format_table(header, rows))
     if report["outages"]["count"] or report["outages"]["recoveries"]:
         print(outage_line(report["outages"]))
+    if env_info.get("assets"):
+        print(f"assets: {env_info['assets']} for {env_info['env_id']}")
     print(f"report: {out / 'report.json'}")
     for what, plot in report.get("plots", {}).items():
         print(f"plot ({what.replace('_', ' ')}): {plot['path']}")

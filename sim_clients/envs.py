@@ -9,8 +9,9 @@ Three families:
 * ``adroit``      -- gymnasium-robotics (MuJoCo); needs only pip.
 * ``maniskill3``  -- mani-skill 3 / sapien 3; needs a Vulkan device even for state
                      observations (Mesa 25 lavapipe on a GPU-less machine).
-* ``maniskill2``  -- mani-skill2 / sapien 2; sapien 2 and 3 cannot share one Python
-                     environment, and PushChair / TurnFaucet need PartNet-Mobility assets.
+* ``maniskill2``  -- mani-skill2 / sapien 2 in its own venv (sapien 2 and 3 cannot share
+                     one), with the project's Vulkan layer on lavapipe; PushChair /
+                     TurnFaucet need PartNet-Mobility models or the project's stand-ins.
 
 When a simulator, its assets or its rendering device is missing, :class:`EnvUnavailable`
 carries a message saying what is missing and how to get it.  Nothing here imports torch:
@@ -344,46 +345,46 @@ def maniskill2_missing_message(spec: EnvSpec, what: str) -> str:
     lines = [
         f"{spec.name} ({spec.env_id}) runs on ManiSkill2, and {what}.",
         "ManiSkill2 needs sapien 2, which cannot share a Python environment with ManiSkill3's sapien 3, "
-        "so it lives in its own environment and extra:",
-        "  python3 -m venv .venv-ms2 && .venv-ms2/bin/pip install -e '.[maniskill2]'",
+        "so it lives in its own environment: bash scripts/setup-ms2.sh (as root) makes .venv-ms2 with "
+        "the [maniskill2] extra and the Vulkan layer sapien 2 needs on lavapipe, then",
         "  .venv-ms2/bin/rnrdp-client --env " + spec.name + " ...",
     ]
     if assets:
         lines.append(
-            f"{spec.env_id} also needs the PartNet-Mobility assets: "
-            f".venv-ms2/bin/python -m mani_skill2.utils.download_asset {assets} "
-            "(stored under $MS2_ASSET_DIR, default ./data)."
+            f"{spec.env_id} also needs PartNet-Mobility models under $MS2_ASSET_DIR (default ./data): the real ones "
+            f"(.venv-ms2/bin/python -m mani_skill2.utils.download_asset {assets}) or the project's stand-in assets "
+            "(rnrdp-demos ms2-assets --out \"${MS2_ASSET_DIR:-data}\")."
         )
-    lines.append(
-        "sapien 2 renders through Vulkan too; Mesa 25 lavapipe is not enough for it "
-        "(ErrorExtensionNotPresent), so ManiSkill2 needs a machine with a GPU driver."
-    )
     return "\n".join(lines)
 
 
 class ManiSkill2Env(SimEnv):
+    """A ManiSkill2 task; PushChair / TurnFaucet use real PartNet-Mobility models when
+    ``$MS2_ASSET_DIR`` has them, else the project's stand-ins (``assets`` says which)."""
+
+    assets: str | None = None  # "PartNet-Mobility" | "stand-in assets" | None (no articulated models)
+
     def __init__(self, spec: EnvSpec):
         _check_maniskill2(spec)
         import gymnasium as gym
 
+        from rnrdp_sim import ms2_assets, ms2_vulkan
+
+        # Before sapien makes its Vulkan instance: the layer lets it create its device on lavapipe.
+        layer = ms2_vulkan.enable_layer()
         try:
             import mani_skill2.envs  # noqa: F401 - registers the envs
         except Exception as e:  # noqa: BLE001
             raise EnvUnavailable(maniskill2_missing_message(spec, f"importing it failed ({type(e).__name__}: {e})")) from None
-        assets = MANISKILL2_ASSETS.get(spec.env_id)
-        if assets:
-            try:
-                from mani_skill2 import ASSET_DIR as _ad  # honours $MS2_ASSET_DIR
-
-                asset_dir = str(_ad)
-            except Exception:  # noqa: BLE001
-                asset_dir = os.environ.get("MS2_ASSET_DIR", "data")
-            if not os.path.isdir(os.path.join(asset_dir, "partnet_mobility")):
-                raise EnvUnavailable(
-                    maniskill2_missing_message(spec, f"its PartNet-Mobility assets are missing (no {asset_dir}/partnet_mobility)")
-                )
         self.spec = spec
         kwargs: dict[str, Any] = dict(obs_mode="state")
+        if spec.env_id in MANISKILL2_ASSETS:
+            try:
+                models = ms2_assets.models_for(spec.env_id)
+            except ms2_assets.AssetsMissing as e:
+                raise EnvUnavailable(maniskill2_missing_message(spec, str(e))) from None
+            kwargs.update(models.env_kwargs)
+            self.assets = models.label
         if spec.control_mode:
             kwargs["control_mode"] = spec.control_mode
         if spec.max_episode_steps > 0:
@@ -392,16 +393,22 @@ class ManiSkill2Env(SimEnv):
             self._env = gym.make(spec.env_id, **kwargs)
             self._env.reset(seed=0)
         except Exception as e:  # noqa: BLE001
-            hint = " Its renderer needs a Vulkan GPU driver." if _looks_like_vulkan_error(e) or "Extension" in str(e) else ""
-            raise EnvUnavailable(f"ManiSkill2 cannot make {spec.env_id!r}: {type(e).__name__}: {e}.{hint}") from None
+            if _looks_like_vulkan_error(e) or "ExtensionNotPresent" in str(e):
+                raise EnvUnavailable(ms2_vulkan.vulkan_failure_message(e, layer)) from None
+            raise EnvUnavailable(f"ManiSkill2 cannot make {spec.env_id!r}: {type(e).__name__}: {e}") from None
         u = self._env.unwrapped
-        self.control_hz = float(getattr(u, "control_freq", None) or MANISKILL_HZ)
+        self.control_hz = float(getattr(u, "control_freq", None) or getattr(u, "_control_freq", None) or MANISKILL_HZ)
         self.control_mode = getattr(u, "control_mode", None) or spec.control_mode
         self.max_episode_steps = spec.max_episode_steps or int(getattr(self._env.spec, "max_episode_steps", None) or 200)
         self.obs_dim = int(np.prod(self._env.observation_space.shape))
         self.action_dim = int(np.prod(self._env.action_space.shape))
         self.action_low = np.asarray(self._env.action_space.low, np.float32).reshape(-1)
         self.action_high = np.asarray(self._env.action_space.high, np.float32).reshape(-1)
+
+    @property
+    def unwrapped(self) -> Any:
+        """The ManiSkill2 env itself (the scripted experts read its state)."""
+        return self._env.unwrapped
 
     def reset(self, seed: int) -> np.ndarray:
         obs, _ = self._env.reset(seed=int(seed))
@@ -412,6 +419,17 @@ class ManiSkill2Env(SimEnv):
         return StepOut(
             _to_numpy(obs).astype(np.float32).reshape(-1), _scalar(r), _flag(term), _flag(trunc), bool(info.get("success", False))
         )
+
+    def describe(self) -> dict[str, Any]:
+        d = super().describe()
+        from rnrdp_sim.ms2_assets import STANDIN_LABEL
+
+        if self.assets == STANDIN_LABEL:
+            # Every table, plot title and report built from this says so.
+            d["name"] = f"{d['name']} (stand-in assets)"
+        if self.assets:
+            d["assets"] = self.assets
+        return d
 
     def close(self) -> None:
         self._env.close()

@@ -2,6 +2,7 @@
 
     rnrdp-demos maniskill --env StackCube --n 1000 --out data/stackcube
     rnrdp-demos adroit ...
+    rnrdp-demos ms2-assets --out data
     rnrdp-demos check --env Relocate --data DIR [--minutes 3] [--seeds 7000:7020]
 
 Each subcommand lives in its own module with ``add_arguments(parser)`` and
@@ -18,6 +19,8 @@ import sys
 SUBCOMMANDS = {
     "maniskill": ("rnrdp_sim.demos.maniskill", "ManiSkill3 demos from ManiSkill's motion planner"),
     "adroit": ("rnrdp_sim.demos.adroit", "Adroit hand demos"),
+    "ms2-assets": ("rnrdp_sim.demos.ms2_assets",
+                   "stand-in chairs and faucets for ManiSkill2's PushChair / TurnFaucet (no PartNet-Mobility)"),
     "check": ("rnrdp_sim.demos.learnability",
               "learnability check: an MLP regressor trained on Adroit demos, closed loop on held-out seeds"),
 }
