@@ -2,6 +2,7 @@
 
     rnrdp-demos maniskill --env StackCube --n 1000 --out data/stackcube
     rnrdp-demos adroit ...
+    rnrdp-demos ms2 --env StackCube-v0 --n 300 --out data/stackcube-v0   (.venv-ms2)
     rnrdp-demos ms2-assets --out data
     rnrdp-demos check --env Relocate --data DIR [--minutes 3] [--seeds 7000:7020]
 
@@ -19,6 +20,7 @@ import sys
 SUBCOMMANDS = {
     "maniskill": ("rnrdp_sim.demos.maniskill", "ManiSkill3 demos from ManiSkill's motion planner"),
     "adroit": ("rnrdp_sim.demos.adroit", "Adroit hand demos"),
+    "ms2": ("rnrdp_sim.demos.ms2", "ManiSkill2 demos from the project's scripted experts (run with .venv-ms2)"),
     "ms2-assets": ("rnrdp_sim.demos.ms2_assets",
                    "stand-in chairs and faucets for ManiSkill2's PushChair / TurnFaucet (no PartNet-Mobility)"),
     "check": ("rnrdp_sim.demos.learnability",
