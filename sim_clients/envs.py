@@ -372,6 +372,9 @@ class ManiSkill2Env(SimEnv):
 
         # Before sapien makes its Vulkan instance: the layer lets it create its device on lavapipe.
         layer = ms2_vulkan.enable_layer()
+        problem = ms2_vulkan.vulkan_problem()
+        if problem:
+            raise EnvUnavailable(ms2_vulkan.vulkan_failure_message(problem, layer))
         try:
             import mani_skill2.envs  # noqa: F401 - registers the envs
         except Exception as e:  # noqa: BLE001

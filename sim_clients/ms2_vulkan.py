@@ -15,6 +15,7 @@ Nothing here imports sapien at module level.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import sys
 from pathlib import Path
@@ -49,9 +50,46 @@ def enable_layer() -> Path | None:
     return d
 
 
-def vulkan_failure_message(exc: BaseException, layer: Path | None) -> str:
+class _InstanceCreateInfo(ctypes.Structure):
+    _fields_ = [
+        ("sType", ctypes.c_uint32), ("pNext", ctypes.c_void_p), ("flags", ctypes.c_uint32),
+        ("pApplicationInfo", ctypes.c_void_p), ("enabledLayerCount", ctypes.c_uint32),
+        ("ppEnabledLayerNames", ctypes.c_void_p), ("enabledExtensionCount", ctypes.c_uint32),
+        ("ppEnabledExtensionNames", ctypes.c_void_p),
+    ]
+
+
+def vulkan_problem() -> str | None:
+    """Why no Vulkan device is usable, or None when one is (the loader asked directly).
+
+    sapien 2 does not fail cleanly without a driver: it warns "Vulkan is incompatible with
+    your driver" and later crashes, so ManiSkill2 envs ask the loader first.
+    """
+    try:
+        vk = ctypes.CDLL("libvulkan.so.1")
+    except OSError:
+        return "the Vulkan loader libvulkan.so.1 is not installed"
+    vk.vkCreateInstance.argtypes = [ctypes.POINTER(_InstanceCreateInfo), ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)]
+    vk.vkEnumeratePhysicalDevices.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint32), ctypes.c_void_p]
+    vk.vkDestroyInstance.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+    info = _InstanceCreateInfo(sType=1)  # VK_STRUCTURE_TYPE_INSTANCE_CREATE_INFO
+    inst = ctypes.c_void_p()
+    res = vk.vkCreateInstance(ctypes.byref(info), None, ctypes.byref(inst))
+    if res != 0:
+        return f"vkCreateInstance failed with VkResult {res} (no Vulkan driver found)"
+    try:
+        n = ctypes.c_uint32(0)
+        res = vk.vkEnumeratePhysicalDevices(inst, ctypes.byref(n), None)
+        if res != 0 or n.value == 0:
+            return f"the Vulkan driver lists no device (VkResult {res}, {n.value} devices)"
+    finally:
+        vk.vkDestroyInstance(inst, None)
+    return None
+
+
+def vulkan_failure_message(exc: BaseException | str, layer: Path | None) -> str:
     """What to do when sapien 2 cannot create its renderer."""
-    text = f"{type(exc).__name__}: {exc}"
+    text = exc if isinstance(exc, str) else f"{type(exc).__name__}: {exc}"
     if "ExtensionNotPresent" in text and layer is None:
         return (
             f"sapien 2 cannot create its Vulkan device ({text}): the driver lacks "
@@ -69,6 +107,9 @@ def vulkan_failure_message(exc: BaseException, layer: Path | None) -> str:
 def check_renderer() -> str:
     """Create a sapien 2 renderer as ManiSkill2 does; the device it got. Raises on failure."""
     enable_layer()
+    problem = vulkan_problem()
+    if problem:
+        raise RuntimeError(problem)
     import sapien.core as sapien
 
     engine = sapien.Engine()
