@@ -170,7 +170,7 @@ class _Urdf:
 # ---------------------------------------------------------------------------- chairs
 
 # (leg reach, seat half-width, back height, caster trail) per stand-in chair
-CHAIRS = [(0.30, 0.22, 0.45, 0.025), (0.33, 0.24, 0.55, 0.03), (0.28, 0.21, 0.40, 0.02)]
+CHAIRS = [(0.36, 0.22, 0.35, 0.025), (0.38, 0.24, 0.40, 0.03), (0.34, 0.21, 0.30, 0.02)]
 N_LEGS = 5
 WHEEL_R = 0.03
 
@@ -180,7 +180,8 @@ def _chair(folder: Path, idx: int) -> dict[str, Any]:
     u = _Urdf(f"rnrdp-chair-{idx}", folder)
     hub_z = 0.09
     # Root link: the star base with its legs and the gas-lift column ("leg" makes it the support).
-    u.part("base", "leg-hub", _cylinder(0.05, 0.02, "z", (0, 0, hub_z)))
+    # a broad, heavy hub keeps the centre of mass low (the env gives every link one density)
+    u.part("base", "leg-hub", _cylinder(0.09, 0.03, "z", (0, 0, hub_z)))
     u.part("base", "leg-column", _cylinder(0.025, 0.16, "z", (0, 0, hub_z + 0.17)))
     for k in range(N_LEGS):
         a = 2 * math.pi * k / N_LEGS

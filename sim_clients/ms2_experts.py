@@ -109,7 +109,11 @@ class TurnFaucetExpert:
         self.axis = np.asarray(u.target_joint_axis, np.float64)
         self.axis /= np.linalg.norm(self.axis)
         joint_p = u.target_joint.get_global_pose().p
-        link_p = np.asarray(u.target_link_pos, np.float64)  # the lever's centre of mass at the start
+        # The lever's centre of mass now.  Not the observation's target_link_pos: the env
+        # computes that before it resets the joint, so without a model reload it is where
+        # the lever was at the end of the previous episode.
+        link = u.target_link
+        link_p = np.asarray((link.pose * link.cmass_local_pose).p, np.float64)
         # The arm of the lever: from the axis to the centre of mass, perpendicular to the axis.
         arm = link_p - joint_p
         self.centre = joint_p + self.axis * float(arm @ self.axis)
@@ -158,6 +162,7 @@ class PushChairExpert:
 
     STANDOFF = 0.75  # m from the chair's centre to the base's centre while pushing
     SLOW_AT = 0.35  # m to the target where pushing slows down
+    PUSH_SPEED = 0.8  # of the base's top speed (0.5 m/s); slower pushes stalled against the casters
 
     def __init__(self, env):
         self.env = env
@@ -204,7 +209,7 @@ class PushChairExpert:
         p = np.asarray(u.agent.base_pose.p[:2], np.float64)
         off = p - chair
         lateral = off - n * float(off @ n)
-        speed = 0.5 if dist > self.SLOW_AT else 0.25
+        speed = self.PUSH_SPEED if dist > self.SLOW_AT else self.PUSH_SPEED / 2
         # off the line by more than 8 cm: get back behind the chair before pushing on
         ahead = 0.25 if np.linalg.norm(lateral) < 0.08 else 0.0
         goal = p + n * ahead - 1.5 * lateral
