@@ -91,6 +91,17 @@ def test_setup_check_creates_a_sapien2_renderer():
     assert "sapien 2 renderer created" in r.stdout
 
 
+def test_layer_lists_the_extension_to_vulkaninfo():
+    layer = ROOT / ".venv-ms2" / "share" / "rnrdp" / "vk-layer"
+    r = subprocess.run(["vulkaninfo"], capture_output=True, text=True, timeout=60,
+                       env=ms2_env(VK_LAYER_PATH=str(layer),
+                                   VK_INSTANCE_LAYERS="VK_LAYER_RNRDP_fake_external_semaphore_fd"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "VK_LAYER_RNRDP_fake_external_semaphore_fd" in r.stdout
+    devices = r.stdout.split("Device Extensions", 1)[1]
+    assert "VK_KHR_external_semaphore_fd" in devices
+
+
 def test_demos_are_read_by_the_loader(demos):
     from rnrdp.data import load_demos
 
