@@ -21,7 +21,6 @@ ManiSkill returns torch tensors, which are converted through the array protocol.
 from __future__ import annotations
 
 import importlib.util
-import os
 import re
 from dataclasses import dataclass
 from typing import Any
