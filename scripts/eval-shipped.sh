@@ -3,6 +3,7 @@
 # DP-DDIM-8 (one DP checkpoint served with two samplers), EPISODES episodes with fixed seeds,
 # in lock-step and in --realtime mode, then prints the table the README shows.
 #   TASKS="stackcube relocate door" EPISODES=100 SESSIONS=4 MODES="sync realtime" bash scripts/eval-shipped.sh
+# TASKS may also name the ManiSkill2 tasks stackcube-v0, turnfaucet, pushchair (client from .venv-ms2).
 # (lock-step outcomes equal the in-process ones: rnrdp-client --ckpt, much faster for DP-DDPM)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,10 +17,16 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 mkdir -p "$OUT"
 
 for task in $TASKS; do
+  CLIENT=.venv/bin/rnrdp-client
   case $task in
     stackcube) ENV_NAME=StackCube ;;
     relocate) ENV_NAME=Relocate ;;
     door) ENV_NAME=Door ;;
+    # ManiSkill2 tasks: the client from .venv-ms2 (scripts/setup-ms2.sh); the server stays in .venv.
+    # TurnFaucet / PushChair use $MS2_ASSET_DIR's models (stand-in assets where no real ones are).
+    stackcube-v0) ENV_NAME=StackCube-v0; CLIENT=.venv-ms2/bin/rnrdp-client ;;
+    turnfaucet) ENV_NAME=TurnFaucet; CLIENT=.venv-ms2/bin/rnrdp-client ;;
+    pushchair) ENV_NAME=PushChair; CLIENT=.venv-ms2/bin/rnrdp-client ;;
     *) echo "unknown task $task" >&2; exit 2 ;;
   esac
   PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
@@ -36,7 +43,7 @@ for task in $TASKS; do
     for mode in $MODES; do
       flag=(); [ "$mode" = realtime ] && flag=(--realtime)
       echo "[eval] $model $mode"
-      .venv/bin/rnrdp-client --env "$ENV_NAME" --server "http://127.0.0.1:$PORT" --model "$model" \
+      "$CLIENT" --env "$ENV_NAME" --server "http://127.0.0.1:$PORT" --model "$model" \
         --episodes "$EPISODES" --seed 1000 --sessions "$SESSIONS" "${flag[@]}" --no-progress \
         --out "$OUT/$model-$mode" > "$OUT/$model-$mode.log" 2>&1 || echo "[eval] $model $mode failed: see $OUT/$model-$mode.log"
     done
