@@ -36,8 +36,13 @@ install_system() {
   fi
   log "installing ${need[*]}"
   apt-get update -qq
-  # An already installed (e.g. backported, by scripts/setup.sh) Mesa is kept as it is.
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
+  # An installed Mesa is kept as it is.  The one tested is Mesa 25 from bookworm-backports,
+  # which scripts/setup.sh (run first by scripts/test.sh) sets up; take it from there when
+  # that suite is configured.
+  local target=()
+  if apt-cache policy 2>/dev/null | grep -q 'bookworm-backports'; then target=(-t bookworm-backports); fi
+  [ ${#target[@]} -gt 0 ] || log "note: no bookworm-backports suite; installing the default Mesa (Mesa 25 is the tested one: run scripts/setup.sh first)"
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${target[@]}" "${need[@]}" >/dev/null
 }
 
 venv_ok() {
