@@ -11,6 +11,7 @@ TASKS=${TASKS:-"stackcube relocate door"}
 EPISODES=${EPISODES:-100}
 SESSIONS=${SESSIONS:-4}
 MODES=${MODES:-"sync realtime"}
+DP_SAMPLERS=${DP_SAMPLERS:-ddim8,ddpm}  # DP_SAMPLERS=ddim8 skips the slow 100-NFE DDPM runs
 OUT=${OUT:-runs/eval}
 PY=.venv/bin/python
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -31,7 +32,7 @@ for task in $TASKS; do
   esac
   PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
   .venv/bin/rnrdp-serve --ckpt "checkpoints/$task-rnrdp.pt" --ckpt "checkpoints/$task-dp.pt" \
-    --dp-samplers ddpm,ddim8 --http "127.0.0.1:$PORT" > "$OUT/$task-server.log" 2>&1 &
+    --dp-samplers "$DP_SAMPLERS" --http "127.0.0.1:$PORT" > "$OUT/$task-server.log" 2>&1 &
   SERVER=$!
   trap 'kill "$SERVER" 2>/dev/null || true' EXIT
   for _ in $(seq 1 120); do
@@ -39,7 +40,7 @@ for task in $TASKS; do
     kill -0 "$SERVER" 2>/dev/null || { cat "$OUT/$task-server.log" >&2; exit 1; }
     sleep 0.5
   done
-  for model in "$task-rnrdp" "$task-dp-ddim8" "$task-dp-ddpm"; do
+  for model in "$task-rnrdp" $(printf " $task-dp-%s" ${DP_SAMPLERS//,/ }); do
     for mode in $MODES; do
       flag=(); [ "$mode" = realtime ] && flag=(--realtime)
       echo "[eval] $model $mode"
