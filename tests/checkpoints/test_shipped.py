@@ -21,7 +21,15 @@ SHIPPED = {
     "relocate-dp": ("AdroitHandRelocate-v1", None, "dp", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
+    # ManiSkill2 (served from .venv, driven from .venv-ms2); TurnFaucet-v0 is 40-dim in mani-skill2 0.5.3
+    "stackcube-v0-rnrdp": ("StackCube-v0", "pd_ee_delta_pos", "rnrdp", 55, 4),
+    "stackcube-v0-dp": ("StackCube-v0", "pd_ee_delta_pos", "dp", 55, 4),
+    "turnfaucet-rnrdp": ("TurnFaucet-v0", "pd_ee_delta_pose", "rnrdp", 40, 7),
+    "turnfaucet-dp": ("TurnFaucet-v0", "pd_ee_delta_pose", "dp", 40, 7),
+    "pushchair-rnrdp": ("PushChair-v1", "base_pd_joint_vel_arm_pd_joint_vel", "rnrdp", 131, 20),
+    "pushchair-dp": ("PushChair-v1", "base_pd_joint_vel_arm_pd_joint_vel", "dp", 131, 20),
 }
+MS2_CLIENT = ROOT / ".venv-ms2" / "bin" / "rnrdp-client"
 ADROIT = ("relocate-rnrdp", "relocate-dp", "door-rnrdp", "door-dp")
 
 
@@ -55,16 +63,28 @@ def test_adroit_recipe_is_recorded(name):
         assert bu["obs_change"] > 5 * bu["buffer_change"] > 0
 
 
-@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("stackcube", "StackCube")])
+@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("stackcube", "StackCube"),
+                                      ("stackcube-v0", "StackCube-v0"), ("turnfaucet", "TurnFaucet"),
+                                      ("pushchair", "PushChair")])
 def test_short_episode_through_the_server(tmp_path, task, env):
     envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    client = str(BIN / "rnrdp-client")
+    if "-v0" in task or task in ("turnfaucet", "pushchair"):
+        if not MS2_CLIENT.exists():
+            pytest.skip(".venv-ms2 is absent: run scripts/setup-ms2.sh")
+        client = str(MS2_CLIENT)
+        if task != "stackcube-v0":  # the project's stand-in assets, written fresh
+            assets = tmp_path / "assets"
+            subprocess.run([str(MS2_CLIENT.parent / "rnrdp-demos"), "ms2-assets", "--out", str(assets)],
+                           check=True, capture_output=True, timeout=60)
+            envvars["MS2_ASSET_DIR"] = str(assets)
     args = ["--ckpt", str(ROOT / "checkpoints" / f"{task}-rnrdp.pt"), "--ckpt", str(ROOT / "checkpoints" / f"{task}-dp.pt"),
             "--dp-samplers", "ddim8", "--http", "127.0.0.1:0"]
     with ServerProcess(args, env=envvars) as srv:
         for model in (f"{task}-rnrdp", f"{task}-dp-ddim8"):
             out = tmp_path / model
             r = subprocess.run(
-                [str(BIN / "rnrdp-client"), "--env", env, "--server", srv.http, "--model", model, "--episodes", "1",
+                [client, "--env", env, "--server", srv.http, "--model", model, "--episodes", "1",
                  "--max-steps", "12", "--out", str(out), "--no-progress", "--no-plots"],
                 capture_output=True, text=True, timeout=300, env=envvars,
             )
