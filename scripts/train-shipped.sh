@@ -9,7 +9,7 @@
 #   prediction (at this budget epsilon prediction does not learn the observation
 #   conditioning: README, "What the study found"), RNR-DP f = 24 with min-SNR loss weighting
 #   for Relocate (67% of 100 episodes; 63% / 65% at f = 32 / 16 weighted, 54% at f = 32
-#   unweighted, 21% at f = 56) and f = 56 unweighted for Door, DP T_p = 16 / T_a = 8
+#   unweighted, 21% at f = 56) and the same for Door (61%; f = 56 unweighted 56%), DP T_p = 16 / T_a = 8
 #   unweighted (min-SNR gave DP 71% against 73%), batch 64,
 #   lr 5e-4 (500 warm-up steps, cosine), EMA, ITERS iterations, bf16 autocast where the CPU
 #   has AMX/AVX512-BF16 (--precision auto), normaliser range floor 0.02 (the default).
@@ -37,7 +37,7 @@ if [ "$LANE" = all ] || [ "$LANE" = relocate ]; then
   wait
 fi
 if [ "$LANE" = all ] || [ "$LANE" = door ]; then
-  ( train door-rnrdp "$DOOR" Door rnrdp --buffer-size 56 ) &
+  ( train door-rnrdp "$DOOR" Door rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train door-dp "$DOOR" Door dp ) &
   wait
 fi

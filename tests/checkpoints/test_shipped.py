@@ -56,11 +56,10 @@ def test_adroit_recipe_is_recorded(name):
     assert prov["iterations"] == 4000 and prov["train_config"]["batch_size"] == 64
     assert ck.obs_normalizer.min_range == pytest.approx(0.02)
     if c.kind == "rnrdp":
-        # Relocate: f = 24 with min-SNR weighting (67%, against 63% / 65% at f = 32 / 16 and 54% for
-        # f = 32 unweighted at this budget); Door: f = 56, uniform
-        relocate = name.startswith("relocate")
-        assert c.buffer_size == (24 if relocate else 56)
-        assert prov["train_config"].get("loss_weight", "uniform") == ("min-snr" if relocate else "uniform")
+        # f = 24 with min-SNR weighting for both: Relocate 67% (63% / 65% at f = 32 / 16, 54% for
+        # f = 32 unweighted), Door 61% (56% for f = 56 unweighted) at this budget
+        assert c.buffer_size == 24
+        assert prov["train_config"]["loss_weight"] == "min-snr"
         bu = prov["buffer_use"]
         # sample prediction: the action follows the observations far more than the buffer
         assert bu["obs_change"] > 5 * bu["buffer_change"] > 0
