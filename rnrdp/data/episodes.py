@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import hashlib
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, Mapping
 
 import h5py
 import numpy as np
+
+from rnrdp.data.frames import FrameSeq
 
 __all__ = [
     "DatasetError", "Episode", "DemoSet", "check_task", "open_hdf5", "sha256_files", "validate_array",
@@ -34,12 +36,16 @@ class DatasetError(ValueError):
 class Episode:
     """One demonstration.
 
-    obs: ``(T+1, C_o)`` (ManiSkill, Minari) or ``(T, C_o)`` (D4RL flat) float32.
+    obs: ``(T+1, C_o)`` (ManiSkill, Minari) or ``(T, C_o)`` (D4RL flat) float32 state.
     actions: ``(T, C_a)`` float32.
+    images: camera streams by key (``<camera>_rgb`` / ``<camera>_depth``), each
+        ``(len(obs), H, W, C)`` and read lazily (:mod:`rnrdp.data.frames`); empty for
+        state-only demos.
     """
 
     obs: np.ndarray
     actions: np.ndarray
+    images: Mapping[str, FrameSeq] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("obs", "actions"):
@@ -54,6 +60,8 @@ class Episode:
             raise ValueError(
                 f"Episode needs >= 1 action and len(obs) in (T, T+1); got {t_o} obs, {t_a} actions"
             )
+        for key, frames in self.images.items():
+            frames.check(key, t_o)
 
     def __len__(self) -> int:
         """Number of actions (transitions)."""
@@ -76,6 +84,14 @@ class DemoSet:
         dims = {(e.obs.shape[1], e.actions.shape[1]) for e in self.episodes}
         if len(dims) != 1:
             raise ValueError(f"episodes disagree on (obs_dim, act_dim): {sorted(dims)}")
+        cams = {tuple(sorted((k, v.shape[1:], str(v.dtype)) for k, v in e.images.items())) for e in self.episodes}
+        if len(cams) != 1:
+            raise ValueError(f"episodes disagree on their image keys / shapes: {sorted(cams)}")
+
+    @property
+    def image_keys(self) -> dict[str, tuple[tuple[int, ...], str]]:
+        """``{key: ((H, W, C), dtype name)}`` of the camera streams (empty: state only)."""
+        return {k: (tuple(v.shape[1:]), str(v.dtype)) for k, v in sorted(self.episodes[0].images.items())}
 
     @property
     def obs_dim(self) -> int:
