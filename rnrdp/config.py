@@ -7,6 +7,11 @@ Paper symbols map to field names once, here:
 * ``T_p``          -- ``pred_horizon``: Diffusion Policy's predicted chunk length.
 * ``T_a``          -- ``action_horizon``: Diffusion Policy's executed actions per chunk.
 * ``C_o``, ``C_a`` -- ``obs_dim``, ``action_dim``.
+
+A visual policy also names its camera streams (``image_keys``, each ``<camera>_rgb``
+``(H, W, 3)`` uint8 or ``<camera>_depth`` ``(H, W, 1)`` uint16 mm, with ``image_shapes``)
+and its image encoder (:mod:`rnrdp.vision`).  A config without image keys -- every
+checkpoint written before they existed -- is a state policy.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from typing import Any
 POLICY_KINDS = ("rnrdp", "dp")
 PRECISIONS = ("auto", "fp32", "bf16")  # training compute precision (rnrdp.train.loop.resolve_precision)
 PAD_MODES = ("delta", "repeat")  # how action windows are padded past an episode's end
+IMAGE_ENCODERS = ("small", "resnet18")  # rnrdp.vision.build_backbone
+IMAGE_CHANNELS = {"rgb": 3, "depth": 1}  # channels per image kind (rnrdp.data.frames.IMAGE_DTYPES)
 
 
 class ConfigError(ValueError):
@@ -103,9 +110,23 @@ class PolicyConfig:
     pad_mode: str = "repeat"
     max_episode_steps: int | None = None
     control_hz: float | None = None
+    # Cameras (visual policies; empty = a state policy).  image_shapes[i] is (H, W, C) of
+    # image_keys[i]; image_crop (h, w) is the encoder's input size (random crops in
+    # training, the centre crop when serving; None = the whole frame).
+    image_keys: tuple[str, ...] = ()
+    image_shapes: tuple[tuple[int, int, int], ...] = ()
+    image_encoder: str = "small"
+    image_crop: tuple[int, int] | None = None
+    image_feature_dim: int = 64  # per camera: 2 x spatial-softmax keypoints
+    depth_max_mm: float = 2000.0  # depth frames are clipped to [0, this] before scaling to [-1, 1]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "down_dims", tuple(int(d) for d in self.down_dims))
+        # JSON gives lists back: the frozen config holds tuples (hashable, compares equal)
+        object.__setattr__(self, "image_keys", tuple(self.image_keys))
+        object.__setattr__(self, "image_shapes", tuple(tuple(s) for s in self.image_shapes))
+        if self.image_crop is not None:
+            object.__setattr__(self, "image_crop", tuple(self.image_crop))
         problems = []
         if self.kind not in POLICY_KINDS:
             problems.append(f"kind={self.kind!r} (expected one of {POLICY_KINDS})")
@@ -129,8 +150,50 @@ class PolicyConfig:
             problems.append(f"step_embed_dim={self.step_embed_dim!r} (expected an even int >= 2)")
         if self.kernel_size < 1 or self.kernel_size % 2 == 0:
             problems.append(f"kernel_size={self.kernel_size!r} (expected an odd int >= 1)")
+        problems += self._image_problems()
         if problems:
             raise ConfigError("invalid PolicyConfig: " + "; ".join(problems))
+
+    def _image_problems(self) -> list[str]:
+        keys, shapes, out = self.image_keys, self.image_shapes, []
+        if not all(isinstance(k, str) for k in keys):
+            return [f"image_keys={keys!r} (expected strings)"]
+        if len(set(keys)) != len(keys) or "state" in keys:
+            out.append(f"image_keys={keys!r} (must be distinct and not 'state')")
+        if len(shapes) != len(keys):
+            return out + [f"image_shapes={shapes!r} (expected one (H, W, C) per image key {keys!r})"]
+        for k, shp in zip(keys, shapes):
+            kind = next((n for n in IMAGE_CHANNELS if k.endswith("_" + n) and len(k) > len(n) + 1), None)
+            if kind is None:
+                out.append(f"image key {k!r} (must end in '_rgb' or '_depth', e.g. 'base_camera_rgb')")
+                continue
+            ok = len(shp) == 3 and all(isinstance(x, int) and x >= 1 for x in shp)
+            if not ok or shp[2] != IMAGE_CHANNELS[kind]:
+                out.append(f"image_shapes[{k!r}]={shp!r} (expected (H, W, {IMAGE_CHANNELS[kind]}) positive ints)")
+            elif self.image_crop is not None and len(self.image_crop) == 2 and (
+                self.image_crop[0] > shp[0] or self.image_crop[1] > shp[1]
+            ):
+                out.append(f"image_crop={self.image_crop!r} is larger than {k!r}'s frames {shp[:2]}")
+        if self.image_encoder not in IMAGE_ENCODERS:
+            out.append(f"image_encoder={self.image_encoder!r} (expected one of {IMAGE_ENCODERS})")
+        crop = self.image_crop
+        if crop is not None and not (len(crop) == 2 and all(isinstance(x, int) and x >= 8 for x in crop)):
+            out.append(f"image_crop={crop!r} (expected (h, w) ints >= 8, or None)")
+        f = self.image_feature_dim
+        if not isinstance(f, int) or f < 2 or f % 2:
+            out.append(f"image_feature_dim={f!r} (expected an even int >= 2: x and y of each keypoint)")
+        if not (isinstance(self.depth_max_mm, (int, float)) and math.isfinite(self.depth_max_mm) and self.depth_max_mm > 0):
+            out.append(f"depth_max_mm={self.depth_max_mm!r} (expected a number > 0)")
+        return out
+
+    @property
+    def is_visual(self) -> bool:
+        return bool(self.image_keys)
+
+    @property
+    def frame_dim(self) -> int:
+        """Width of one frame's conditioning: ``C_o`` plus ``image_feature_dim`` per camera."""
+        return self.obs_dim + len(self.image_keys) * self.image_feature_dim
 
     @property
     def horizon(self) -> int:
@@ -148,6 +211,10 @@ class PolicyConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["down_dims"] = list(self.down_dims)
+        if not self.image_keys:
+            # a state policy's dict (and checkpoint) stays exactly what it was before cameras
+            for name in _IMAGE_FIELDS:
+                del d[name]
         return d
 
     def to_json(self) -> str:
@@ -187,6 +254,9 @@ class PolicyConfig:
         )
         base.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**base)
+
+
+_IMAGE_FIELDS = ("image_keys", "image_shapes", "image_encoder", "image_crop", "image_feature_dim", "depth_max_mm")
 
 
 @dataclass(frozen=True)

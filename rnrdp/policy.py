@@ -2,7 +2,8 @@
 
 The unit of work is one network evaluation (NFE) over a stack of sessions::
 
-    policy.observe(state, obs)          # push the newest observation  (B, C_o)
+    policy.observe(state, obs)          # push the newest observation  (B, C_o), or a map
+                                        # {"state": (B, C_o), "<cam>_rgb": (B, H, W, 3), ...}
     while policy.needs_forward(state).any():
         sub = sessions that need it     # stacked with State.stack
         policy.forward(sub)             # exactly one NFE for every session in ``sub``
@@ -15,7 +16,7 @@ mid-chunk) into the same forward.  :meth:`Policy.act` does the whole loop in pro
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Generic, TypeVar
+from typing import Generic, Mapping, TypeVar
 
 import torch
 from torch import Tensor
@@ -26,20 +27,29 @@ from rnrdp.model import NoiseAwareUnet1D
 from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.schedule import make_schedule
 from rnrdp.state import SessionState
+from rnrdp.vision import ImageEncoder
 
 S = TypeVar("S", bound=SessionState)
+Obs = Tensor | Mapping[str, Tensor]  # (B, C_o), or {"state": (B, C_o), image key: (B, H, W, C)}
 
 
 def build_model(cfg: PolicyConfig) -> NoiseAwareUnet1D:
-    return NoiseAwareUnet1D(
+    """The denoiser; a visual config's also carries its image encoder as ``obs_encoder``
+    (a submodule, so one state dict holds both: ``obs_encoder.*`` keys).  The encoder runs
+    once per observation (:meth:`Policy.observe`), not inside the denoiser's forward, so
+    every NFE of a relay step or DDIM chain reuses the frame's features."""
+    model = NoiseAwareUnet1D(
         action_dim=cfg.action_dim,
-        obs_cond_dim=cfg.obs_horizon * cfg.obs_dim,
+        obs_cond_dim=cfg.obs_horizon * cfg.frame_dim,
         step_embed_dim=cfg.step_embed_dim,
         down_dims=cfg.down_dims,
         kernel_size=cfg.kernel_size,
         n_groups=cfg.n_groups,
         full_res_skip=cfg.full_res_skip,
     )
+    if cfg.is_visual:
+        model.obs_encoder = ImageEncoder(cfg)
+    return model
 
 
 class Policy(ABC, Generic[S]):
@@ -115,10 +125,10 @@ class Policy(ABC, Generic[S]):
         dev = self.device
         g = torch.Generator().manual_seed(0)
         example = (torch.randn(1, L, c.action_dim, generator=g).to(dev), torch.arange(L, device=dev)[None],
-                   torch.randn(1, c.obs_horizon * c.obs_dim, generator=g).to(dev))
+                   torch.randn(1, c.obs_horizon * c.frame_dim, generator=g).to(dev))
         check = (torch.randn(2, L, c.action_dim, generator=g).to(dev),
                  torch.randint(0, c.num_train_steps, (2, L), generator=g).to(dev),
-                 torch.randn(2, c.obs_horizon * c.obs_dim, generator=g).to(dev))
+                 torch.randn(2, c.obs_horizon * c.frame_dim, generator=g).to(dev))
         try:
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # tracer notes about shape-dependent Python ints (L is fixed)
@@ -139,20 +149,51 @@ class Policy(ABC, Generic[S]):
         seed = torch.tensor(seeds, dtype=torch.long)
         counter = torch.zeros(b, dtype=torch.long)
         common = dict(
-            obs=torch.zeros(b, cfg.obs_horizon, cfg.obs_dim, device=self.device),
+            obs=torch.zeros(b, cfg.obs_horizon, cfg.frame_dim, device=self.device),
             has_obs=torch.zeros(b, dtype=torch.bool, device=self.device),
             steps=torch.zeros(b, dtype=torch.long, device=self.device),
         )
         kind = self._kind_fields(b, seed, counter)
         return self.state_cls(seed=seed, counter=counter, **common, **kind)
 
-    def observe(self, state: S, obs: Tensor) -> None:
-        """Push the newest raw observation ``(B, C_o)``; the first one fills the whole window."""
-        if obs.shape != (state.batch_size, self.cfg.obs_dim):
-            raise ValueError(f"obs must have shape {(state.batch_size, self.cfg.obs_dim)}, got {tuple(obs.shape)}")
+    def zero_obs(self, batch: int) -> Obs:
+        """A placeholder observation for ``batch`` sessions (warm-up forwards)."""
+        state = torch.zeros(batch, self.cfg.obs_dim)
+        if not self.cfg.is_visual:
+            return state
+        dtypes = {"rgb": torch.uint8, "depth": torch.int32}  # torch has no uint16: depth travels as int32
+        return {"state": state, **{k: torch.zeros(batch, *shp, dtype=dtypes["depth" if k.endswith("_depth") else "rgb"])
+                                   for k, shp in zip(self.cfg.image_keys, self.cfg.image_shapes)}}
+
+    def _frame(self, obs: Obs, batch: int) -> Tensor:
+        """The newest frame's conditioning ``(B, 1, frame_dim)``: the normalised state, then
+        (visual policies) every camera's features."""
+        images = None
+        if isinstance(obs, Mapping):
+            images = {k: v for k, v in obs.items() if k != "state"}
+            obs = obs["state"]
+        if obs.shape != (batch, self.cfg.obs_dim):
+            raise ValueError(f"obs must have shape {(batch, self.cfg.obs_dim)}, got {tuple(obs.shape)}")
         if obs.dtype != torch.float32 or obs.device != self.device:
             obs = obs.to(self.device, torch.float32)
-        o = self.obs_normalizer.normalize(obs)[:, None]  # (B, 1, C_o)
+        o = self.obs_normalizer.normalize(obs)
+        if self.cfg.is_visual:
+            want = dict(zip(self.cfg.image_keys, self.cfg.image_shapes))
+            if images is None or set(images) != set(want):
+                raise ValueError(f"obs needs images {sorted(want)}, got {sorted(images or {})}")
+            for k, shp in want.items():
+                if tuple(images[k].shape) != (batch, *shp):
+                    raise ValueError(f"obs[{k!r}] must have shape {(batch, *shp)}, got {tuple(images[k].shape)}")
+            enc = self.model.obs_encoder
+            feats = enc({k: v.to(self.device) for k, v in images.items()})
+            o = torch.cat([o, feats.to(o.dtype)], dim=-1)
+        return o[:, None]
+
+    def observe(self, state: S, obs: Obs) -> None:
+        """Push the newest raw observation ``(B, C_o)`` (a visual policy's: a map with
+        ``"state"`` and one ``(B, H, W, C)`` frame per camera, encoded here); the first one
+        fills the whole window."""
+        o = self._frame(obs, state.batch_size)  # (B, 1, frame_dim)
         if state.obs.shape[1] == 1:
             state.obs = o
         else:  # a session's first observation fills its whole window (where broadcasts o)
@@ -182,11 +223,11 @@ class Policy(ABC, Generic[S]):
         return out.to(self.device)
 
     def _obs_cond(self, state: S) -> Tensor:
-        """``(B, T_o * C_o)``."""
+        """``(B, T_o * frame_dim)`` (``frame_dim = C_o`` for a state policy)."""
         return state.obs.flatten(1)
 
     @torch.no_grad()
-    def act(self, state: S, obs: Tensor) -> tuple[Tensor, Tensor]:
+    def act(self, state: S, obs: Obs) -> tuple[Tensor, Tensor]:
         """Observe and return ``(actions (B, C_a), nfe (B,))``; sessions needing fewer forwards
         are dropped from later forwards, exactly as a batching server does."""
         self.observe(state, obs)
@@ -218,6 +259,14 @@ class Policy(ABC, Generic[S]):
         """A fresh state for the same sessions (same seeds unless new ones are given)."""
         return self.new_state(state.seed.tolist() if seeds is None else seeds)
 
+    def obs_spec(self) -> dict[str, dict]:
+        """Every observation key with its per-frame shape and wire dtype."""
+        c = self.cfg
+        spec = {"state": {"shape": [c.obs_dim], "dtype": "float32"}}
+        for k, shp in zip(c.image_keys, c.image_shapes):
+            spec[k] = {"shape": list(shp), "dtype": "uint16" if k.endswith("_depth") else "uint8"}
+        return spec
+
     def metadata(self) -> dict:
         c = self.cfg
         return {
@@ -228,6 +277,7 @@ class Policy(ABC, Generic[S]):
             "obs_dim": c.obs_dim,
             "action_dim": c.action_dim,
             "obs_horizon": c.obs_horizon,
+            "obs_spec": self.obs_spec(),
             "buffer_size": c.buffer_size if c.kind == "rnrdp" else None,
             "pred_horizon": c.pred_horizon if c.kind == "dp" else None,
             "action_horizon": c.action_horizon if c.kind == "dp" else 1,

@@ -22,7 +22,9 @@ S = TypeVar("S", bound="SessionState")
 class SessionState:
     """Fields shared by every policy kind (``B`` sessions)."""
 
-    obs: Tensor  # (B, T_o, C_o) normalised observation window, newest last
+    # (B, T_o, frame_dim) observation window, newest last: the normalised state and, for a
+    # visual policy, each camera's features of that frame (encoded once, when it arrives)
+    obs: Tensor
     has_obs: Tensor  # (B,) bool: False until the first observation arrives
     steps: Tensor  # (B,) long: actions executed so far
     seed: Tensor  # (B,) long: noise stream id (see rnrdp.noise)
