@@ -51,7 +51,7 @@ from rnrdp_server.config import ServeConfig
 from rnrdp_server.errors import ApiError
 from rnrdp_server.metrics import Metrics
 from rnrdp_server.replica import default_replica_id
-from rnrdp_server.validate import check_obs, parse_act, parse_create, parse_reset
+from rnrdp_server.validate import ImageSpec, check_obs, check_visual_obs, parse_act, parse_create, parse_reset
 
 log = logging.getLogger("rnrdp_server")
 
@@ -78,7 +78,7 @@ class ServedModel:
             m["first_act_nfe"] = p.cfg.buffer_size if m["init"] == "ladder" else 1
         else:
             m["first_act_nfe"] = int(m["num_inference_steps"])
-        m["obs_keys"] = ["state"]
+        m["obs_keys"] = list(m["obs_spec"])
         m["device"] = str(p.device)
         m["compiled"] = p.compiled
         m["checkpoint"] = self.checkpoint
@@ -159,7 +159,7 @@ class Session:
 class Job:
     kind: str  # "act" | "prime"
     session: Session
-    obs: np.ndarray  # (C_o,) float32
+    obs: "np.ndarray | dict[str, np.ndarray]"  # (C_o,) float32, or check_visual_obs's map
     done: Done
     fresh: bool = False  # replace the session's state by a fresh one first (reset)
     t_submit: float = field(default_factory=time.perf_counter)
@@ -172,6 +172,14 @@ class Job:
 
 
 STARVE_S = 0.5
+
+
+def _obs_batch(obs: list):
+    """The observations of ``len(obs)`` jobs as one batch for ``policy.observe``: ``(B, C_o)``,
+    or a visual policy's map of ``(B, ...)`` tensors."""
+    if isinstance(obs[0], dict):
+        return {k: torch.from_numpy(np.stack([o[k] for o in obs]) if len(obs) > 1 else obs[0][k][None]) for k in obs[0]}
+    return torch.from_numpy(np.stack(obs) if len(obs) > 1 else obs[0][None])
 
 
 def _stack(states: list):
@@ -208,6 +216,11 @@ class ModelRunner:
         self.cfg = cfg
         self.metrics = metrics
         self.obs_dim = int(model.policy.cfg.obs_dim)
+        pc = model.policy.cfg
+        self.images: ImageSpec = {
+            k: (tuple(shp), np.dtype(np.uint16 if k.endswith("_depth") else np.uint8))
+            for k, shp in zip(pc.image_keys, pc.image_shapes)
+        }
         self._meta = model.metadata()
         self._meta["replica_id"] = cfg.replica_id
         self._cond = threading.Condition(threading.Lock())
@@ -284,12 +297,12 @@ class ModelRunner:
         try:
             pol = self.policy
             st = pol.new_state(0)
-            pol.observe(st, torch.zeros(1, self.obs_dim))
+            pol.observe(st, pol.zero_obs(1))
             pol.forward(st)
             n = self._shards if self._pool is not None else 1
             sts = [pol.new_state(list(range(self.cfg.min_shard))) for _ in range(n)]
             for x in sts:
-                pol.observe(x, torch.zeros(self.cfg.min_shard, self.obs_dim))
+                pol.observe(x, pol.zero_obs(self.cfg.min_shard))
             self._forward_shards(sts)
         except Exception:  # noqa: BLE001 - a broken model reports on its first request
             log.exception("warm-up forward failed on model %s", self.name)
@@ -353,7 +366,7 @@ class ModelRunner:
             with torch.inference_mode():
                 st = job.session.state
                 try:
-                    pol.observe(st, torch.from_numpy(job.obs[None]))
+                    pol.observe(st, _obs_batch([job.obs]))
                     t0 = job.t_start = time.perf_counter()
                     if forwards:
                         pol.forward(st)
@@ -466,8 +479,7 @@ class ModelRunner:
                 if s.state is None or j.fresh:
                     s.state = pol.new_state(s.seed)
             batch = _stack([j.session.state for j in jobs])
-            obs = torch.from_numpy(np.stack([j.obs for j in jobs]) if len(jobs) > 1 else jobs[0].obs[None])
-            pol.observe(batch, obs)
+            pol.observe(batch, _obs_batch([j.obs for j in jobs]))
             nf, warm, left = _status(pol, batch)
             parts = batch.split() if len(jobs) > 1 else [batch]
         except Exception as e:  # noqa: BLE001 - keep serving everyone else
@@ -974,5 +986,7 @@ def _with_status(done: Done, ok_status: int) -> Done:
     return wrapped
 
 
-def runner_obs(runner: ModelRunner, obs: Any) -> np.ndarray:
+def runner_obs(runner: ModelRunner, obs: Any) -> "np.ndarray | dict[str, np.ndarray]":
+    if runner.images:
+        return check_visual_obs(obs, runner.obs_dim, runner.images)
     return check_obs(obs, runner.obs_dim)

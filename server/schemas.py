@@ -65,7 +65,7 @@ Obs = Union[list[float], NdArray, ObsMap]
 
 class ActRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    obs: Obs = Field(description="The newest observation only: a (obs_dim,) vector or a map holding 'state'")
+    obs: Obs = Field(description="The newest observation only: a (obs_dim,) vector or a map holding 'state' (and, for a visual model, one uint8/uint16 ndarray per camera in obs_spec)")
     model: Optional[str] = Field(None, description="Model name; needed when a new session is created on a multi-model server")
     seed: Seed = Field(None, **_seed_field)
     create: bool = Field(True, description="Create the session if the id is unknown (false: reply 404 unknown_session instead)")
@@ -134,6 +134,11 @@ class DeleteReply(BaseModel):
     replica_id: str = Field(description="The replica that holds the session / sent this reply (rnrdp-serve --replica-id)")
 
 
+class ObsKeySpec(BaseModel):
+    shape: list[int]
+    dtype: str
+
+
 class ModelInfo(BaseModel):
     model_config = ConfigDict(extra="allow")
     name: str = Field(pattern=NAME_PATTERN)
@@ -154,7 +159,11 @@ class ModelInfo(BaseModel):
     first_act_nfe: int
     max_episode_steps: Optional[int] = None
     control_hz: Optional[float] = None
-    obs_keys: list[str]
+    obs_keys: list[str] = Field(description="Every key an obs map takes: 'state', then the camera images (visual models)")
+    obs_spec: dict[str, ObsKeySpec] = Field(
+        description="Per obs key, one frame's shape and dtype: 'state' (obs_dim,) float32; '<camera>_rgb' (H, W, 3) "
+        "uint8; '<camera>_depth' (H, W, 1) uint16 millimetres.  Images must match exactly (no resizing)"
+    )
     device: str
     compiled: bool = Field(False, description="forwards run through the network's frozen TorchScript graph")
     checkpoint: Optional[str] = None

@@ -112,7 +112,7 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
 
     ``obs`` is an ndarray, a list of numbers, or a map of named arrays holding ``"state"``
     (camera images and other keys are accepted for forward compatibility and ignored
-    by state policies).
+    by state policies; a visual policy's obs goes through :func:`check_visual_obs`).
     """
     if isinstance(obs, dict):
         if "state" not in obs:
@@ -168,3 +168,49 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
             "invalid_obs", f"obs holds values beyond +-{OBS_ABS_MAX:g} at index {bad[:8].tolist()}{'...' if bad.size > 8 else ''}"
         )
     return a32
+
+
+ImageSpec = dict[str, tuple[tuple[int, ...], np.dtype]]  # key -> ((H, W, C), dtype)
+
+
+def _describe(spec: ImageSpec) -> str:
+    return ", ".join(f"{k!r} {shape} {dt}" for k, (shape, dt) in spec.items())
+
+
+def check_visual_obs(obs: Any, obs_dim: int, images: ImageSpec) -> dict[str, np.ndarray]:
+    """A visual policy's observation: ``{"state": float32 (obs_dim,), key: frame}`` with
+    every camera of ``images`` and nothing else.
+
+    Frames must be ndarrays (msgpack ``bin``, or the base64 ndarray map in JSON) of exactly
+    the model's ``(H, W, C)`` and dtype: no resizing or casting, which would hide a
+    camera set up differently from the one the policy was trained on.  Returned frames are
+    private copies (a decoded array is a read-only view on the message), uint16 depth
+    widened to int32 (torch has no uint16 arithmetic).
+    """
+    if not isinstance(obs, dict):
+        raise ApiError(
+            "invalid_obs",
+            f"this model takes camera images: obs must be a map with 'state' ({obs_dim},) float32 and {_describe(images)}, "
+            f"got {type(obs).__name__}",
+        )
+    missing = [k for k in images if k not in obs]
+    if missing:
+        k = missing[0]
+        shape, dt = images[k]
+        raise ApiError("invalid_obs", f"obs is missing camera image {k!r} (expected shape {shape} dtype {dt}); "
+                                      f"missing {missing}")
+    extra = sorted(str(k) for k in obs if k != "state" and k not in images)
+    if extra:
+        raise ApiError("invalid_obs", f"obs has unexpected key(s) {extra}; this model takes 'state' and {_describe(images)}")
+    out = {"state": check_obs(obs, obs_dim)}
+    for k, (shape, dt) in images.items():
+        v = obs[k]
+        if not isinstance(v, np.ndarray):
+            raise ApiError("invalid_obs", f"obs[{k!r}] must be an ndarray of shape {shape} dtype {dt}, got {type(v).__name__}")
+        if v.shape != shape or v.dtype != dt:
+            raise ApiError(
+                "invalid_obs",
+                f"obs[{k!r}] must have shape {shape} dtype {dt}, got shape {tuple(v.shape)} dtype {v.dtype}",
+            )
+        out[k] = v.astype(np.int32) if dt == np.uint16 else v.copy()
+    return out
