@@ -114,6 +114,22 @@ def build_parser() -> argparse.ArgumentParser:
         "wide actions (default: --size's, on for cpu, off for paper)",
     )
     g.add_argument("--control-mode", help="override the preset's control mode")
+    v = p.add_argument_group("visual policies (demos with camera streams)")
+    v.add_argument(
+        "--image-keys", default="all", metavar="KEYS",
+        help="camera streams to condition on, comma-separated (e.g. 'front_rgb'); 'all' = every stream the\n"
+        "demos have, 'none' = a state policy even when the demos have cameras",
+    )
+    v.add_argument(
+        "--image-encoder", choices=["small", "resnet18"], default="small",
+        help="per-camera backbone: small CNN (~0.1 M parameters, CPU-sized) or ResNet-18-GN (11 M: 45 MB\n"
+        "per camera in fp32, too big for a 25 MB checkpoint); both end in spatial-softmax keypoints",
+    )
+    v.add_argument(
+        "--crop", default="auto", metavar="H,W",
+        help="encoder input size: random crops in training, the centre crop when serving; 'auto' = 7/8 of\n"
+        "the frame (Diffusion Policy's 84 of 96), 'none' = whole frames",
+    )
     t = p.add_argument_group("optimisation")
     t.add_argument("--lr", type=float, default=None, help="peak AdamW learning rate (default: --size's, 5e-4 cpu / 1e-4 paper)")
     t.add_argument(
@@ -205,6 +221,32 @@ def size_line(size: TrainSize, why: str, kind: str, preset_f: int, given: list[s
     return line
 
 
+def image_options(args: argparse.Namespace, streams: dict[str, tuple[tuple[int, ...], str]]) -> dict:
+    """PolicyConfig's image fields from --image-keys / --image-encoder / --crop and the demos'
+    camera streams ``{key: ((H, W, C), dtype)}``; ``{}`` for a state policy."""
+    if args.image_keys == "none" or (args.image_keys == "all" and not streams):
+        return {}
+    keys = list(streams) if args.image_keys == "all" else [k.strip() for k in args.image_keys.split(",") if k.strip()]
+    unknown = [k for k in keys if k not in streams]
+    if unknown:
+        have = ", ".join(sorted(streams)) or "none"
+        raise ConfigError(f"--image-keys {unknown}: the demos have no such camera stream (they have: {have})")
+    shapes = [tuple(streams[k][0]) for k in keys]
+    if args.crop == "none":
+        crop = None
+    elif args.crop == "auto":
+        crop = (min(s[0] for s in shapes) * 7 // 8, min(s[1] for s in shapes) * 7 // 8)
+    else:
+        try:
+            parts = [int(x) for x in args.crop.split(",")]
+        except ValueError:
+            raise ConfigError(f"--crop {args.crop!r}: expected H,W (or one number, or auto / none)") from None
+        crop = (parts[0], parts[-1]) if len(parts) in (1, 2) else None
+        if crop is None:
+            raise ConfigError(f"--crop {args.crop!r}: expected H,W (or one number, or auto / none)")
+    return dict(image_keys=keys, image_shapes=shapes, image_encoder=args.image_encoder, image_crop=crop)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import torch
@@ -248,7 +290,11 @@ def main(argv: list[str] | None = None) -> int:
             step_embed_dim=args.step_embed_dim,
             prediction_type=args.prediction_type,
             full_res_skip=args.full_res_skip,
+            **image_options(args, getattr(demos, "image_keys", {}) or {}),
         )
+        if rank0 and cfg.is_visual:
+            print(f"rnrdp-train: cameras {', '.join(cfg.image_keys)} ({cfg.image_encoder} encoder, crop "
+                  f"{cfg.image_crop or 'none'}); conditioning {cfg.frame_dim} per frame", flush=True)
         tcfg = TrainConfig(
             iters=args.iters,
             batch_size=args.batch_size,

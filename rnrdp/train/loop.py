@@ -32,6 +32,7 @@ from rnrdp.train.diagnostics import last_episodes, run_diagnostic
 from rnrdp.train.ema import EMA
 from rnrdp.train.levels import dp_levels, rnrdp_levels
 from rnrdp.train.windows import EpisodeLike, build_windows
+from rnrdp.vision import frame_conditioning
 
 
 class TrainError(ValueError):
@@ -155,8 +156,12 @@ def diffusion_loss(
     actions: Tensor,
     gen: torch.Generator,
     precision: str = "fp32",
+    images: dict[str, Tensor] | None = None,
 ) -> Tensor:
     """``obs (B, T_o, C_o)``, ``actions (B, L, C_a)``, both normalised -> scalar fp32 MSE loss.
+    A visual policy also takes the windows' raw frames ``images {key: (B, T_o, H, W, C)}``,
+    encoded here (random crops from ``gen`` while the model is in training mode) so the
+    encoder learns through the same loss.
 
     ``precision="bf16"`` runs the network's forward under bf16 autocast (its matmuls and
     convolutions in bf16 from the fp32 weights; the backward follows the same casts, so the
@@ -171,6 +176,8 @@ def diffusion_loss(
     noise = torch.randn(actions.shape, generator=gen).to(actions.device)
     noisy = add_noise(schedule, actions, noise, levels)
     with torch.autocast(actions.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        if cfg.is_visual:
+            obs = frame_conditioning(model.obs_encoder, obs, {k: v.to(actions.device) for k, v in images.items()}, gen)
         pred = model(noisy, levels, obs.flatten(1))
     target = noise if cfg.prediction_type == "epsilon" else actions
     if tcfg.loss_weight == "uniform":
@@ -378,6 +385,9 @@ def train(
     if info.world > 1:
         ddp_model = nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
+    if cfg.is_visual and info.world > 1:
+        # the encoder runs outside the DDP-wrapped forward; not wired up or tested for DDP
+        raise TrainError("visual policies train in one process (no torchrun / DDP yet)")
     if tcfg.batch_size % info.world:
         raise TrainError(f"batch_size={tcfg.batch_size} must be divisible by the world size {info.world}")
     local_batch = tcfg.batch_size // info.world
@@ -434,7 +444,8 @@ def train(
     for it in range(start, tcfg.iters):
         idx = stream.take(tcfg.batch_size)[info.rank :: info.world]
         obs, actions = win.gather(idx[:local_batch])
-        loss = diffusion_loss(ddp_model, cfg, tcfg, schedule, obs.to(dev), actions.to(dev), gen, precision)
+        images = win.gather_images(idx[:local_batch])
+        loss = diffusion_loss(ddp_model, cfg, tcfg, schedule, obs.to(dev), actions.to(dev), gen, precision, images)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -458,7 +469,9 @@ def train(
             save(it + 1)
     bar.close()
     t_spent += time.perf_counter() - t0
-    if info.is_main and tcfg.diag_windows:
+    if info.is_main and tcfg.diag_windows and cfg.is_visual:
+        say("rnrdp-train: buffer-use diagnostic skipped: it swaps state windows only, not camera frames")
+    elif info.is_main and tcfg.diag_windows:
         # On the EMA weights, i.e. the network the checkpoint ships.
         ema_model = build_model(cfg).to(dev)
         ema_model.load_state_dict(ema.shadow)
