@@ -319,6 +319,9 @@ def train(
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     info = init_distributed(device)
+    if cfg.is_visual and info.world > 1:
+        # the encoder runs outside the DDP-wrapped forward; not wired up or tested for DDP
+        raise TrainError("visual policies train in one process (no torchrun / DDP yet)")
     dev = resolve_device(device, info)
     torch.manual_seed(tcfg.seed)
     precision, why = resolve_precision(tcfg.precision, dev)
@@ -385,9 +388,6 @@ def train(
     if info.world > 1:
         ddp_model = nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    if cfg.is_visual and info.world > 1:
-        # the encoder runs outside the DDP-wrapped forward; not wired up or tested for DDP
-        raise TrainError("visual policies train in one process (no torchrun / DDP yet)")
     if tcfg.batch_size % info.world:
         raise TrainError(f"batch_size={tcfg.batch_size} must be divisible by the world size {info.world}")
     local_batch = tcfg.batch_size // info.world
