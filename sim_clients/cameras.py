@@ -83,7 +83,14 @@ class MujocoCamera:
         # Shadow maps and multisampling are read from the model when the GL context is made.
         model.vis.quality.shadowsize = 0
         model.vis.quality.offsamples = 0
-        self._renderer = mujoco.Renderer(model, self.size, self.size)
+        try:
+            self._renderer = mujoco.Renderer(model, self.size, self.size)
+        except (ImportError, AttributeError, OSError, RuntimeError, mujoco.FatalError) as exc:
+            raise RuntimeError(
+                f"MuJoCo offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
+                f"({type(exc).__name__}: {exc}); set MUJOCO_GL=egl or osmesa before mujoco is imported and "
+                "install the library (scripts/setup.sh: libegl1 libegl-mesa0 libgl1-mesa-dri, or libosmesa6)"
+            ) from None
         flags = self._renderer.scene.flags
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
             flags[flag] = 0

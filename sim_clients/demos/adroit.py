@@ -99,6 +99,7 @@ class Episode:
     truncations: list = field(default_factory=list)
     successes: list = field(default_factory=list)
     states: list = field(default_factory=list)
+    frames: list = field(default_factory=list)  # camera frames by image key, one dict per observation
 
     def to_buffer(self):
         """Minari ``EpisodeBuffer`` (infos with the reset entry, T+1 long)."""
@@ -116,14 +117,17 @@ class Episode:
         )
 
 
-def rollout(env, expert, seed: int, record: bool = True, perturb: float = 0.0) -> Episode:
+def rollout(env, expert, seed: int, record: bool = True, perturb: float = 0.0, camera=None) -> Episode:
     """Run ``expert`` for one full episode from ``env.reset(seed=seed)``.
 
     ``perturb`` > 0 (DART-style): the env executes the expert's action plus Gaussian noise
     of that standard deviation (actions live in [-1, 1]; seeded by ``seed``), while the
     episode records the expert's clean action.  The expert is closed-loop, so the demos
     then show it recovering from states off its own path -- the states a learned policy
-    drifts into."""
+    drifts into.
+
+    ``camera`` (a :class:`rnrdp_sim.cameras.MujocoCamera`): recorded episodes also keep its
+    frames of every observation in ``frames``."""
     u = env.unwrapped
     obs, _ = env.reset(seed=int(seed))
     expert.reset(obs)
@@ -133,6 +137,8 @@ def rollout(env, expert, seed: int, record: bool = True, perturb: float = 0.0) -
         ep.observations.append(obs.copy())
         ep.successes.append(False)
         ep.states.append(u.get_env_state())
+        if camera is not None:
+            ep.frames.append(camera.render(u.data))
     t = 0
     while True:
         a = expert.act(obs)
@@ -151,6 +157,8 @@ def rollout(env, expert, seed: int, record: bool = True, perturb: float = 0.0) -
             ep.truncations.append(bool(trunc))
             ep.successes.append(ok)
             ep.states.append(u.get_env_state())
+            if camera is not None:
+                ep.frames.append(camera.render(u.data))
         t += 1
         if term or trunc:
             return ep
@@ -215,18 +223,24 @@ def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
 # ----------------------------------------------------------------------------
 def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = False,
             expert_factory: Optional[Callable] = None, progress: bool = True, perturb: float = 0.0,
-            expert: str = DEFAULT_EXPERT):
+            expert: str = DEFAULT_EXPERT, camera_factory: Optional[Callable] = None,
+            on_success: Optional[Callable] = None, env=None):
     """Run seeds ``seed, seed+1, ...``.
 
     ``eval_only``: exactly ``n`` seeds, nothing recorded.  Otherwise: until
     ``n`` successes or ``max_attempts`` seeds.  Returns (kept episodes, stats).
+    ``camera_factory(env)``: a camera whose frames the episodes record; ``on_success(ep)``
+    takes each successful episode as it ends, and the kept one drops its frames (they are
+    written by then, and would otherwise pile up in memory).  ``env``: run on this one
+    (default: a fresh ``make_task_env(task)``).
     """
     from tqdm import tqdm
 
-    env = make_task_env(task)
+    env = make_task_env(task) if env is None else env
     if expert_factory is None:
         cls = _load_expert_class(TASKS[task]["experts"][expert])
         expert_factory = lambda env, s: cls(env)  # noqa: E731
+    camera = camera_factory(env) if camera_factory is not None and not eval_only else None
     limit = n if eval_only else max_attempts
     kept, attempts, succ = [], 0, 0
     t0 = time.perf_counter()
@@ -235,17 +249,22 @@ def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = F
     try:
         while attempts < limit and (eval_only or len(kept) < n):
             s = seed + attempts
-            ep = rollout(env, expert_factory(env, s), s, record=not eval_only, perturb=perturb)
+            ep = rollout(env, expert_factory(env, s), s, record=not eval_only, perturb=perturb, camera=camera)
             attempts += 1
             if ep.success:
                 succ += 1
                 if not eval_only:
+                    if on_success is not None:
+                        on_success(ep)
+                        ep.frames = []
                     kept.append(ep)
             bar.set_postfix(success=f"{succ}/{attempts}", rate=f"{succ / attempts:.0%}",
                             refresh=False)
             bar.update(1 if (eval_only or ep.success) else 0)
     finally:
         bar.close()
+        if camera is not None:
+            camera.close()
     dt = time.perf_counter() - t0
     stats = dict(successes=succ, attempts=attempts, seconds=dt,
                  sec_per_episode=dt / max(attempts, 1), env=env)
@@ -275,6 +294,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perturb", type=float, default=0.0,
                         help="DART-style: execute the expert's action plus N(0, PERTURB^2) noise, record the clean "
                              "action (default 0: none)")
+    parser.add_argument("--obs", choices=("state", "rgb", "rgbd"), default="state",
+                        help="state (default): the env's state obs; rgb / rgbd: camera frames plus the robot's "
+                             "joint positions only (rnrdp_sim.demos.adroit_visual)")
+    parser.add_argument("--camera", default="vil_camera", help="MuJoCo camera for --obs rgb|rgbd (vil_camera, fixed)")
+    parser.add_argument("--size", type=int, default=84, help="image side in pixels for --obs rgb|rgbd (default 84)")
+    parser.add_argument("--compression", choices=("none", "gzip", "lzf"), default="none",
+                        help="HDF5 compression of the frames (default none)")
     from .learnability import add_check_arguments  # --check, --check-minutes, --check-seeds
 
     add_check_arguments(parser)
@@ -287,6 +313,10 @@ def run(args) -> int:
     perturb = float(getattr(args, "perturb", 0.0))
     if not 0.0 <= perturb <= 1.0:
         raise SystemExit(f"--perturb must be in [0, 1] (a noise std in action units), got {perturb}")
+    if getattr(args, "obs", "state") != "state":
+        from .adroit_visual import run_visual
+
+        return run_visual(args, n, max_attempts, perturb)
     kept, st = collect(task, n, int(args.seed), int(max_attempts), eval_only=args.eval_only,
                        progress=not getattr(args, "no_progress", False), perturb=perturb, expert=args.expert)
     rate = st["successes"] / max(st["attempts"], 1)
