@@ -12,8 +12,18 @@ What minari 0.5.4's HDF5 storage writes for a dataset ``NS/NAME-vK`` under
                                      ("eval_env_spec" likewise)
 
 Minari before 0.5 kept the same metadata as attributes on ``main_data.hdf5``; both
-places are read.  Dict or tuple observation spaces are stored as groups and are
-refused: the policy needs one flat state vector.
+places are read.
+
+Dict observation spaces are stored as groups.  The one kind read is a visual demo's
+(what ``rnrdp-demos adroit --obs rgb|rgbd`` writes)::
+
+    episode_k/observations/state          (T+1, C_s)     the state vector
+    episode_k/observations/<cam>_rgb      (T+1, H, W, 3) uint8
+    episode_k/observations/<cam>_depth    (T+1, H, W, 1) uint16 millimetres
+
+The state is read at load time; the frames become :class:`~rnrdp.data.frames.HDF5Frames`
+that read rows only when asked.  Any other member of the group (tuple spaces, nested
+dicts, unknown keys) is refused naming the file and key.
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ from pathlib import Path
 import h5py
 
 from .episodes import DatasetError, DemoSet, Episode, open_hdf5, sha256_files, validate_array
+from .frames import IMAGE_DTYPES, HDF5Frames, image_kind
 
 __all__ = ["MAIN_DATA", "METADATA", "resolve_minari_path", "is_minari_dir", "find_minari_datasets", "minari_env_id", "load_minari"]
 
@@ -143,23 +154,27 @@ def load_minari(path: str | Path, *, max_episodes: int | None = None) -> DemoSet
             for sub in ("observations", "actions"):
                 if sub not in group:
                     raise DatasetError(f"{h5_path}: key '{key}/{sub}' is missing")
-                if isinstance(group[sub], h5py.Group):
-                    raise DatasetError(
-                        f"{h5_path}: key '{key}/{sub}' is a group (dict/tuple space); a flat "
-                        "Box array is required"
-                    )
+            if isinstance(group["actions"], h5py.Group):
+                raise DatasetError(f"{h5_path}: key '{key}/actions' is a group (dict/tuple space); a flat Box array is required")
             actions = validate_array(group["actions"], file=h5_path, key=f"{key}/actions")
-            obs = validate_array(
-                group["observations"], file=h5_path, key=f"{key}/observations",
-                rows=len(actions) + 1,
-            )
-            episodes.append(Episode(obs=obs, actions=actions))
+            rows = len(actions) + 1
+            if isinstance(group["observations"], h5py.Group):
+                obs, images = _read_dict_obs(h5_path, group["observations"], f"{key}/observations", rows)
+            else:
+                obs = validate_array(group["observations"], file=h5_path, key=f"{key}/observations", rows=rows)
+                images = {}
+            episodes.append(Episode(obs=obs, actions=actions, images=images))
     if not episodes:
         raise DatasetError(f"{h5_path}: key 'episode_*': no episodes to load (max_episodes={max_episodes})")
     dims = {(e.obs.shape[1], e.actions.shape[1]) for e in episodes}
     if len(dims) != 1:
         raise DatasetError(
             f"{h5_path}: key 'episode_*/observations|actions' dims differ between episodes: {sorted(dims)}"
+        )
+    cams = {tuple(sorted((k, v.shape[1:]) for k, v in e.images.items())) for e in episodes}
+    if len(cams) != 1:
+        raise DatasetError(
+            f"{h5_path}: key 'episode_*/observations' camera keys or frame shapes differ between episodes: {sorted(cams)}"
         )
     files = [h5_path] + ([meta_path] if meta_path is not None else [])
     return DemoSet(
@@ -169,3 +184,38 @@ def load_minari(path: str | Path, *, max_episodes: int | None = None) -> DemoSet
         source=str(h5_path),
         sha256=sha256_files(files),
     )
+
+
+def _read_dict_obs(h5_path: Path, obs: h5py.Group, where: str, rows: int):
+    """``(state (rows, C_s) float32, {image key: HDF5Frames})`` of a visual demo's
+    observation group; DatasetError naming the file and key for anything else in it."""
+    if "state" not in obs:
+        raise DatasetError(
+            f"{h5_path}: key '{where}/state' is missing: a dict observation group needs a 'state' array "
+            f"beside its '<camera>_rgb' / '<camera>_depth' frames (it has: {', '.join(obs.keys()) or 'nothing'})"
+        )
+    if isinstance(obs["state"], h5py.Group):
+        raise DatasetError(f"{h5_path}: key '{where}/state' is a group; a (T+1, C) array is required")
+    state = validate_array(obs["state"], file=h5_path, key=f"{where}/state", rows=rows)
+    images = {}
+    for name, member in obs.items():
+        if name == "state":
+            continue
+        key = f"{where}/{name}"
+        try:
+            kind = image_kind(name)
+        except ValueError:
+            raise DatasetError(
+                f"{h5_path}: key {key!r} is not 'state' nor a camera stream '<camera>_rgb' / '<camera>_depth'"
+            ) from None
+        channels = 3 if kind == "rgb" else 1
+        if (not isinstance(member, h5py.Dataset) or member.ndim != 4 or member.shape[-1] != channels
+                or member.dtype != IMAGE_DTYPES[kind]):
+            got = f"{member.shape} {member.dtype}" if isinstance(member, h5py.Dataset) else "a group"
+            raise DatasetError(
+                f"{h5_path}: key {key!r} must be (T+1, H, W, {channels}) {IMAGE_DTYPES[kind]}, got {got}"
+            )
+        if member.shape[0] != rows:
+            raise DatasetError(f"{h5_path}: key {key!r} has {member.shape[0]} frames, expected {rows} (one per observation)")
+        images[name] = HDF5Frames.of(h5_path, member)
+    return state, images
