@@ -71,7 +71,10 @@ class ArrayFrames(FrameSeq):
 
 class HDF5Frames(FrameSeq):
     """Frames in one HDF5 dataset, opened on first read in each process and thread (h5py
-    handles must not cross a fork, and one handle is not safe for concurrent reads)."""
+    handles must not cross a fork, and one handle is not safe for concurrent reads).
+
+    ``dtype`` is what :meth:`read` returns; a dataset stored in another integer dtype
+    (ManiSkill writes depth as int16 mm) is clipped to ``dtype``'s range and cast per read."""
 
     _handles = threading.local()
 
@@ -82,8 +85,8 @@ class HDF5Frames(FrameSeq):
         self.dtype = np.dtype(dtype)
 
     @classmethod
-    def of(cls, path: str | Path, dataset: h5py.Dataset) -> "HDF5Frames":
-        return cls(path, dataset.name, dataset.shape, dataset.dtype)
+    def of(cls, path: str | Path, dataset: h5py.Dataset, dtype: np.dtype | None = None) -> "HDF5Frames":
+        return cls(path, dataset.name, dataset.shape, dataset.dtype if dtype is None else dtype)
 
     def _file(self) -> h5py.File:
         cache = getattr(self._handles, "files", None)
@@ -104,4 +107,7 @@ class HDF5Frames(FrameSeq):
         if rows[0] < 0 or rows[-1] >= self.shape[0]:
             raise IndexError(f"{self.path}:{self.key}: frame index out of range [0, {self.shape[0]})")
         data = self._file()[self.key][rows]
+        if data.dtype != self.dtype:
+            info = np.iinfo(self.dtype)
+            data = np.clip(data, info.min, info.max).astype(self.dtype)
         return data[inverse.reshape(-1)]

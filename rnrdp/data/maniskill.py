@@ -11,6 +11,18 @@ The layout is the one ManiSkill's ``RecordEpisode`` wrapper and its
 - json: ``env_info`` (``env_id``, ``env_kwargs`` with ``obs_mode`` and
   ``control_mode``, ``max_episode_steps``) and ``episodes`` (``episode_id``,
   ``control_mode``, ``elapsed_steps``, ``episode_seed``, ``reset_kwargs``, ...).
+
+Camera observation modes (``rgb``, ``rgbd``, ``rgb+depth``) store ``obs`` as a group::
+
+    obs/agent/qpos, obs/agent/qvel, obs/extra/<k>     (T+1, .) the robot's own state
+    obs/sensor_data/<cam>/rgb                          (T+1, H, W, 3) uint8
+    obs/sensor_data/<cam>/depth                        (T+1, H, W, 1) int16 mm
+    obs/sensor_param/<cam>/...                         camera matrices (not read)
+
+They load as ``obs`` = ``agent/*`` then ``extra/*``, each in sorted key order, row by row
+(what ManiSkill's visual modes put in ``extra`` is robot state only: object poses are
+left out unless the mode has ``state`` in it), and ``images`` ``<cam>_rgb`` /
+``<cam>_depth`` (uint16) read lazily.
 """
 
 from __future__ import annotations
@@ -20,7 +32,10 @@ from pathlib import Path
 
 import h5py
 
+import numpy as np
+
 from .episodes import DatasetError, DemoSet, Episode, open_hdf5, sha256_files, validate_array
+from .frames import HDF5Frames
 
 __all__ = ["json_path_for", "load_maniskill"]
 
@@ -122,11 +137,11 @@ def load_maniskill(path: str | Path, *, max_episodes: int | None = None) -> Demo
                     "(python -m mani_skill.trajectory.replay_trajectory --traj-path ... -o state "
                     "--save-traj)"
                 )
-            if isinstance(group["obs"], h5py.Group):
+            if isinstance(group["obs"], h5py.Group) and "sensor_data" not in group["obs"]:
                 raise DatasetError(
-                    f"{h5_path}: key '{key}/obs' is a group (obs_mode={obs_mode!r}), not a 2-D "
-                    "state array: state observations are required; replay the trajectories with "
-                    "obs_mode=state (python -m mani_skill.trajectory.replay_trajectory "
+                    f"{h5_path}: key '{key}/obs' is a group (obs_mode={obs_mode!r}) with neither a 2-D "
+                    "state array nor 'sensor_data' camera frames: replay the trajectories with "
+                    "obs_mode=state or rgb / rgbd (python -m mani_skill.trajectory.replay_trajectory "
                     "--traj-path ... -o state --save-traj)"
                 )
             if isinstance(group["actions"], h5py.Group):
@@ -135,15 +150,23 @@ def load_maniskill(path: str | Path, *, max_episodes: int | None = None) -> Demo
                     "action array is required"
                 )
             actions = validate_array(group["actions"], file=h5_path, key=f"{key}/actions")
-            obs = validate_array(
-                group["obs"], file=h5_path, key=f"{key}/obs", rows=len(actions) + 1
-            )
-            episodes.append(Episode(obs=obs, actions=actions))
+            rows = len(actions) + 1
+            if isinstance(group["obs"], h5py.Group):
+                obs, images = _read_camera_obs(h5_path, group["obs"], f"{key}/obs", rows)
+            else:
+                obs = validate_array(group["obs"], file=h5_path, key=f"{key}/obs", rows=rows)
+                images = {}
+            episodes.append(Episode(obs=obs, actions=actions, images=images))
     if not episodes:
         raise DatasetError(f"{h5_path}: key 'traj_*': no episodes to load (max_episodes={max_episodes})")
     dims = {(e.obs.shape[1], e.actions.shape[1]) for e in episodes}
     if len(dims) != 1:
         raise DatasetError(f"{h5_path}: key 'traj_*/obs|actions' dims differ between episodes: {sorted(dims)}")
+    cams = {tuple(sorted((k, v.shape[1:]) for k, v in e.images.items())) for e in episodes}
+    if len(cams) != 1:
+        raise DatasetError(
+            f"{h5_path}: key 'traj_*/obs/sensor_data' cameras or frame shapes differ between episodes: {sorted(cams)}"
+        )
     return DemoSet(
         episodes=tuple(episodes),
         env_id=env_id,
@@ -151,3 +174,48 @@ def load_maniskill(path: str | Path, *, max_episodes: int | None = None) -> Demo
         source=str(h5_path),
         sha256=sha256_files([h5_path, json_path]),
     )
+
+
+# ManiSkill's names for a camera's streams -> (rnrdp key suffix, channels, dtype read as).
+_STREAMS = {"rgb": ("rgb", 3, np.dtype(np.uint8)), "depth": ("depth", 1, np.dtype(np.uint16))}
+
+
+def _read_camera_obs(h5_path: Path, obs: h5py.Group, where: str, rows: int):
+    """``(state (rows, C) float32, {image key: HDF5Frames})`` of a camera-mode ``obs`` group."""
+    parts = []
+    for top in ("agent", "extra"):
+        if top not in obs:
+            if top == "agent":
+                raise DatasetError(f"{h5_path}: key '{where}/agent' is missing: the robot state (qpos, qvel) is required")
+            continue
+        group = obs[top]
+        for name in sorted(group.keys()):
+            member = group[name]
+            if isinstance(member, h5py.Group):
+                raise DatasetError(f"{h5_path}: key '{where}/{top}/{name}' is a group; only arrays are read as state")
+            arr = member[()]
+            parts.append(validate_array(arr.reshape(len(arr), -1) if arr.ndim > 1 else arr,
+                                        file=h5_path, key=f"{where}/{top}/{name}", rows=rows))
+    state = np.ascontiguousarray(np.concatenate(parts, axis=1))
+    images = {}
+    sensors = obs["sensor_data"]
+    for cam in sorted(sensors.keys()):
+        cam_group = sensors[cam]
+        if not isinstance(cam_group, h5py.Group):
+            raise DatasetError(f"{h5_path}: key '{where}/sensor_data/{cam}' is not a group of camera streams")
+        for stream, member in cam_group.items():
+            key = f"{where}/sensor_data/{cam}/{stream}"
+            if stream not in _STREAMS:
+                raise DatasetError(f"{h5_path}: key {key!r} is not a camera stream rnrdp reads (rgb, depth)")
+            suffix, channels, dtype = _STREAMS[stream]
+            if (not isinstance(member, h5py.Dataset) or member.ndim != 4 or member.shape[-1] != channels
+                    or member.dtype.kind not in "iu" or (suffix == "rgb" and member.dtype != np.uint8)):
+                got = f"{member.shape} {member.dtype}" if isinstance(member, h5py.Dataset) else "a group"
+                want = "uint8" if suffix == "rgb" else "integer millimetres"
+                raise DatasetError(f"{h5_path}: key {key!r} must be (T+1, H, W, {channels}) {want}, got {got}")
+            if member.shape[0] != rows:
+                raise DatasetError(f"{h5_path}: key {key!r} has {member.shape[0]} frames, expected {rows} (one per observation)")
+            images[f"{cam}_{suffix}"] = HDF5Frames.of(h5_path, member, dtype)
+    if not images:
+        raise DatasetError(f"{h5_path}: key '{where}/sensor_data' holds no camera streams")
+    return state, images

@@ -1,7 +1,8 @@
 """``rnrdp-demos``: make demonstration files for training.
 
     rnrdp-demos maniskill --env StackCube --n 1000 --out data/stackcube
-    rnrdp-demos adroit ...
+    rnrdp-demos maniskill-visual --traj data/stackcube/trajectory.state....h5 --obs rgb --size 84
+    rnrdp-demos adroit ...   [--obs rgb|rgbd --camera vil_camera --size 84]
     rnrdp-demos ms2 --env StackCube-v0 --n 300 --out data/stackcube-v0   (.venv-ms2)
     rnrdp-demos ms2-assets --out data
     rnrdp-demos check --env Relocate --data DIR [--minutes 3] [--seeds 7000:7020]
@@ -19,6 +20,8 @@ import sys
 # subcommand -> (module, one-line help)
 SUBCOMMANDS = {
     "maniskill": ("rnrdp_sim.demos.maniskill", "ManiSkill3 demos from ManiSkill's motion planner"),
+    "maniskill-visual": ("rnrdp_sim.demos.maniskill_visual",
+                         "ManiSkill3 demos replayed to rgb / rgbd camera observations (replay_trajectory)"),
     "adroit": ("rnrdp_sim.demos.adroit", "Adroit hand demos"),
     "ms2": ("rnrdp_sim.demos.ms2", "ManiSkill2 demos from the project's scripted experts (run with .venv-ms2)"),
     "ms2-assets": ("rnrdp_sim.demos.ms2_assets",
