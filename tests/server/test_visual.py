@@ -234,3 +234,71 @@ def test_json_clients_send_frames_as_base64_ndarray_maps(vserver, vpolicies, raw
     assert st == 200, rep
     np.testing.assert_allclose(np.asarray(rep["action"], np.float32), reference(vpolicies, "cam-rnrdp", 8, [o])[0], **TOL)
     assert wire.MSGPACK  # the msgpack path is the tests above
+
+
+_RENDER = r"""
+import sys
+import numpy as np
+from rnrdp_sim.cameras import PROPRIO_DIMS, MujocoCamera, default_gl
+default_gl()  # before mujoco is first imported
+from rnrdp_sim.envs import make_env, resolve_env
+env = make_env(resolve_env("Door"))
+obs = env.reset(0)
+u = env._env.unwrapped
+try:
+    cam = MujocoCamera(u.model, "vil_camera", 84, "rgb")
+except RuntimeError as e:
+    print(e)
+    sys.exit(3)
+rng = np.random.default_rng(0)
+states, frames = [], []
+for _ in range(6):
+    frames.append(cam.render(u.data)["vil_camera_rgb"])
+    states.append(np.asarray(obs, np.float32)[list(PROPRIO_DIMS["AdroitHandDoor-v1"])])
+    obs = env.step(rng.uniform(env.action_low, env.action_high)).obs
+np.savez(sys.argv[1], state=np.stack(states), rgb=np.stack(frames))
+"""
+
+
+@pytest.fixture(scope="module")
+def door_frames(tmp_path_factory):
+    """Real Door frames from MuJoCo's offscreen renderer (the visual demos' camera and size),
+    with the proprioceptive state beside them.  Rendered in a child process: the GL backend
+    must be chosen before mujoco is first imported, which another test may already have
+    done here.  Skipped where no GL backend renders."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("mujoco")
+    out = tmp_path_factory.mktemp("render") / "door.npz"
+    r = subprocess.run([sys.executable, "-c", _RENDER, str(out)], capture_output=True, text=True, timeout=300)
+    if r.returncode == 3:
+        pytest.skip(f"no offscreen rendering here: {r.stdout.strip()}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    z = np.load(out)
+    return [{"state": s, "vil_camera_rgb": f} for s, f in zip(z["state"], z["rgb"])]
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_real_rendered_door_frames_through_a_real_server(tmp_path_factory, door_frames, transport):
+    """A Door-camera model (84x84 uint8 from MuJoCo) served over both transports acts
+    exactly as in process on real rendered frames."""
+    from rnrdp.checkpoint import load_policy
+
+    f0 = door_frames[0]
+    assert f0["vil_camera_rgb"].shape == (84, 84, 3) and f0["vil_camera_rgb"].dtype == np.uint8
+    assert f0["vil_camera_rgb"].std() > 5  # a picture, not a blank buffer
+    d = tmp_path_factory.mktemp("door")
+    ck = make_checkpoint(d / "doorcam.pt", "rnrdp", obs_dim=27, action_dim=28, task="doorcam", seed=6,
+                         image_keys=["vil_camera_rgb"], image_shapes=[[84, 84, 3]], image_crop=(73, 73))
+    zport = free_port()
+    srv = ServerProcess(["--ckpt", ck, "--http", "127.0.0.1:0", "--zenoh", "--zenoh-no-multicast",
+                         "--zenoh-listen", f"tcp/127.0.0.1:{zport}", *SERVER_THREADS]).start()
+    try:
+        where = srv.http if transport == "http" else f"zenoh:tcp/127.0.0.1:{zport}"
+        with PolicyClient(where, seed=9) as pc:
+            got = np.stack([pc.act(o) for o in door_frames])
+    finally:
+        assert srv.stop() == 0, srv.log_tail()
+    want = reference({"doorcam": load_policy(ck)}, "doorcam", 9, door_frames)
+    np.testing.assert_allclose(got, want, **TOL)
