@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets up everything rnrdp needs on a fresh Debian bookworm machine:
 #   - Mesa 25 lavapipe (ManiSkill3 needs a Vulkan device even for state obs),
+#   - Mesa EGL and OSMesa (MuJoCo's offscreen renderer for Adroit camera frames, MUJOCO_GL=egl|osmesa),
 #   - .venv/ with torch==2.13.0 (CPU wheel) first, then the project and its extras.
 # Idempotent: a second run only checks.  Usage: scripts/setup.sh [--no-system]
 set -euo pipefail
@@ -40,6 +41,24 @@ SRC
   log "installed mesa-vulkan-drivers $(dpkg-query -W -f='${Version}' mesa-vulkan-drivers)"
 }
 
+install_gl() {
+  # MuJoCo renders Adroit camera frames offscreen through EGL (default) or OSMesa.
+  local pkgs="libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6"
+  # shellcheck disable=SC2086
+  if [ "$(dpkg-query -W -f='${Status}\n' $pkgs 2>/dev/null | grep -c 'install ok installed')" = 4 ]; then
+    log "EGL / OSMesa already installed"
+    return 0
+  fi
+  if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
+    log "not root or no apt-get: skipping EGL / OSMesa (Adroit camera tests will fail to render)"
+    return 0
+  fi
+  apt-get update -qq
+  # shellcheck disable=SC2086
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $pkgs >/dev/null
+  log "installed $pkgs"
+}
+
 make_venv() {
   local venv=$1; shift
   if [ ! -x "$venv/bin/python" ]; then
@@ -55,6 +74,7 @@ make_venv() {
 }
 
 [ "${1:-}" = "--no-system" ] || install_lavapipe
+[ "${1:-}" = "--no-system" ] || install_gl
 make_venv "$ROOT/.venv"
 log "installing rnrdp[dev] into .venv"
 "$ROOT/.venv/bin/pip" install -q -e "$ROOT[dev]"

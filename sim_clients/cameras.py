@@ -133,7 +133,12 @@ def maniskill_frames(obs: Mapping[str, Any], obs_mode: str, env_index: int = 0) 
 
 
 def maniskill_state(obs: Mapping[str, Any], env_index: int = 0) -> np.ndarray:
-    """The robot's own state in a ManiSkill3 dict observation: ``agent`` qpos and qvel
-    (``(2 * n_joints,)`` float32); object and goal poses stay out."""
-    agent = obs["agent"]
-    return np.concatenate([_np(agent[k])[env_index].reshape(-1) for k in ("qpos", "qvel")]).astype(np.float32)
+    """The robot's own state in a ManiSkill3 camera-mode observation, ``(C,)`` float32:
+    ``agent/*`` then ``extra/*``, each in sorted key order, as the ManiSkill loader
+    (:mod:`rnrdp.data.maniskill`) reads visual demos.  Camera modes leave object and
+    goal poses out of ``extra``."""
+    parts = []
+    for top in ("agent", "extra"):
+        group = obs.get(top) or {}
+        parts += [_np(group[k])[env_index].reshape(-1) for k in sorted(group)]
+    return np.concatenate(parts).astype(np.float32)

@@ -82,35 +82,41 @@ class VisualWriter:
         self.episodes = self.steps = 0
         import h5py
 
-        with h5py.File(self.h5_path, "a") as f:
-            f.attrs["state_dims"] = json.dumps(list(self.state_dims))
-            f.attrs["state_source"] = f"indices into the {env.spec.id} state observation: the robot's joint positions"
-            f.attrs["camera"] = camera.camera
+        # Open for the whole run: a reader opening the file mid-run then fails at once,
+        # instead of holding a lock the next append would trip over.
+        self._file = h5py.File(self.h5_path, "a", track_order=True)
+        f = self._file
+        f.attrs["state_dims"] = json.dumps(list(self.state_dims))
+        f.attrs["state_source"] = f"indices into the {env.spec.id} state observation: the robot's joint positions"
+        f.attrs["camera"] = camera.camera
+        f.flush()
 
     def add(self, ep) -> None:
         """Append one successful episode (``adroit.Episode`` with ``frames`` recorded)."""
-        import h5py
-
         obs = np.stack(ep.observations)[:, list(self.state_dims)].astype(np.float32)
-        with h5py.File(self.h5_path, "a", track_order=True) as f:
-            g = f.create_group(f"episode_{self.episodes}")
-            g.attrs.update(id=self.episodes, seed=int(ep.seed), total_steps=len(ep.actions))
-            o = g.create_group("observations")
-            o.create_dataset("state", data=obs)
-            for key in self.camera.keys:
-                data = np.stack([fr[key] for fr in ep.frames])
-                o.create_dataset(key, data=data, chunks=(1, *data.shape[1:]), compression=self.compression)
-            g.create_dataset("actions", data=np.stack(ep.actions).astype(np.float32))
-            g.create_dataset("rewards", data=np.asarray(ep.rewards, np.float64))
-            g.create_dataset("terminations", data=np.asarray(ep.terminations, bool))
-            g.create_dataset("truncations", data=np.asarray(ep.truncations, bool))
-            infos = g.create_group("infos")
-            infos.create_dataset("success", data=np.asarray(ep.successes, bool))
-            for k in ep.states[0]:
-                infos.create_dataset(f"state/{k}", data=np.stack([s[k] for s in ep.states]))
+        f = self._file
+        g = f.create_group(f"episode_{self.episodes}")
+        g.attrs.update(id=self.episodes, seed=int(ep.seed), total_steps=len(ep.actions))
+        o = g.create_group("observations")
+        o.create_dataset("state", data=obs)
+        for key in self.camera.keys:
+            data = np.stack([fr[key] for fr in ep.frames])
+            o.create_dataset(key, data=data, chunks=(1, *data.shape[1:]), compression=self.compression)
+        g.create_dataset("actions", data=np.stack(ep.actions).astype(np.float32))
+        g.create_dataset("rewards", data=np.asarray(ep.rewards, np.float64))
+        g.create_dataset("terminations", data=np.asarray(ep.terminations, bool))
+        g.create_dataset("truncations", data=np.asarray(ep.truncations, bool))
+        infos = g.create_group("infos")
+        infos.create_dataset("success", data=np.asarray(ep.successes, bool))
+        for k in ep.states[0]:
+            infos.create_dataset(f"state/{k}", data=np.stack([s[k] for s in ep.states]))
+        f.flush()
         self.episodes += 1
         self.steps += len(ep.actions)
         self._update_metadata()
+
+    def close(self) -> None:
+        self._file.close()
 
     def _update_metadata(self) -> None:
         from minari.dataset.minari_storage import MinariStorage
@@ -146,9 +152,12 @@ def run_visual(args, n: int, max_attempts: int, perturb: float) -> int:
                      f"{args.size}x{args.size} from camera {args.camera}; observations/state holds only the "
                      "robot's joint positions (state_dims attribute of main_data.hdf5)."),
     )
-    kept, st = collect(task, n, int(args.seed), int(max_attempts), progress=not args.no_progress,
-                       perturb=perturb, expert=args.expert, camera_factory=lambda _env: camera,
-                       on_success=writer.add, env=env)
+    try:
+        kept, st = collect(task, n, int(args.seed), int(max_attempts), progress=not args.no_progress,
+                           perturb=perturb, expert=args.expert, camera_factory=lambda _env: camera,
+                           on_success=writer.add, env=env)
+    finally:
+        writer.close()
     rate = st["successes"] / max(st["attempts"], 1)
     print(f"{cfg['env_id']} ({args.expert} expert, {args.obs} {args.size}x{args.size} {args.camera}): success rate "
           f"{rate:.1%} ({st['successes']}/{st['attempts']} attempts, seeds {args.seed}.."
