@@ -4,6 +4,7 @@
     rnrdp-client --env StackCube --server zenoh --realtime --rate 5 10 20 --out runs/sc
     rnrdp-client --compare runs/a/report.json runs/b/report.json
     rnrdp-client --ckpt checkpoints/relocate-dp.pt:ddim8 --episodes 50   # in process, no server
+    rnrdp-client --env Door --obs rgb --server http://127.0.0.1:8000        # camera frames (visual model)
 """
 
 from __future__ import annotations
@@ -46,6 +47,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="control rate(s) for --realtime (default: the env's, Adroit 100, ManiSkill 20)")
     p.add_argument("--max-steps", type=int, default=None, help="override the episode length (quick runs)")
     p.add_argument("--control-mode", default=None, help="override the env's control mode (ManiSkill)")
+    p.add_argument("--obs", choices=("state", "rgb", "rgbd"), default="state",
+                   help="what the env sends: state (default), or camera frames (rgb; rgbd adds depth) plus the robot's "
+                        "own state, for a visual model; the model's /models obs_spec must match exactly")
+    p.add_argument("--camera", default=None,
+                   help="camera for --obs rgb|rgbd (default: the model's; Adroit vil_camera, ManiSkill3 base_camera)")
+    p.add_argument("--size", type=int, default=None, help="image side in pixels for --obs rgb|rgbd (default: the model's)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
     p.add_argument("--retry-s", type=float, default=30.0, metavar="S",
                    help="ride out a server outage: retry an unreachable server with backoff for up to S seconds, then "
@@ -165,7 +172,8 @@ def _run_inprocess(args) -> int:
         return EXIT_UNAVAILABLE
     try:
         r = evaluate_checkpoint(path, args.env, episodes=args.episodes, seed=args.seed, sampler=sampler,
-                                init=args.init, max_steps=args.max_steps, progress=not args.no_progress)
+                                init=args.init, max_steps=args.max_steps, progress=not args.no_progress,
+                                obs=None if args.obs == "state" else args.obs, camera=args.camera, size=args.size)
     except (CheckpointError, ValueError, OSError) as e:
         _err(str(e).splitlines()[0] if str(e) else type(e).__name__)
         return EXIT_USAGE
@@ -280,6 +288,12 @@ def _main(argv: Sequence[str] | None) -> int:
     if args.rate and any(r <= 0 for r in args.rate):
         _err("--rate values must be > 0")
         return EXIT_USAGE
+    if args.obs == "state" and (args.camera or args.size is not None):
+        _err("--camera and --size go with --obs rgb|rgbd")
+        return EXIT_USAGE
+    if args.size is not None and not 8 <= args.size <= 1024:
+        _err("--size must be in [8, 1024] pixels")
+        return EXIT_USAGE
 
     from rnrdp_sim.check import ModelMismatch, choose_model, env_problems, mismatch_message
     from rnrdp_sim.envs import EnvSpec, EnvUnavailable, check_available, make_env, resolve_env
@@ -303,15 +317,25 @@ def _main(argv: Sequence[str] | None) -> int:
         _err(f"--server: {e}")
         return EXIT_USAGE
 
+    from rnrdp_sim.visual import format_spec, make_camera_env, obs_choice_from_spec, obs_spec_of_model, spec_mismatch
+
     n_workers = min(args.sessions, args.episodes)
     envs: list = []
+    choice = None
+    if args.obs != "state":
+        choice = obs_choice_from_spec({}, spec.family, args.obs, args.camera, args.size or 84)
+
+    def build(spec):
+        return make_env(spec) if choice is None else make_camera_env(spec, choice)
+
     try:
         # 1. The simulator first (a missing Vulkan device or asset is reported whatever the
-        #    server's state), unless the env's control mode is to come from the model.
-        early = spec.family == "adroit" or spec.control_mode is not None
+        #    server's state), unless the env's control mode or image size is to come from the model.
+        early = (spec.family == "adroit" or spec.control_mode is not None) and (
+            args.obs == "state" or (args.size is not None and args.camera is not None))
         if early:
             try:
-                envs.append(make_env(spec))
+                envs.append(build(spec))
             except EnvUnavailable as e:
                 _err(str(e))
                 return EXIT_UNAVAILABLE
@@ -329,23 +353,33 @@ def _main(argv: Sequence[str] | None) -> int:
         except ModelMismatch as e:
             _err(str(e))
             return EXIT_MISMATCH
+        model_obs = obs_spec_of_model(meta)
         if not early:
             if meta.get("control_mode"):
                 spec = EnvSpec(**{**spec.__dict__, "control_mode": meta["control_mode"]})
+            if choice is not None:  # camera and size as the model takes them, unless given
+                choice = obs_choice_from_spec(model_obs, spec.family, args.obs, args.camera, args.size)
             try:
-                envs.append(make_env(spec))
+                envs.append(build(spec))
             except EnvUnavailable as e:
                 _err(str(e))
                 return EXIT_UNAVAILABLE
 
-        # 3. The live env's dims against the model's, then one env per concurrent session.
+        # 3. The live env's observation and dims against the model's, then one env per session.
+        env_obs = getattr(envs[0], "obs_spec", None) or {"state": ((envs[0].obs_dim,), "float32")}
+        diff = spec_mismatch(model_obs, env_obs)
+        if diff:
+            fit = obs_choice_from_spec(model_obs, spec.family)
+            _err(f"model {meta.get('name')!r} takes {format_spec(model_obs)}, but {spec.name} with --obs {args.obs} "
+                 f"gives {format_spec(env_obs)} ({diff}): run with {fit or '--obs state'}")
+            return EXIT_MISMATCH
         probs = env_problems(meta, envs[0])
         if probs:
             _err(mismatch_message(meta, envs[0].spec.env_id, probs))
             return EXIT_MISMATCH
         try:
             while len(envs) < n_workers:
-                envs.append(make_env(spec))
+                envs.append(build(spec))
         except EnvUnavailable as e:
             _err(str(e))
             return EXIT_UNAVAILABLE
@@ -356,6 +390,17 @@ def _main(argv: Sequence[str] | None) -> int:
                 env.close()
             except Exception:  # noqa: BLE001
                 pass
+
+
+def wire_line(w: dict[str, Any], rtt_p50: float | None) -> str:
+    """One line: bytes per act, and the images' encode + decode time against the round trip."""
+    line = f"wire: {w['request_bytes']:,} B per act request"
+    if w["image_bytes"]:
+        line += (f" ({w['image_bytes']:,} B of images; state alone {w['state_request_bytes']:,} B); images' encode + "
+                 f"decode {w['image_codec_ms']:.3f} ms")
+        if rtt_p50:
+            line += f" = {100 * w['image_codec_ms'] / rtt_p50:.2f}% of the {rtt_p50:.1f} ms median round trip"
+    return line
 
 
 def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> int:
@@ -423,6 +468,9 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
                 bar.close()
         runs.append(RateRun(rate_hz=rate, deadline_ms=deadline_ms, episodes=eps, wall_s=time.perf_counter() - t0))
 
+    from rnrdp_sim.visual import wire_cost
+
+    wire = wire_cost(env0.reset(args.seed), model_name)
     model_info = {**meta, **seen_meta}
     env_info = env0.describe()
     mode = "realtime" if args.realtime else "sync"  # report.json's value (older reports too); shown as mode_label()
@@ -431,6 +479,9 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
     report = build_report(env=env_info, model=model_info, server=args.server, mode=mode, runs=runs,
                           settings=settings, argv=redact_argv(list(argv) if argv is not None else sys.argv[1:], args.api_key))
     report["outages"] = outage_report(clients)
+    p50 = ((report["runs"][0].get("summary") or {}).get("latency_ms") or {}).get("p50") if report.get("runs") else None
+    wire["image_codec_share_of_rtt_p50"] = wire["image_codec_ms"] / p50 if p50 else None
+    report["wire"] = wire
     out = Path(args.out) if args.out else Path("runs") / "client" / (
         f"{_slug(spec.name)}-{_slug(model_name)}-{transport_of(args.server)}-{mode_label(report)}-{time.strftime('%Y%m%d-%H%M%S')}"
     )
@@ -439,6 +490,7 @@ def _run(args, spec, meta: dict[str, Any], envs: list, PolicyClient, argv) -> in
     print(format_table(header, rows))
     if report["outages"]["count"] or report["outages"]["recoveries"]:
         print(outage_line(report["outages"]))
+    print(wire_line(wire, p50))
     if env_info.get("assets"):
         print(f"assets: {env_info['assets']} for {env_info['env_id']}")
     print(f"report: {out / 'report.json'}")

@@ -275,7 +275,10 @@ def _looks_like_vulkan_error(e: BaseException) -> bool:
 
 
 class ManiSkill3Env(SimEnv):
-    def __init__(self, spec: EnvSpec):
+    """``obs_mode`` / ``sensor_configs``: ManiSkill's own; a mode other than ``state``
+    needs a subclass that turns its dict observation into rnrdp's (:mod:`rnrdp_sim.visual`)."""
+
+    def __init__(self, spec: EnvSpec, obs_mode: str = "state", sensor_configs: dict | None = None):
         _check_maniskill3(spec)
         import gymnasium as gym
 
@@ -291,14 +294,16 @@ class ManiSkill3Env(SimEnv):
                 f"ManiSkill3 {_installed_version('mani_skill')} has no env {spec.env_id!r}"
                 + (". ManiSkill2 ids end in -v0" if spec.env_id.endswith("-v0") else "")
             )
-        kwargs: dict[str, Any] = dict(obs_mode="state", num_envs=1, sim_backend="cpu", render_mode=None)
+        kwargs: dict[str, Any] = dict(obs_mode=obs_mode, num_envs=1, sim_backend="cpu", render_mode=None)
+        if sensor_configs:
+            kwargs["sensor_configs"] = sensor_configs
         if spec.control_mode:
             kwargs["control_mode"] = spec.control_mode
         if spec.max_episode_steps > 0:
             kwargs["max_episode_steps"] = spec.max_episode_steps
         try:
             self._env = gym.make(spec.env_id, **kwargs)
-            self._env.reset(seed=0)
+            self._first_obs, _ = self._env.reset(seed=0)
         except Exception as e:  # noqa: BLE001
             if _looks_like_vulkan_error(e):
                 raise EnvUnavailable(_VULKAN_HINT.format(why=f" ({type(e).__name__}: {e})")) from None
@@ -310,21 +315,22 @@ class ManiSkill3Env(SimEnv):
         self.max_episode_steps = spec.max_episode_steps or int(reg_steps or 100)
         obs_shape = self._env.observation_space.shape
         act_space = getattr(u, "single_action_space", None) or self._env.action_space
-        self.obs_dim = int(obs_shape[-1])
+        self.obs_dim = int(obs_shape[-1]) if obs_shape else 0  # a dict obs space: the subclass sets it
         self.action_dim = int(np.prod(act_space.shape))
         self.action_low = np.asarray(act_space.low, np.float32).reshape(-1)
         self.action_high = np.asarray(act_space.high, np.float32).reshape(-1)
 
+    def _observe(self, obs: Any) -> Any:
+        return _to_numpy(obs).astype(np.float32).reshape(-1)
+
     def reset(self, seed: int) -> np.ndarray:
         obs, _ = self._env.reset(seed=int(seed))
-        return _to_numpy(obs).astype(np.float32).reshape(-1)
+        return self._observe(obs)
 
     def step(self, action: np.ndarray) -> StepOut:
         obs, r, term, trunc, info = self._env.step(self.clip(action).reshape(1, -1))
         succ = info.get("success", False)
-        return StepOut(
-            _to_numpy(obs).astype(np.float32).reshape(-1), _scalar(r), _flag(term), _flag(trunc), _flag(succ)
-        )
+        return StepOut(self._observe(obs), _scalar(r), _flag(term), _flag(trunc), _flag(succ))
 
     def close(self) -> None:
         self._env.close()

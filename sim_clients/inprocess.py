@@ -80,15 +80,20 @@ def evaluate_checkpoint(
     max_steps: int | None = None,
     batch: int | None = None,
     progress: bool = True,
+    obs: str | None = None,
+    camera: str | None = None,
+    size: int | None = None,
 ) -> EvalResult:
     """Run ``episodes`` closed-loop episodes of the checkpoint's policy in its env.
 
     ``sampler`` (DP only): ``ddpm`` / ``ddimN`` as for ``rnrdp-serve``; ``init`` (RNR-DP):
-    ``ladder`` or ``noise``.  ``batch``: episodes per lock-step group (default: all)."""
+    ``ladder`` or ``noise``.  ``batch``: episodes per lock-step group (default: all).
+    A visual checkpoint's env renders the cameras its obs spec names; ``obs`` / ``camera``
+    / ``size`` (``rnrdp-client --obs --camera --size``) must then agree with it."""
     import torch
 
     from rnrdp.checkpoint import build_policy, load_checkpoint
-    from rnrdp_sim.envs import make_env, resolve_env
+    from rnrdp_sim.envs import resolve_env
 
     ck = load_checkpoint(ckpt)
     kwargs: dict[str, Any] = {}
@@ -104,6 +109,7 @@ def evaluate_checkpoint(
         kwargs["init"] = init
     policy = build_policy(ck, device="cpu", compile=True, **kwargs)
     spec = resolve_env(env_name or ck.config.env_id, max_episode_steps=max_steps or ck.config.max_episode_steps)
+    make = _env_factory(policy, spec, obs, camera, size)
     name = f"{ck.config.task.lower()}-{ck.config.kind}" + (f"-{sampler}" if sampler else "")
     batch = batch or episodes
     successes, returns, firsts = 0, [], []
@@ -116,7 +122,7 @@ def evaluate_checkpoint(
     try:
         for start in range(0, episodes, batch):
             seeds = list(range(seed + start, seed + min(episodes, start + batch)))
-            res = _run_group(policy, spec, make_env, seeds, torch)
+            res = _run_group(policy, spec, make, seeds, torch)
             for ok, ret, first in res:
                 successes += ok
                 returns.append(ret)
@@ -131,10 +137,44 @@ def evaluate_checkpoint(
                       float(policy.nfe_per_action()), time.perf_counter() - t0)
 
 
+def _env_factory(policy, spec, obs: str | None, camera: str | None, size: int | None):
+    """``make(spec) -> env`` giving the observations ``policy`` takes; ValueError (one line)
+    when ``obs`` / ``camera`` / ``size`` ask for something else."""
+    from rnrdp_sim.envs import make_env
+    from rnrdp_sim.visual import (
+        format_spec, make_camera_env, obs_choice_from_spec, obs_spec_for, obs_spec_of_model, spec_mismatch,
+    )
+
+    meta = {"obs_dim": policy.cfg.obs_dim}
+    if hasattr(policy, "obs_spec"):
+        meta["obs_spec"] = policy.obs_spec()
+    want = obs_spec_of_model(meta)
+    choice = obs_choice_from_spec(want, spec.family, obs, camera, size)
+    if choice is None and (camera is not None or size is not None):
+        raise ValueError("--camera and --size go with --obs rgb|rgbd (or a visual checkpoint)")
+    got = {"state": ((policy.cfg.obs_dim,), "float32")}
+    if choice is not None:
+        got = obs_spec_for(policy.cfg.obs_dim, choice)
+    diff = spec_mismatch(want, got)
+    if diff:
+        fit = obs_choice_from_spec(want, spec.family)
+        raise ValueError(f"the checkpoint takes {format_spec(want)}; {choice or '--obs state'} gives {format_spec(got)} "
+                         f"({diff}): run with {fit or '--obs state'}")
+    return (lambda s: make_env(s)) if choice is None else (lambda s: make_camera_env(s, choice))
+
+
+def batch_obs(obs: Sequence[Any], torch) -> Any:
+    """The policy's input for one lock-step: ``(B, C)`` float32, or for camera envs
+    ``{"state": (B, C) float32, "<cam>_rgb": (B, H, W, 3) uint8, ...}`` (frames as rendered)."""
+    if isinstance(obs[0], dict):
+        return {k: torch.from_numpy(np.stack([o[k] for o in obs])) for k in obs[0]}
+    return torch.from_numpy(np.stack(obs).astype(np.float32))
+
+
 def _run_group(policy, spec, make_env, seeds: Sequence[int], torch) -> list[tuple[bool, float, int | None]]:
     envs = [make_env(spec) for _ in seeds]
     try:
-        obs = np.stack([e.reset(s) for e, s in zip(envs, seeds)])
+        obs = [e.reset(s) for e, s in zip(envs, seeds)]
         state = policy.new_state(list(seeds))
         n = len(seeds)
         done = np.zeros(n, bool)
@@ -145,7 +185,7 @@ def _run_group(policy, spec, make_env, seeds: Sequence[int], torch) -> list[tupl
         while not done.all():
             # finished episodes keep a row in the batch (their actions are dropped), so the
             # running ones keep their state rows in place
-            actions, _ = policy.act(state, torch.from_numpy(obs.astype(np.float32)))
+            actions, _ = policy.act(state, batch_obs(obs, torch))
             actions = actions.numpy()
             for i, env in enumerate(envs):
                 if done[i]:
