@@ -48,6 +48,23 @@ def _median_us(fn, n: int = 300) -> float:
     return statistics.median(ts) * 1e6
 
 
+def _observe_us(ck_state: str, ck_rgb: str, state: np.ndarray, frame: np.ndarray, cam: str, threads: int) -> dict:
+    """Median ``policy.observe`` time per model, in this process: where the frame encoder runs."""
+    import torch
+
+    from rnrdp.checkpoint import load_policy
+
+    torch.set_num_threads(threads)
+    out = {}
+    with torch.inference_mode():
+        for name, ck, o in (("state", ck_state, torch.from_numpy(state)[None]),
+                            ("rgb", ck_rgb, {"state": torch.from_numpy(state)[None], cam: torch.from_numpy(frame)[None]})):
+            pol = load_policy(ck)
+            st = pol.new_state(0)
+            out[name] = _median_us(lambda pol=pol, st=st, o=o: pol.observe(st, o), 200)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", type=int, default=84, help="frame height and width (default 84)")
@@ -70,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         ck_state = make_checkpoint(Path(tmp) / "state.pt", args.kind, **NET)
         ck_rgb = make_checkpoint(Path(tmp) / "rgb.pt", args.kind, image_keys=[cam], image_shapes=[list(shape)],
                                  image_crop=crop, **NET)
+        observe_us = _observe_us(ck_state, ck_rgb, state, frame, cam, args.threads)
         zport = free_port()
         srv = ServerProcess(
             ["--ckpt", f"state={ck_state}", "--ckpt", f"rgb={ck_rgb}", "--dp-samplers", "ddim8",
@@ -138,6 +156,9 @@ def main(argv: list[str] | None = None) -> int:
               f"round trip ({med[(tr, 'rgb')]:.2f} ms); the server's time grows by {srv_ms:.2f} ms (mostly the "
               f"frame's encoder forward), the rest of the rtt gap ({med[(tr, 'rgb')] - med[(tr, 'state')] - srv_ms:.2f} "
               f"ms) is moving {req['rgb'] - req['state']} more bytes and scheduling")
+    print(f"in process, one thread: observe (normalise + encode the frame) state {observe_us['state']:.0f} us / rgb "
+          f"{observe_us['rgb']:.0f} us; the rgb model's frame encoder is {observe_us['rgb'] - observe_us['state']:.0f} us "
+          f"of each act")
     try:
         print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     except OSError:

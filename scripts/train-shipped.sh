@@ -14,12 +14,16 @@
 #   lr 5e-4 (500 warm-up steps, cosine), EMA, ITERS iterations, bf16 autocast where the CPU
 #   has AMX/AVX512-BF16 (--precision auto), normaliser range floor 0.02 (the default).
 # The StackCube pair predates this recipe: see README, Shipped checkpoints.
+# LANE=door-rgb trains the visual pair on Door camera demos (84x84 vil_camera RGB + the hand's
+# 27 joint positions; rnrdp-demos adroit --env Door --obs rgb --size 84), same recipe, small-CNN
+# encoder, random 73x73 crops (--crop auto): checkpoints/door-rgb-rnrdp.pt and door-rgb-dp.pt.
 # Pass --resume to continue interrupted runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ITERS=${ITERS:-4000}
 RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
+DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
 COMMON=(--iters "$ITERS" --batch-size 64 --lr 5e-4 --down-dims 32,64,128 --full-res-skip
         --prediction-type sample --precision auto --device cpu --ckpt-every 500 --no-progress "$@")
 export OMP_NUM_THREADS=1
@@ -39,5 +43,10 @@ fi
 if [ "$LANE" = all ] || [ "$LANE" = door ]; then
   ( train door-rnrdp "$DOOR" Door rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train door-dp "$DOOR" Door dp ) &
+  wait
+fi
+if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
+  ( train door-rgb-rnrdp "$DOOR_RGB" Door rnrdp --buffer-size 24 --loss-weight min-snr --image-encoder small ) &
+  ( train door-rgb-dp "$DOOR_RGB" Door dp --image-encoder small ) &
   wait
 fi

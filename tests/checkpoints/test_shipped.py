@@ -21,6 +21,9 @@ SHIPPED = {
     "relocate-dp": ("AdroitHandRelocate-v1", None, "dp", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
+    # the visual pair: 27 hand joint positions beside the camera frame
+    "door-rgb-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 27, 28),
+    "door-rgb-dp": ("AdroitHandDoor-v1", None, "dp", 27, 28),
     # ManiSkill2 (served from .venv, driven from .venv-ms2); TurnFaucet-v0 is 40-dim in mani-skill2 0.5.3
     "stackcube-v0-rnrdp": ("StackCube-v0", "pd_ee_delta_pos", "rnrdp", 55, 4),
     "stackcube-v0-dp": ("StackCube-v0", "pd_ee_delta_pos", "dp", 55, 4),
@@ -88,6 +91,42 @@ def test_short_episode_through_the_server(tmp_path, task, env):
             r = subprocess.run(
                 [client, "--env", env, "--server", srv.http, "--model", model, "--episodes", "1",
                  "--max-steps", "12", "--out", str(out), "--no-progress", "--no-plots"],
+                capture_output=True, text=True, timeout=300, env=envvars,
+            )
+            assert r.returncode == 0, r.stderr[-3000:]
+            rep = json.loads((out / "report.json").read_text())
+            assert rep["model"]["name"] == model and rep["latency_ms"]["n"] == 12
+
+
+VISUAL = ("door-rgb-rnrdp", "door-rgb-dp")
+
+
+@pytest.mark.parametrize("name", VISUAL)
+def test_visual_pair_recipe_and_cameras_are_recorded(name):
+    """The visual pair: the Door camera at 84x84 with the hand's 27 joint positions, the
+    small-CNN encoder (ResNet-18 would not fit 25 MB), the Adroit recipe at one budget."""
+    ck = load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
+    c, prov = ck.config, ck.provenance
+    assert c.image_keys == ("vil_camera_rgb",) and c.image_shapes == ((84, 84, 3),)
+    assert c.image_encoder == "small" and c.image_crop == (73, 73)
+    assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
+    assert prov["train_config"]["batch_size"] == 64 and prov["iterations"] >= 1000
+    if c.kind == "rnrdp":
+        assert c.buffer_size == 24 and prov["train_config"]["loss_weight"] == "min-snr"
+    other = load_checkpoint(ROOT / "checkpoints" / f"{VISUAL[0] if name == VISUAL[1] else VISUAL[1]}.pt")
+    assert other.provenance["iterations"] == prov["iterations"]  # same budget for both
+
+
+def test_visual_pair_short_episode_through_the_server(tmp_path):
+    envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    args = ["--ckpt", str(ROOT / "checkpoints" / "door-rgb-rnrdp.pt"), "--ckpt", str(ROOT / "checkpoints" / "door-rgb-dp.pt"),
+            "--dp-samplers", "ddim8", "--http", "127.0.0.1:0"]
+    with ServerProcess(args, env=envvars) as srv:
+        for model in ("door-rgb-rnrdp", "door-rgb-dp-ddim8"):
+            out = tmp_path / model
+            r = subprocess.run(
+                [str(BIN / "rnrdp-client"), "--env", "Door", "--obs", "rgb", "--server", srv.http, "--model", model,
+                 "--episodes", "1", "--max-steps", "12", "--out", str(out), "--no-progress", "--no-plots"],
                 capture_output=True, text=True, timeout=300, env=envvars,
             )
             assert r.returncode == 0, r.stderr[-3000:]
