@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import threading
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -135,6 +136,28 @@ def raw(server):
     r = Raw(server.http)
     yield r
     r.close()
+
+
+def run_concurrent_sessions(n: int, session, timeout_s: float = 120.0) -> dict:
+    """``session(i, start)`` in ``n`` threads at once (each calls ``start()`` when its client is
+    ready, so their acts overlap); returns ``{i: result}`` and raises the first error."""
+    results: dict = {}
+    errors: list[BaseException] = []
+    barrier = threading.Barrier(n)
+
+    def run(i: int):
+        try:
+            results[i] = session(i, lambda: barrier.wait(timeout_s / 2))
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout_s)
+    assert not errors, errors
+    return results
 
 
 @pytest.fixture(scope="session")

@@ -11,6 +11,8 @@ from rnrdp_client import PolicyClient, list_models
 from rnrdp_server import schemas
 from rnrdp_server.testing import ServerProcess, metric
 
+from .conftest import run_concurrent_sessions
+
 TOL = dict(rtol=1e-5, atol=1e-5)
 META_KEYS = {
     "name", "kind", "env_id", "control_mode", "obs_dim", "action_dim", "obs_horizon", "buffer_size",
@@ -99,30 +101,19 @@ def test_reset_restarts_the_episode(server, obs_seq):
 
 def test_sixteen_concurrent_sessions_equal_each_alone(server, obs_seq, reference):
     n_sessions, n_acts = 16, 12
-    results: dict[int, list] = {}
     batches: list[int] = []
-    errors: list[BaseException] = []
-    barrier = threading.Barrier(n_sessions)
 
-    def run(i: int):
-        try:
-            obs = obs_seq(n_acts, seed=100 + i)
-            with PolicyClient(server.http, model="tiny-rnrdp", seed=1000 + i) as pc:
-                barrier.wait(30)
-                out = []
-                for o in obs:
-                    out.append(pc.act(o))
-                    batches.append(pc.last_timing["batch"])
-                results[i] = out
-        except BaseException as e:  # noqa: BLE001
-            errors.append(e)
+    def session(i: int, start):
+        obs = obs_seq(n_acts, seed=100 + i)
+        with PolicyClient(server.http, model="tiny-rnrdp", seed=1000 + i) as pc:
+            start()
+            out = []
+            for o in obs:
+                out.append(pc.act(o))
+                batches.append(pc.last_timing["batch"])
+            return out
 
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(n_sessions)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120)
-    assert not errors, errors
+    results = run_concurrent_sessions(n_sessions, session)
     for i in range(n_sessions):
         want, _ = reference("tiny-rnrdp", 1000 + i, obs_seq(n_acts, seed=100 + i))
         np.testing.assert_allclose(np.stack(results[i]), want, **TOL)

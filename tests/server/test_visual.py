@@ -4,8 +4,6 @@ sessions batched together acting exactly as alone."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import pytest
 import torch
@@ -14,7 +12,7 @@ from rnrdp_client import PolicyClient, list_models, wire
 from rnrdp_client.errors import BadRequest
 from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint
 
-from .conftest import SERVER_THREADS
+from .conftest import SERVER_THREADS, run_concurrent_sessions
 
 OBS_DIM, ACT_DIM = 5, 3
 CAMS = {"front_rgb": ((32, 32, 3), np.uint8), "wrist_depth": ((32, 32, 1), np.uint16)}
@@ -187,30 +185,19 @@ def test_bad_images_are_refused_by_name_and_change_no_session(vserver, vpolicies
 
 def test_image_sessions_batched_equal_each_alone(vserver, vpolicies):
     n_sessions, n_acts = 6, 8
-    results: dict[int, np.ndarray] = {}
     batches: list[int] = []
-    errors: list[BaseException] = []
-    barrier = threading.Barrier(n_sessions)
 
-    def run(i: int):
-        try:
-            obs = frames(n_acts, seed=200 + i)
-            with PolicyClient(vserver.http, model="cam-rnrdp", seed=300 + i) as pc:
-                barrier.wait(60)
-                out = []
-                for o in obs:
-                    out.append(pc.act(o))
-                    batches.append(pc.last_timing["batch"])
-                results[i] = np.stack(out)
-        except BaseException as e:  # noqa: BLE001
-            errors.append(e)
+    def session(i: int, start):
+        obs = frames(n_acts, seed=200 + i)
+        with PolicyClient(vserver.http, model="cam-rnrdp", seed=300 + i) as pc:
+            start()
+            out = []
+            for o in obs:
+                out.append(pc.act(o))
+                batches.append(pc.last_timing["batch"])
+            return np.stack(out)
 
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(n_sessions)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(180)
-    assert not errors, errors
+    results = run_concurrent_sessions(n_sessions, session, timeout_s=180)
     for i in range(n_sessions):
         np.testing.assert_allclose(results[i], reference(vpolicies, "cam-rnrdp", 300 + i, frames(n_acts, 200 + i)), **TOL)
     assert max(batches) > 1, "concurrent image sessions never shared a forward"
