@@ -19,6 +19,7 @@ camera has to show the task); :data:`PROPRIO_DIMS` names which state dims those 
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Mapping
 
 import numpy as np
@@ -68,6 +69,10 @@ class MujocoCamera:
 
     ``render(data)`` -> ``{"<camera>_rgb": (size, size, 3) uint8}`` plus
     ``"<camera>_depth": (size, size, 1) uint16`` for ``obs_mode="rgbd"``.
+
+    The GL context lives on a thread of its own and every render runs there: an EGL
+    context is current in one thread at a time, and an env is built in one thread and
+    stepped in another (``rnrdp-client --sessions``).
     """
 
     def __init__(self, model: Any, camera: str, size: int, obs_mode: str = "rgb"):
@@ -83,9 +88,11 @@ class MujocoCamera:
         # Shadow maps and multisampling are read from the model when the GL context is made.
         model.vis.quality.shadowsize = 0
         model.vis.quality.offsamples = 0
+        self._gl = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"mujoco-gl-{camera}")
         try:
-            self._renderer = mujoco.Renderer(model, self.size, self.size)
+            self._renderer = self._gl.submit(mujoco.Renderer, model, self.size, self.size).result()
         except (ImportError, AttributeError, OSError, RuntimeError, mujoco.FatalError) as exc:
+            self._gl.shutdown()
             raise RuntimeError(
                 f"MuJoCo offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
                 f"({type(exc).__name__}: {exc}); set MUJOCO_GL=egl or osmesa before mujoco is imported and "
@@ -96,6 +103,10 @@ class MujocoCamera:
             flags[flag] = 0
 
     def render(self, data: Any) -> dict[str, np.ndarray]:
+        """The frames of ``data``'s current state (the caller waits; ``data`` is only read)."""
+        return self._gl.submit(self._render, data).result()
+
+    def _render(self, data: Any) -> dict[str, np.ndarray]:
         r = self._renderer
         r.update_scene(data, camera=self.camera)
         out = {self.keys[0]: r.render().copy()}
@@ -108,7 +119,10 @@ class MujocoCamera:
         return out
 
     def close(self) -> None:
-        self._renderer.close()
+        if self._renderer is not None:
+            self._gl.submit(self._renderer.close).result()
+            self._renderer = None
+            self._gl.shutdown()
 
 
 def _np(x: Any) -> np.ndarray:
