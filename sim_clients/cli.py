@@ -51,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="what the env sends: state (default), or camera frames (rgb; rgbd adds depth) plus the robot's "
                         "own state, for a visual model; the model's /models obs_spec must match exactly")
     p.add_argument("--camera", default=None,
-                   help="camera for --obs rgb|rgbd (default: the model's; Adroit vil_camera, ManiSkill3 base_camera)")
+                   help="camera(s) for --obs rgb|rgbd, comma-separated (default: the model's; Adroit vil_camera, "
+                        "ManiSkill3 base_camera)")
     p.add_argument("--size", type=int, default=None, help="image side in pixels for --obs rgb|rgbd (default: the model's)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
     p.add_argument("--retry-s", type=float, default=30.0, metavar="S",
@@ -323,7 +324,11 @@ def _main(argv: Sequence[str] | None) -> int:
     envs: list = []
     choice = None
     if args.obs != "state":
-        choice = obs_choice_from_spec({}, spec.family, args.obs, args.camera, args.size or 84)
+        try:
+            choice = obs_choice_from_spec({}, spec.family, args.obs, args.camera, args.size or 84)
+        except ValueError as e:
+            _err(f"--camera: {e}")
+            return EXIT_USAGE
 
     def build(spec):
         return make_env(spec) if choice is None else make_camera_env(spec, choice)

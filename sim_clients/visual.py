@@ -29,11 +29,15 @@ ObsSpec = dict[str, tuple[tuple[int, ...], str]]  # key -> (one frame's shape, d
 
 
 class ObsChoice:
-    """``--obs`` / ``--camera`` / ``--size``: what a camera env renders."""
+    """``--obs`` / ``--camera`` / ``--size``: what a camera env renders.  ``camera`` is one
+    name or several, comma-separated (``base_camera,hand_camera``)."""
 
     def __init__(self, mode: str, camera: str, size: int):
         self.mode, self.camera, self.size = mode, camera, int(size)
-        self.keys = image_keys(camera, mode)
+        self.cameras = tuple(c for c in camera.split(",") if c)
+        if not self.cameras:
+            raise ValueError("--camera needs a camera name")
+        self.keys = tuple(k for c in self.cameras for k in image_keys(c, mode))
 
     def __repr__(self) -> str:
         return f"--obs {self.mode} --camera {self.camera} --size {self.size}"
@@ -48,7 +52,7 @@ def obs_spec_for(state_dim: int, choice: ObsChoice) -> ObsSpec:
 
 
 class AdroitCameraEnv(AdroitEnv):
-    """An Adroit env observed through one MuJoCo camera plus the hand's joint positions."""
+    """An Adroit env observed through MuJoCo cameras plus the hand's joint positions."""
 
     def __init__(self, spec: EnvSpec, choice: ObsChoice):
         dims = PROPRIO_DIMS.get(spec.env_id)
@@ -56,17 +60,21 @@ class AdroitCameraEnv(AdroitEnv):
             raise EnvUnavailable(f"camera observations are set up for {', '.join(PROPRIO_DIMS)} only, not {spec.env_id}")
         super().__init__(spec)
         self.choice, self._dims = choice, list(dims)
+        self._cameras: list[MujocoCamera] = []
         try:
-            self._camera = MujocoCamera(self._env.unwrapped.model, choice.camera, choice.size, choice.mode)
-        except ValueError as e:
-            raise EnvUnavailable(f"{spec.name}: {e}") from None
-        except RuntimeError as e:
-            raise EnvUnavailable(str(e)) from None
+            for cam in choice.cameras:
+                self._cameras.append(MujocoCamera(self._env.unwrapped.model, cam, choice.size, choice.mode))
+        except (ValueError, RuntimeError) as e:
+            self.close()
+            raise EnvUnavailable(f"{spec.name}: {e}" if isinstance(e, ValueError) else str(e)) from None
         self.obs_dim = len(self._dims)
         self.obs_spec: ObsSpec = obs_spec_for(self.obs_dim, choice)
 
     def _observe(self, state: np.ndarray) -> dict[str, np.ndarray]:
-        return {"state": state[self._dims], **self._camera.render(self._env.unwrapped.data)}
+        out = {"state": state[self._dims]}
+        for cam in self._cameras:
+            out.update(cam.render(self._env.unwrapped.data))
+        return out
 
     def reset(self, seed: int) -> dict[str, np.ndarray]:  # type: ignore[override]
         return self._observe(super().reset(seed))
@@ -81,7 +89,8 @@ class AdroitCameraEnv(AdroitEnv):
                 "obs_spec": {k: [list(s), d] for k, (s, d) in self.obs_spec.items()}}
 
     def close(self) -> None:
-        self._camera.close()
+        for cam in self._cameras:
+            cam.close()
         super().close()
 
 
@@ -95,7 +104,7 @@ class ManiSkill3CameraEnv(ManiSkill3Env):
         missing = [k for k in choice.keys if k not in first]
         if missing:
             cams = sorted({k.rsplit("_", 1)[0] for k in first if k != "state"})
-            raise EnvUnavailable(f"{spec.env_id} has no camera {choice.camera!r}; its cameras: {', '.join(cams)}")
+            raise EnvUnavailable(f"{spec.env_id} has no camera for {', '.join(missing)}; its cameras: {', '.join(cams)}")
         self.obs_dim = int(first["state"].shape[0])
         self.obs_spec = obs_spec_for(self.obs_dim, choice)
 
@@ -142,10 +151,11 @@ def obs_choice_from_spec(spec: ObsSpec, family: str, mode: str | None = None, ca
         mode = "rgbd" if any(k.endswith("_depth") for k in spec) else "rgb"
     if mode == "state":
         return None
-    if camera is None:
-        camera = cams[0] if len(cams) == 1 else DEFAULT_CAMERA.get(family, cams[0] if cams else "base_camera")
+    if camera is None:  # every camera the model takes, else the family's usual one
+        camera = ",".join(cams) if cams else DEFAULT_CAMERA.get(family, "base_camera")
     if size is None:
-        shape = spec.get(f"{camera}_rgb", spec.get(f"{camera}_depth", ((84, 84, 3), "")))[0]
+        first = camera.split(",")[0]
+        shape = spec.get(f"{first}_rgb", spec.get(f"{first}_depth", ((84, 84, 3), "")))[0]
         size = int(shape[0]) if len(shape) == 3 and shape[0] == shape[1] else 84
     return ObsChoice(mode, camera, size)
 

@@ -18,10 +18,11 @@ from typing import Iterable, Iterator, Mapping
 import h5py
 import numpy as np
 
-from rnrdp.data.frames import FrameSeq
+from rnrdp.data.frames import IMAGE_DTYPES, FrameSeq, HDF5Frames
 
 __all__ = [
-    "DatasetError", "Episode", "DemoSet", "check_task", "open_hdf5", "sha256_files", "validate_array",
+    "DatasetError", "Episode", "DemoSet", "check_task", "check_episodes_agree", "open_hdf5", "read_frames",
+    "sha256_files", "validate_array",
 ]
 
 
@@ -198,3 +199,29 @@ def open_hdf5(path: str | Path) -> Iterator[h5py.File]:
         raise
     except (OSError, KeyError, RuntimeError) as exc:
         raise DatasetError(f"{path}: damaged HDF5 file, a key cannot be read: {exc}") from exc
+
+
+def read_frames(file: str | Path, member, key: str, kind: str, rows: int, *, any_int: bool = False) -> HDF5Frames:
+    """A camera stream ``member`` of ``file`` as lazy frames of image kind ``kind`` (``rgb`` /
+    ``depth``): a ``(rows, H, W, C)`` dataset in that kind's dtype, or with ``any_int`` any
+    integer dtype (cast per read).  DatasetError naming ``file`` and ``key`` otherwise."""
+    channels, want = (3 if kind == "rgb" else 1), IMAGE_DTYPES[kind]
+    ok_dtype = isinstance(member, h5py.Dataset) and (member.dtype == want or (any_int and member.dtype.kind in "iu"))
+    if not ok_dtype or member.ndim != 4 or member.shape[-1] != channels:
+        got = f"{member.shape} {member.dtype}" if isinstance(member, h5py.Dataset) else "a group"
+        raise DatasetError(f"{file}: key {key!r} must be (T+1, H, W, {channels}) {want}, got {got}")
+    if member.shape[0] != rows:
+        raise DatasetError(f"{file}: key {key!r} has {member.shape[0]} frames, expected {rows} (one per observation)")
+    return HDF5Frames.of(file, member, want)
+
+
+def check_episodes_agree(episodes: Iterable[Episode], file: str | Path, what: str) -> None:
+    """DatasetError naming ``file`` and the ``what`` keys (e.g. ``'episode_*/observations'``)
+    unless every episode has the same obs / action dims and the same camera streams."""
+    episodes = list(episodes)
+    dims = {(e.obs.shape[1], e.actions.shape[1]) for e in episodes}
+    if len(dims) != 1:
+        raise DatasetError(f"{file}: key '{what}|actions' dims differ between episodes: {sorted(dims)}")
+    cams = {tuple(sorted((k, v.shape[1:]) for k, v in e.images.items())) for e in episodes}
+    if len(cams) != 1:
+        raise DatasetError(f"{file}: key '{what}' camera keys or frame shapes differ between episodes: {sorted(cams)}")

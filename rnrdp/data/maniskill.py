@@ -34,8 +34,9 @@ import h5py
 
 import numpy as np
 
-from .episodes import DatasetError, DemoSet, Episode, open_hdf5, sha256_files, validate_array
-from .frames import HDF5Frames
+from .episodes import (
+    DatasetError, DemoSet, Episode, check_episodes_agree, open_hdf5, read_frames, sha256_files, validate_array,
+)
 
 __all__ = ["json_path_for", "load_maniskill"]
 
@@ -159,14 +160,7 @@ def load_maniskill(path: str | Path, *, max_episodes: int | None = None) -> Demo
             episodes.append(Episode(obs=obs, actions=actions, images=images))
     if not episodes:
         raise DatasetError(f"{h5_path}: key 'traj_*': no episodes to load (max_episodes={max_episodes})")
-    dims = {(e.obs.shape[1], e.actions.shape[1]) for e in episodes}
-    if len(dims) != 1:
-        raise DatasetError(f"{h5_path}: key 'traj_*/obs|actions' dims differ between episodes: {sorted(dims)}")
-    cams = {tuple(sorted((k, v.shape[1:]) for k, v in e.images.items())) for e in episodes}
-    if len(cams) != 1:
-        raise DatasetError(
-            f"{h5_path}: key 'traj_*/obs/sensor_data' cameras or frame shapes differ between episodes: {sorted(cams)}"
-        )
+    check_episodes_agree(episodes, h5_path, "traj_*/obs")
     return DemoSet(
         episodes=tuple(episodes),
         env_id=env_id,
@@ -176,8 +170,8 @@ def load_maniskill(path: str | Path, *, max_episodes: int | None = None) -> Demo
     )
 
 
-# ManiSkill's names for a camera's streams -> (rnrdp key suffix, channels, dtype read as).
-_STREAMS = {"rgb": ("rgb", 3, np.dtype(np.uint8)), "depth": ("depth", 1, np.dtype(np.uint16))}
+# ManiSkill's camera streams (it writes depth as int16 mm; it is read as uint16).
+_STREAMS = ("rgb", "depth")
 
 
 def _read_camera_obs(h5_path: Path, obs: h5py.Group, where: str, rows: int):
@@ -207,15 +201,7 @@ def _read_camera_obs(h5_path: Path, obs: h5py.Group, where: str, rows: int):
             key = f"{where}/sensor_data/{cam}/{stream}"
             if stream not in _STREAMS:
                 raise DatasetError(f"{h5_path}: key {key!r} is not a camera stream rnrdp reads (rgb, depth)")
-            suffix, channels, dtype = _STREAMS[stream]
-            if (not isinstance(member, h5py.Dataset) or member.ndim != 4 or member.shape[-1] != channels
-                    or member.dtype.kind not in "iu" or (suffix == "rgb" and member.dtype != np.uint8)):
-                got = f"{member.shape} {member.dtype}" if isinstance(member, h5py.Dataset) else "a group"
-                want = "uint8" if suffix == "rgb" else "integer millimetres"
-                raise DatasetError(f"{h5_path}: key {key!r} must be (T+1, H, W, {channels}) {want}, got {got}")
-            if member.shape[0] != rows:
-                raise DatasetError(f"{h5_path}: key {key!r} has {member.shape[0]} frames, expected {rows} (one per observation)")
-            images[f"{cam}_{suffix}"] = HDF5Frames.of(h5_path, member, dtype)
+            images[f"{cam}_{stream}"] = read_frames(h5_path, member, key, stream, rows, any_int=stream == "depth")
     if not images:
         raise DatasetError(f"{h5_path}: key '{where}/sensor_data' holds no camera streams")
     return state, images

@@ -34,8 +34,10 @@ from pathlib import Path
 
 import h5py
 
-from .episodes import DatasetError, DemoSet, Episode, open_hdf5, sha256_files, validate_array
-from .frames import IMAGE_DTYPES, HDF5Frames, image_kind
+from .episodes import (
+    DatasetError, DemoSet, Episode, check_episodes_agree, open_hdf5, read_frames, sha256_files, validate_array,
+)
+from .frames import image_kind
 
 __all__ = ["MAIN_DATA", "METADATA", "resolve_minari_path", "is_minari_dir", "find_minari_datasets", "minari_env_id", "load_minari"]
 
@@ -166,16 +168,7 @@ def load_minari(path: str | Path, *, max_episodes: int | None = None) -> DemoSet
             episodes.append(Episode(obs=obs, actions=actions, images=images))
     if not episodes:
         raise DatasetError(f"{h5_path}: key 'episode_*': no episodes to load (max_episodes={max_episodes})")
-    dims = {(e.obs.shape[1], e.actions.shape[1]) for e in episodes}
-    if len(dims) != 1:
-        raise DatasetError(
-            f"{h5_path}: key 'episode_*/observations|actions' dims differ between episodes: {sorted(dims)}"
-        )
-    cams = {tuple(sorted((k, v.shape[1:]) for k, v in e.images.items())) for e in episodes}
-    if len(cams) != 1:
-        raise DatasetError(
-            f"{h5_path}: key 'episode_*/observations' camera keys or frame shapes differ between episodes: {sorted(cams)}"
-        )
+    check_episodes_agree(episodes, h5_path, "episode_*/observations")
     files = [h5_path] + ([meta_path] if meta_path is not None else [])
     return DemoSet(
         episodes=tuple(episodes),
@@ -208,14 +201,5 @@ def _read_dict_obs(h5_path: Path, obs: h5py.Group, where: str, rows: int):
             raise DatasetError(
                 f"{h5_path}: key {key!r} is not 'state' nor a camera stream '<camera>_rgb' / '<camera>_depth'"
             ) from None
-        channels = 3 if kind == "rgb" else 1
-        if (not isinstance(member, h5py.Dataset) or member.ndim != 4 or member.shape[-1] != channels
-                or member.dtype != IMAGE_DTYPES[kind]):
-            got = f"{member.shape} {member.dtype}" if isinstance(member, h5py.Dataset) else "a group"
-            raise DatasetError(
-                f"{h5_path}: key {key!r} must be (T+1, H, W, {channels}) {IMAGE_DTYPES[kind]}, got {got}"
-            )
-        if member.shape[0] != rows:
-            raise DatasetError(f"{h5_path}: key {key!r} has {member.shape[0]} frames, expected {rows} (one per observation)")
-        images[name] = HDF5Frames.of(h5_path, member)
+        images[name] = read_frames(h5_path, member, key, kind, rows)
     return state, images

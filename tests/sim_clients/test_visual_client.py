@@ -57,6 +57,18 @@ def test_adroit_camera_env(door_rgbd):
     assert set(out.obs) == set(obs) and out.obs["vil_camera_rgb"].std() > 5
 
 
+def test_two_adroit_cameras():
+    from rnrdp_sim.visual import AdroitCameraEnv
+
+    env = AdroitCameraEnv(resolve_env("Relocate"), ObsChoice("rgb", "vil_camera,fixed", 24))
+    try:
+        obs = env.reset(0)
+    finally:
+        env.close()
+    assert set(obs) == {"state", "vil_camera_rgb", "fixed_rgb"} and obs["state"].shape == (30,)
+    assert obs["fixed_rgb"].shape == (24, 24, 3) and not np.array_equal(obs["fixed_rgb"], obs["vil_camera_rgb"])
+
+
 def test_maniskill_camera_env():
     pytest.importorskip("mani_skill")
     from rnrdp_sim.envs import EnvUnavailable
@@ -111,6 +123,10 @@ def test_obs_spec_matching():
     assert spec_mismatch(model, got) == ("vil_camera_rgb is (64, 64, 3) uint8 (model: (84, 84, 3) uint8); "
                                          "extra vil_camera_depth")
     assert spec_mismatch(model, {"state": ((27,), "float32")}) == "no vil_camera_rgb"
+    two = obs_spec_of_model({"obs_spec": {"state": {"shape": [25], "dtype": "float32"},
+                                          "base_camera_rgb": {"shape": [64, 64, 3], "dtype": "uint8"},
+                                          "hand_camera_rgb": {"shape": [64, 64, 3], "dtype": "uint8"}}})
+    assert repr(obs_choice_from_spec(two, "maniskill3")) == "--obs rgb --camera base_camera,hand_camera --size 64"
     # a server listing no obs_spec: the state vector alone
     assert obs_spec_of_model({"obs_dim": 39}) == {"state": ((39,), "float32")}
     assert format_spec({"state": ((3,), "float32")}) == "state (3,) float32"

@@ -94,7 +94,7 @@ def copy(replayed, tmp_path):
                     f["traj_1/obs/sensor_data/base_camera"].create_dataset("depth", data=np.zeros((2, SIZE, SIZE, 1), np.int16))),
          r"'traj_1/obs/sensor_data/base_camera/depth' has 2 frames, expected 4"),
         (lambda f: f["traj_1/obs/sensor_data/base_camera"].pop("depth"),
-         r"'traj_\*/obs/sensor_data' cameras or frame shapes differ"),
+         r"'traj_\*/obs' camera keys or frame shapes differ"),
     ],
     ids=["no-agent", "segmentation", "float-rgb", "short-depth", "camera-stream-missing-in-one"],
 )
