@@ -55,6 +55,12 @@ def prepare(traj: Path, out: Path, size: int) -> Path:
     return link
 
 
+def _recorded_backend(json_path: Path) -> str | None:
+    """The physics backend the trajectory was recorded on, in replay_trajectory's names."""
+    backend = json.loads(json_path.read_text())["env_info"]["env_kwargs"].get("sim_backend")
+    return {"cpu": "physx_cpu", "gpu": "physx_gpu"}.get(backend, backend) if isinstance(backend, str) else None
+
+
 def run(args: argparse.Namespace) -> int:
     if not 8 <= args.size <= 1024:
         print(f"rnrdp-demos maniskill-visual: --size must be in [8, 1024], got {args.size}", file=sys.stderr)
@@ -68,6 +74,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     cmd = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", str(link),
            "--obs-mode", args.obs, "--use-env-states", "--save-traj"]
+    backend = _recorded_backend(link.with_suffix(".json"))
+    if backend:  # replay on the recorded backend (the tool warns, and guesses, otherwise)
+        cmd += ["--sim-backend", backend]
     if args.count is not None:
         cmd += ["--count", str(args.count)]
     if args.allow_failure:
