@@ -7,7 +7,7 @@ uint16 millimetres), as in :mod:`rnrdp.data.frames`.
   MuJoCo's own renderer.  The GL backend is ``$MUJOCO_GL`` (``egl`` or ``osmesa`` on a
   machine without a display; :func:`default_gl` picks ``egl`` when unset), and it must be
   chosen before ``mujoco`` is first imported.  The Adroit models ask for a 4096-pixel
-  shadow map and 8x multisampling, which cost 15-20x the rest of an 84x84 frame on a
+  shadow map and 8x multisampling, which cost 15-30x the rest of an 84x84 frame on a
   software rasteriser; both are switched off here (measured: ``bench/bench_render.py``).
 * ManiSkill3 (SAPIEN): :func:`maniskill_frames` takes an ``rgb``/``rgbd`` observation's
   ``sensor_data`` apart.

@@ -47,7 +47,7 @@ def observation_space(state_dim: int, frames: dict[str, tuple[tuple[int, ...], n
 class VisualWriter:
     """Creates the dataset, then :meth:`add` appends one recorded episode at a time."""
 
-    def __init__(self, *, dataset_id: str, out: Optional[str], env, task: str, camera, state_dims,
+    def __init__(self, *, dataset_id: str, out: Optional[str], env, camera, state_dims,
                  compression: str = "none", overwrite: bool = False, algorithm_name: str = "",
                  description: str = ""):
         import minari
@@ -144,7 +144,7 @@ def run_visual(args, n: int, max_attempts: int, perturb: float) -> int:
         raise SystemExit(f"rnrdp-demos adroit: {exc}") from None
     dataset_id = args.dataset_id or visual_dataset_id(task, args.expert, args.obs, args.size)
     writer = VisualWriter(
-        dataset_id=dataset_id, out=args.out, env=env, task=task, camera=camera,
+        dataset_id=dataset_id, out=args.out, env=env, camera=camera,
         state_dims=PROPRIO_DIMS[cfg["env_id"]], compression=args.compression, overwrite=args.overwrite,
         algorithm_name=f"rnrdp scripted expert {cfg['experts'][args.expert]} ({args.expert}; successful "
                        f"episodes only), frames from camera {args.camera}",
