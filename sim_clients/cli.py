@@ -372,7 +372,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
         # 3. The live env's observation and dims against the model's, then one env per session.
         env_obs = getattr(envs[0], "obs_spec", None) or {"state": ((envs[0].obs_dim,), "float32")}
-        diff = spec_mismatch(model_obs, env_obs)
+        # (state against state: env_problems below names every dim that differs, actions too)
+        diff = spec_mismatch(model_obs, env_obs) if len(model_obs) > 1 or len(env_obs) > 1 else None
         if diff:
             fit = obs_choice_from_spec(model_obs, spec.family)
             _err(f"model {meta.get('name')!r} takes {format_spec(model_obs)}, but {spec.name} with --obs {args.obs} "
