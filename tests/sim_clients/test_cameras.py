@@ -87,3 +87,29 @@ def test_maniskill_rgbd_observation():
     assert frames["base_camera_depth"].shape == (40, 40, 1) and frames["base_camera_depth"].dtype == np.uint16
     assert frames["base_camera_rgb"].std() > 5 and frames["base_camera_depth"].max() > 0
     assert state.dtype == np.float32 and state.shape == (21,)  # qpos 7 + qvel 7 + tcp_pose 7
+
+
+def test_adroit_camera_renders_from_any_thread(door):
+    """Built in one thread, rendered in others (rnrdp-client --sessions steps each env in a
+    worker thread): an EGL context bound to the building thread would fail with EGL_BAD_ACCESS."""
+    import threading
+
+    u = door.unwrapped
+    cam = MujocoCamera(u.model, "vil_camera", 24)
+    here = cam.render(u.data)["vil_camera_rgb"]
+    got: list = []
+
+    def work():
+        try:
+            got.append(cam.render(u.data)["vil_camera_rgb"])
+        except Exception as e:  # noqa: BLE001 - reported below
+            got.append(e)
+
+    for _ in range(2):
+        t = threading.Thread(target=work)
+        t.start()
+        t.join(timeout=60)
+    cam.close()
+    assert len(got) == 2 and all(isinstance(g, np.ndarray) for g in got), got
+    np.testing.assert_array_equal(got[0], here)
+    np.testing.assert_array_equal(got[1], here)
