@@ -51,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="what the env sends: state (default), or camera frames (rgb; rgbd adds depth) plus the robot's "
                         "own state, for a visual model; the model's /models obs_spec must match exactly")
     p.add_argument("--camera", default=None,
-                   help="camera for --obs rgb|rgbd (default: the model's; Adroit vil_camera, ManiSkill3 base_camera)")
+                   help="camera(s) for --obs rgb|rgbd, comma-separated (default: the model's; Adroit vil_camera, "
+                        "ManiSkill3 base_camera)")
     p.add_argument("--size", type=int, default=None, help="image side in pixels for --obs rgb|rgbd (default: the model's)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
     p.add_argument("--retry-s", type=float, default=30.0, metavar="S",
@@ -323,7 +324,11 @@ def _main(argv: Sequence[str] | None) -> int:
     envs: list = []
     choice = None
     if args.obs != "state":
-        choice = obs_choice_from_spec({}, spec.family, args.obs, args.camera, args.size or 84)
+        try:
+            choice = obs_choice_from_spec({}, spec.family, args.obs, args.camera, args.size or 84)
+        except ValueError as e:
+            _err(f"--camera: {e}")
+            return EXIT_USAGE
 
     def build(spec):
         return make_env(spec) if choice is None else make_camera_env(spec, choice)
@@ -367,7 +372,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
         # 3. The live env's observation and dims against the model's, then one env per session.
         env_obs = getattr(envs[0], "obs_spec", None) or {"state": ((envs[0].obs_dim,), "float32")}
-        diff = spec_mismatch(model_obs, env_obs)
+        # (state against state: env_problems below names every dim that differs, actions too)
+        diff = spec_mismatch(model_obs, env_obs) if len(model_obs) > 1 or len(env_obs) > 1 else None
         if diff:
             fit = obs_choice_from_spec(model_obs, spec.family)
             _err(f"model {meta.get('name')!r} takes {format_spec(model_obs)}, but {spec.name} with --obs {args.obs} "
