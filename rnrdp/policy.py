@@ -168,9 +168,29 @@ class Policy(ABC, Generic[S]):
         state.steps = state.steps + 1
         return self.action_normalizer.unnormalize(a)
 
+    @property
+    def noise_on_device(self) -> bool:
+        """Whether noise is drawn on the device (:func:`rnrdp.noise.draw_hashed`, on CUDA) rather
+        than by the CPU generator streams (:func:`rnrdp.noise.draw`, on CPU: every shipped
+        action stream)."""
+        return self.device.type == "cuda"
+
+    def _draw(self, seeds: Tensor, counters: Tensor, shape: tuple[int, ...]) -> Tensor:
+        """``(B, *shape)`` normals on the policy's device from the sessions' streams (counters
+        not advanced)."""
+        if self.noise_on_device:
+            return noise.draw_hashed(seeds.to(self.device), counters.to(self.device), shape)
+        return noise.draw(seeds, counters, shape).to(self.device)
+
     def _noise(self, state: S, shape: tuple[int, ...], rows: Tensor | None = None) -> Tensor:
         """Draw ``(B, *shape)`` from each session's own stream and advance its counter; with
         ``rows`` (bool ``(B,)``) only those sessions draw, the others get zeros."""
+        if self.noise_on_device:  # stateless hashes: drawing every row and masking is the same
+            out = self._draw(state.seed, state.counter, shape)
+            if rows is not None:
+                out = out * rows.to(self.device).view(-1, *([1] * len(shape)))
+            state.counter = state.counter + (1 if rows is None else rows.cpu().long())
+            return out
         if rows is None:
             out = noise.draw(state.seed, state.counter, shape)
             state.counter = state.counter + 1

@@ -38,7 +38,7 @@ class RelayPolicy(Policy[RelayState]):
 
     def _kind_fields(self, batch: int, seed: Tensor, counter: Tensor) -> dict[str, Tensor]:
         f, ca = self.cfg.buffer_size, self.cfg.action_dim
-        buffer = noise.draw(seed, counter, (f, ca)).to(self.device)
+        buffer = self._draw(seed, counter, (f, ca))
         counter += 1
         warm = f - 1 if self.init == "ladder" else 0
         return dict(

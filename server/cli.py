@@ -8,7 +8,7 @@
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
                 [--device auto|cpu|cuda[:N]] [--init ladder|noise] [--cpu-shards N] [--min-shard 4] [--torch-threads N]
-                [--max-batch 32] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-compile] [--no-inline] [--max-sessions 10000]
+                [--max-batch 32] [--precision auto|fp32|bf16] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-compile] [--no-inline] [--max-sessions 10000]
                 [--session-ttl-s 600] [--max-body-bytes 4194304] [--body-timeout-s 10]
                 [--api-keys FILE] [--max-sessions-per-key N]
                 [--debug-forward-delay-ms 0] [--debug]
@@ -115,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--no-compile", action="store_true",
         help="run forwards through the PyTorch modules (default: their frozen TorchScript graphs, same results, faster)",
+    )
+    b.add_argument(
+        "--precision", choices=("auto", "fp32", "bf16"), default="auto",
+        help="forward precision: auto (bf16 from the batch size where it measured faster at load, fp32 below), fp32, or "
+             "bf16; a network whose bf16 actions fail the check against fp32 stays fp32 (default: auto)",
     )
     b.add_argument("--max-sessions", type=int, default=d.max_sessions, help=f"default {d.max_sessions}")
     b.add_argument("--session-ttl-s", type=float, default=d.session_ttl_s, help=f"evict sessions idle this long (default {d.session_ttl_s:g})")
@@ -240,10 +245,12 @@ def listen_http(sock: socket.socket, addr: str) -> None:
 
 
 def load_models(
-    specs: list[CkptSpec], samplers_arg: str, device: str, init: str, compile: bool = True, action_horizons: list[int] | None = None
+    specs: list[CkptSpec], samplers_arg: str, device: str, init: str, compile: bool = True, action_horizons: list[int] | None = None,
+    precision: str = "fp32", max_batch: int = 32,
 ):
     """Load every checkpoint once and build the served models.  ``action_horizons``: the DP
-    ``T_a`` values to serve each DP (checkpoint, sampler) at (``None``: its own)."""
+    ``T_a`` values to serve each DP (checkpoint, sampler) at (``None``: its own).
+    ``precision``: ``--precision`` (:func:`apply_precisions`)."""
     from rnrdp.checkpoint import build_policy, load_checkpoint
     from rnrdp.dp import DiffusionPolicy
 
@@ -292,7 +299,32 @@ def load_models(
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise SpecError(f"several models would be named {dup}; give them names with --ckpt NAME=PATH")
+    apply_precisions(out, precision, max_batch)
     return out
+
+
+def apply_precisions(models, precision: str, max_batch: int) -> None:
+    """``--precision`` on every distinct network once (models sharing a network share its
+    choice), with a log line per network saying what it serves in and why."""
+    from rnrdp.precision import apply_precision
+
+    done: dict[int, object] = {}
+    for m in models:
+        pol = m.policy
+        first = done.get(id(pol.model))
+        if first is not None:  # another sampler / T_a of the same network
+            pol.net, m.precision = first.policy.net, first.precision
+            continue
+        m.precision = info = apply_precision(pol, precision, max_batch)
+        done[id(pol.model)] = m
+        if precision == "fp32":
+            continue
+        chk = info.check
+        gap = f"; bf16 vs fp32 actions: {chk['max_rel']:.2%} of the range at most ({chk['max_abs']:.4g} raw)" if chk else ""
+        if info.precision == "fp32":
+            log.warning("model %s: --precision %s: %s%s", m.name, precision, info.note, gap)
+        else:
+            log.info("model %s: --precision %s: %s, bf16 from batch %d%s", m.name, precision, info.precision, info.bf16_from_batch, gap)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -368,6 +400,7 @@ def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, so
         models = load_models(
             specs, args.dp_samplers, device, args.init, compile=not args.no_compile,
             action_horizons=parse_action_horizons(args.dp_action_horizon),
+            precision=args.precision, max_batch=cfg.max_batch,
         )
     except CheckpointError as e:
         raise SpecError(str(e)) from None

@@ -66,6 +66,7 @@ class ServedModel:
     policy: Any  # rnrdp.policy.Policy
     checkpoint: str | None = None
     init: str | None = None
+    precision: Any = None  # rnrdp.precision.PrecisionInfo (None: fp32, never checked)
 
     def metadata(self) -> dict:
         m = dict(self.policy.metadata())
@@ -81,8 +82,17 @@ class ServedModel:
         m["obs_keys"] = ["state"]
         m["device"] = str(p.device)
         m["compiled"] = p.compiled
+        m.update(_precision_fields(self.precision))
         m["checkpoint"] = self.checkpoint
         return m
+
+
+def _precision_fields(info) -> dict:
+    """``/models``' precision fields (``--precision``, :mod:`rnrdp.precision`)."""
+    if info is None:
+        return {"precision": "fp32", "bf16_from_batch": None}
+    d = info.as_dict()
+    return {"precision": d.pop("precision"), "bf16_from_batch": d.pop("bf16_from_batch"), "precision_detail": d}
 
 
 def table_key(sid: str, owner: str | None) -> str:

@@ -157,6 +157,10 @@ class ModelInfo(BaseModel):
     obs_keys: list[str]
     device: str
     compiled: bool = Field(False, description="forwards run through the network's frozen TorchScript graph")
+    precision: Literal["fp32", "bf16", "mixed"] = Field(
+        "fp32", description="what forwards run in: fp32, bf16, or mixed (bf16 from bf16_from_batch rows on, fp32 below)"
+    )
+    bf16_from_batch: Optional[int] = Field(None, description="the batch size from which forwards run in bf16 (None: never)")
     checkpoint: Optional[str] = None
     replica_id: Optional[str] = Field(None, description="The replica that serves it")
 
