@@ -168,12 +168,15 @@ class Policy(ABC, Generic[S]):
         state.steps = state.steps + 1
         return self.action_normalizer.unnormalize(a)
 
+    hashed_noise: bool | None = None  # None: the hashed device streams on CUDA, the CPU generator elsewhere
+
     @property
     def noise_on_device(self) -> bool:
-        """Whether noise is drawn on the device (:func:`rnrdp.noise.draw_hashed`, on CUDA) rather
-        than by the CPU generator streams (:func:`rnrdp.noise.draw`, on CPU: every shipped
-        action stream)."""
-        return self.device.type == "cuda"
+        """Whether noise comes from the hashed streams drawn where the policy runs
+        (:func:`rnrdp.noise.draw_hashed`; the default on CUDA) rather than the CPU generator
+        streams (:func:`rnrdp.noise.draw`; the default on CPU, every shipped action stream).
+        A CPU policy with ``hashed_noise = True`` is the CPU reference of a CUDA one."""
+        return self.device.type == "cuda" if self.hashed_noise is None else bool(self.hashed_noise)
 
     def _draw(self, seeds: Tensor, counters: Tensor, shape: tuple[int, ...]) -> Tensor:
         """``(B, *shape)`` normals on the policy's device from the sessions' streams (counters

@@ -15,7 +15,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from rnrdp import noise
 from rnrdp.policy import Policy
 from rnrdp.schedule import ddpm_step
 from rnrdp.state import RelayState
@@ -25,6 +24,7 @@ INIT_MODES = ("ladder", "noise")
 
 class RelayPolicy(Policy[RelayState]):
     state_cls = RelayState
+    graphs = None  # rnrdp.cuda_graphs.BucketedRelayStep once attached (CUDA): the relay step replayed
 
     def __init__(self, *args, init: str = "ladder", **kwargs):
         super().__init__(*args, **kwargs)
@@ -63,15 +63,24 @@ class RelayPolicy(Policy[RelayState]):
 
     @torch.no_grad()
     def forward(self, state: RelayState) -> None:
-        f, ca = self.cfg.buffer_size, self.cfg.action_dim
-        step_noise = self._noise(state, (f, ca))
-        tail = self._noise(state, (1, ca))
-        out = self.relay_step(state.buffer, self._obs_cond(state), step_noise)
+        out, tail = self._relay_outputs(state)
         emit = state.warmup == 0
         state.head = torch.where(emit[:, None], out[:, 0], state.head)
         state.has_head = state.has_head | emit
         state.warmup = (state.warmup - 1).clamp(min=0)
         state.buffer = torch.cat([out[:, 1:], tail], dim=1)
+
+    def _relay_outputs(self, state: RelayState) -> tuple[Tensor, Tensor]:
+        """The denoised buffer ``(B, f, C_a)`` and the fresh tail ``(B, 1, C_a)``: draws
+        ``counter`` (step noise) and ``counter + 1`` (tail) of every session's stream."""
+        if self.graphs is not None:
+            out, tail = self.graphs(state.buffer, self._obs_cond(state), state.seed, state.counter)
+            state.counter = state.counter + 2
+            return out, tail
+        f, ca = self.cfg.buffer_size, self.cfg.action_dim
+        step_noise = self._noise(state, (f, ca))
+        tail = self._noise(state, (1, ca))
+        return self.relay_step(state.buffer, self._obs_cond(state), step_noise), tail
 
     def _take_action(self, state: RelayState) -> Tensor:
         state.has_head = torch.zeros_like(state.has_head)

@@ -300,7 +300,16 @@ def load_models(
     if dup:
         raise SpecError(f"several models would be named {dup}; give them names with --ckpt NAME=PATH")
     apply_precisions(out, precision, max_batch)
+    if torch_device_type(device) == "cuda":
+        from rnrdp.cuda_graphs import attach
+
+        for m in out:  # RNR-DP relay steps replayed as CUDA graphs per batch bucket (captured on first use)
+            attach(m.policy, max_batch)
     return out
+
+
+def torch_device_type(device: str) -> str:
+    return device.split(":", 1)[0]
 
 
 def apply_precisions(models, precision: str, max_batch: int) -> None:

@@ -83,6 +83,7 @@ class ServedModel:
         m["device"] = str(p.device)
         m["compiled"] = p.compiled
         m.update(_precision_fields(self.precision))
+        m["cuda_graphs"] = getattr(p, "graphs", None) is not None
         m["checkpoint"] = self.checkpoint
         return m
 

@@ -161,6 +161,7 @@ class ModelInfo(BaseModel):
         "fp32", description="what forwards run in: fp32, bf16, or mixed (bf16 from bf16_from_batch rows on, fp32 below)"
     )
     bf16_from_batch: Optional[int] = Field(None, description="the batch size from which forwards run in bf16 (None: never)")
+    cuda_graphs: bool = Field(False, description="RNR-DP on CUDA: relay steps replayed as CUDA graphs per batch bucket")
     checkpoint: Optional[str] = None
     replica_id: Optional[str] = Field(None, description="The replica that serves it")
 

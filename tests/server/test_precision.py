@@ -1,0 +1,124 @@
+"""``rnrdp-serve --precision``: a real server in bf16 reports it on /models and serves the
+in-process bf16 policy's actions, batched or alone, over HTTP and Zenoh."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from rnrdp.checkpoint import load_policy
+from rnrdp.precision import TOLERANCE, apply_precision
+from rnrdp_client import PolicyClient
+from rnrdp_server.testing import ServerProcess, free_port
+
+from .conftest import SERVER_THREADS
+
+
+
+@pytest.fixture(scope="module")
+def bf16_server(ckpts):
+    zport = free_port()
+    srv = ServerProcess(
+        ["--ckpt", ckpts["rnrdp"], "--ckpt", f"dp={ckpts['dp']}:ddim8", "--precision", "bf16", "--http", "127.0.0.1:0",
+         "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}", *SERVER_THREADS]
+    ).start()
+    srv.zenoh = f"zenoh:tcp/127.0.0.1:{zport}"
+    yield srv
+    assert srv.stop() == 0, srv.log_tail()
+
+
+def _bf16_policy(path, **kw):
+    p = load_policy(path, **kw)
+    assert apply_precision(p, "bf16", 32).precision == "bf16"
+    return p
+
+
+def _reference(pol, seed, obs):
+    st = pol.new_state(seed)
+    with torch.inference_mode():
+        return np.stack([pol.act(st, torch.from_numpy(o)[None])[0][0].numpy() for o in obs])
+
+
+def _span(pol) -> np.ndarray:
+    return (2.0 / pol.action_normalizer.scale).numpy()
+
+
+def test_models_report_bf16_and_its_check(bf16_server, raw_for):
+    raw = raw_for(bf16_server.http)
+    try:
+        status, body, _ = raw.json("GET", "/models")
+    finally:
+        raw.close()
+    assert status == 200
+    for m in body["models"]:
+        assert m["precision"] == "bf16" and m["bf16_from_batch"] == 1, m
+        d = m["precision_detail"]
+        assert d["requested"] == "bf16" and 0 < d["bf16_check"]["max_rel"] <= TOLERANCE
+    assert "--precision bf16: bf16, bf16 from batch 1" in bf16_server.log_tail()
+
+
+def test_default_server_reports_auto_and_what_it_chose(server, raw):
+    status, body, _ = raw.json("GET", "/models")
+    assert status == 200
+    for m in body["models"]:
+        d = m["precision_detail"]
+        assert d["requested"] == "auto" and [r["batch"] for r in d["bf16_check"]["sweep"]][0] == 1
+        if m["bf16_from_batch"] is None:  # tiny networks: bf16 never pays on a CPU
+            assert m["precision"] == "fp32" and "not faster" in d["note"]
+        else:
+            assert m["precision"] in ("bf16", "mixed")
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_bf16_sessions_batched_equal_each_alone_within_the_tolerance(bf16_server, ckpts, obs_seq, transport):
+    pol = _bf16_policy(ckpts["rnrdp"])
+    span = _span(pol)
+    url = bf16_server.http if transport == "http" else bf16_server.zenoh
+    n, acts = 6, 10
+    got: dict[int, np.ndarray] = {}
+    batches: list[int] = []
+    errors: list[BaseException] = []
+    barrier = threading.Barrier(n)
+
+    def run(i):
+        try:
+            with PolicyClient(url, model="tiny-rnrdp", seed=40 + i) as pc:
+                barrier.wait(30)
+                out = []
+                for o in obs_seq(acts, seed=i):
+                    out.append(pc.act(o))
+                    batches.append(pc.last_timing["batch"])
+                got[i] = np.stack(out)
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    for i in range(n):
+        want = _reference(pol, 40 + i, obs_seq(acts, seed=i))
+        assert (np.abs(got[i] - want) / span).max() <= TOLERANCE, i
+    assert max(batches) > 1, "the sessions never shared a forward"
+
+
+def test_bf16_dp_chunk_matches_the_in_process_bf16_policy(bf16_server, ckpts, obs_seq):
+    pol = _bf16_policy(ckpts["dp"], sampler="ddim", num_inference_steps=8)
+    obs = obs_seq(9, seed=3)
+    with PolicyClient(bf16_server.http, model="dp", seed=8) as pc:
+        got = np.stack([pc.act(o) for o in obs])
+    assert (np.abs(got - _reference(pol, 8, obs)) / _span(pol)).max() <= TOLERANCE
+
+
+def test_bad_precision_is_one_line(ckpts):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "rnrdp_server.cli", "--ckpt", ckpts["rnrdp"], "--precision", "fp16", "--no-http",
+                        "--zenoh"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--precision" in r.stderr and "fp16" in r.stderr and "Traceback" not in r.stderr
