@@ -9,6 +9,17 @@ ours again with the network's frozen TorchScript graph (what ``load_policy`` and
 server run), then one relay step at batch 1, 8 and 32 (module and graph) with the peak
 RSS of a process doing only that.
 diffusers is a dev-only dependency: it is the oracle, not part of rnrdp.
+
+``--sweep`` instead times one relay step (observe, forward, pop) by batch size, precision
+and way of running the network, all in this process, interleaved per batch size::
+
+    .venv/bin/python bench/bench_relay_step.py --sweep --batches 1,32,128 --threads 1
+    .venv/bin/python bench/bench_relay_step.py --sweep --device cuda --batches 1,32,256,1024
+
+Variants: ``module`` (eager PyTorch), ``graph`` (the frozen TorchScript graph the server
+runs; bf16: the second graph traced under autocast, rnrdp.precision) and, on CUDA,
+``cudagraphs`` (the graph replayed per batch bucket, rnrdp.cuda_graphs).  Prints medians,
+bf16 / fp32 ratios and the batching ceiling (B actions per step against one).
 """
 
 from __future__ import annotations
@@ -113,13 +124,99 @@ def one_batch(batch: int, reps: int) -> dict:
     return out
 
 
+def _sweep_policy(device: str, variant: str, prec: str):
+    from rnrdp.cuda_graphs import attach
+    from rnrdp.precision import apply_precision
+
+    pol = make_policy(compiled=variant != "module")
+    if device != "cpu":
+        from rnrdp.relay import RelayPolicy
+
+        pol = RelayPolicy(pol.cfg, pol.model, pol.obs_normalizer, pol.action_normalizer, device=device)
+        if variant != "module" and not pol.compile_for_inference():
+            raise SystemExit("compiling the network failed")
+    if prec == "bf16":
+        apply_precision(pol, "bf16", 1, check=False)
+    if variant == "cudagraphs" and not attach(pol, 1 << 20):
+        raise SystemExit("CUDA graphs need a CUDA device")
+    return pol
+
+
+def sweep(device: str, batches: list[int], precisions: list[str], variants: list[str], budget_s: float) -> list[dict]:
+    """Median relay-step times; per batch size every (variant, precision) in turn, repeated."""
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    pols = {(v, p): _sweep_policy(device, v, p) for v in variants for p in precisions}
+    rows = []
+    for b in batches:
+        obs = torch.zeros(b, C_O, device=device)
+        states = {}
+        with torch.inference_mode():
+            for key, pol in pols.items():
+                st = states[key] = pol.new_state(list(range(b)))
+                pol.act(st, obs)  # ladder (and capture the bucket's graph)
+                _step(pol, st, obs)
+            sync()
+            t0 = time.perf_counter()
+            for key, pol in pols.items():
+                _step(pol, states[key], obs)
+            sync()
+            one_round = time.perf_counter() - t0
+            reps = max(3, min(200, int(budget_s / max(one_round, 1e-6))))
+            times = {key: [] for key in pols}
+            for _ in range(reps):
+                for key, pol in pols.items():
+                    t = time.perf_counter()
+                    _step(pol, states[key], obs)
+                    sync()
+                    times[key].append((time.perf_counter() - t) * 1e3)
+        for (v, p), ts in times.items():
+            rows.append({"batch": b, "variant": v, "precision": p, "ms": statistics.median(ts), "reps": reps})
+        print(f"  batch {b:5d}: " + ", ".join(f"{v} {p} {statistics.median(ts):8.2f} ms" for (v, p), ts in times.items()), flush=True)
+    return rows
+
+
+def print_sweep(rows: list[dict]) -> None:
+    by = {(r["batch"], r["variant"], r["precision"]): r["ms"] for r in rows}
+    batches = sorted({r["batch"] for r in rows})
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        print(f"  {v}:")
+        for p in dict.fromkeys(r["precision"] for r in rows):
+            base = by.get((batches[0], v, p))
+            line = []
+            for b in batches:
+                ms = by.get((b, v, p))
+                if ms is not None:
+                    line.append(f"B={b} {ms:.2f} ms ({b / ms * 1e3:.0f} act/s, x{(b / ms) / (batches[0] / base):.2f} vs B={batches[0]})")
+            print(f"    {p}: " + "; ".join(line))
+        if (batches[0], v, "bf16") in by and (batches[0], v, "fp32") in by:
+            print("    bf16 / fp32: " + ", ".join(f"B={b} {by[(b, v, 'bf16')] / by[(b, v, 'fp32')]:.2f}" for b in batches))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--child-batch", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--sweep", action="store_true", help="relay step by batch size x precision x variant (see the docstring)")
+    ap.add_argument("--device", default="cpu", help="--sweep: cpu or cuda")
+    ap.add_argument("--batches", default="1,8,32,128", help="--sweep: batch sizes")
+    ap.add_argument("--precisions", default="fp32,bf16", help="--sweep: fp32,bf16")
+    ap.add_argument("--variants", default=None, help="--sweep: module,graph[,cudagraphs] (default: all this device has)")
+    ap.add_argument("--budget-s", type=float, default=4.0, help="--sweep: seconds of repetitions per batch size, about")
+    ap.add_argument("--json", default=None, help="--sweep: also write the rows to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.sweep:
+        variants = (args.variants or ("module,graph,cudagraphs" if args.device.startswith("cuda") else "module,graph")).split(",")
+        batches = [int(x) for x in args.batches.split(",")]
+        name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU, {args.threads} thread(s)"
+        print(f"relay step sweep, f={F}, C_a={C_A}, UNet 64-128-256, on {name}, torch {torch.__version__}")
+        rows = sweep(args.device, batches, args.precisions.split(","), variants, args.budget_s)
+        print_sweep(rows)
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"device": name, "rows": rows}, fh, indent=1)
+        return
     if args.child_batch:
         print(json.dumps(one_batch(args.child_batch, max(10, args.reps // max(1, args.child_batch // 4)))))
         return

@@ -23,6 +23,15 @@ down dims 64-128-256, random weights)::
    (median ratio); one load-generator process: HTTP as asyncio tasks on raw HTTP/1.1
    keep-alive connections, Zenoh as one thread per session blocking on its querier (one
    shared Zenoh session).  Target >= 2.5x.
+4. **Scale** (``--skip scale`` leaves it out): 1, 32, 128 and 256 concurrent closed-loop
+   sessions over HTTP and Zenoh against servers with ``--precision fp32``, ``bf16`` and
+   ``auto`` side by side (``--max-batch 256``, ``--init noise`` so creating 256 sessions
+   costs one NFE each, not 84; the steady state is the same), driven by several
+   load-generator processes (``bench/scale_load.py``).  Prints actions/s, the ratio to one
+   session on the fp32 server (targets: 32 sessions >= 3.5x, 128 >= 6x), p50 / p99 act
+   latency beside the model's control period, the acts/s the same load generators reach
+   against a near-no-op server (the tiny model), and the compute ceiling (in-process
+   forwards, fp32 and bf16, cut into the server's shards).
 3. **Memory per idle session** at f = 84: the server's per-session state bytes and its
    RSS growth over 500 sessions (a second server with ``--init noise`` so that creating
    them costs 1 NFE each; the state is the same size).  Target <= 64 KB.
@@ -327,17 +336,22 @@ def print_batching(out: dict, S: int) -> None:
         )
 
 
-def compute_ceiling(ckpt_path: str, S: int, shards: int) -> dict:
+def compute_ceiling(ckpt_path: str, S: int, shards: int, precision: str = "fp32") -> dict:
     """Forward time at B=1 and at B=S cut into ``shards`` parallel single-threaded shards
     (the server's CPU policy): the best aggregate/single ratio the model itself allows on
-    this CPU right now."""
+    this CPU right now.  ``precision`` bf16: the B=S forwards in bf16 (rnrdp.precision),
+    B=1 in fp32 (what ``--precision auto`` does on this CPU)."""
     from concurrent.futures import ThreadPoolExecutor
 
     import torch
 
     from rnrdp.checkpoint import load_policy
+    from rnrdp.precision import apply_precision
 
     policy = load_policy(ckpt_path)
+    if precision == "bf16":
+        apply_precision(policy, "bf16", S, check=False)
+        policy.net.threshold = 2  # B=1 stays fp32
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
 
@@ -366,6 +380,99 @@ def compute_ceiling(ckpt_path: str, S: int, shards: int) -> dict:
     torch.set_num_threads(threads)
     out["ratio"] = (S / out["fwd_bS_ms"]) / (1 / out["fwd_b1_ms"])
     return out
+
+
+def precision_ceiling(ckpt_path: str, sizes: list[int], shards: int) -> dict:
+    """:func:`compute_ceiling` in fp32 and bf16 for every size: ``{prec: {S: row}}``."""
+    out = {}
+    for prec in ("fp32", "bf16"):
+        out[prec] = {}
+        for S in sizes:
+            out[prec][S] = compute_ceiling(ckpt_path, S, shards, precision=prec)
+    return out
+
+
+# -- 4. scale ------------------------------------------------------------------------------
+SCALE_PRECISIONS = ("fp32", "bf16", "auto")
+
+
+def _acts_for(S: int, total: int) -> int:
+    """Acts per session so a load runs about ``total`` acts (at least 4 per session)."""
+    return max(4, total // S)
+
+
+def run_scale(ckpt: str, tiny: str, loads: list[int], precisions: list[str], procs: int, total: int, obs_pool, tiny_pool) -> dict:
+    """Every load over both transports against one server per precision (one at a time:
+    they would share the cores), then the load generators against the tiny model."""
+    from scale_load import run_load
+
+    def server(path: str, prec: str) -> tuple:
+        zport = free_port()
+        srv = ServerProcess(
+            ["--ckpt", f"relocate={path}", "--http", "127.0.0.1:0", "--zenoh", "--zenoh-no-multicast", "--zenoh-listen",
+             f"tcp/127.0.0.1:{zport}", "--max-batch", str(max(loads)), "--init", "noise", "--precision", prec, "--log-level", "warning"],
+            ready_timeout=300,  # auto's sweep runs up to B = max-batch in both precisions first
+        ).start()
+        return srv, f"tcp/127.0.0.1:{zport}"
+
+    def meta(url: str) -> dict:
+        import urllib.request
+
+        return json.loads(urllib.request.urlopen(f"{url}/models/relocate", timeout=10).read())
+
+    out: dict = {"loads": loads, "procs": procs, "runs": {}}
+    for prec in precisions:
+        srv, zurl = server(ckpt, prec)
+        try:
+            m = meta(srv.http)
+            out["runs"][prec] = {"precision": m["precision"], "bf16_from_batch": m["bf16_from_batch"], "control_hz": m.get("control_hz")}
+            for tr in ("http", "zenoh"):
+                url = srv.http if tr == "http" else zurl
+                for S in loads:
+                    r = run_load(tr, url, "relocate", S, _acts_for(S, total), obs_pool, f"s{prec}{tr}{S}", procs=1 if S <= 32 else procs)
+                    out["runs"][prec][f"{tr}-{S}"] = r
+                    print(f"    [{prec} server: {m['precision']}, bf16 from {m['bf16_from_batch']}] {tr:5s} {S:4d} sessions: "
+                          f"{r['actions_per_s']:8.1f} act/s  p50 {r['p50_ms']:7.1f} ms  p99 {r['p99_ms']:7.1f} ms  ({r['procs']} load procs)", flush=True)
+        finally:
+            srv.stop()
+    srv, zurl = server(tiny, "fp32")
+    try:
+        out["loadgen"] = {}
+        for tr in ("http", "zenoh"):
+            url = srv.http if tr == "http" else zurl
+            r = run_load(tr, url, "relocate", max(loads), _acts_for(max(loads), 4 * total), tiny_pool, f"noop{tr}", procs=procs)
+            out["loadgen"][tr] = r
+    finally:
+        srv.stop()
+    return out
+
+
+def print_scale(out: dict, ceiling: dict) -> None:
+    from rnrdp.config import PolicyConfig
+
+    loads, runs = out["loads"], out["runs"]
+    hz = next((r["control_hz"] for r in runs.values() if r.get("control_hz")), None) or PolicyConfig.for_task("Relocate", "rnrdp").control_hz
+    period = 1e3 / hz if hz else None
+    base = {tr: runs["fp32"][f"{tr}-1"]["actions_per_s"] for tr in ("http", "zenoh")} if "fp32" in runs else None
+    per = f"{period:.0f} ms" if period else "n/a"
+    print(f"  ratios are to 1 session on the fp32 server over the same transport; control period {per} (Relocate, {hz:g} Hz)")
+    print(f"  {'server':20s} {'transport':9s} {'sessions':>8s} {'act/s':>8s} {'x 1 fp32':>8s} {'p50 ms':>8s} {'p99 ms':>8s}  p99 vs period   target")
+    for prec, run in runs.items():
+        label = f"{prec} ({run['precision']}{', bf16 from ' + str(run['bf16_from_batch']) if run['bf16_from_batch'] else ''})"
+        for tr in ("http", "zenoh"):
+            for S in loads:
+                r = run[f"{tr}-{S}"]
+                ratio = r["actions_per_s"] / base[tr] if base else float("nan")
+                tgt = {32: 3.5, 128: 6.0}.get(S)
+                verdict = f">= {tgt}x {'OK' if ratio >= tgt else 'MISSED'}" if tgt else ""
+                within = "" if not period else ("within" if r["p99_ms"] <= period else f"{r['p99_ms'] / period:.1f}x over")
+                print(f"  {label:20s} {tr:9s} {S:8d} {r['actions_per_s']:8.1f} {ratio:8.2f} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f}  {within:14s} {verdict}")
+    for tr, r in out.get("loadgen", {}).items():
+        print(f"  load generators alone ({r['procs']} processes, {r['sessions']} sessions, {tr}) against a near-no-op server "
+              f"(tiny model, f=8, 16-32-64): {r['actions_per_s']:.0f} act/s")
+    for prec, rows in ceiling.items():
+        print(f"  compute ceiling {prec}: " + "; ".join(
+            f"B=1 {row['fwd_b1_ms']:.1f} ms, B={S} {row['fwd_bS_ms']:.0f} ms -> {row['ratio']:.2f}x" for S, row in rows.items()))
 
 
 # -- 2. batching load generators -------------------------------------------------------------
@@ -511,7 +618,11 @@ def main(argv=None) -> int:
                     help="also measure batching on a second server with this --max-wait-ms (0: skip)")
     ap.add_argument("--bound", action="store_true",
                     help="also measure bench/zenoh_minimal_lane.py (no rnrdp code on the act path) beside the Relocate-sized sides")
-    ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory")
+    ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory,scale")
+    ap.add_argument("--scale-loads", default="1,32,128,256", help="part 4: concurrent sessions per load")
+    ap.add_argument("--scale-precisions", default="fp32,bf16,auto", help="part 4: one server per --precision")
+    ap.add_argument("--scale-acts", type=int, default=768, help="part 4: acts per load, about (split over its sessions)")
+    ap.add_argument("--loadgen-procs", type=int, default=2, help="part 4: load-generator processes for loads above 32")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--_step", nargs=2, metavar=("CKPT", "POOL"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -598,6 +709,20 @@ def main(argv=None) -> int:
     if hist:
         results["batch_histogram"] = hist
         print(f"  server batch-size histogram (rnrdp_batch_size buckets, cumulative): {hist}")
+
+    if "scale" not in skip:
+        loads = [int(x) for x in args.scale_loads.split(",")]
+        shards = max(1, os.cpu_count() or 1)
+        print(f"\n## 4. scale: {', '.join(map(str, loads))} concurrent closed-loop sessions, servers --precision "
+              f"{', '.join(args.scale_precisions.split(','))} (--max-batch {max(loads)}, --init noise), one at a time; "
+              f"load average now {os.getloadavg()[0]:.2f}", flush=True)
+        ceiling = precision_ceiling(ckpt, [x for x in loads if x > 1], shards)
+        sc = run_scale(ckpt, tiny, loads, args.scale_precisions.split(","), args.loadgen_procs, args.scale_acts, obs_pool, tiny_pool)
+        results["scale"] = {**sc, "compute_ceiling": ceiling, "loadavg_after": os.getloadavg()}
+        print_scale(sc, ceiling)
+        la = os.getloadavg()
+        print(f"  load average after the scale runs: {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}")
+        sys.stdout.flush()
 
     if "memory" not in skip:
         msrv = ServerProcess(["--ckpt", f"relocate={ckpt}", "--http", "127.0.0.1:0", "--init", "noise", "--log-level", "warning"]).start()
