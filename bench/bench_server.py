@@ -383,7 +383,13 @@ def compute_ceiling(ckpt_path: str, S: int, shards: int, precision: str = "fp32"
 
 
 def precision_ceiling(ckpt_path: str, sizes: list[int], shards: int) -> dict:
-    """:func:`compute_ceiling` in fp32 and bf16 for every size: ``{prec: {S: row}}``."""
+    """:func:`compute_ceiling` in fp32 and bf16 for every size: ``{prec: {S: row}}``; empty
+    on a CUDA machine, whose servers run on the GPU (``bench_relay_step.py --sweep --device
+    cuda`` measures that)."""
+    import torch
+
+    if torch.cuda.is_available():
+        return {}
     out = {}
     for prec in ("fp32", "bf16"):
         out[prec] = {}

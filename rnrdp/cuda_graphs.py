@@ -77,6 +77,19 @@ class BucketedRelayStep:
         return slot
 
     def _make(self, n: int) -> tuple:
+        # Static buffers and capture outside inference mode: normal tensors may be filled in
+        # place under inference mode (the server) and under no_grad (Policy.act) alike,
+        # inference tensors only under inference mode.
+        with torch.inference_mode(False), torch.no_grad():
+            return self._make_normal(n)
+
+    def warm(self) -> None:
+        """Capture every bucket now (at load) rather than on its first forward."""
+        with self._lock:
+            for n in self.sizes:
+                self._slot(n)
+
+    def _make_normal(self, n: int) -> tuple:
         static = self._static(n)
         if not self.capture:
             return None, static, None
@@ -128,4 +141,5 @@ def attach(policy, max_batch: int) -> bool:
     if policy.kind != "rnrdp" or policy.device.type != "cuda" or not torch.cuda.is_available():
         return False
     policy.graphs = BucketedRelayStep(policy, max_batch, capture=True)
+    policy.graphs.warm()
     return True

@@ -149,12 +149,15 @@ def check_actions(policy, fp32: Callable, bf16: Callable, sessions: int = 4, act
 
 
 def _median_ms(net: Callable, x: tuple, reps: int) -> float:
+    sync = torch.cuda.synchronize if x[0].is_cuda else (lambda: None)  # CUDA runs async: time the work, not the launch
     with torch.inference_mode():
         net(*x)
+        sync()
         ts = []
         for _ in range(reps):
             t = time.perf_counter()
             net(*x)
+            sync()
             ts.append((time.perf_counter() - t) * 1e3)
     return statistics.median(ts)
 

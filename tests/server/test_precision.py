@@ -122,3 +122,21 @@ def test_bad_precision_is_one_line(ckpts):
     r = subprocess.run([sys.executable, "-m", "rnrdp_server.cli", "--ckpt", ckpts["rnrdp"], "--precision", "fp16", "--no-http",
                         "--zenoh"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--precision" in r.stderr and "fp16" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_load_models_checks_each_network_once_and_shares_the_choice(ckpts):
+    from rnrdp.precision import MixedNet
+    from rnrdp_server.cli import load_models
+    from rnrdp_server.config import parse_ckpt_spec
+    from rnrdp_server.engine import ServedModel
+
+    ms = load_models([parse_ckpt_spec(ckpts["dp"]), parse_ckpt_spec(ckpts["rnrdp"])], "ddim4,ddim8", "cpu", "ladder", precision="bf16")
+    dp4, dp8, relay = ms
+    assert isinstance(dp4.policy.net, MixedNet) and dp8.policy.net is dp4.policy.net and dp8.precision is dp4.precision
+    assert relay.policy.net is not dp4.policy.net and relay.precision.precision == "bf16"
+    for m in ms:
+        meta = m.metadata()
+        assert meta["precision"] == "bf16" and meta["bf16_from_batch"] == 1 and meta["cuda_graphs"] is False
+    fp32 = load_models([parse_ckpt_spec(ckpts["rnrdp"])], "ddim8", "cpu", "ladder")[0]  # the function's default: fp32, unchecked
+    assert not isinstance(fp32.policy.net, MixedNet) and fp32.metadata()["precision"] == "fp32"
+    assert ServedModel("x", fp32.policy).metadata()["precision"] == "fp32"  # built without load_models: fp32
