@@ -50,6 +50,7 @@ def test_unit_command_line_parses_with_the_real_cli():
     specs = [parse_ckpt_spec(c) for c in args.ckpt]
     assert specs[1].name == "relocate-dp-ddim8" and specs[1].sampler.suffix == "ddim8"
     assert args.http == "127.0.0.1:8000" and args.max_sessions == 10000
+    assert args.precision == "auto" and args.max_batch == 32
     assert Path(args.zenoh_config).name == "zenoh-client.json5"
     # systemd's %l is the short host name: a fixed replica id per machine, valid as one
     assert args.replica_id == "%l" and check_replica_id(socket.gethostname().split(".")[0])
