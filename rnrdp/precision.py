@@ -41,10 +41,9 @@ from torch import Tensor
 
 PRECISIONS = ("auto", "fp32", "bf16")
 # Executed actions of bf16 vs fp32 on the check's fixed inputs may differ by at most this
-# fraction of each action dimension's range.  Measured with check_actions on the shipped
-# checkpoints (README "Precision"): at most 1.3% of the range (relocate-dp, DDIM-8), 0.6% for
-# the RNR-DPs; the tolerance leaves room
-# for other networks and other CPUs' bf16 kernels.
+# fraction of each action dimension's range.  Measured on the shipped checkpoints
+# (bench/bf16_check.py): 0.2-0.6% for 11 of the 12, 2.4% for door-dp; stackcube-v0-rnrdp
+# 7.3% (mean 0.3%): one element of one act diverges, so that network stays fp32.
 TOLERANCE = 0.03
 MIN_GAIN = 0.10  # auto: bf16 must be this much faster to be used (timing noise is not a gain)
 
