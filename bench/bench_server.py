@@ -435,7 +435,11 @@ def run_scale(ckpt: str, tiny: str, loads: list[int], precisions: list[str], pro
             for tr in ("http", "zenoh"):
                 url = srv.http if tr == "http" else zurl
                 for S in loads:
+                    one = None
+                    if S > 1:  # one session on the same server right before: the ratio's pair sees the same background
+                        one = run_load(tr, url, "relocate", 1, max(8, total // 6), obs_pool, f"s{prec}{tr}{S}one")
                     r = run_load(tr, url, "relocate", S, _acts_for(S, total), obs_pool, f"s{prec}{tr}{S}", procs=1 if S <= 32 else procs)
+                    r["adjacent_one_actions_per_s"] = one["actions_per_s"] if one else r["actions_per_s"]
                     out["runs"][prec][f"{tr}-{S}"] = r
                     print(f"    [{prec} server: {m['precision']}, bf16 from {m['bf16_from_batch']}] {tr:5s} {S:4d} sessions: "
                           f"{r['actions_per_s']:8.1f} act/s  p50 {r['p50_ms']:7.1f} ms  p99 {r['p99_ms']:7.1f} ms  ({r['procs']} load procs)", flush=True)
@@ -461,18 +465,22 @@ def print_scale(out: dict, ceiling: dict) -> None:
     period = 1e3 / hz if hz else None
     base = {tr: runs["fp32"][f"{tr}-1"]["actions_per_s"] for tr in ("http", "zenoh")} if "fp32" in runs else None
     per = f"{period:.0f} ms" if period else "n/a"
-    print(f"  ratios are to 1 session on the fp32 server over the same transport; control period {per} (Relocate, {hz:g} Hz)")
-    print(f"  {'server':20s} {'transport':9s} {'sessions':>8s} {'act/s':>8s} {'x 1 fp32':>8s} {'p50 ms':>8s} {'p99 ms':>8s}  p99 vs period   target")
+    print(f"  'x adj. 1': to 1 session on the same server just before (the targets' ratio; a bf16 server's 1 session runs bf16 "
+          f"at B=1, slower); 'x 1 fp32': to the fp32 server's 1-session load; control period {per} (Relocate, {hz:g} Hz)")
+    print(f"  {'server':20s} {'transport':9s} {'sessions':>8s} {'act/s':>8s} {'x adj. 1':>8s} {'x 1 fp32':>8s} {'p50 ms':>8s} "
+          f"{'p99 ms':>8s}  p99 vs period   target")
     for prec, run in runs.items():
         label = f"{prec} ({run['precision']}{', bf16 from ' + str(run['bf16_from_batch']) if run['bf16_from_batch'] else ''})"
         for tr in ("http", "zenoh"):
             for S in loads:
                 r = run[f"{tr}-{S}"]
                 ratio = r["actions_per_s"] / base[tr] if base else float("nan")
+                adj = r["actions_per_s"] / r["adjacent_one_actions_per_s"]
                 tgt = {32: 3.5, 128: 6.0}.get(S)
-                verdict = f">= {tgt}x {'OK' if ratio >= tgt else 'MISSED'}" if tgt else ""
+                verdict = f">= {tgt}x {'OK' if adj >= tgt else 'MISSED'}" if tgt else ""
                 within = "" if not period else ("within" if r["p99_ms"] <= period else f"{r['p99_ms'] / period:.1f}x over")
-                print(f"  {label:20s} {tr:9s} {S:8d} {r['actions_per_s']:8.1f} {ratio:8.2f} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f}  {within:14s} {verdict}")
+                print(f"  {label:20s} {tr:9s} {S:8d} {r['actions_per_s']:8.1f} {adj:8.2f} {ratio:8.2f} {r['p50_ms']:8.1f} "
+                      f"{r['p99_ms']:8.1f}  {within:14s} {verdict}")
     for tr, r in out.get("loadgen", {}).items():
         print(f"  load generators alone ({r['procs']} processes, {r['sessions']} sessions, {tr}) against a near-no-op server "
               f"(tiny model, f=8, 16-32-64): {r['actions_per_s']:.0f} act/s")
@@ -483,24 +491,15 @@ def print_scale(out: dict, ceiling: dict) -> None:
 
 # -- 2. batching load generators -------------------------------------------------------------
 async def _http_session(host: str, port: int, sid: str, obs: np.ndarray, model: str, n: int, ready: asyncio.Event, counts: list):
+    from scale_load import act_request, http_roundtrip
+
     reader, writer = await asyncio.open_connection(host, port)
 
     def request(create: bool) -> bytes:
-        body = wire.encode({"obs": obs, "model": model, "create": create})
-        head = (
-            f"POST /session/{sid}/act HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/msgpack\r\n"
-            f"Accept: application/msgpack\r\nContent-Length: {len(body)}\r\n\r\n"
-        ).encode()
-        return head + body
+        return act_request(host, sid, obs, model, create)
 
     async def roundtrip(req: bytes) -> None:
-        writer.write(req)
-        head = await reader.readuntil(b"\r\n\r\n")
-        if not head.startswith(b"HTTP/1.1 200"):
-            raise RuntimeError(f"act failed: {head[:200]!r}")
-        i = head.lower().index(b"content-length:")
-        length = int(head[i + 15 : head.index(b"\r\n", i)])
-        await reader.readexactly(length)
+        await http_roundtrip(reader, writer, req)
 
     await roundtrip(request(True))  # creates the session and ladders (f NFEs)
     counts.append(0)

@@ -26,21 +26,31 @@ from rnrdp_client import wire
 from rnrdp_client.protocol import key_session
 
 
+def act_request(host: str, sid: str, obs, model: str, create: bool) -> bytes:
+    """A raw HTTP/1.1 keep-alive act request with a msgpack body."""
+    body = wire.encode({"obs": obs, "model": model, "create": create})
+    return (f"POST /session/{sid}/act HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/msgpack\r\n"
+            f"Accept: application/msgpack\r\nContent-Length: {len(body)}\r\n\r\n").encode() + body
+
+
+async def http_roundtrip(reader, writer, req: bytes) -> None:
+    """Send ``req`` and read its reply (which must be a 200) off the connection."""
+    writer.write(req)
+    head = await reader.readuntil(b"\r\n\r\n")
+    if not head.startswith(b"HTTP/1.1 200"):
+        raise RuntimeError(f"act failed: {head[:200]!r}")
+    i = head.lower().index(b"content-length:")
+    await reader.readexactly(int(head[i + 15 : head.index(b"\r\n", i)]))
+
+
 async def _http_session(host: str, port: int, sid: str, obs, model: str, n: int, rate_hz: float, ready, go: asyncio.Event, lat: list):
     reader, writer = await asyncio.open_connection(host, port)
 
     def request(create: bool) -> bytes:
-        body = wire.encode({"obs": obs, "model": model, "create": create})
-        return (f"POST /session/{sid}/act HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/msgpack\r\n"
-                f"Accept: application/msgpack\r\nContent-Length: {len(body)}\r\n\r\n").encode() + body
+        return act_request(host, sid, obs, model, create)
 
     async def roundtrip(req: bytes) -> None:
-        writer.write(req)
-        head = await reader.readuntil(b"\r\n\r\n")
-        if not head.startswith(b"HTTP/1.1 200"):
-            raise RuntimeError(f"act failed: {head[:200]!r}")
-        i = head.lower().index(b"content-length:")
-        await reader.readexactly(int(head[i + 15 : head.index(b"\r\n", i)]))
+        await http_roundtrip(reader, writer, req)
 
     await roundtrip(request(True))  # creates the session (and ladders, unless the server runs --init noise)
     ready()
