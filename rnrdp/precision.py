@@ -161,7 +161,7 @@ def _median_ms(net: Callable, x: tuple, reps: int) -> float:
     return statistics.median(ts)
 
 
-def sweep(policy, fp32: Callable, bf16: Callable, max_batch: int, budget_s: float = 15.0) -> list[dict]:
+def sweep(policy, fp32: Callable, bf16: Callable, max_batch: int, budget_s: float = 6.0) -> list[dict]:
     """Median forward times of both precisions at B = 1, 2, 4, ... ``max_batch`` (the last
     size always included), interleaved; fewer repetitions at big batches so the sweep
     stays within about ``budget_s``."""

@@ -53,7 +53,9 @@ def start_server(ckpts: dict[str, Path], *, zenoh: bool = False, extra: list[str
     args = []
     for name, path in ckpts.items():
         args += ["--ckpt", f"{name}={path}"]
-    args += ["--http", "127.0.0.1:0"]
+    # fp32: these tests compare served episodes with in-process fp32 ones to float rounding;
+    # the default --precision auto may run a Relocate-sized batch of 2 or more in bf16
+    args += ["--http", "127.0.0.1:0", "--precision", "fp32"]
     zep = None
     if zenoh:
         zep = f"tcp/127.0.0.1:{free_port()}"
