@@ -124,7 +124,7 @@ def one_batch(batch: int, reps: int) -> dict:
     return out
 
 
-def _sweep_policy(device: str, variant: str, prec: str):
+def _sweep_policy(device: str, variant: str, prec: str, max_batch: int):
     from rnrdp.cuda_graphs import attach
     from rnrdp.precision import apply_precision
 
@@ -137,7 +137,7 @@ def _sweep_policy(device: str, variant: str, prec: str):
             raise SystemExit("compiling the network failed")
     if prec == "bf16":
         apply_precision(pol, "bf16", 1, check=False)
-    if variant == "cudagraphs" and not attach(pol, 1 << 20):
+    if variant == "cudagraphs" and not attach(pol, max_batch):  # captures every bucket up to max_batch
         raise SystemExit("CUDA graphs need a CUDA device")
     return pol
 
@@ -145,7 +145,7 @@ def _sweep_policy(device: str, variant: str, prec: str):
 def sweep(device: str, batches: list[int], precisions: list[str], variants: list[str], budget_s: float) -> list[dict]:
     """Median relay-step times; per batch size every (variant, precision) in turn, repeated."""
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    pols = {(v, p): _sweep_policy(device, v, p) for v in variants for p in precisions}
+    pols = {(v, p): _sweep_policy(device, v, p, max(batches)) for v in variants for p in precisions}
     rows = []
     for b in batches:
         obs = torch.zeros(b, C_O, device=device)

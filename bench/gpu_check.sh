@@ -6,7 +6,7 @@
 #   4. how many 20 Hz sessions one GPU holds with p99 under 50 ms (bench/gpu_capacity.py).
 # Needs a CUDA build of torch and the server's packages (pip install -e '.[server]').
 #     bash bench/gpu_check.sh [OUTDIR]       # figures as JSON in OUTDIR (default: $OUT or ./gpu-check)
-# Each step has its own time limit, so one that hangs does not eat the others' time.
+# Each step has its own time limit (520 s in all), so one that hangs does not eat the others' time.
 set -u
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -30,12 +30,12 @@ step() {  # step NAME SECONDS CMD...
     echo "## $name: exit ${PIPESTATUS[0]} after $((SECONDS - t0)) s"
 }
 
-step cuda-tests 90 $PY -m pytest -q -p no:cacheprovider tests/rnrdp/test_noise.py tests/rnrdp/test_cuda_graphs.py
-step relay-sweep 120 $PY bench/bench_relay_step.py --sweep --device cuda --threads 1 --batches 1,32,256,1024 \
+step cuda-tests 60 $PY -m pytest -q -p no:cacheprovider tests/rnrdp/test_noise.py tests/rnrdp/test_cuda_graphs.py
+step relay-sweep 100 $PY bench/bench_relay_step.py --sweep --device cuda --threads 1 --batches 1,32,256,1024 \
     --budget-s 3 --json "$OUTDIR/relay_sweep.json"
-step server-scale 180 $PY bench/bench_server.py --skip latency,batching,memory --scale-loads 1,32,256,1024 \
-    --scale-acts 4096 --loadgen-procs 8 --json "$OUTDIR/server_scale.json"
-step capacity-20hz 180 $PY bench/gpu_capacity.py --device cuda --loads 64,256,512,1024,1536,2048 --procs 12 \
+step server-scale 200 $PY bench/bench_server.py --skip latency,batching,memory --scale-loads 1,32,256,1024 \
+    --scale-acts 2048 --loadgen-procs 8 --json "$OUTDIR/server_scale.json"
+step capacity-20hz 160 $PY bench/gpu_capacity.py --device cuda --loads 64,256,512,1024,1536,2048 --procs 12 \
     --json "$OUTDIR/capacity.json"
 echo
 echo "# done $(date -u +%FT%TZ)"
