@@ -35,7 +35,8 @@ def reference(ckpt):
 
 
 def serve_args(ckpt: str, http_port: int = 0, zenoh_port: int | None = None, extra=()):
-    args = ["--ckpt", ckpt, "--http", f"127.0.0.1:{http_port}", "--torch-threads", "1", *extra]
+    # fp32: replies are compared with in-process fp32 policies
+    args = ["--ckpt", ckpt, "--http", f"127.0.0.1:{http_port}", "--torch-threads", "1", "--precision", "fp32", *extra]
     if zenoh_port is not None:
         args += ["--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
     return args

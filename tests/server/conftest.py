@@ -42,6 +42,7 @@ def server(ckpts):
             "--http", "127.0.0.1:0",
             "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
             "--max-sessions", "500",
+            "--precision", "fp32",  # compared with in-process fp32 policies (bf16 / auto: test_precision.py)
             *SERVER_THREADS,
         ]
     ).start()
