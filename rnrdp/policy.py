@@ -209,9 +209,32 @@ class Policy(ABC, Generic[S]):
         state.steps = state.steps + 1
         return self.action_normalizer.unnormalize(a)
 
+    hashed_noise: bool | None = None  # None: the hashed device streams on CUDA, the CPU generator elsewhere
+
+    @property
+    def noise_on_device(self) -> bool:
+        """Whether noise comes from the hashed streams drawn where the policy runs
+        (:func:`rnrdp.noise.draw_hashed`; the default on CUDA) rather than the CPU generator
+        streams (:func:`rnrdp.noise.draw`; the default on CPU, every shipped action stream).
+        A CPU policy with ``hashed_noise = True`` is the CPU reference of a CUDA one."""
+        return self.device.type == "cuda" if self.hashed_noise is None else bool(self.hashed_noise)
+
+    def _draw(self, seeds: Tensor, counters: Tensor, shape: tuple[int, ...]) -> Tensor:
+        """``(B, *shape)`` normals on the policy's device from the sessions' streams (counters
+        not advanced)."""
+        if self.noise_on_device:
+            return noise.draw_hashed(seeds.to(self.device), counters.to(self.device), shape)
+        return noise.draw(seeds, counters, shape).to(self.device)
+
     def _noise(self, state: S, shape: tuple[int, ...], rows: Tensor | None = None) -> Tensor:
         """Draw ``(B, *shape)`` from each session's own stream and advance its counter; with
         ``rows`` (bool ``(B,)``) only those sessions draw, the others get zeros."""
+        if self.noise_on_device:  # stateless hashes: drawing every row and masking is the same
+            out = self._draw(state.seed, state.counter, shape)
+            if rows is not None:
+                out = out * rows.to(self.device).view(-1, *([1] * len(shape)))
+            state.counter = state.counter + (1 if rows is None else rows.cpu().long())
+            return out
         if rows is None:
             out = noise.draw(state.seed, state.counter, shape)
             state.counter = state.counter + 1
