@@ -65,7 +65,7 @@ class BucketedRelayStep:
         c, dev = self.policy.cfg, self.policy.device
         return dict(
             buffer=torch.zeros(n, c.buffer_size, c.action_dim, device=dev),
-            obs_cond=torch.zeros(n, c.obs_horizon * c.obs_dim, device=dev),
+            obs_cond=torch.zeros(n, c.obs_horizon * c.frame_dim, device=dev),
             seed=torch.zeros(n, dtype=torch.long, device=dev),
             counter=torch.zeros(n, dtype=torch.long, device=dev),
         )

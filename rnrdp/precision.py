@@ -114,7 +114,19 @@ def example_inputs(policy, batch: int, seed: int = 0) -> tuple[Tensor, Tensor, T
     g = torch.Generator().manual_seed(seed)
     return (torch.randn(batch, L, c.action_dim, generator=g).to(dev),
             torch.randint(0, c.num_train_steps, (batch, L), generator=g).to(dev),
-            torch.randn(batch, c.obs_horizon * c.obs_dim, generator=g).clamp(-1, 1).to(dev))
+            torch.randn(batch, c.obs_horizon * c.frame_dim, generator=g).clamp(-1, 1).to(dev))
+
+
+def _fixed_obs(policy, sessions: int, g: torch.Generator):
+    """One observation per session from ``g``: a state inside the normaliser's range and, for
+    a visual policy, random frames of every camera."""
+    state = policy.obs_normalizer.unnormalize(torch.rand(sessions, policy.cfg.obs_dim, generator=g) * 2 - 1).to(policy.device)
+    if not policy.cfg.is_visual:
+        return state
+    obs = policy.zero_obs(sessions)
+    for k, v in obs.items():
+        obs[k] = state if k == "state" else torch.randint(0, 256, v.shape, generator=g, dtype=torch.int32).to(v.dtype)
+    return obs
 
 
 def _episode(policy, net: Callable, sessions: int, acts: int) -> Tensor:
@@ -122,13 +134,13 @@ def _episode(policy, net: Callable, sessions: int, acts: int) -> Tensor:
     with ``net`` as the policy's network."""
     c = policy.cfg
     g = torch.Generator().manual_seed(1234)
-    obs = [policy.obs_normalizer.unnormalize(torch.rand(sessions, c.obs_dim, generator=g) * 2 - 1) for _ in range(acts)]
+    obs = [_fixed_obs(policy, sessions, g) for _ in range(acts)]
     saved = policy.net
     policy.net = net
     try:
         st = policy.new_state(list(range(sessions)))
         with torch.inference_mode():
-            return torch.stack([policy.act(st, o.to(policy.device))[0].float().cpu() for o in obs])
+            return torch.stack([policy.act(st, o)[0].float().cpu() for o in obs])
     finally:
         policy.net = saved
 

@@ -216,3 +216,17 @@ def test_the_encoder_is_a_submodule_of_a_visual_model_only():
     assert not hasattr(build_model(cfg()), "obs_encoder")
     m = build_model(cfg(**ONE))
     assert isinstance(m.obs_encoder, ImageEncoder)
+
+
+@pytest.mark.parametrize("kind", ["rnrdp", "dp"])
+def test_bf16_serving_check_runs_on_a_visual_policy(tmp_path, kind):
+    """rnrdp.precision's check feeds frames too, and the network's conditioning is frame_dim wide."""
+    from rnrdp.precision import apply_precision, example_inputs
+
+    p = make_checkpoint(tmp_path / "v.pt", kind, obs_dim=5, action_dim=3, **TWO)
+    pol = load_policy(p, **({"sampler": "ddim", "num_inference_steps": 2} if kind == "dp" else {}))
+    assert example_inputs(pol, 2)[2].shape == (2, pol.cfg.obs_horizon * pol.cfg.frame_dim)
+    info = apply_precision(pol, "bf16", max_batch=4)
+    assert info.check is not None and info.check["acts"] >= 1
+    a, _ = pol.act(pol.new_state(0), {"state": torch.zeros(1, 5), **batch_frames(pol.cfg, 1)})
+    assert torch.isfinite(a).all()
