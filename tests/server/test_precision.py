@@ -60,9 +60,22 @@ def test_models_report_bf16_and_its_check(bf16_server, raw_for):
     assert "--precision bf16: bf16, bf16 from batch 1" in bf16_server.log_tail()
 
 
-def test_default_server_reports_auto_and_what_it_chose(server, raw):
-    status, body, _ = raw.json("GET", "/models")
-    assert status == 200
+@pytest.fixture(scope="module")
+def default_server(ckpts):
+    """``rnrdp-serve`` with no --precision flag: auto."""
+    srv = ServerProcess(["--ckpt", ckpts["rnrdp"], "--ckpt", f"dp={ckpts['dp']}:ddim8", "--http", "127.0.0.1:0",
+                         *SERVER_THREADS]).start()
+    yield srv
+    assert srv.stop() == 0, srv.log_tail()
+
+
+def test_default_server_reports_auto_and_what_it_chose(default_server):
+    import json
+    import urllib.request
+
+    with urllib.request.urlopen(default_server.http + "/models", timeout=30) as r:
+        body = json.loads(r.read())
+    assert body["models"]
     for m in body["models"]:
         d = m["precision_detail"]
         assert d["requested"] == "auto" and [r["batch"] for r in d["bf16_check"]["sweep"]][0] == 1
@@ -70,6 +83,14 @@ def test_default_server_reports_auto_and_what_it_chose(server, raw):
             assert m["precision"] == "fp32" and "not faster" in d["note"]
         else:
             assert m["precision"] in ("bf16", "mixed")
+
+
+def test_fp32_server_reports_fp32(server, raw):
+    status, body, _ = raw.json("GET", "/models")
+    assert status == 200
+    for m in body["models"]:
+        assert m["precision"] == "fp32" and m["bf16_from_batch"] is None
+        assert m["precision_detail"]["requested"] == "fp32"
 
 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
