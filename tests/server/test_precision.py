@@ -3,7 +3,6 @@ in-process bf16 policy's actions, batched or alone, over HTTP and Zenoh."""
 
 from __future__ import annotations
 
-import threading
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from rnrdp.precision import TOLERANCE, apply_precision
 from rnrdp_client import PolicyClient
 from rnrdp_server.testing import ServerProcess, free_port
 
-from .conftest import SERVER_THREADS
+from .conftest import SERVER_THREADS, run_concurrent_sessions
 
 
 
@@ -99,29 +98,18 @@ def test_bf16_sessions_batched_equal_each_alone_within_the_tolerance(bf16_server
     span = _span(pol)
     url = bf16_server.http if transport == "http" else bf16_server.zenoh
     n, acts = 6, 10
-    got: dict[int, np.ndarray] = {}
     batches: list[int] = []
-    errors: list[BaseException] = []
-    barrier = threading.Barrier(n)
 
-    def run(i):
-        try:
-            with PolicyClient(url, model="tiny-rnrdp", seed=40 + i) as pc:
-                barrier.wait(30)
-                out = []
-                for o in obs_seq(acts, seed=i):
-                    out.append(pc.act(o))
-                    batches.append(pc.last_timing["batch"])
-                got[i] = np.stack(out)
-        except BaseException as e:  # noqa: BLE001
-            errors.append(e)
+    def session(i, start):
+        with PolicyClient(url, model="tiny-rnrdp", seed=40 + i) as pc:
+            start()
+            out = []
+            for o in obs_seq(acts, seed=i):
+                out.append(pc.act(o))
+                batches.append(pc.last_timing["batch"])
+            return np.stack(out)
 
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120)
-    assert not errors, errors
+    got = run_concurrent_sessions(n, session)
     for i in range(n):
         want = _reference(pol, 40 + i, obs_seq(acts, seed=i))
         assert (np.abs(got[i] - want) / span).max() <= TOLERANCE, i
