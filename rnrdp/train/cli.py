@@ -24,6 +24,7 @@ Runs unchanged under ``torchrun --nproc-per-node N`` (DistributedDataParallel).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -212,6 +213,13 @@ def apply_size(args: argparse.Namespace, size: TrainSize) -> list[str]:
     return given
 
 
+def effective_size(args: argparse.Namespace, size: TrainSize) -> TrainSize:
+    """The recipe with the flags given on the command line in place of its own values (what
+    the run actually uses, for the size line)."""
+    return dataclasses.replace(size, **{field: getattr(args, attr) for attr, _, field in SIZE_FLAGS
+                                        if getattr(args, attr) is not None})
+
+
 def size_line(size: TrainSize, why: str, kind: str, preset_f: int, given: list[str]) -> str:
     """``rnrdp-train: size cpu (no CUDA): UNet 32-64-128 + full-res skip, f = 56, ...; override
     any of them with its flag`` (and which flags were given, when some were)."""
@@ -269,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         size, size_why = resolve_size(args.size, args.device, torch.cuda.is_available())
         given = apply_size(args, size)
         if rank0:
-            print(size_line(size, size_why, args.policy, task.buffer_size, given), flush=True)
+            print(size_line(effective_size(args, size), size_why, args.policy, task.buffer_size, given), flush=True)
         data, why = find_dataset(args.data, env_id=task.env_id)
         if why and rank0:
             print(f"rnrdp-train: data: {data} ({why})", flush=True)

@@ -202,7 +202,7 @@ def test_size_cpu_is_the_shipped_recipe_printed_first(tmp_path, data, capsys, mo
     assert cli.main(size_argv(data, out)) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first == (
-        "rnrdp-train: size cpu (no CUDA): UNet 32-64-128 + full-res skip, f = 56, batch 64, 4000 iterations, "
+        "rnrdp-train: size cpu (no CUDA): UNet 32-64-128 + full-res skip, f = 56, batch 4, 1 iterations, "
         "lr 5e-4, sample prediction; override any of them with its flag (given here: --batch-size, --iters)"
     )
     ck = load_checkpoint(out)
@@ -218,8 +218,8 @@ def test_size_paper_and_explicit_flags_win(tmp_path, data, capsys):
     assert cli.main(argv) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith(
-        "rnrdp-train: size paper (requested): UNet 64-128-256, T_p / T_a from the task preset, batch 256, "
-        "10000 iterations, lr 1e-4, epsilon prediction; override any of them with its flag"
+        "rnrdp-train: size paper (requested): UNet 64-128-256 + full-res skip, T_p / T_a from the task preset, "
+        "batch 4, 1 iterations, lr 3e-4, epsilon prediction; override any of them with its flag"
     ), first
     assert first.endswith("(given here: --[no-]full-res-skip, --batch-size, --iters, --lr)"), first
     ck = load_checkpoint(out)
@@ -229,7 +229,8 @@ def test_size_paper_and_explicit_flags_win(tmp_path, data, capsys):
     # cpu with its skip turned off and f given
     out2 = tmp_path / "cpu2.pt"
     assert cli.main(size_argv(data, out2, "--size", "cpu", "--no-full-res-skip", "-f", "6")) == 0
-    assert "size cpu (requested)" in capsys.readouterr().out
+    line = next(x for x in capsys.readouterr().out.splitlines() if "size cpu (requested)" in x)
+    assert "UNet 32-64-128, f = 6," in line  # the values this run uses, not the recipe's
     c2 = load_checkpoint(out2).config
     assert (c2.full_res_skip, c2.buffer_size, c2.down_dims) == (False, 6, (32, 64, 128))
 
