@@ -266,7 +266,9 @@ def test_wait_modes_cpu_cost(slow_server, transport, obs_seq):
     assert cpu["block"] < 0.05, cpu
     if usable_cores() > 1:
         assert cpu["auto"] < AUTO_SPIN_S + 0.06, cpu
-        assert cpu["spin"] > 0.2, cpu
+        # a 400 ms spin burns ~0.4 s on an idle core; a loaded machine gives it a share of one
+        # (0.16 s seen beside two trainings), still far above a sleeping call's ~0.002 s
+        assert cpu["spin"] > max(0.1, 20 * cpu["block"]), cpu
     else:  # one core: "auto" never polls
         assert cpu["auto"] < 0.05, cpu
 
