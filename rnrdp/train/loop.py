@@ -287,8 +287,10 @@ def load_resume(rpath: Path, cfg: PolicyConfig, tcfg: TrainConfig) -> dict[str, 
         saved_t.setdefault("loss_weight", "uniform")  # states from before the option trained uniform
     else:  # files from before the full settings were saved
         saved_t = {"norm_min_range": st.get("norm_min_range"), "holdout_episodes": int(st.get("holdout_episodes", 0))}
-    now_t = json.loads(json.dumps(asdict(tcfg)))
-    msg = resume_mismatch({**saved_cfg, **saved_t}, {**cfg.to_dict(), **now_t}, rpath)
+    # Both sides as JSON would store them: the config's tuples (image keys, shapes, crop)
+    # come back from the saved JSON as lists and must still compare equal.
+    now = json.loads(json.dumps({**cfg.to_dict(), **asdict(tcfg)}))
+    msg = resume_mismatch({**saved_cfg, **saved_t}, now, rpath)
     if msg:
         raise TrainError(msg)
     if tcfg.iters < it:

@@ -5,6 +5,7 @@ window (start padding included), end-to-end training from an HDF5 frame file, an
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import h5py
 import numpy as np
@@ -130,6 +131,21 @@ def test_train_a_visual_policy_from_an_hdf5_frame_file(tmp_path, kind):
           "wrist_depth": torch.zeros(1, H, W, 1, dtype=torch.int32)}
     a, _ = pol.act(pol.new_state(0), fr)
     assert a.shape == (1, 2) and torch.isfinite(a).all()
+
+
+def test_a_visual_run_resumes_to_more_iterations(tmp_path):
+    # the saved config comes back from JSON with lists where the live one has tuples
+    # (image keys, shapes, crop); a resume with the same settings must still be accepted
+    out = tmp_path / "r.pt"
+    tc = dict(batch_size=8, warmup_steps=1, precision="fp32", diag_windows=0)
+    train(vcfg(), TrainConfig(iters=2, **tc), episodes(), out, device="cpu", progress=False, log=None)
+    lines: list[str] = []
+    train(vcfg(), TrainConfig(iters=4, **tc), episodes(), out, device="cpu", progress=False, log=lines.append,
+          resume=True)
+    assert load_checkpoint(out).provenance["iterations"] == 4
+    with pytest.raises(TrainError, match=r"image_crop 14,14 \(saved\) vs 12,12 \(now\)"):
+        train(dataclasses.replace(vcfg(), image_crop=(12, 12)), TrainConfig(iters=6, **tc), episodes(), out, device="cpu", progress=False,
+              log=None, resume=True)
 
 
 def test_the_loss_trains_the_encoder():
