@@ -18,6 +18,10 @@ sequence noised at the linear levels ``0..f-1`` -- one relay step gives the exec
 * ``ratio = buffer_change / obs_change``.  Below :data:`IGNORES_BUFFER_RATIO` the network
   ignores its buffer.
 
+For a visual policy "the observations" are everything it sees: the state window and the
+camera frames are swapped together (whether it looks at the camera at all is
+:mod:`rnrdp.train.camera_use`'s question).
+
 Note that with epsilon prediction slot 0's action is ``(x - sqrt(1 - abar_0) eps) / sqrt(abar_0)``
 with ``abar_0`` close to 1, so the buffer passes through unless the network learns to cancel
 it; the measure is the same in both prediction types: how much the *executed action* moves.
@@ -26,6 +30,8 @@ Diffusion Policy has no relay buffer (its chunk starts from fresh noise), so the
 is RNR-DP's only: :func:`run_diagnostic` returns a ``skipped`` note for ``kind="dp"``.
 
     python -m rnrdp.train.diagnostics --ckpt relocate.pt --data demos [--last-episodes K] [-n 256]
+
+(for a visual checkpoint, of either kind, it also prints :mod:`rnrdp.train.camera_use`'s line)
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ import argparse
 import math
 import sys
 from dataclasses import asdict, dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from torch import Tensor
@@ -43,6 +49,7 @@ from rnrdp.config import PolicyConfig
 from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.schedule import add_noise, ddpm_step, make_schedule
 from rnrdp.train.windows import EpisodeLike, build_windows
+from rnrdp.vision import frame_conditioning
 
 IGNORES_BUFFER_RATIO = 0.05  # below this, the network is a per-step regressor
 
@@ -113,6 +120,7 @@ def buffer_sensitivity(
     n: int = 256,
     seed: int = 0,
     windows: str = "windows",
+    images: Mapping[str, Tensor] | None = None,
 ) -> BufferUse:
     """Measure how much the executed action depends on the buffer versus the observations.
 
@@ -124,6 +132,8 @@ def buffer_sensitivity(
         actions: their normalised clean action windows ``(N, f, C_a)``.
         n: windows to measure (a seeded random subset when ``N > n``; all otherwise, N >= 2).
         windows: description of where the windows came from, for :meth:`BufferUse.line`.
+        images: a visual policy's raw frames of the same windows ``{key: (N, T_o, H, W, C)}``,
+            encoded by the model's ``obs_encoder`` (centre crop) into the conditioning.
     """
     if hasattr(policy_or_model, "net") and hasattr(policy_or_model, "cfg"):
         cfg = cfg or policy_or_model.cfg
@@ -147,20 +157,30 @@ def buffer_sensitivity(
     except StopIteration:
         dev = torch.device("cpu")
     g = torch.Generator().manual_seed(seed)
+    if cfg.is_visual and images is None:
+        raise ValueError(f"a visual policy needs its windows' camera frames {list(cfg.image_keys)}")
     if obs.shape[0] > n:
         pick = torch.randperm(obs.shape[0], generator=g)[:n]
         obs, actions = obs[pick], actions[pick]
+        images = {k: v[pick] for k, v in images.items()} if images is not None else None
     m = obs.shape[0]
     obs, actions = obs.to(dev, torch.float32), actions.to(dev, torch.float32)
+    images = {k: v.to(dev) for k, v in images.items()} if cfg.is_visual else None
     schedule = make_schedule(cfg.buffer_size).to(dev)
     levels = torch.arange(cfg.buffer_size, device=dev)[None].expand(m, -1)
     noise = torch.randn(actions.shape, generator=g).to(dev)
     buffer = add_noise(schedule, actions, noise, levels)  # the relay buffer's steady-state layout
     perm = _derangement(m, g).to(dev)
+
+    def cond(state: Tensor, frames: Mapping[str, Tensor] | None) -> Tensor:
+        return frame_conditioning(model.obs_encoder, state, frames) if frames is not None else state
+
     try:
-        base = executed_action(model, cfg, schedule, buffer, obs)
-        d_buf = (executed_action(model, cfg, schedule, buffer[perm], obs) - base).abs().mean().item()
-        d_obs = (executed_action(model, cfg, schedule, buffer, obs[perm]) - base).abs().mean().item()
+        c = cond(obs, images)
+        base = executed_action(model, cfg, schedule, buffer, c)
+        d_buf = (executed_action(model, cfg, schedule, buffer[perm], c) - base).abs().mean().item()
+        swapped = {k: v[perm] for k, v in images.items()} if images is not None else None
+        d_obs = (executed_action(model, cfg, schedule, buffer, cond(obs[perm], swapped)) - base).abs().mean().item()
     finally:
         if was_training:
             model.train()
@@ -178,6 +198,24 @@ def diagnostic_windows(
         return torch.zeros(0, cfg.obs_horizon, cfg.obs_dim), torch.zeros(0, cfg.horizon, cfg.action_dim)
     o, a = win.gather(torch.arange(len(win)))
     return obs_n.normalize(o), act_n.normalize(a)
+
+
+def visual_windows(
+    episodes: Sequence[EpisodeLike], cfg: PolicyConfig, obs_n: MinMaxNormalizer | None,
+    act_n: MinMaxNormalizer | None, n: int, seed: int,
+) -> tuple[Tensor, Tensor, dict[str, Tensor] | None]:
+    """Up to ``n`` seeded windows of a visual policy's episodes: ``obs (N, T_o, C_o)``,
+    ``actions (N, f, C_a)`` (normalised by ``obs_n`` / ``act_n``; raw where None) and their
+    raw frames ``{key: (N, T_o, H, W, C)}``, read for these windows only."""
+    try:
+        win = build_windows(episodes, cfg)
+    except ValueError:
+        return torch.zeros(0, cfg.obs_horizon, cfg.obs_dim), torch.zeros(0, cfg.horizon, cfg.action_dim), None
+    pick = torch.randperm(len(win), generator=torch.Generator().manual_seed(seed))[:n].sort().values
+    o, a = win.gather(pick)
+    o = obs_n.normalize(o) if obs_n is not None else o
+    a = act_n.normalize(a) if act_n is not None else a
+    return o, a, win.gather_images(pick)
 
 
 def last_episodes(n_episodes: int) -> int:
@@ -206,11 +244,14 @@ def run_diagnostic(
     if cfg.kind != "rnrdp":
         note = "Diffusion Policy has no relay buffer"
         return {"skipped": note}, [f"buffer use: skipped ({note})"]
-    o, a = diagnostic_windows(episodes, cfg, obs_n, act_n)
+    if cfg.is_visual:  # read frames for the measured windows only, not every window's
+        o, a, imgs = visual_windows(episodes, cfg, obs_n, act_n, n, seed)
+    else:
+        (o, a), imgs = diagnostic_windows(episodes, cfg, obs_n, act_n), None
     if o.shape[0] < 2:
         note = f"only {o.shape[0]} window(s) to measure"
         return {"skipped": note}, [f"buffer use: skipped ({note})"]
-    use = buffer_sensitivity(model, cfg, o, a, n=n, seed=seed, windows=windows)
+    use = buffer_sensitivity(model, cfg, o, a, n=n, seed=seed, windows=windows, images=imgs)
     lines = [use.line()]
     if use.warning():
         lines.append(use.warning())
@@ -219,7 +260,7 @@ def run_diagnostic(
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m rnrdp.train.diagnostics", description=__doc__.split("\n\n")[0])
-    p.add_argument("--ckpt", required=True, help="an RNR-DP checkpoint")
+    p.add_argument("--ckpt", required=True, help="an RNR-DP checkpoint, or a visual one of either kind")
     p.add_argument("--data", required=True, help="its demonstrations (any rnrdp-train --data format)")
     p.add_argument("--last-episodes", type=int, help="measure on the last K episodes (default: 10%%, >= 1)")
     p.add_argument("-n", type=int, default=256, help="windows to measure")
@@ -231,11 +272,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ck = load_checkpoint(args.ckpt)
         demos = load_demos(args.data)
-        pol = build_policy(ck, compile=False)
+        dp_kw = {"sampler": "ddim", "num_inference_steps": 8} if ck.config.kind == "dp" else {}
+        pol = build_policy(ck, compile=False, **dp_kw)
     except (CheckpointError, DatasetError) as e:
         print(f"diagnostics: error: {e}", file=sys.stderr)
         return 2
-    if ck.config.kind != "rnrdp":
+    if ck.config.kind != "rnrdp" and not ck.config.is_visual:
         print("diagnostics: error: Diffusion Policy has no relay buffer; pass an RNR-DP checkpoint", file=sys.stderr)
         return 2
     eps = demos.episodes
@@ -244,9 +286,14 @@ def main(argv: list[str] | None = None) -> int:
     if demos.sha256 and demos.sha256 == ck.provenance.get("data_sha256"):  # the checkpoint's own demos
         held = int(ck.provenance.get("holdout_episodes") or 0)
         what += ", held out of training" if k <= held else ", trained on"
-    _, lines = run_diagnostic(
-        pol.model, ck.config, eps[-k:], ck.obs_normalizer, ck.action_normalizer, windows=what, n=args.n, seed=args.seed
-    )
+    lines: list[str] = []
+    if ck.config.kind == "rnrdp":
+        lines += run_diagnostic(pol.model, ck.config, eps[-k:], ck.obs_normalizer, ck.action_normalizer, windows=what,
+                                n=args.n, seed=args.seed)[1]
+    if ck.config.is_visual:
+        from rnrdp.train.camera_use import run_camera_use
+
+        lines += run_camera_use(pol, eps[-k:], windows=what, n=args.n, seed=args.seed)[1]
     print("\n".join(lines))
     return 0
 

@@ -28,6 +28,7 @@ from rnrdp.config import PolicyConfig, TrainConfig
 from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.policy import build_model
 from rnrdp.schedule import add_noise, make_schedule
+from rnrdp.train.camera_use import run_camera_use
 from rnrdp.train.diagnostics import last_episodes, run_diagnostic
 from rnrdp.train.ema import EMA
 from rnrdp.train.levels import dp_levels, rnrdp_levels
@@ -221,6 +222,17 @@ def weights_digest(model: nn.Module) -> str:
     return h.hexdigest()
 
 
+def _eval_policy(cfg: PolicyConfig, model: torch.nn.Module, obs_n, act_n, dev):
+    """The served policy around a trained network (DP with DDIM-8, the cheap sampler)."""
+    from rnrdp.dp import DiffusionPolicy
+    from rnrdp.relay import RelayPolicy
+
+    model.eval()
+    if cfg.kind == "rnrdp":
+        return RelayPolicy(cfg, model, obs_n, act_n, device=dev)
+    return DiffusionPolicy(cfg, model, obs_n, act_n, device=dev, sampler="ddim", num_inference_steps=8)
+
+
 def resume_path(out: Path) -> Path:
     return out.with_name(out.name + ".resume")
 
@@ -374,6 +386,7 @@ def train(
     gen = torch.Generator().manual_seed(tcfg.seed * 1_000 + info.rank)
     start, loss_avg, t_spent = 0, None, 0.0
     buffer_use: dict[str, Any] | None = None
+    camera_use: dict[str, Any] | None = None
     losses: list[float] = []
 
     if st is not None:
@@ -406,6 +419,7 @@ def train(
             "num_episodes": len(train_eps),
             "holdout_episodes": k_out,
             **({"buffer_use": buffer_use} if buffer_use is not None else {}),
+            **({"camera_use": camera_use} if camera_use is not None else {}),
             "world_size": info.world,
             "train_seconds": round(t_spent, 1),
             "torch": torch.__version__,
@@ -471,9 +485,7 @@ def train(
             save(it + 1)
     bar.close()
     t_spent += time.perf_counter() - t0
-    if info.is_main and tcfg.diag_windows and cfg.is_visual:
-        say("rnrdp-train: buffer-use diagnostic skipped: it swaps state windows only, not camera frames")
-    elif info.is_main and tcfg.diag_windows:
+    if info.is_main and tcfg.diag_windows:
         # On the EMA weights, i.e. the network the checkpoint ships.
         ema_model = build_model(cfg).to(dev)
         ema_model.load_state_dict(ema.shadow)
@@ -482,6 +494,13 @@ def train(
         )
         for line in lines:
             say(line)
+        if cfg.is_visual:
+            camera_use, lines = run_camera_use(
+                _eval_policy(cfg, ema_model, obs_n, act_n, dev), diag_eps, windows=diag_what, n=tcfg.diag_windows,
+                seed=tcfg.seed,
+            )
+            for line in lines:
+                say(line)
     save(tcfg.iters)
     digest = weights_digest(model)
     if info.world > 1:
@@ -497,4 +516,5 @@ def train(
         "losses": losses,
         "precision": precision,
         "buffer_use": buffer_use,
+        "camera_use": camera_use,
     }

@@ -122,7 +122,14 @@ def test_train_a_visual_policy_from_an_hdf5_frame_file(tmp_path, kind):
     summary = train(cfg, TrainConfig(iters=4, batch_size=8, warmup_steps=1, ckpt_every=2, precision="fp32"), eps, out,
                     device="cpu", progress=False, log=lines.append)
     assert np.isfinite(summary["final_loss"])
-    assert any("diagnostic skipped" in line for line in lines)
+    if kind == "rnrdp":  # the buffer-use diagnostic swaps camera frames with the state
+        assert load_checkpoint(out).provenance["buffer_use"]["obs_change"] > 0
+    else:
+        assert any("Diffusion Policy has no relay buffer" in line for line in lines), lines
+    # both kinds say whether they look at their camera, in the log and the provenance
+    assert any(line.startswith("camera use: first action change ") for line in lines), lines
+    cam = load_checkpoint(out).provenance["camera_use"]
+    assert cam["camera_change"] >= 0 and cam["state_change"] > 0 and cam["n"] >= 2
     ck = load_checkpoint(out)
     assert ck.config == cfg
     assert any(k.startswith("obs_encoder.") for k in ck.weights)
