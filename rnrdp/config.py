@@ -191,6 +191,14 @@ class PolicyConfig:
         return bool(self.image_keys)
 
     @property
+    def obs_mode(self) -> str:
+        """``state``, or what the cameras give: ``rgb``, ``depth`` or ``rgbd`` (any camera with each)."""
+        kinds = {k.rsplit("_", 1)[-1] for k in self.image_keys}
+        if not kinds:
+            return "state"
+        return "rgbd" if kinds == {"rgb", "depth"} else kinds.pop()
+
+    @property
     def frame_dim(self) -> int:
         """Width of one frame's conditioning: ``C_o`` plus ``image_feature_dim`` per camera."""
         return self.obs_dim + len(self.image_keys) * self.image_feature_dim

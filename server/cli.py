@@ -269,7 +269,7 @@ def load_models(
             if spec.sampler is not None:
                 raise SpecError(f"{spec.path}: an RNR-DP checkpoint takes no sampler (got :{spec.sampler.suffix})")
             pol = build_policy(ckpt, device=device, compile=compile, init=init)
-            name = spec.name or default_name(cfg.task, "rnrdp", None)
+            name = spec.name or default_name(cfg.task, "rnrdp", None, obs_mode=cfg.obs_mode)
             out.append(ServedModel(name, pol, checkpoint=spec.path, init=init))
             continue
         chosen = [spec.sampler] if spec.sampler is not None else samplers
@@ -293,7 +293,9 @@ def load_models(
                 else:  # same file, another sampler or T_a: share the network (and its compiled graph)
                     pol = DiffusionPolicy(cfg_ta, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **kw)
                     pol.net, pol.compiled = first.net, first.compiled
-                name = spec.name or default_name(cfg.task, "dp", smp, None if ta == cfg.action_horizon else ta)
+                name = spec.name or default_name(
+                    cfg.task, "dp", smp, None if ta == cfg.action_horizon else ta, obs_mode=cfg.obs_mode
+                )
                 out.append(ServedModel(name, pol, checkpoint=spec.path))
     names = [m.name for m in out]
     dup = sorted({n for n in names if names.count(n) > 1})

@@ -116,10 +116,16 @@ def parse_ckpt_spec(spec: str) -> CkptSpec:
     return CkptSpec(path=spec, name=name, sampler=sampler)
 
 
-def default_name(task: str, kind: str, sampler: Sampler | None, action_horizon: int | None = None) -> str:
-    """``<task>-<kind>[-<sampler>][-ta<T_a>]``; ``action_horizon`` only when it is not the
-    checkpoint's own."""
+def default_name(
+    task: str, kind: str, sampler: Sampler | None, action_horizon: int | None = None, obs_mode: str = "state"
+) -> str:
+    """``<task>[-<obs mode>]-<kind>[-<sampler>][-ta<T_a>]``; the obs mode (``rgb``, ``rgbd``,
+    ``depth``) only for a visual checkpoint, so a camera policy and its task's state policy
+    get different names, as the shipped files do (``door-rgb-rnrdp``); ``action_horizon``
+    only when it is not the checkpoint's own."""
     base = re.sub(r"[^a-z0-9_.\-]+", "-", (task or "custom").lower()).strip("-") or "custom"
+    if obs_mode != "state":
+        base = f"{base}-{obs_mode}"
     name = f"{base}-{kind}" if sampler is None else f"{base}-{kind}-{sampler.suffix}"
     if action_horizon is not None:
         name += f"-ta{action_horizon}"

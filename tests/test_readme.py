@@ -57,8 +57,8 @@ def visual_snippet() -> str:
 @pytest.mark.skipif(not VIS_CKPT.exists(), reason="needs the shipped checkpoints/door-rgb-rnrdp.pt")
 def test_visual_policies_camera_loop_runs_against_a_real_server():
     code = visual_snippet()
-    assert "rnrdp-serve --ckpt\ndoor-rgb-rnrdp=checkpoints/door-rgb-rnrdp.pt" in (ROOT / "README.md").read_text()
-    with ServerProcess(["--ckpt", f"door-rgb-rnrdp={VIS_CKPT}", "--http", "127.0.0.1:0"], env=ENV) as srv:
+    assert "rnrdp-serve --ckpt\ncheckpoints/door-rgb-rnrdp.pt`" in (ROOT / "README.md").read_text()
+    with ServerProcess(["--ckpt", str(VIS_CKPT), "--http", "127.0.0.1:0"], env=ENV) as srv:  # served as door-rgb-rnrdp
         code = code.replace("http://127.0.0.1:8000", srv.http).replace("max_episode_steps=300", "max_episode_steps=20")
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=ENV)
     assert r.returncode == 0, r.stderr[-3000:]

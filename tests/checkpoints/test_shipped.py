@@ -119,9 +119,9 @@ def test_visual_pair_recipe_and_cameras_are_recorded(name):
 
 def test_visual_pair_short_episode_through_the_server(tmp_path):
     envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
-    # named: by default both would be served as door-<kind>, like the state pair
-    args = ["--ckpt", f"door-rgb-rnrdp={ROOT / 'checkpoints' / 'door-rgb-rnrdp.pt'}",
-            "--ckpt", f"door-rgb-dp-ddim8={ROOT / 'checkpoints' / 'door-rgb-dp.pt'}:ddim8", "--http", "127.0.0.1:0"]
+    # unnamed: a visual checkpoint's default name carries its obs mode (door-rgb-<kind>)
+    args = ["--ckpt", str(ROOT / "checkpoints" / "door-rgb-rnrdp.pt"),
+            "--ckpt", f"{ROOT / 'checkpoints' / 'door-rgb-dp.pt'}:ddim8", "--http", "127.0.0.1:0"]
     with ServerProcess(args, env=envvars) as srv:
         for model in ("door-rgb-rnrdp", "door-rgb-dp-ddim8"):
             out = tmp_path / model

@@ -46,6 +46,9 @@ def test_ckpt_spec_syntax():
         parse_samplers("ddpm,ddpm")
     assert default_name("Relocate", "rnrdp", None) == "relocate-rnrdp"
     assert default_name("PushT", "dp", parse_sampler("ddim8")) == "pusht-dp-ddim8"
+    # a camera policy does not take its task's state policy's name
+    assert default_name("Door", "rnrdp", None, obs_mode="rgb") == "door-rgb-rnrdp"
+    assert default_name("Door", "dp", parse_sampler("ddim8"), obs_mode="rgbd") == "door-rgbd-dp-ddim8"
 
 
 def test_load_models_names_and_shared_network(ckpts):
