@@ -110,7 +110,11 @@ def evaluate_checkpoint(
     policy = build_policy(ck, device="cpu", compile=True, **kwargs)
     spec = resolve_env(env_name or ck.config.env_id, max_episode_steps=max_steps or ck.config.max_episode_steps)
     make = _env_factory(policy, spec, obs, camera, size)
-    name = f"{ck.config.task.lower()}-{ck.config.kind}" + (f"-{sampler}" if sampler else "")
+    from rnrdp_server.config import default_name, parse_sampler
+
+    # the name rnrdp-serve would give it (door-rgb-rnrdp, relocate-dp-ddim8)
+    name = default_name(ck.config.task, ck.config.kind, parse_sampler(sampler) if sampler else None,
+                        obs_mode=ck.config.obs_mode)
     batch = batch or episodes
     successes, returns, firsts = 0, [], []
     t0 = time.perf_counter()
