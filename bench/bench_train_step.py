@@ -39,7 +39,7 @@ def parse_args(argv=None):
     ap.add_argument("--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")), default=(64, 128, 256))
     ap.add_argument("--obs-dim", type=int, default=39)
     ap.add_argument("--action-dim", type=int, default=30)
-    ap.add_argument("--prediction-type", choices=["epsilon", "sample"], default="epsilon")
+    ap.add_argument("--prediction-type", choices=["epsilon", "sample", "v_prediction"], default="epsilon")
     ap.add_argument("--reps", type=int, default=5, help="timed steps per precision")
     ap.add_argument("--warmup", type=int, default=2, help="untimed steps per precision first")
     ap.add_argument("--iters", type=int, default=60, help="iterations of the loss comparison (0 = skip it)")

@@ -140,8 +140,10 @@ class PolicyConfig:
                     f"obs_horizon - 1 + action_horizon = {self.obs_horizon - 1 + self.action_horizon} > "
                     f"pred_horizon={self.pred_horizon} (the executed actions must fit in the chunk)"
                 )
-        if self.prediction_type not in ("epsilon", "sample"):
-            problems.append(f"prediction_type={self.prediction_type!r} (expected 'epsilon' or 'sample')")
+        if self.prediction_type not in ("epsilon", "sample", "v_prediction"):
+            problems.append(
+                f"prediction_type={self.prediction_type!r} (expected 'epsilon', 'sample' or 'v_prediction')"
+            )
         if self.pad_mode not in PAD_MODES:
             problems.append(f"pad_mode={self.pad_mode!r} (expected one of {PAD_MODES})")
         if not self.down_dims or any(d < 1 or d % self.n_groups for d in self.down_dims):

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-PREDICTION_TYPES = ("epsilon", "sample")
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 
 
 @dataclass(frozen=True)
@@ -86,9 +86,26 @@ def predict_x0(s: Schedule, model_output: Tensor, sample: Tensor, t: Tensor, pre
         x0 = (sample - (1 - ab) ** 0.5 * model_output) / ab**0.5
     elif prediction_type == "sample":
         x0 = model_output
+    elif prediction_type == "v_prediction":  # v = sqrt(abar) eps - sqrt(1 - abar) x0
+        ab = _expand(s.alphas_cumprod[t], sample)
+        x0 = ab**0.5 * sample - (1 - ab) ** 0.5 * model_output
     else:
         raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
     return x0.clamp(-1.0, 1.0)
+
+
+def prediction_target(s: Schedule, x0: Tensor, noise: Tensor, t: Tensor, prediction_type: str) -> Tensor:
+    """What the network learns to output for ``x0`` noised with ``noise`` at levels ``t``
+    (shapes as in :func:`add_noise`): the noise, the clean sample, or the velocity
+    ``v = sqrt(abar) eps - sqrt(1 - abar) x0``."""
+    if prediction_type == "epsilon":
+        return noise
+    if prediction_type == "sample":
+        return x0
+    if prediction_type == "v_prediction":
+        ab = _expand(s.alphas_cumprod[t], x0)
+        return ab**0.5 * noise - (1 - ab) ** 0.5 * x0
+    raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
 
 
 def ddpm_step(
@@ -153,6 +170,9 @@ def ddim_step(
     elif prediction_type == "sample":
         x0 = model_output
         eps = (sample - ab_t_e**0.5 * x0) / (1 - ab_t_e) ** 0.5
+    elif prediction_type == "v_prediction":
+        x0 = ab_t_e**0.5 * sample - (1 - ab_t_e) ** 0.5 * model_output
+        eps = (1 - ab_t_e) ** 0.5 * sample + ab_t_e**0.5 * model_output
     else:
         raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
     x0 = x0.clamp(-1.0, 1.0)

@@ -106,8 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--step-embed-dim", type=int, help="noise-level embedding width (default: 64, the paper's)")
     g.add_argument(
-        "--prediction-type", choices=["epsilon", "sample"],
-        help="what the network predicts (default: --size's, sample cpu / epsilon paper)",
+        "--prediction-type", choices=["epsilon", "sample", "v_prediction"],
+        help="what the network predicts: the noise, the clean actions, or the velocity\n"
+        "v = sqrt(abar) eps - sqrt(1 - abar) x0 (the noise at low levels, the actions at high ones)\n"
+        "(default: --size's, sample cpu / epsilon paper)",
     )
     g.add_argument(
         "--full-res-skip", action=argparse.BooleanOptionalAction, default=None,

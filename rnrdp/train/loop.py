@@ -27,7 +27,7 @@ from rnrdp.checkpoint import Checkpoint, atomic_torch_save, save_checkpoint
 from rnrdp.config import PolicyConfig, TrainConfig
 from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.policy import build_model
-from rnrdp.schedule import add_noise, make_schedule
+from rnrdp.schedule import add_noise, make_schedule, prediction_target
 from rnrdp.train.camera_use import run_camera_use
 from rnrdp.train.diagnostics import last_episodes, run_diagnostic
 from rnrdp.train.ema import EMA
@@ -180,7 +180,7 @@ def diffusion_loss(
         if cfg.is_visual:
             obs = frame_conditioning(model.obs_encoder, obs, {k: v.to(actions.device) for k, v in images.items()}, gen)
         pred = model(noisy, levels, obs.flatten(1))
-    target = noise if cfg.prediction_type == "epsilon" else actions
+    target = prediction_target(schedule, actions, noise, levels, cfg.prediction_type)
     if tcfg.loss_weight == "uniform":
         return F.mse_loss(pred.float(), target)
     w = min_snr_weights(schedule, levels, cfg.prediction_type, tcfg.snr_gamma)
@@ -191,8 +191,9 @@ def min_snr_weights(schedule, levels: Tensor, prediction_type: str, gamma: float
     """Min-SNR-gamma weights, shaped like ``levels`` ``(B, L)``.
 
     An x0 error at level t counts ``min(SNR_t, gamma)``; expressed on the predicted quantity
-    that is ``min(SNR, gamma)`` for sample prediction and ``min(SNR, gamma) / SNR`` for epsilon
-    (eps error = x0 error * SNR).  Normalised so that the mean weight over levels is 1, which
+    that is ``min(SNR, gamma)`` for sample prediction, ``min(SNR, gamma) / SNR`` for epsilon
+    (squared eps error = squared x0 error * SNR) and ``min(SNR, gamma) / (SNR + 1)`` for v
+    (squared v error = squared x0 error * (SNR + 1)).  Normalised so that the mean weight over levels is 1, which
     keeps the loss on the uniform loss's scale (the learning rate keeps its meaning).
     """
     ab = schedule.alphas_cumprod
@@ -200,6 +201,8 @@ def min_snr_weights(schedule, levels: Tensor, prediction_type: str, gamma: float
     w = snr.clamp(max=gamma)
     if prediction_type == "epsilon":
         w = w / snr
+    elif prediction_type == "v_prediction":
+        w = w / (snr + 1)
     w = w / w.mean()
     return w.to(levels.device)[levels]
 

@@ -3,7 +3,9 @@
 import pytest
 import torch
 
-from rnrdp.schedule import add_noise, ddim_step, ddim_timesteps, ddpm_step, make_schedule
+from rnrdp.schedule import (
+    add_noise, ddim_step, ddim_timesteps, ddpm_step, make_schedule, predict_x0, prediction_target,
+)
 
 diffusers = pytest.importorskip("diffusers")
 
@@ -21,7 +23,7 @@ def ddpm_oracle(f: int, prediction_type: str = "epsilon"):
 
 
 @pytest.mark.parametrize("f", [1, 2, 4, 32, 74, 84])
-@pytest.mark.parametrize("prediction_type", ["epsilon", "sample"])
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
 def test_vectorised_relay_step_equals_diffusers_slot_by_slot(f, prediction_type):
     torch.manual_seed(f)
     B, C = 3, 7
@@ -73,12 +75,13 @@ def test_betas_and_add_noise_match_diffusers():
         torch.testing.assert_close(add_noise(s, x0, n, t[:, None]), o.add_noise(x0, n, t), atol=1e-6, rtol=1e-5)
 
 
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
 @pytest.mark.parametrize("steps", [1, 2, 4, 8])
-def test_ddim_chain_equals_diffusers(steps):
+def test_ddim_chain_equals_diffusers(steps, prediction_type):
     K = 100
     o = diffusers.DDIMScheduler(
         num_train_timesteps=K, beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
-        steps_offset=0, prediction_type="epsilon",
+        steps_offset=0, prediction_type=prediction_type,
     )
     o.set_timesteps(steps)
     ts = ddim_timesteps(K, steps)
@@ -88,7 +91,7 @@ def test_ddim_chain_equals_diffusers(steps):
     x_ref = x = torch.randn(2, 16, 4)
     for t in ts.tolist():
         eps = torch.sin(x * 3.0 + t)  # any deterministic "model"
-        x = ddim_step(s, eps, x, torch.tensor([t, t])[:, None], K // steps)
+        x = ddim_step(s, eps, x, torch.tensor([t, t])[:, None], K // steps, prediction_type)
         x_ref = o.step(torch.sin(x_ref * 3.0 + t), t, x_ref).prev_sample
         torch.testing.assert_close(x, x_ref, atol=1e-5, rtol=1e-5)
 
@@ -104,3 +107,22 @@ def test_ddpm_chain_with_mixed_timesteps_per_element():
     for i in range(3):
         alone = ddpm_step(s, eps[i : i + 1], x[i : i + 1], t[i : i + 1, None], n[i : i + 1])
         torch.testing.assert_close(both[i : i + 1], alone)
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
+def test_the_training_target_is_what_predict_x0_inverts(prediction_type):
+    """A network that outputs its training target exactly recovers the clean actions at every level."""
+    f = 24
+    s = make_schedule(f)
+    x0, n = torch.rand(4, f, 3) * 2 - 1, torch.randn(4, f, 3)
+    t = torch.arange(f).expand(4, f)
+    noisy = add_noise(s, x0, n, t)
+    target = prediction_target(s, x0, n, t, prediction_type)
+    torch.testing.assert_close(predict_x0(s, target, noisy, t, prediction_type), x0, atol=1e-4, rtol=1e-4)
+    if prediction_type == "v_prediction":  # the noise where the signal dominates, minus the actions at the tail
+        ab = s.alphas_cumprod
+        assert ab[0] > 0.9 and ab[-1] < 0.01
+        torch.testing.assert_close(target[:, 0], n[:, 0], atol=0.35, rtol=0)
+        torch.testing.assert_close(target[:, -1], -x0[:, -1], atol=0.1, rtol=0)
+    with pytest.raises(ValueError, match="prediction_type"):
+        prediction_target(s, x0, n, t, "velocity")

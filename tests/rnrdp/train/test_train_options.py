@@ -292,6 +292,11 @@ def test_min_snr_weights_cap_the_clean_slots_and_fade_the_noisy_ones():
     # epsilon: x0-equivalent weighting, so it rises towards the noisy end instead
     we = min_snr_weights(s, levels, "epsilon", 5.0)
     assert we[0, -1] > we[0, 0] and torch.allclose(we.mean(), torch.tensor(1.0), atol=1e-5)
+    # v: the same x0 weighting divided by SNR + 1 (a v error is an x0 error times sqrt(SNR + 1))
+    wv = min_snr_weights(s, levels, "v_prediction", 5.0)
+    ratio = (w / wv)[0] * (snr.clamp(max=5.0) / (snr + 1)) / snr.clamp(max=5.0)
+    assert torch.allclose(ratio / ratio[0], torch.ones(32), atol=1e-4)
+    assert torch.allclose(wv.mean(), torch.tensor(1.0), atol=1e-5)
 
 
 def test_min_snr_loss_is_the_weighted_mse_and_trains(tmp_path):
