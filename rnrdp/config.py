@@ -273,7 +273,8 @@ _IMAGE_FIELDS = ("image_keys", "image_shapes", "image_encoder", "image_crop", "i
 class TrainSize:
     """A whole training recipe under one name (``rnrdp-train --size``); each field is what the
     matching flag takes when it is not given.  ``buffer_size`` None = the task preset's f;
-    it applies to RNR-DP only (DP keeps its preset T_p / T_a)."""
+    it applies to RNR-DP only (DP keeps its preset T_p / T_a), as does ``rnrdp_loss_weight``
+    (DP trains uniform: min-SNR did not help it, 71% vs 73% on Relocate)."""
 
     name: str
     buffer_size: int | None
@@ -283,14 +284,17 @@ class TrainSize:
     batch_size: int
     iters: int
     lr: float
+    rnrdp_loss_weight: str = "uniform"
 
     def describe(self, kind: str, f: int | None = None) -> str:
-        """``UNet 32-64-128 + full-res skip, f = 56, batch 64, 4000 iterations, lr 5e-4,
-        sample prediction`` (``f``: the f actually used, for a preset one)."""
+        """``UNet 32-64-128 + full-res skip, f = 24, min-SNR loss, batch 64, 4000 iterations,
+        lr 5e-4, sample prediction`` (``f``: the f actually used, for a preset one)."""
         unet = "UNet " + "-".join(str(d) for d in self.down_dims) + (" + full-res skip" if self.full_res_skip else "")
         if kind == "rnrdp":
             fv = self.buffer_size if self.buffer_size is not None else f
             horizon = f"f = {fv}" + ("" if self.buffer_size is not None else " (task preset)")
+            if self.rnrdp_loss_weight == "min-snr":
+                horizon += ", min-SNR loss"
         else:
             horizon = "T_p / T_a from the task preset"
         lr = f"{self.lr:.0e}".replace("e-0", "e-")
@@ -298,10 +302,11 @@ class TrainSize:
                 f"{self.prediction_type} prediction")
 
 
-# ``cpu``: the recipe of the shipped Adroit checkpoints (scripts/train-shipped.sh), about
-# 15-20 minutes on one CPU core.  ``paper``: the paper's sizes (GPU-sized; ~1 s/iteration here).
+# ``cpu``: the recipe of the shipped Adroit checkpoints (scripts/train-shipped.sh; RNR-DP
+# f = 24 with min-SNR weighting: 67% on Relocate against f = 56 unweighted's 21%), about
+# 7-20 minutes on one CPU core.  ``paper``: the paper's sizes (GPU-sized; ~1 s/iteration here).
 TRAIN_SIZES: dict[str, TrainSize] = {
-    "cpu": TrainSize("cpu", 56, (32, 64, 128), True, "sample", 64, 4000, 5e-4),
+    "cpu": TrainSize("cpu", 24, (32, 64, 128), True, "sample", 64, 4000, 5e-4, "min-snr"),
     "paper": TrainSize("paper", None, (64, 128, 256), False, "epsilon", 256, 10_000, 1e-4),
 }
 

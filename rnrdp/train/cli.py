@@ -150,9 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="mixture levels drawn per sample (paper Algorithm 2) or one vector per batch (the authors' release)",
     )
     t.add_argument(
-        "--loss-weight", choices=["uniform", "min-snr"], default="uniform",
+        "--loss-weight", choices=["uniform", "min-snr"],
         help="per-slot loss weight by noise level: uniform MSE (the paper's) or min-SNR-gamma, which keeps\n"
-        "the nearly-pure-noise slots from dominating and weights the slots about to run",
+        "the nearly-pure-noise slots from dominating and weights the slots about to run\n"
+        "(default: --size's for RNR-DP, min-snr cpu / uniform paper; uniform for DP)",
     )
     t.add_argument("--snr-gamma", type=float, default=5.0, help="min-snr: the SNR cap gamma")
     t.add_argument("--seed", type=int, default=0, help="seed of the init, the index stream and the noise")
@@ -212,14 +213,20 @@ def apply_size(args: argparse.Namespace, size: TrainSize) -> list[str]:
             given.append(flag)
         elif attr != "buffer_size" or args.policy == "rnrdp":
             setattr(args, attr, getattr(size, field))
+    if args.loss_weight is not None:
+        given.append("--loss-weight")
+    else:
+        args.loss_weight = size.rnrdp_loss_weight if args.policy == "rnrdp" else "uniform"
     return given
 
 
 def effective_size(args: argparse.Namespace, size: TrainSize) -> TrainSize:
     """The recipe with the flags given on the command line in place of its own values (what
     the run actually uses, for the size line)."""
-    return dataclasses.replace(size, **{field: getattr(args, attr) for attr, _, field in SIZE_FLAGS
-                                        if getattr(args, attr) is not None})
+    used = {field: getattr(args, attr) for attr, _, field in SIZE_FLAGS if getattr(args, attr) is not None}
+    if getattr(args, "loss_weight", None) is not None:
+        used["rnrdp_loss_weight"] = args.loss_weight
+    return dataclasses.replace(size, **used)
 
 
 def size_line(size: TrainSize, why: str, kind: str, preset_f: int, given: list[str]) -> str:

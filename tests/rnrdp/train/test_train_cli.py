@@ -202,14 +202,25 @@ def test_size_cpu_is_the_shipped_recipe_printed_first(tmp_path, data, capsys, mo
     assert cli.main(size_argv(data, out)) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first == (
-        "rnrdp-train: size cpu (no CUDA): UNet 32-64-128 + full-res skip, f = 56, batch 4, 1 iterations, "
-        "lr 5e-4, sample prediction; override any of them with its flag (given here: --batch-size, --iters)"
+        "rnrdp-train: size cpu (no CUDA): UNet 32-64-128 + full-res skip, f = 24, min-SNR loss, batch 4, "
+        "1 iterations, lr 5e-4, sample prediction; override any of them with its flag (given here: --batch-size, "
+        "--iters)"
     )
     ck = load_checkpoint(out)
     c, t = ck.config, ck.provenance["train_config"]
-    # scripts/train-shipped.sh: --down-dims 32,64,128 --full-res-skip --prediction-type sample --lr 5e-4, -f 56
-    assert (c.buffer_size, c.down_dims, c.full_res_skip, c.prediction_type) == (56, (32, 64, 128), True, "sample")
-    assert t["lr"] == 5e-4 and (t["iters"], t["batch_size"]) == (1, 4)  # the given flags win
+    # scripts/train-shipped.sh: --down-dims 32,64,128 --full-res-skip --prediction-type sample --lr 5e-4,
+    # and for RNR-DP -f 24 --loss-weight min-snr
+    assert (c.buffer_size, c.down_dims, c.full_res_skip, c.prediction_type) == (24, (32, 64, 128), True, "sample")
+    assert t["lr"] == 5e-4 and t["loss_weight"] == "min-snr"
+    assert (t["iters"], t["batch_size"]) == (1, 4)  # the given flags win
+    # DP keeps the uniform loss; a given --loss-weight wins and is listed
+    assert cli.main(size_argv(data, tmp_path / "dp.pt", "--policy", "dp")) == 0
+    assert load_checkpoint(tmp_path / "dp.pt").provenance["train_config"]["loss_weight"] == "uniform"
+    capsys.readouterr()
+    assert cli.main(size_argv(data, tmp_path / "u.pt", "--loss-weight", "uniform")) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert ", f = 24, batch 4," in first and "--loss-weight" in first, first
+    assert load_checkpoint(tmp_path / "u.pt").provenance["train_config"]["loss_weight"] == "uniform"
 
 
 def test_size_paper_and_explicit_flags_win(tmp_path, data, capsys):
