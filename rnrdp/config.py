@@ -334,6 +334,10 @@ class TrainConfig:
     # min(SNR, snr_gamma)), which stops the nearly-pure-noise slots from dominating the loss.
     loss_weight: str = "uniform"
     snr_gamma: float = 5.0
+    # Visual policies: the share of training samples whose state window is blanked (set to
+    # the normalised range's centre, 0), so the network must also learn to act from its
+    # camera; without it the robot's own state can fit the demos alone (rnrdp.train.camera_use).
+    state_dropout: float = 0.0
     seed: int = 0
     ckpt_every: int = 1000
     log_every: int = 10
@@ -369,6 +373,8 @@ class TrainConfig:
             problems.append(f"loss_weight={self.loss_weight!r} (expected {'|'.join(LOSS_WEIGHTS)})")
         if not (math.isfinite(self.snr_gamma) and self.snr_gamma > 0):
             problems.append(f"snr_gamma={self.snr_gamma} (expected > 0)")
+        if not (math.isfinite(self.state_dropout) and 0.0 <= self.state_dropout < 1.0):
+            problems.append(f"state_dropout={self.state_dropout} (expected 0 <= p < 1)")
         m = self.norm_min_range
         if m is not None and not (isinstance(m, (int, float)) and math.isfinite(m) and m > 0):
             problems.append(f"norm_min_range={m!r} (expected a number > 0, or None for no floor)")

@@ -5,7 +5,9 @@ frames.  In demonstrations the state can predict the next action well on its own
 pose along its reach encodes where the expert was heading), so a network can fit the demos
 while ignoring the camera, and then has nothing to tell it where the door is in a new
 episode.  Measured on the first shipped visual Door pair: swapping only the camera frames
-between windows moved the first action by 0.03, swapping only the state by 0.69.
+between windows moved the first action by 0.04, swapping only the hand's state by 0.72
+(ratio 0.05).  For scale, the state Door pair, which sees the door in its state, moves by
+0.30 when only the door / handle dimensions are swapped and by 0.45 for the hand's (0.65).
 
 On demo windows, a fresh session per window (fixed noise seeds) observes the window's
 ``T_o`` frames and returns its first action through the policy's own path (RNR-DP: laddering
@@ -57,8 +59,8 @@ class CameraUse:
             return None
         return (
             f"WARNING: the network barely looks at its camera (ratio {self.ratio:.3g} < {IGNORES_CAMERA_RATIO}): "
-            "it steers by the state alone and cannot see what the state does not hold (random crops larger "
-            "than what moves in the image, or too few iterations, cause this)"
+            "it steers by the state alone and cannot see what the state does not hold (try --state-dropout, "
+            "more iterations, or a camera in which the task's objects span more pixels)"
         )
 
     def to_dict(self) -> dict[str, Any]:

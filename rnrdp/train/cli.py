@@ -156,6 +156,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: --size's for RNR-DP, min-snr cpu / uniform paper; uniform for DP)",
     )
     t.add_argument("--snr-gamma", type=float, default=5.0, help="min-snr: the SNR cap gamma")
+    t.add_argument(
+        "--state-dropout", type=float, default=0.0, metavar="P",
+        help="visual policies: blank the state window of this share of training samples, so the network\n"
+        "learns to act from its camera too (see the end-of-run camera-use line)",
+    )
     t.add_argument("--seed", type=int, default=0, help="seed of the init, the index stream and the noise")
     t.add_argument(
         "--ckpt-every", type=int, default=1000, metavar="N",
@@ -309,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
             full_res_skip=args.full_res_skip,
             **image_options(args, getattr(demos, "image_keys", {}) or {}),
         )
+        if args.state_dropout and not cfg.is_visual:
+            raise ConfigError(f"--state-dropout {args.state_dropout:g} applies to visual policies; this one has no "
+                              "camera (its demos have no camera stream, or --image-keys none)")
         if rank0 and cfg.is_visual:
             print(f"rnrdp-train: cameras {', '.join(cfg.image_keys)} ({cfg.image_encoder} encoder, crop "
                   f"{cfg.image_crop or 'none'}); conditioning {cfg.frame_dim} per frame", flush=True)
@@ -322,6 +330,7 @@ def main(argv: list[str] | None = None) -> int:
             levels_per=args.levels_per,
             loss_weight=args.loss_weight,
             snr_gamma=args.snr_gamma,
+            state_dropout=args.state_dropout,
             seed=args.seed,
             ckpt_every=args.ckpt_every,
             norm_min_range=args.norm_min_range or None,

@@ -176,6 +176,9 @@ def diffusion_loss(
     levels = levels.to(actions.device)
     noise = torch.randn(actions.shape, generator=gen).to(actions.device)
     noisy = add_noise(schedule, actions, noise, levels)
+    if cfg.is_visual and tcfg.state_dropout > 0:
+        blank = torch.rand(b, generator=gen) < tcfg.state_dropout  # (B,): these samples act from the camera
+        obs = torch.where(blank.to(obs.device)[:, None, None], torch.zeros_like(obs), obs)
     with torch.autocast(actions.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
         if cfg.is_visual:
             obs = frame_conditioning(model.obs_encoder, obs, {k: v.to(actions.device) for k, v in images.items()}, gen)
@@ -246,7 +249,7 @@ def resume_path(out: Path) -> Path:
 RESUME_FIXED = (
     "batch_size", "lr", "betas", "weight_decay", "warmup_steps", "ema_power", "ema_max_decay",
     "schedule", "p_linear", "levels_per", "seed", "norm_min_range", "holdout_episodes",
-    "loss_weight", "snr_gamma",
+    "loss_weight", "snr_gamma", "state_dropout",
 )
 # rnrdp-train's flag for a setting, where it has one (for the hint of a refused resume).
 SETTING_FLAGS = {
@@ -256,6 +259,7 @@ SETTING_FLAGS = {
     "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup-steps", "schedule": "--schedule",
     "p_linear": "--p-linear", "levels_per": "--levels-per", "seed": "--seed", "norm_min_range": "--norm-min-range",
     "holdout_episodes": "--holdout-episodes", "loss_weight": "--loss-weight", "snr_gamma": "--snr-gamma",
+    "state_dropout": "--state-dropout",
 }
 
 
@@ -300,6 +304,7 @@ def load_resume(rpath: Path, cfg: PolicyConfig, tcfg: TrainConfig) -> dict[str, 
     if "train_config" in st:
         saved_t = {k: v for k, v in json.loads(st["train_config"]).items() if k in RESUME_FIXED}
         saved_t.setdefault("loss_weight", "uniform")  # states from before the option trained uniform
+        saved_t.setdefault("state_dropout", 0.0)
     else:  # files from before the full settings were saved
         saved_t = {"norm_min_range": st.get("norm_min_range"), "holdout_episodes": int(st.get("holdout_episodes", 0))}
     # Both sides as JSON would store them: the config's tuples (image keys, shapes, crop)

@@ -271,3 +271,9 @@ def test_debug_shows_the_traceback(tmp_path, data, capsys):
     argv.remove("--debug")
     assert cli.main(argv) == 2
     assert "unknown task 'Nope'" in one_line_error(capsys)
+
+
+def test_state_dropout_without_a_camera_is_a_one_line_error(tmp_path, data, capsys):
+    assert cli.main(base(data, tmp_path / "s.pt", "--iters", "2", "--state-dropout", "0.3")) == 2
+    err = one_line_error(capsys)
+    assert "--state-dropout 0.3 applies to visual policies; this one has no camera" in err

@@ -198,3 +198,45 @@ def test_image_flags_pick_keys_and_crop():
         cli.image_options(_args(crop="big"), STREAMS)
     with pytest.raises(ConfigError, match="--image-keys"):
         cli.image_options(_args(image_keys="front_rgb"), {})
+
+
+class _Captures(torch.nn.Module):
+    """Records the per-frame conditioning the loss feeds the network."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        from rnrdp.vision import ImageEncoder
+
+        self.obs_encoder, self.cfg, self.seen = ImageEncoder(cfg), cfg, None
+        self.w = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, x, levels, cond):
+        self.seen = cond.view(x.shape[0], self.cfg.obs_horizon, -1).detach()
+        return x * self.w
+
+
+def test_state_dropout_blanks_the_state_of_that_share_of_samples_only():
+    cfg = vcfg()
+    win = build_windows(episodes(n=3, T=40), cfg)
+    idx = torch.arange(96)
+    obs, act = win.gather(idx)
+    obs = obs + 5.0  # no real state window is all zeros
+    imgs = win.gather_images(idx)
+    model = _Captures(cfg).train()
+    seen = {}
+    for p in (0.0, 0.5):
+        diffusion_loss(model, cfg, TrainConfig(state_dropout=p), make_schedule(cfg.buffer_size), obs, act,
+                       torch.Generator().manual_seed(0), "fp32", imgs)
+        seen[p] = model.seen
+    state, cam = seen[0.5][..., :4], seen[0.5][..., 4:]
+    blank = (state == 0).all(dim=2).all(dim=1)
+    assert 25 <= int(blank.sum()) <= 71  # about half of 96
+    assert bool(((state != 0).all(dim=2).all(dim=1) | blank).all())  # a whole window or nothing
+    assert not bool((seen[0.0][..., :4] == 0).any())
+    # the camera features stay: only the state is blanked
+    assert cam.shape[-1] == cfg.image_feature_dim and bool(cam.abs().sum() > 0)
+
+
+def test_state_dropout_is_validated():
+    with pytest.raises(ConfigError, match=r"state_dropout=1.0 \(expected 0 <= p < 1\)"):
+        TrainConfig(state_dropout=1.0)
