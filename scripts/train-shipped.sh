@@ -16,7 +16,9 @@
 # The StackCube pair predates this recipe: see README, Shipped checkpoints.
 # LANE=door-rgb trains the visual pair on Door camera demos (84x84 vil_camera RGB + the hand's
 # 27 joint positions; rnrdp-demos adroit --env Door --obs rgb --size 84), same recipe, small-CNN
-# encoder, random 73x73 crops (--crop auto): checkpoints/door-rgb-rnrdp.pt and door-rgb-dp.pt.
+# encoder, whole frames (--crop none: the camera is fixed and the door moves a few pixels
+# between episodes, less than random 73x73 crops shift it; DP 53% without crops, 22% with):
+# checkpoints/door-rgb-rnrdp.pt and door-rgb-dp.pt.
 # Pass --resume to continue interrupted runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -46,7 +48,8 @@ if [ "$LANE" = all ] || [ "$LANE" = door ]; then
   wait
 fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
-  ( train door-rgb-rnrdp "$DOOR_RGB" Door rnrdp --buffer-size 24 --loss-weight min-snr --image-encoder small ) &
-  ( train door-rgb-dp "$DOOR_RGB" Door dp --image-encoder small ) &
+  ( train door-rgb-rnrdp "$DOOR_RGB" Door rnrdp --buffer-size 24 --loss-weight min-snr --image-encoder small \
+      --crop none ) &
+  ( train door-rgb-dp "$DOOR_RGB" Door dp --image-encoder small --crop none ) &
   wait
 fi

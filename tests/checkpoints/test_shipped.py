@@ -108,9 +108,9 @@ def test_visual_pair_recipe_and_cameras_are_recorded(name):
     ck = load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
     c, prov = ck.config, ck.provenance
     assert c.image_keys == ("vil_camera_rgb",) and c.image_shapes == ((84, 84, 3),)
-    assert c.image_encoder == "small" and c.image_crop == (73, 73)
+    assert c.image_encoder == "small" and c.image_crop is None  # whole frames: the fixed camera's door moves little
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
-    assert prov["train_config"]["batch_size"] == 64 and prov["iterations"] >= 1000
+    assert prov["train_config"]["batch_size"] == 64 and prov["iterations"] == 4000
     if c.kind == "rnrdp":
         assert c.buffer_size == 24 and prov["train_config"]["loss_weight"] == "min-snr"
     other = load_checkpoint(ROOT / "checkpoints" / f"{VISUAL[0] if name == VISUAL[1] else VISUAL[1]}.pt")
