@@ -22,7 +22,8 @@
 # Pass --resume to continue interrupted runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ITERS=${ITERS:-4000}
+ITERS=${ITERS:-4000}                       # Door and the visual pair
+RELOCATE_ITERS=${RELOCATE_ITERS:-12000}    # Relocate: 98% / 95% over 400 seeds at 12000, 80% / 70% at 4000
 RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
@@ -38,8 +39,8 @@ train() {  # name data task policy [extra...]
 }
 LANE=${LANE:-all}
 if [ "$LANE" = all ] || [ "$LANE" = relocate ]; then
-  ( train relocate-rnrdp "$RELOCATE" Relocate rnrdp --buffer-size 24 --loss-weight min-snr ) &
-  ( train relocate-dp "$RELOCATE" Relocate dp ) &
+  ( train relocate-rnrdp "$RELOCATE" Relocate rnrdp --buffer-size 24 --loss-weight min-snr --iters "$RELOCATE_ITERS" ) &
+  ( train relocate-dp "$RELOCATE" Relocate dp --iters "$RELOCATE_ITERS" ) &
   wait
 fi
 if [ "$LANE" = all ] || [ "$LANE" = door ]; then

@@ -56,7 +56,10 @@ def test_adroit_recipe_is_recorded(name):
     ck = load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
     c, prov = ck.config, ck.provenance
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
-    assert prov["iterations"] == 4000 and prov["train_config"]["batch_size"] == 64
+    # one budget per task for both kinds: Relocate 12000 iterations (DP 98%, RNR-DP 95% over
+    # 400 seeds; 80% / 70% at 4000), Door 4000
+    assert prov["iterations"] == (12000 if name.startswith("relocate") else 4000)
+    assert prov["train_config"]["batch_size"] == 64
     assert ck.obs_normalizer.min_range == pytest.approx(0.02)
     if c.kind == "rnrdp":
         # f = 24 with min-SNR weighting for both: Relocate 67% (63% / 65% at f = 32 / 16, 54% for
