@@ -36,7 +36,7 @@ def vis_ckpts(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def vserver(vis_ckpts):
-    """'cam-rnrdp' and 'camdp-dp-ddim8' over HTTP and Zenoh."""
+    """'cam-rgbd-rnrdp' and 'camdp-rgbd-dp-ddim8' (default names: task, obs mode, kind) over HTTP and Zenoh."""
     zport = free_port()
     srv = ServerProcess(
         ["--ckpt", vis_ckpts["rnrdp"], "--ckpt", vis_ckpts["dp"], "--dp-samplers", "ddim8",
@@ -54,8 +54,8 @@ def vpolicies(vis_ckpts):
     from rnrdp.checkpoint import load_policy
 
     return {
-        "cam-rnrdp": load_policy(vis_ckpts["rnrdp"]),
-        "camdp-dp-ddim8": load_policy(vis_ckpts["dp"], sampler="ddim", num_inference_steps=8),
+        "cam-rgbd-rnrdp": load_policy(vis_ckpts["rnrdp"]),
+        "camdp-rgbd-dp-ddim8": load_policy(vis_ckpts["dp"], sampler="ddim", num_inference_steps=8),
     }
 
 
@@ -88,7 +88,7 @@ def reference(policies, model: str, seed: int, obs_seq: list[dict]) -> np.ndarra
 def test_models_lists_every_obs_key_with_shape_and_dtype(vserver):
     for where in (vserver.http, vserver.zenoh):
         ms = {m["name"]: m for m in list_models(where)}
-        m = ms["cam-rnrdp"]
+        m = ms["cam-rgbd-rnrdp"]
         assert m["obs_keys"] == ["state", "front_rgb", "wrist_depth"]
         assert m["obs_spec"] == {
             "state": {"shape": [OBS_DIM], "dtype": "float32"},
@@ -98,7 +98,7 @@ def test_models_lists_every_obs_key_with_shape_and_dtype(vserver):
 
 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
-@pytest.mark.parametrize("model", ["cam-rnrdp", "camdp-dp-ddim8"])
+@pytest.mark.parametrize("model", ["cam-rgbd-rnrdp", "camdp-rgbd-dp-ddim8"])
 def test_image_episode_matches_inprocess(vserver, vpolicies, transport, model):
     obs = frames(10, seed=7)
     with PolicyClient(getattr(vserver, transport), model=model, seed=21) as pc:
@@ -112,7 +112,7 @@ def test_frames_change_the_action(vserver):
     b["state"] = a["state"]
     outs = []
     for o in (a, b):
-        with PolicyClient(vserver.http, model="cam-rnrdp", seed=5) as pc:
+        with PolicyClient(vserver.http, model="cam-rgbd-rnrdp", seed=5) as pc:
             outs.append(pc.act(o))
     assert not np.allclose(outs[0], outs[1])
 
@@ -154,8 +154,8 @@ BAD = {
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_bad_images_are_refused_by_name_and_change_no_session(vserver, vpolicies, raw_for, transport):
     obs = frames(6, seed=11)
-    want = reference(vpolicies, "cam-rnrdp", 31, obs)
-    with PolicyClient(getattr(vserver, transport), model="cam-rnrdp", seed=31) as pc:
+    want = reference(vpolicies, "cam-rgbd-rnrdp", 31, obs)
+    with PolicyClient(getattr(vserver, transport), model="cam-rgbd-rnrdp", seed=31) as pc:
         got = [pc.act(obs[0]), pc.act(obs[1])]
         for case, needles in BAD.items():
             with pytest.raises(BadRequest) as ei:
@@ -171,11 +171,11 @@ def test_bad_images_are_refused_by_name_and_change_no_session(vserver, vpolicies
     if transport == "http":  # a refused act on a new id creates no session
         raw = raw_for(vserver.http)
         try:
-            st, rep, _ = raw.msg("POST", "/session/never-made/act", {"obs": _bad("wrong dtype"), "model": "cam-rnrdp"})
+            st, rep, _ = raw.msg("POST", "/session/never-made/act", {"obs": _bad("wrong dtype"), "model": "cam-rgbd-rnrdp"})
             assert st == 422
             # a plain list (JSON) is not an image: frames travel as ndarrays
             o = {"state": [0.0] * OBS_DIM, "front_rgb": [[[0, 0, 0]]], "wrist_depth": [[[0]]]}
-            st, rep, _ = raw.json("POST", "/session/never-made/act", {"obs": o, "model": "cam-rnrdp"})
+            st, rep, _ = raw.json("POST", "/session/never-made/act", {"obs": o, "model": "cam-rgbd-rnrdp"})
             assert st == 422 and "obs['front_rgb'] must be an ndarray of shape (32, 32, 3) dtype uint8" in str(rep), rep
             st, _, _ = raw.request("GET", "/session/never-made")
             assert st == 404
@@ -189,7 +189,7 @@ def test_image_sessions_batched_equal_each_alone(vserver, vpolicies):
 
     def session(i: int, start):
         obs = frames(n_acts, seed=200 + i)
-        with PolicyClient(vserver.http, model="cam-rnrdp", seed=300 + i) as pc:
+        with PolicyClient(vserver.http, model="cam-rgbd-rnrdp", seed=300 + i) as pc:
             start()
             out = []
             for o in obs:
@@ -199,7 +199,7 @@ def test_image_sessions_batched_equal_each_alone(vserver, vpolicies):
 
     results = run_concurrent_sessions(n_sessions, session, timeout_s=180)
     for i in range(n_sessions):
-        np.testing.assert_allclose(results[i], reference(vpolicies, "cam-rnrdp", 300 + i, frames(n_acts, 200 + i)), **TOL)
+        np.testing.assert_allclose(results[i], reference(vpolicies, "cam-rgbd-rnrdp", 300 + i, frames(n_acts, 200 + i)), **TOL)
     assert max(batches) > 1, "concurrent image sessions never shared a forward"
 
 
@@ -208,7 +208,7 @@ def test_json_clients_send_frames_as_base64_ndarray_maps(vserver, vpolicies, raw
     import base64
 
     o = frames(1, seed=3)[0]
-    body = {"model": "cam-rnrdp", "seed": 8, "obs": {"state": o["state"].tolist()}}
+    body = {"model": "cam-rgbd-rnrdp", "seed": 8, "obs": {"state": o["state"].tolist()}}
     for k in CAMS:
         a = o[k]
         body["obs"][k] = {"__ndarray__": True, "dtype": a.dtype.str, "shape": list(a.shape),
@@ -219,7 +219,7 @@ def test_json_clients_send_frames_as_base64_ndarray_maps(vserver, vpolicies, raw
     finally:
         raw.close()
     assert st == 200, rep
-    np.testing.assert_allclose(np.asarray(rep["action"], np.float32), reference(vpolicies, "cam-rnrdp", 8, [o])[0], **TOL)
+    np.testing.assert_allclose(np.asarray(rep["action"], np.float32), reference(vpolicies, "cam-rgbd-rnrdp", 8, [o])[0], **TOL)
     assert wire.MSGPACK  # the msgpack path is the tests above
 
 
