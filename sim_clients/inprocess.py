@@ -93,16 +93,17 @@ def evaluate_checkpoint(
     import torch
 
     from rnrdp.checkpoint import build_policy, load_checkpoint
+    from rnrdp_server.config import default_name, parse_sampler  # the server's own sampler names and model names
     from rnrdp_sim.envs import resolve_env
 
     ck = load_checkpoint(ckpt)
     kwargs: dict[str, Any] = {}
+    smp = None
     if sampler is not None:
         if ck.config.kind != "dp":
             raise ValueError(f"{ckpt} is an RNR-DP checkpoint: a sampler ({sampler!r}) applies to DP only")
-        from rnrdp_server.config import parse_sampler  # the server's own sampler names
-
-        kwargs.update(parse_sampler(sampler).policy_kwargs())
+        smp = parse_sampler(sampler)
+        kwargs.update(smp.policy_kwargs())
     if init is not None:
         if ck.config.kind != "rnrdp":
             raise ValueError(f"{ckpt} is a DP checkpoint: --init applies to RNR-DP only")
@@ -110,11 +111,8 @@ def evaluate_checkpoint(
     policy = build_policy(ck, device="cpu", compile=True, **kwargs)
     spec = resolve_env(env_name or ck.config.env_id, max_episode_steps=max_steps or ck.config.max_episode_steps)
     make = _env_factory(policy, spec, obs, camera, size)
-    from rnrdp_server.config import default_name, parse_sampler
-
     # the name rnrdp-serve would give it (door-rgb-rnrdp, relocate-dp-ddim8)
-    name = default_name(ck.config.task, ck.config.kind, parse_sampler(sampler) if sampler else None,
-                        obs_mode=ck.config.obs_mode)
+    name = default_name(ck.config.task, ck.config.kind, smp, obs_mode=ck.config.obs_mode)
     batch = batch or episodes
     successes, returns, firsts = 0, [], []
     t0 = time.perf_counter()
