@@ -3,6 +3,7 @@
 # DP-DDIM-8 (one DP checkpoint served with two samplers), EPISODES episodes with fixed seeds,
 # in lock-step and in --realtime mode, then prints the table the README shows.
 #   TASKS="stackcube relocate door" EPISODES=100 SESSIONS=4 MODES="sync realtime" bash scripts/eval-shipped.sh
+#   CKPTS=runs/door12k TASKS=door MODES=realtime OUT=runs/eval-door12k bash scripts/eval-shipped.sh   (a candidate pair)
 # TASKS may also name the ManiSkill2 tasks stackcube-v0, turnfaucet, pushchair (client from .venv-ms2).
 # (lock-step outcomes equal the in-process ones: rnrdp-client --ckpt, much faster for DP-DDPM)
 set -euo pipefail
@@ -13,6 +14,7 @@ SESSIONS=${SESSIONS:-4}
 MODES=${MODES:-"sync realtime"}
 DP_SAMPLERS=${DP_SAMPLERS:-ddim8,ddpm}  # DP_SAMPLERS=ddim8 skips the slow 100-NFE DDPM runs
 OUT=${OUT:-runs/eval}
+CKPTS=${CKPTS:-checkpoints}  # where <task>-rnrdp.pt and <task>-dp.pt are (a candidate pair before it ships)
 PY=.venv/bin/python
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 mkdir -p "$OUT"
@@ -31,7 +33,7 @@ for task in $TASKS; do
     *) echo "unknown task $task" >&2; exit 2 ;;
   esac
   PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-  .venv/bin/rnrdp-serve --ckpt "checkpoints/$task-rnrdp.pt" --ckpt "checkpoints/$task-dp.pt" \
+  .venv/bin/rnrdp-serve --ckpt "$CKPTS/$task-rnrdp.pt" --ckpt "$CKPTS/$task-dp.pt" \
     --dp-samplers "$DP_SAMPLERS" --http "127.0.0.1:$PORT" > "$OUT/$task-server.log" 2>&1 &
   SERVER=$!
   trap 'kill "$SERVER" 2>/dev/null || true' EXIT
