@@ -22,8 +22,9 @@
 # Pass --resume to continue interrupted runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ITERS=${ITERS:-4000}                       # Door and the visual pair
+ITERS=${ITERS:-4000}                       # the visual pair
 RELOCATE_ITERS=${RELOCATE_ITERS:-12000}    # Relocate: 98% / 95% over 400 seeds at 12000, 80% / 70% at 4000
+DOOR_ITERS=${DOOR_ITERS:-12000}            # Door: the same budget as Relocate (4000 before)
 RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
@@ -44,8 +45,8 @@ if [ "$LANE" = all ] || [ "$LANE" = relocate ]; then
   wait
 fi
 if [ "$LANE" = all ] || [ "$LANE" = door ]; then
-  ( train door-rnrdp "$DOOR" Door rnrdp --buffer-size 24 --loss-weight min-snr ) &
-  ( train door-dp "$DOOR" Door dp ) &
+  ( train door-rnrdp "$DOOR" Door rnrdp --buffer-size 24 --loss-weight min-snr --iters "$DOOR_ITERS" ) &
+  ( train door-dp "$DOOR" Door dp --iters "$DOOR_ITERS" ) &
   wait
 fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair

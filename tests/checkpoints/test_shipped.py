@@ -56,9 +56,9 @@ def test_adroit_recipe_is_recorded(name):
     ck = load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
     c, prov = ck.config, ck.provenance
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
-    # one budget per task for both kinds: Relocate 12000 iterations (DP 98%, RNR-DP 95% over
-    # 400 seeds; 80% / 70% at 4000), Door 4000
-    assert prov["iterations"] == (12000 if name.startswith("relocate") else 4000)
+    # one budget for both kinds and both tasks, 12000 iterations (at 4000: Relocate DP 80% /
+    # RNR-DP 70%, Door 48% / 61%, over 400 seeds)
+    assert prov["iterations"] == 12000
     assert prov["train_config"]["batch_size"] == 64
     assert ck.obs_normalizer.min_range == pytest.approx(0.02)
     if c.kind == "rnrdp":
