@@ -287,7 +287,7 @@ class TrainSize:
     rnrdp_loss_weight: str = "uniform"
 
     def describe(self, kind: str, f: int | None = None) -> str:
-        """``UNet 32-64-128 + full-res skip, f = 24, min-SNR loss, batch 64, 4000 iterations,
+        """``UNet 32-64-128 + full-res skip, f = 24, min-SNR loss, batch 64, 12000 iterations,
         lr 5e-4, sample prediction`` (``f``: the f actually used, for a preset one)."""
         unet = "UNet " + "-".join(str(d) for d in self.down_dims) + (" + full-res skip" if self.full_res_skip else "")
         if kind == "rnrdp":
@@ -303,10 +303,11 @@ class TrainSize:
 
 
 # ``cpu``: the recipe of the shipped Adroit checkpoints (scripts/train-shipped.sh; RNR-DP
-# f = 24 with min-SNR weighting: 67% on Relocate against f = 56 unweighted's 21%), about
-# 7-20 minutes on one CPU core.  ``paper``: the paper's sizes (GPU-sized; ~1 s/iteration here).
+# f = 24 with min-SNR weighting: 67% on Relocate against f = 56 unweighted's 21% at 4000
+# iterations; 12000, the shipped budget, took both kinds of both tasks to 92-100%), about
+# 35-70 minutes on one CPU core for state demos.  ``paper``: the paper's sizes (GPU-sized; ~1 s/iteration here).
 TRAIN_SIZES: dict[str, TrainSize] = {
-    "cpu": TrainSize("cpu", 24, (32, 64, 128), True, "sample", 64, 4000, 5e-4, "min-snr"),
+    "cpu": TrainSize("cpu", 24, (32, 64, 128), True, "sample", 64, 12_000, 5e-4, "min-snr"),
     "paper": TrainSize("paper", None, (64, 128, 256), False, "epsilon", 256, 10_000, 1e-4),
 }
 

@@ -13,7 +13,8 @@
 #   unweighted (min-SNR gave DP 71% against 73%), batch 64,
 #   lr 5e-4 (500 warm-up steps, cosine), EMA, ITERS iterations, bf16 autocast where the CPU
 #   has AMX/AVX512-BF16 (--precision auto), normaliser range floor 0.02 (the default).
-# The StackCube pair predates this recipe: see README, Shipped checkpoints.
+# The StackCube pair predates this recipe and keeps its own (epsilon, f = 32): the recipe here
+# ties it on StackCube (64% vs 65%, scripts/study-maniskill.sh), see README.
 # LANE=door-rgb trains the visual pair on Door camera demos (84x84 vil_camera RGB + the hand's
 # 27 joint positions; rnrdp-demos adroit --env Door --obs rgb --size 84), same recipe, small-CNN
 # encoder, whole frames (--crop none: the camera is fixed and the door moves a few pixels

@@ -6,8 +6,8 @@
         [--no-progress [--log-every N]] [--debug]
 
 --size picks the recipe every size flag left out takes: cpu (the shipped Adroit checkpoints':
-UNet 32-64-128 + full-res skip, RNR-DP f = 56, batch 64, 4000 iterations, lr 5e-4, sample
-prediction) or paper (task preset f, UNet 64-128-256, batch 256, 10000 iterations, lr 1e-4,
+UNet 32-64-128 + full-res skip, RNR-DP f = 24 with min-SNR loss, batch 64, 12000 iterations,
+lr 5e-4, sample prediction) or paper (task preset f, UNet 64-128-256, batch 256, 10000 iterations, lr 1e-4,
 epsilon); auto = cpu without CUDA, paper with it.  The choice is the first line printed.
 Errors are one line on stderr (exit 2); --debug shows the traceback instead.
 --data also takes a Minari datasets root (rnrdp-demos adroit --out DIR) holding one dataset,
@@ -58,15 +58,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--size", choices=["auto", "cpu", "paper"], default="auto",
         help="the recipe the flags below default to (each flag given wins):\n"
-        "  cpu   = UNet 32-64-128 + full-res skip, RNR-DP f = 56, batch 64, 4000 iterations, lr 5e-4,\n"
-        "          sample prediction (the shipped Adroit checkpoints; ~15-20 min on one CPU core)\n"
+        "  cpu   = UNet 32-64-128 + full-res skip, RNR-DP f = 24 with min-SNR loss, batch 64, 12000\n"
+        "          iterations, lr 5e-4, sample prediction (the shipped Adroit checkpoints; ~35-70 min\n"
+        "          on one CPU core for state demos)\n"
         "  paper = the paper's: task preset f, UNet 64-128-256, batch 256, 10000 iterations, lr 1e-4,\n"
         "          epsilon prediction (GPU-sized)\n"
         "  auto  = cpu without CUDA (or with --device cpu), paper with it; printed at start",
     )
     p.add_argument(
         "--iters", type=int, default=None,
-        help="total training iterations, with --resume the new total (default: --size's, 4000 cpu / 10000 paper)",
+        help="total training iterations, with --resume the new total (default: --size's, 12000 cpu / 10000 paper)",
     )
     p.add_argument(
         "--batch-size", type=int, default=None,

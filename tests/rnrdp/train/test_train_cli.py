@@ -60,7 +60,7 @@ def test_help_names_each_default(capsys):
                           ("--holdout-episodes", "0"), ("--log-every", "0")]:
         assert re.search(re.escape(flag) + r"\b.*?\(default: " + re.escape(default) + r"\)", text), flag
     # the size-set flags name both sizes' values
-    for flag, cpu, paper in [("--iters", "4000", "10000"), ("--batch-size", "64", "256"), ("--lr", "5e-4", "1e-4")]:
+    for flag, cpu, paper in [("--iters", "12000", "10000"), ("--batch-size", "64", "256"), ("--lr", "5e-4", "1e-4")]:
         assert re.search(re.escape(flag) + r"\b.*?\(default: --size's, " + cpu + " cpu / " + paper + r" paper\)", text), flag
 
 
