@@ -14,11 +14,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 STALL_M = 0.06  # palm within this of the ball at the end: it reached the ball and stayed
 
@@ -26,27 +23,17 @@ STALL_M = 0.06  # palm within this of the ball at the end: it reached the ball a
 def run(policy, spec, env_seeds, policy_seeds, torch):
     """Lock-step episodes -> (success (n,), palm-ball (n, T), ball-target (n, T))."""
     from rnrdp_sim.envs import make_env
-    from rnrdp_sim.inprocess import batch_obs
+    from rnrdp_sim.inprocess import run_group
 
-    envs = [make_env(spec) for _ in env_seeds]
-    try:
-        obs = [e.reset(s) for e, s in zip(envs, env_seeds)]
-        state = policy.new_state(list(policy_seeds))
-        T, n = spec.max_episode_steps, len(env_seeds)
-        ok = np.zeros(n, bool)
-        palm_ball, ball_target = np.zeros((n, T)), np.zeros((n, T))
-        for t in range(T):
-            actions, _ = policy.act(state, batch_obs(obs, torch))
-            for i, env in enumerate(envs):
-                out = env.step(actions[i].numpy())
-                obs[i] = out.obs
-                ok[i] |= bool(out.success)
-                palm_ball[i, t] = np.linalg.norm(out.obs[30:33])
-                ball_target[i, t] = np.linalg.norm(out.obs[36:39])
-        return ok, palm_ball, ball_target
-    finally:
-        for e in envs:
-            e.close()
+    n, T = len(env_seeds), spec.max_episode_steps
+    palm_ball, ball_target = np.zeros((n, T)), np.zeros((n, T))
+
+    def trace(i, t, out):
+        palm_ball[i, t] = np.linalg.norm(out.obs[30:33])
+        ball_target[i, t] = np.linalg.norm(out.obs[36:39])
+
+    res = run_group(policy, spec, make_env, env_seeds, torch, policy_seeds=policy_seeds, on_step=trace)
+    return np.array([ok for ok, _, _ in res]), palm_ball, ball_target
 
 
 def main() -> int:

@@ -4,8 +4,8 @@
 # over HTTP (4 sessions, seeds from 1000) on the demos the checkpoints are trained on.
 # ManiSkill2 (.venv-ms2 client): the shipped recipe with epsilon prediction at f = 32 or sample
 # prediction at f = 56.  ManiSkill3 StackCube (.venv client): the shipped Adroit recipe (sample,
-# f = 24, min-SNR loss) against stackcube-rnrdp.pt's own settings (epsilon prediction, f = 32,
-# uniform loss), and DP with the Adroit recipe (sample prediction).  Demos:
+# f = 24, min-SNR loss) against stackcube-rnrdp.pt's prediction and f (epsilon, f = 32; the
+# recipe's min-SNR loss) and the same at f = 56, and DP with the Adroit recipe (sample).  Demos:
 #   .venv-ms2/bin/rnrdp-demos ms2-assets --out data
 #   .venv-ms2/bin/rnrdp-demos ms2 --env StackCube-v0 --n 300 --out data/stackcube-v0   (TurnFaucet, PushChair: --n 100)
 #   .venv/bin/rnrdp-demos maniskill --env StackCube --n 300 --out data/stackcube
@@ -14,7 +14,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/study-maniskill}
-export OMP_NUM_THREADS=1 MS2_ASSET_DIR=${MS2_ASSET_DIR:-data}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} MS2_ASSET_DIR=${MS2_ASSET_DIR:-data}
 mkdir -p "$OUT"
 SC3=data/stackcube/trajectory.state.pd_ee_delta_pos.physx_cpu.h5
 # name task policy data iterations episodes flags
@@ -26,6 +26,7 @@ pc-eps-f32|PushChair|rnrdp|data/pushchair/trajectory.h5|1500|50|--prediction-typ
 pc-f56|PushChair|rnrdp|data/pushchair/trajectory.h5|1500|50|--prediction-type sample --buffer-size 56
 sc3-f24|StackCube|rnrdp|$SC3|6000|100|--prediction-type sample --buffer-size 24 --loss-weight min-snr
 sc3-eps-f32|StackCube|rnrdp|$SC3|6000|100|--prediction-type epsilon --buffer-size 32
+sc3-eps-f56|StackCube|rnrdp|$SC3|6000|100|--prediction-type epsilon --buffer-size 56
 sc3-dp|StackCube|dp|$SC3|6000|100|--prediction-type sample"
 VARIANTS=${VARIANTS:-$(cut -d'|' -f1 <<< "$ALL" | tr '\n' ' ')}
 while IFS='|' read -r name task policy data iters eps flags; do

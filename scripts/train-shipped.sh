@@ -23,9 +23,10 @@
 # Pass --resume to continue interrupted runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-ITERS=${ITERS:-4000}                       # the visual pair
-RELOCATE_ITERS=${RELOCATE_ITERS:-12000}    # Relocate: 98% / 95% over 400 seeds at 12000, 80% / 70% at 4000
-DOOR_ITERS=${DOOR_ITERS:-12000}            # Door: the same budget as Relocate (4000 before)
+# The state pairs: Relocate DP 98% / RNR-DP 95%, Door 97% / 99.8% over 400 seeds at 12000
+# (80% / 70% and 48% / 61% at 4000).  The visual pair: 4000.
+ITERS=${ITERS:-12000}
+VISUAL_ITERS=${VISUAL_ITERS:-4000}
 RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
@@ -41,18 +42,18 @@ train() {  # name data task policy [extra...]
 }
 LANE=${LANE:-all}
 if [ "$LANE" = all ] || [ "$LANE" = relocate ]; then
-  ( train relocate-rnrdp "$RELOCATE" Relocate rnrdp --buffer-size 24 --loss-weight min-snr --iters "$RELOCATE_ITERS" ) &
-  ( train relocate-dp "$RELOCATE" Relocate dp --iters "$RELOCATE_ITERS" ) &
+  ( train relocate-rnrdp "$RELOCATE" Relocate rnrdp --buffer-size 24 --loss-weight min-snr ) &
+  ( train relocate-dp "$RELOCATE" Relocate dp ) &
   wait
 fi
 if [ "$LANE" = all ] || [ "$LANE" = door ]; then
-  ( train door-rnrdp "$DOOR" Door rnrdp --buffer-size 24 --loss-weight min-snr --iters "$DOOR_ITERS" ) &
-  ( train door-dp "$DOOR" Door dp --iters "$DOOR_ITERS" ) &
+  ( train door-rnrdp "$DOOR" Door rnrdp --buffer-size 24 --loss-weight min-snr ) &
+  ( train door-dp "$DOOR" Door dp ) &
   wait
 fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
   ( train door-rgb-rnrdp "$DOOR_RGB" Door rnrdp --buffer-size 24 --loss-weight min-snr --image-encoder small \
-      --crop none ) &
-  ( train door-rgb-dp "$DOOR_RGB" Door dp --image-encoder small --crop none ) &
+      --crop none --iters "$VISUAL_ITERS" ) &
+  ( train door-rgb-dp "$DOOR_RGB" Door dp --image-encoder small --crop none --iters "$VISUAL_ITERS" ) &
   wait
 fi

@@ -124,7 +124,7 @@ def evaluate_checkpoint(
     try:
         for start in range(0, episodes, batch):
             seeds = list(range(seed + start, seed + min(episodes, start + batch)))
-            res = _run_group(policy, spec, make, seeds, torch)
+            res = run_group(policy, spec, make, seeds, torch)
             for ok, ret, first in res:
                 successes += ok
                 returns.append(ret)
@@ -173,11 +173,15 @@ def batch_obs(obs: Sequence[Any], torch) -> Any:
     return torch.from_numpy(np.stack(obs).astype(np.float32))
 
 
-def _run_group(policy, spec, make_env, seeds: Sequence[int], torch) -> list[tuple[bool, float, int | None]]:
+def run_group(policy, spec, make_env, seeds: Sequence[int], torch, *, policy_seeds: Sequence[int] | None = None,
+              on_step=None) -> list[tuple[bool, float, int | None]]:
+    """One lock-step group: env ``i`` reset with ``seeds[i]``, its session with
+    ``policy_seeds[i]`` (default the same); ``on_step(i, t, out)`` sees every env step.
+    Returns ``(success, return, first success step)`` per episode."""
     envs = [make_env(spec) for _ in seeds]
     try:
         obs = [e.reset(s) for e, s in zip(envs, seeds)]
-        state = policy.new_state(list(seeds))
+        state = policy.new_state(list(seeds if policy_seeds is None else policy_seeds))
         n = len(seeds)
         done = np.zeros(n, bool)
         ok = np.zeros(n, bool)
@@ -193,6 +197,8 @@ def _run_group(policy, spec, make_env, seeds: Sequence[int], torch) -> list[tupl
                 if done[i]:
                     continue
                 out = env.step(actions[i])
+                if on_step is not None:
+                    on_step(i, t, out)
                 obs[i] = out.obs
                 ret[i] += out.reward
                 if out.success and not ok[i]:
