@@ -110,6 +110,11 @@ class Policy(ABC, Generic[S]):
         """``L``, the length of the sequences the network sees (``f`` or ``T_p``)."""
         return self.cfg.buffer_size if self.cfg.kind == "rnrdp" else self.cfg.pred_horizon
 
+    def share_weights(self, twin: "Policy") -> None:
+        """Run forwards through ``twin``'s network (and its compiled graph or precision
+        wrapper): another sampler or ``T_a`` of the same checkpoint costs no second copy."""
+        self.net, self.compiled = twin.net, twin.compiled
+
     def compile_for_inference(self) -> bool:
         """Trace and freeze the network into one TorchScript graph for inference; whether it
         worked (otherwise forwards keep calling the module).

@@ -52,7 +52,7 @@ from importlib.metadata import version
 import numpy, sapien.core, mani_skill2, rnrdp_client, rnrdp_sim  # noqa: F401
 ok = version("mani-skill2") == "0.5.3" and version("sapien") == "2.2.2"
 # the editable install must point at this checkout, not another one
-import pathlib; ok = ok and pathlib.Path(rnrdp_sim.__file__).resolve().parents[1] == pathlib.Path.cwd().resolve()
+import pathlib; ok = ok and pathlib.Path(rnrdp_sim.__file__).resolve().parents[2] == pathlib.Path.cwd().resolve()
 sys.exit(0 if ok else 1)
 PY
 }

@@ -292,7 +292,7 @@ def load_models(
                     pol = shared_net[spec.path] = build_policy(ck, device=device, compile=compile, **kw)
                 else:  # same file, another sampler or T_a: share the network (and its compiled graph)
                     pol = DiffusionPolicy(cfg_ta, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **kw)
-                    pol.net, pol.compiled = first.net, first.compiled
+                    pol.share_weights(first)
                 name = spec.name or default_name(
                     cfg.task, "dp", smp, None if ta == cfg.action_horizon else ta, obs_mode=cfg.obs_mode
                 )
@@ -324,7 +324,8 @@ def apply_precisions(models, precision: str, max_batch: int) -> None:
         pol = m.policy
         first = done.get(id(pol.model))
         if first is not None:  # another sampler / T_a of the same network
-            pol.net, m.precision = first.policy.net, first.precision
+            pol.share_weights(first.policy)
+            m.precision = first.precision
             continue
         m.precision = info = apply_precision(pol, precision, max_batch)
         done[id(pol.model)] = m

@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     if chosen in SUBCOMMANDS and module is None:
         print(
             f"rnrdp-demos {chosen}: module {SUBCOMMANDS[chosen][0]} is not available "
-            f"(sim_clients/demos/{chosen}.py is missing from this install)",
+            f"(sim_clients/rnrdp_sim/demos/{chosen}.py is missing from this install)",
             file=sys.stderr,
         )
         return 2

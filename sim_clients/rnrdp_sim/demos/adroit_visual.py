@@ -74,7 +74,7 @@ class VisualWriter:
                     dataset_id=dataset_id, buffer=[], env=env, eval_env=env.spec,
                     observation_space=observation_space(len(self.state_dims), frames),
                     algorithm_name=algorithm_name, author="rnrdp",
-                    code_permalink="rnrdp: sim_clients/demos/adroit_visual.py (rnrdp_sim.demos.adroit_visual)",
+                    code_permalink="rnrdp: sim_clients/rnrdp_sim/demos/adroit_visual.py (rnrdp_sim.demos.adroit_visual)",
                     description=description, requirements=["gymnasium-robotics>=1.4", "mujoco>=3.1"],
                     jpeg_encoding=False,
                 )

@@ -208,7 +208,7 @@ def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
                 # dataset (rnrdp-demos check) can rebuild the expert that made it
                 algorithm_name=f"rnrdp scripted expert {cfg['experts'][expert]} ({expert}; successful episodes only)",
                 author="rnrdp",
-                code_permalink="rnrdp: sim_clients/demos/adroit.py (rnrdp_sim.demos.adroit)",
+                code_permalink="rnrdp: sim_clients/rnrdp_sim/demos/adroit.py (rnrdp_sim.demos.adroit)",
                 description=description
                 or (f"Scripted expert demonstrations for {cfg['env_id']} "
                     f"({cfg['max_steps']} steps each); only successful episodes are kept. "

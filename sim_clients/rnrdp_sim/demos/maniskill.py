@@ -19,7 +19,7 @@ and ``trajectory.state.<control_mode>.physx_cpu.h5/.json``, the file to train on
 (``rnrdp.data.load_demos`` reads it).
 
 This file is also the worker script: the main venv runs
-``.venv-demos/bin/python sim_clients/demos/maniskill.py worker ...``, so nothing at
+``.venv-demos/bin/python sim_clients/rnrdp_sim/demos/maniskill.py worker ...``, so nothing at
 module level imports more than the standard library.
 """
 
@@ -61,7 +61,7 @@ def demos_python() -> Path | None:
     env = os.environ.get("RNRDP_DEMOS_PYTHON")
     if env:
         return Path(env) if Path(env).is_file() else None
-    repo_root = Path(__file__).resolve().parents[2]
+    repo_root = Path(__file__).resolve().parents[3]
     for root in (Path.cwd(), repo_root):
         cand = root / ".venv-demos" / "bin" / "python"
         if cand.is_file():
