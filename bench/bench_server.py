@@ -639,7 +639,6 @@ def main(argv=None) -> int:
 
     import torch
 
-    from rnrdp.checkpoint import load_policy
 
     tmp = Path(tempfile.mkdtemp(prefix="rnrdp-bench-"))
     ckpt = make_checkpoint(tmp / "relocate.pt", "rnrdp", **RELOCATE_SIZED)
@@ -654,7 +653,8 @@ def main(argv=None) -> int:
     zport = free_port()
     extra = ["--max-wait-ms", str(args.max_wait_ms)] if args.max_wait_ms is not None else []
     srv = ServerProcess(
-        ["--ckpt", f"relocate={ckpt}", "--ckpt", f"tiny={tiny}", "--http", "127.0.0.1:0", "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+        ["--ckpt", f"relocate={ckpt}", "--ckpt", f"tiny={tiny}", "--http", "127.0.0.1:0",
+         "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
          "--max-batch", str(max(32, args.sessions)), "--log-level", "warning", *extra]
     ).start()
     zurl = f"zenoh:tcp/127.0.0.1:{zport}"

@@ -1,4 +1,4 @@
-"""Prints the README's results table from rnrdp-client reports, and plots it.
+"""Prints the shipped checkpoints' results table (docs/results/) from rnrdp-client reports, and plots it.
 
     .venv/bin/python bench/results_table.py runs/eval [--png runs/eval/results.png]
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from rnrdp.policy import Policy
+from rnrdp.policy import Policy, StepStatus
 from rnrdp.schedule import ddim_step, ddim_timesteps, ddpm_step
 from rnrdp.state import ChunkState
 
@@ -56,6 +56,25 @@ class DiffusionPolicy(Policy[ChunkState]):
 
     def nfe_per_action(self) -> float:
         return self.num_inference_steps / self.cfg.action_horizon
+
+    @property
+    def first_act_nfe(self) -> int:
+        return self.num_inference_steps
+
+    def step_status(self, state: ChunkState) -> StepStatus:
+        # no head is ever discarded; a chunk needs the denoising steps it has not done yet
+        nf = self.needs_forward(state).tolist()
+        n = self.num_inference_steps
+        return StepStatus(nf, [False] * len(nf), [max(1, n - k) for k in state.k.tolist()])
+
+    def _phase_of_row(self, state: ChunkState, row: int) -> str:
+        return "chunk"
+
+    def progress(self, state: ChunkState) -> list[dict[str, int]]:
+        return [
+            {"queue_left": q, "denoise_step": k} if h else {}
+            for q, k, h in zip(state.queue_left.tolist(), state.k.tolist(), state.has_obs.tolist())
+        ]
 
     @torch.no_grad()
     def forward(self, state: ChunkState) -> None:

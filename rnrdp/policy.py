@@ -11,11 +11,18 @@ The unit of work is one network evaluation (NFE) over a stack of sessions::
 
 so a server can batch sessions that are in different phases (laddering, relaying,
 mid-chunk) into the same forward.  :meth:`Policy.act` does the whole loop in process.
+
+What a scheduler needs to know about a session without knowing the policy's kind comes
+from the policy too: :meth:`Policy.step_status` (per row: needs a forward, discards the
+head, forwards left before the next action), :meth:`Policy.phase` / :meth:`Policy.progress`
+(what ``GET /session`` reports), :attr:`Policy.first_act_nfe`, :attr:`Policy.uses_cuda_graphs`
+and :meth:`Policy.share_weights`.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import Generic, Mapping, TypeVar
 
 import torch
@@ -31,6 +38,22 @@ from rnrdp.vision import ImageEncoder
 
 S = TypeVar("S", bound=SessionState)
 Obs = Tensor | Mapping[str, Tensor]  # (B, C_o), or {"state": (B, C_o), image key: (B, H, W, C)}
+
+
+@dataclass(frozen=True)
+class StepStatus:
+    """Where every row of a ``B``-session state stands, as plain Python lists of length ``B``
+    (one tensor-to-list conversion per field, so a scheduler can read it row by row).
+
+    ``needs_forward[i]``: the session must run a forward before it has an action.
+    ``discards_head[i]``: the next forward's output is thrown away (RNR-DP laddering), so
+    a reset / create that only primes the session is not done yet.
+    ``forwards_left[i]``: estimated forwards before the session's next action (at least 1
+    while ``needs_forward[i]``; scheduling only, never a promise)."""
+
+    needs_forward: list[bool]
+    discards_head: list[bool]
+    forwards_left: list[int]
 
 
 def build_model(cfg: PolicyConfig) -> NoiseAwareUnet1D:
@@ -99,6 +122,37 @@ class Policy(ABC, Generic[S]):
     @abstractmethod
     def nfe_per_action(self) -> float:
         """Amortised NFEs per executed action in steady state."""
+
+    @property
+    @abstractmethod
+    def first_act_nfe(self) -> int:
+        """NFEs a fresh session's first act costs (RNR-DP laddering: ``f``; DP: its steps)."""
+
+    def step_status(self, state: S) -> StepStatus:
+        """Per row of ``state`` (``B`` sessions): see :class:`StepStatus`.  This default
+        suits a policy whose every action costs one forward."""
+        nf = self.needs_forward(state).tolist()
+        return StepStatus(nf, [False] * len(nf), [1] * len(nf))
+
+    def phase(self, state: S) -> list[str]:
+        """Per row: ``"fresh"`` before the first observation, else the kind's own word
+        (``"laddering"`` / ``"relaying"`` / ``"chunk"``), as ``GET /session`` reports it."""
+        return ["fresh" if not h else self._phase_of_row(state, i) for i, h in enumerate(state.has_obs.tolist())]
+
+    def _phase_of_row(self, state: S, row: int) -> str:
+        return self.kind
+
+    def progress(self, state: S) -> list[dict[str, int]]:
+        """Per row: the kind's counters ``GET /session`` reports (empty before the first
+        observation)."""
+        return [{} for _ in range(state.batch_size)]
+
+    init: str | None = None  # RNR-DP's initialisation mode ("ladder" / "noise"); None for other kinds
+
+    @property
+    def uses_cuda_graphs(self) -> bool:
+        """Whether forwards replay captured CUDA graphs (:mod:`rnrdp.cuda_graphs`)."""
+        return False
 
     # -- shared -------------------------------------------------------------------------
     @property

@@ -132,7 +132,6 @@ def _fixed_obs(policy, sessions: int, g: torch.Generator):
 def _episode(policy, net: Callable, sessions: int, acts: int) -> Tensor:
     """Executed raw actions ``(acts, sessions, C_a)`` of fixed sessions on fixed observations
     with ``net`` as the policy's network."""
-    c = policy.cfg
     g = torch.Generator().manual_seed(1234)
     obs = [_fixed_obs(policy, sessions, g) for _ in range(acts)]
     saved = policy.net

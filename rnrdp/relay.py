@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from rnrdp.policy import Policy
+from rnrdp.policy import Policy, StepStatus
 from rnrdp.schedule import ddpm_step
 from rnrdp.state import RelayState
 
@@ -53,6 +53,28 @@ class RelayPolicy(Policy[RelayState]):
 
     def nfe_per_action(self) -> float:
         return 1.0
+
+    @property
+    def first_act_nfe(self) -> int:
+        return self.cfg.buffer_size if self.init == "ladder" else 1
+
+    @property
+    def uses_cuda_graphs(self) -> bool:
+        return self.graphs is not None
+
+    def step_status(self, state: RelayState) -> StepStatus:
+        # needs_forward == ~has_head; a laddering row's next head is discarded, and the
+        # session needs its remaining warm-up steps plus the one that emits
+        nf = (~state.has_head).tolist()
+        wl = state.warmup.tolist()
+        return StepStatus(nf, [w > 0 and f for w, f in zip(wl, nf)], [w + 1 for w in wl])
+
+    def _phase_of_row(self, state: RelayState, row: int) -> str:
+        laddering = int(state.warmup[row]) > 0 and not bool(state.has_head[row])
+        return "laddering" if laddering else "relaying"
+
+    def progress(self, state: RelayState) -> list[dict[str, int]]:
+        return [{"warmup_left": w} if h else {} for w, h in zip(state.warmup.tolist(), state.has_obs.tolist())]
 
     def relay_step(self, buffer: Tensor, obs_cond: Tensor, step_noise: Tensor) -> Tensor:
         """One NFE: ``buffer (B, f, C_a)`` at levels ``[0..f-1]`` -> denoised ``(B, f, C_a)``

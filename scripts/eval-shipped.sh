@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Measures the shipped checkpoints with rnrdp-client: for each task, RNR-DP, DP-DDPM and
 # DP-DDIM-8 (one DP checkpoint served with two samplers), EPISODES episodes with fixed seeds,
-# in lock-step and in --realtime mode, then prints the table the README shows.
+# in lock-step and in --realtime mode, then prints the table docs/results/2026-12-15-shipped-checkpoints.md shows.
 #   TASKS="stackcube relocate door" EPISODES=100 SESSIONS=4 MODES="sync realtime" bash scripts/eval-shipped.sh
 #   CKPTS=runs/door12k TASKS=door MODES=realtime OUT=runs/eval-door12k bash scripts/eval-shipped.sh   (a candidate pair)
 # TASKS may also name the ManiSkill2 tasks stackcube-v0, turnfaucet, pushchair (client from .venv-ms2).

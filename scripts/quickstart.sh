@@ -12,7 +12,7 @@ OUT=${OUT:-runs/quickstart}
 
 bash scripts/setup.sh
 PY=.venv/bin/python
-[ -f "$CKPT" ] || { echo "quickstart: $CKPT is missing (see README: Shipped checkpoints)" >&2; exit 1; }
+[ -f "$CKPT" ] || { echo "quickstart: $CKPT is missing (see docs/results/2026-12-15-shipped-checkpoints.md)" >&2; exit 1; }
 PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 URL="http://127.0.0.1:$PORT"
 mkdir -p "$OUT"

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The ManiSkill RNR-DP settings studies (README, "Why the shipped RNR-DP settings differ"):
+# The ManiSkill RNR-DP settings studies (docs/results/2026-12-15-rnrdp-settings.md):
 # for each task, a recipe and iteration budget with one thing changed, each scored lock-step
 # over HTTP (4 sessions, seeds from 1000) on the demos the checkpoints are trained on.
 # ManiSkill2 (.venv-ms2 client): the shipped recipe with epsilon prediction at f = 32 or sample

@@ -2,7 +2,7 @@
 # The paper's ablations at CPU scale, on Relocate (issue 11): each variant trained at the same
 # budget from the same demos, then scored on 100 in-process episodes (seeds from 1000).
 # The base is the shipped recipe (sample prediction: at a CPU budget epsilon prediction does
-# not learn the observation conditioning, see README), and each row changes one setting:
+# not learn the observation conditioning, see docs/results/2026-12-15-relocate-study.md), and each row changes one setting:
 #   f in {32, 56, 84}; epsilon vs sample prediction; mixture vs linear-only vs random-only
 #   noise-level schedules; laddering vs pure-noise start (the f = 56 checkpoint, no retraining).
 # Two lanes in parallel, one thread each.  Re-running skips what is already done.

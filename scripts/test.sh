@@ -1,9 +1,50 @@
 #!/usr/bin/env bash
-# Sets everything up (system Vulkan driver, .venv, .venv-demos, .venv-ms2 with its Vulkan
-# layer) and runs the test suite; tests/sim_clients/ms2/ drive .venv-ms2 in subprocesses.
+# Usage: scripts/test.sh [--fast] [pytest args...]
+#
+# With no flag (what CI runs, .ci/run): sets everything up (system Vulkan driver, .venv,
+# .venv-demos, .venv-ms2 with its Vulkan layer, nginx) and runs every tier of the suite;
+# tests/sim_clients/ms2/ drive .venv-ms2 in subprocesses.
+#
+# --fast: the unit tier (pytest -m unit, see tests/conftest.py) on the main environment only,
+# in under 2 minutes on 2 cores.  scripts/setup.sh runs only when .venv is missing or
+# pyproject.toml / client/pyproject.toml / scripts/setup.sh changed since it last ran (its
+# editable reinstall alone takes most of a minute even when nothing changed).
+#
+# Extra arguments go to pytest after the script's own (a later -m replaces --fast's).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+
+fast=0
+if [ "${1:-}" = "--fast" ]; then
+  fast=1
+  shift
+fi
+
+# What the main environment was last set up from; written after a successful setup.sh.
+STAMP=.venv/.rnrdp-setup.sha256
+setup_inputs() { cat pyproject.toml client/pyproject.toml scripts/setup.sh 2>/dev/null | sha256sum | cut -d' ' -f1; }
+setup_main() {
+  if [ "$fast" = 1 ] && [ -x .venv/bin/python ] && [ "$(cat "$STAMP" 2>/dev/null)" = "$(setup_inputs)" ]; then
+    echo "[test] .venv is set up from this pyproject.toml and setup.sh: not running scripts/setup.sh"
+    return 0
+  fi
+  bash scripts/setup.sh
+  setup_inputs > "$STAMP"
+}
+
+# The machine has 2 cores; torch's default of one thread per core oversubscribes them as soon
+# as a test runs a server and a client side by side.
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+# MuJoCo fixes its GL backend at first import; Adroit camera tests render headless through EGL.
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+
+if [ "$fast" = 1 ]; then
+  setup_main
+  # a unit test takes seconds: one that hangs fails in two minutes instead of the suite's ten
+  exec .venv/bin/python -m pytest -q -ra -m unit --timeout 120 "$@"
+fi
+
+setup_main
 bash scripts/setup-demos.sh
 bash scripts/setup-ms2.sh
 # tests/deploy/test_http_routing.py runs deploy/nginx-rnrdp.conf in a real nginx (its own
@@ -15,9 +56,4 @@ if ! command -v nginx >/dev/null && [ ! -x /usr/sbin/nginx ] && [ "$(id -u)" = 0
     && echo "[test] installed nginx-light" || echo "[test] could not install nginx-light: the nginx test will be skipped"
   [ "$had_rc" = 1 ] || rm -f "$rc"
 fi
-# The machine has 2 cores; torch's default of one thread per core oversubscribes them as soon
-# as a test runs a server and a client side by side.
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-# MuJoCo fixes its GL backend at first import; Adroit camera tests render headless through EGL.
-export MUJOCO_GL=${MUJOCO_GL:-egl}
 exec .venv/bin/python -m pytest -q -ra "$@"

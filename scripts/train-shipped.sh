@@ -7,14 +7,14 @@
 # for RNR-DP and DP so that they compare at one model size and budget:
 #   UNet down dims 32-64-128 with the full-resolution skip, step embedding 64, sample
 #   prediction (at this budget epsilon prediction does not learn the observation
-#   conditioning: README, "What the study found"), RNR-DP f = 24 with min-SNR loss weighting
+#   conditioning: docs/results/2026-12-15-relocate-study.md), RNR-DP f = 24 with min-SNR loss weighting
 #   for Relocate (67% of 100 episodes; 63% / 65% at f = 32 / 16 weighted, 54% at f = 32
 #   unweighted, 21% at f = 56) and the same for Door (61%; f = 56 unweighted 56%), DP T_p = 16 / T_a = 8
 #   unweighted (min-SNR gave DP 71% against 73%), batch 64,
 #   lr 5e-4 (500 warm-up steps, cosine), EMA, ITERS iterations, bf16 autocast where the CPU
 #   has AMX/AVX512-BF16 (--precision auto), normaliser range floor 0.02 (the default).
 # The StackCube pair predates this recipe and keeps its own (epsilon, f = 32): the recipe here
-# ties it on StackCube (64% vs 65%, scripts/study-maniskill.sh), see README.
+# ties it on StackCube (64% vs 65%, scripts/study-maniskill.sh), see docs/results/2026-12-15-rnrdp-settings.md.
 # LANE=door-rgb trains the visual pair on Door camera demos (84x84 vil_camera RGB + the hand's
 # 27 joint positions; rnrdp-demos adroit --env Door --obs rgb --size 84), same recipe, small-CNN
 # encoder, whole frames (--crop none: the camera is fixed and the door moves a few pixels

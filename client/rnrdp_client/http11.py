@@ -7,7 +7,7 @@ itself.  This module writes a request in one ``sendall`` and parses the status l
 headers with a few byte-string splits.  It speaks what any HTTP/1.1 server or proxy may
 send back: ``Content-Length`` or ``chunked`` bodies, bodies ended by closing the
 connection, interim ``1xx`` responses, and ``Connection: close``.  TLS is left to
-``http.client`` (see :class:`rnrdp_client.client.HttpTransport`).
+``http.client`` (see :class:`rnrdp_client.http_transport.HttpTransport`).
 """
 
 from __future__ import annotations

@@ -35,8 +35,10 @@ class Attempts:
         self._wall_first: float | None = None
         self._delay = BACKOFF_FIRST_S
 
-    def begin(self) -> None:
-        self._t_attempt = time.monotonic()
+    def begin(self, at: float | None = None) -> None:
+        """An attempt starts now, or started at ``at`` (``time.monotonic()``: one made
+        before these attempts were counted)."""
+        self._t_attempt = time.monotonic() if at is None else at
 
     @property
     def failing(self) -> bool:

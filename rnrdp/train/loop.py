@@ -318,6 +318,322 @@ def load_resume(rpath: Path, cfg: PolicyConfig, tcfg: TrainConfig) -> dict[str, 
     return st
 
 
+def announce_resume(out: Path, cfg: PolicyConfig, tcfg: TrainConfig, say: Callable[[str], None]) -> dict[str, Any]:
+    """The saved training state beside ``out`` (``load_resume``), and a line saying where
+    the run continues from."""
+    rpath = resume_path(out)
+    st = load_resume(rpath, cfg, tcfg)
+    done = " (nothing left to train)" if int(st["iter"]) == tcfg.iters else ""
+    say(f"rnrdp-train: resuming from iteration {int(st['iter'])} of {tcfg.iters} ({rpath}){done}")
+    return st
+
+
+def effective_warmup(tcfg: TrainConfig, say: Callable[[str], None]) -> int:
+    """The warm-up steps the LR schedule uses: ``tcfg.warmup_steps``, or a tenth of a run too
+    short to finish it (said once through ``say``), so the LR still reaches ``tcfg.lr``."""
+    if tcfg.iters >= tcfg.warmup_steps:
+        return tcfg.warmup_steps
+    warmup = max(1, tcfg.iters // 10)
+    say(
+        f"rnrdp-train: warning: --iters {tcfg.iters} is shorter than --warmup-steps {tcfg.warmup_steps}: "
+        f"warm-up scaled down to {warmup} step{'s' if warmup != 1 else ''} (a tenth of the run) so that the "
+        f"learning rate reaches --lr {tcfg.lr:g}; pass --warmup-steps below --iters to choose it"
+    )
+    return warmup
+
+
+@dataclass
+class EpisodeSplit:
+    """The episodes trained on, and those the end-of-run diagnostics measure (``what``
+    describes them in the diagnostics' lines)."""
+
+    train: list
+    diag: list
+    what: str
+    holdout: int
+
+
+def split_episodes(episodes: Sequence[EpisodeLike], holdout: int) -> EpisodeSplit:
+    """Hold out the last ``holdout`` episodes for the diagnostics only; without a hold-out
+    the diagnostics look at the last few training episodes."""
+    if holdout and holdout >= len(episodes):
+        raise TrainError(f"holdout_episodes={holdout} leaves no episodes to train on (there are {len(episodes)})")
+    train_eps = list(episodes[:-holdout]) if holdout else list(episodes)
+    if holdout:
+        return EpisodeSplit(train_eps, list(episodes[-holdout:]),
+                            f"windows of {holdout} held-out episode{'s' if holdout != 1 else ''}", holdout)
+    k = last_episodes(len(train_eps))
+    return EpisodeSplit(train_eps, train_eps[-k:],
+                        f"windows of the last {k} training episode{'s' if k != 1 else ''}, not held out", 0)
+
+
+def normalized_windows(train_eps: list, cfg: PolicyConfig, tcfg: TrainConfig):
+    """``(windows, obs_normalizer, action_normalizer)``: the normalisers fitted on the
+    training windows, and the windows' flat ``obs (N, C_o)`` / ``actions (N, C_a)``
+    normalised once, so that a batch is a pure gather."""
+    win = build_windows(train_eps, cfg)
+    obs_n = MinMaxNormalizer.fit(win.obs, min_range=tcfg.norm_min_range)
+    act_n = MinMaxNormalizer.fit(win.actions, min_range=tcfg.norm_min_range)
+    win.obs, win.actions = obs_n.normalize(win.obs), act_n.normalize(win.actions)
+    return win, obs_n, act_n
+
+
+@dataclass
+class TrainState:
+    """What a resume restores: the network, optimiser, LR schedule, EMA (rank 0 only), the
+    index stream and the noise generator, with the iteration reached, the smoothed loss and
+    the training seconds spent so far."""
+
+    model: nn.Module
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    ema: EMA | None
+    stream: IndexStream
+    gen: torch.Generator
+    iter: int = 0
+    loss_avg: float | None = None
+    seconds: float = 0.0
+
+    @classmethod
+    def fresh(cls, cfg: PolicyConfig, tcfg: TrainConfig, n_windows: int, dev: torch.device, info: DistInfo,
+              warmup: int) -> "TrainState":
+        # The global RNG seeded by train() initialises the weights: nothing may draw from it before.
+        model = build_model(cfg).to(dev)
+        opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, warmup, tcfg.iters))
+        ema = EMA(model, tcfg.ema_power, tcfg.ema_max_decay) if info.is_main else None
+        stream = IndexStream(n_windows, tcfg.seed)
+        gen = torch.Generator().manual_seed(tcfg.seed * 1_000 + info.rank)
+        return cls(model, opt, sched, ema, stream, gen)
+
+    def restore(self, st: dict[str, Any]) -> None:
+        """Continue from the saved training state ``st`` (``load_resume``)."""
+        self.model.load_state_dict(st["model"])
+        self.opt.load_state_dict(st["optimizer"])
+        self.sched.load_state_dict(st["lr_scheduler"])
+        self.stream.load_state_dict(st["stream"])
+        self.gen.set_state(st["generator"])
+        if self.ema is not None:
+            self.ema.load_state_dict(st["ema"])
+        self.iter, self.loss_avg, self.seconds = int(st["iter"]), st["loss_avg"], float(st["seconds"])
+
+    def to_dict(self, cfg: PolicyConfig, tcfg: TrainConfig, holdout: int) -> dict[str, Any]:
+        """The ``.resume`` file's contents."""
+        return {
+            "config": cfg.to_json(),
+            "train_config": json.dumps(asdict(tcfg)),
+            "norm_min_range": tcfg.norm_min_range,
+            "holdout_episodes": holdout,
+            "iter": self.iter,
+            "loss_avg": self.loss_avg,
+            "seconds": self.seconds,
+            "model": self.model.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "lr_scheduler": self.sched.state_dict(),
+            "stream": self.stream.state_dict(),
+            "generator": self.gen.get_state(),
+            "ema": self.ema.state_dict(),
+        }
+
+
+@dataclass
+class TrainRun:
+    """One call of :func:`train`: its settings, data and state, and the steps it takes."""
+
+    cfg: PolicyConfig
+    tcfg: TrainConfig
+    out: Path
+    info: DistInfo
+    dev: torch.device
+    precision: str
+    warmup: int
+    split: EpisodeSplit
+    win: Any
+    obs_n: MinMaxNormalizer
+    act_n: MinMaxNormalizer
+    state: TrainState
+    net: nn.Module  # state.model, or its DDP wrapper
+    schedule: Any  # the diffusion noise schedule (not saved: rebuilt from cfg)
+    local_batch: int
+    say: Callable[[str], None]
+    data_info: dict[str, Any] | None = None
+    buffer_use: dict[str, Any] | None = None
+    camera_use: dict[str, Any] | None = None
+
+    def iteration(self) -> float:
+        """One optimiser step on this rank's shard of the next global batch; the batch's loss.
+        Every rank takes the whole global batch from the stream (so all stay in step) and
+        keeps every ``world``-th index: ``obs (B/world, T_o, C_o)``, ``actions (B/world, L, C_a)``."""
+        s, tcfg = self.state, self.tcfg
+        idx = s.stream.take(tcfg.batch_size)[self.info.rank :: self.info.world]
+        obs, actions = self.win.gather(idx[: self.local_batch])
+        images = self.win.gather_images(idx[: self.local_batch])
+        loss = diffusion_loss(self.net, self.cfg, tcfg, self.schedule, obs.to(self.dev), actions.to(self.dev),
+                              s.gen, self.precision, images)
+        s.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        s.opt.step()
+        s.sched.step()
+        if s.ema is not None:
+            s.ema.update(s.model)
+        lv = float(loss.detach())
+        s.loss_avg = lv if s.loss_avg is None else 0.98 * s.loss_avg + 0.02 * lv
+        s.iter += 1
+        return lv
+
+    @property
+    def lr(self) -> float:
+        return self.state.sched.get_last_lr()[0]
+
+    def provenance(self) -> dict[str, Any]:
+        """The checkpoint's provenance at the iteration reached."""
+        return {
+            **(self.data_info or {}),
+            "iterations": self.state.iter,
+            "final_loss": self.state.loss_avg,
+            "train_config": asdict(self.tcfg),
+            "warmup_steps_used": self.warmup,
+            "precision": self.precision,
+            "num_samples": len(self.win),
+            "num_episodes": len(self.split.train),
+            "holdout_episodes": self.split.holdout,
+            **({"buffer_use": self.buffer_use} if self.buffer_use is not None else {}),
+            **({"camera_use": self.camera_use} if self.camera_use is not None else {}),
+            "world_size": self.info.world,
+            "train_seconds": round(self.state.seconds, 1),
+            "torch": torch.__version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+
+    def save(self) -> None:
+        """Rank 0 writes the EMA checkpoint to ``out`` and the training state beside it."""
+        if not self.info.is_main:
+            return
+        save_checkpoint(self.out, Checkpoint(self.cfg, dict(self.state.ema.shadow), self.obs_n, self.act_n,
+                                             self.provenance()))
+        atomic_torch_save(self.state.to_dict(self.cfg, self.tcfg, self.split.holdout), resume_path(self.out))
+
+    def diagnostics(self) -> None:
+        """End of run, rank 0: how much the EMA network (the one the checkpoint ships) uses
+        its noisy-action buffer and, for a visual policy, its cameras."""
+        if not (self.info.is_main and self.tcfg.diag_windows):
+            return
+        cfg, tcfg, sp = self.cfg, self.tcfg, self.split
+        ema_model = build_model(cfg).to(self.dev)
+        ema_model.load_state_dict(self.state.ema.shadow)
+        self.buffer_use, lines = run_diagnostic(
+            ema_model, cfg, sp.diag, self.obs_n, self.act_n, windows=sp.what, n=tcfg.diag_windows, seed=tcfg.seed
+        )
+        for line in lines:
+            self.say(line)
+        if cfg.is_visual:
+            self.camera_use, lines = run_camera_use(
+                _eval_policy(cfg, ema_model, self.obs_n, self.act_n, self.dev), sp.diag, windows=sp.what,
+                n=tcfg.diag_windows, seed=tcfg.seed,
+            )
+            for line in lines:
+                self.say(line)
+
+
+def _start(cfg: PolicyConfig, tcfg: TrainConfig, episodes: Sequence[EpisodeLike], out: Path, device: str,
+           resume: bool, log: Callable[[str], None] | None, data_info: dict[str, Any] | None) -> TrainRun:
+    """Set-up: device and ranks, precision, warm-up, data, model and optimiser, and the saved
+    state when resuming.  The order is part of the result (the global seed is set before the
+    weights are drawn from it)."""
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    info = init_distributed(device)
+    if cfg.is_visual and info.world > 1:
+        # the encoder runs outside the DDP-wrapped forward; not wired up or tested for DDP
+        raise TrainError("visual policies train in one process (no torchrun / DDP yet)")
+    dev = resolve_device(device, info)
+    torch.manual_seed(tcfg.seed)
+    precision, why = resolve_precision(tcfg.precision, dev)
+
+    def say(line: str) -> None:
+        if log is not None and info.is_main:
+            log(line)
+
+    say(f"rnrdp-train: precision {precision} ({why}); master weights, optimiser and EMA fp32")
+    warmup = effective_warmup(tcfg, say)
+    st = announce_resume(out, cfg, tcfg, say) if resume else None
+
+    split = split_episodes(episodes, tcfg.holdout_episodes)
+    win, obs_n, act_n = normalized_windows(split.train, cfg, tcfg)
+    state = TrainState.fresh(cfg, tcfg, len(win), dev, info, warmup)
+    schedule = make_schedule(cfg.num_train_steps).to(dev)
+    if st is not None:
+        state.restore(st)
+
+    net: nn.Module = state.model
+    if info.world > 1:
+        net = nn.parallel.DistributedDataParallel(state.model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    if tcfg.batch_size % info.world:
+        raise TrainError(f"batch_size={tcfg.batch_size} must be divisible by the world size {info.world}")
+    return TrainRun(cfg, tcfg, out, info, dev, precision, warmup, split, win, obs_n, act_n, state, net, schedule,
+                    tcfg.batch_size // info.world, say, data_info)
+
+
+class ProgressReport:
+    """The progress bar, or (``progress=False``) a plain ``log`` line every ``log_every``
+    iterations (None or 0: every ~10% of the run) and at the end."""
+
+    def __init__(self, run: TrainRun, progress: bool, log: Callable[[str], None] | None, log_every: int | None):
+        self.run, tcfg, main = run, run.tcfg, run.info.is_main
+        self.bar = tqdm(total=tcfg.iters, initial=run.state.iter, disable=not (progress and main),
+                        desc=f"train {run.cfg.kind}", unit="it")
+        self.every = log_every or max(1, round(tcfg.iters / 10))
+        self.plain = not progress and log is not None and main
+        self.t_line, self.it_line = time.perf_counter(), run.state.iter
+
+    def step(self) -> None:
+        """After an iteration (``run.state.iter`` counts it)."""
+        run, tcfg, it = self.run, self.run.tcfg, self.run.state.iter
+        last = it == tcfg.iters
+        if it % tcfg.log_every == 0 or last:
+            self.bar.set_postfix(loss=f"{run.state.loss_avg:.4f}", lr=f"{run.lr:.2e}")
+        self.bar.update(1)
+        if self.plain and (it % self.every == 0 or last):
+            now = time.perf_counter()
+            rate = (it - self.it_line) / max(now - self.t_line, 1e-9)
+            self.t_line, self.it_line = now, it
+            run.say(f"iter {it}/{tcfg.iters} loss {run.state.loss_avg:.4f} lr {run.lr:.1e} {rate:.3g} it/s")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _iterate(run: TrainRun, report: ProgressReport) -> list[float]:
+    """Iterations up to ``tcfg.iters``, with a checkpoint every ``ckpt_every`` (the last one is
+    written after the diagnostics); each iteration's loss.  Training seconds exclude the time
+    spent saving."""
+    s, tcfg = run.state, run.tcfg
+    losses: list[float] = []
+    s.model.train()
+    t0 = time.perf_counter()
+    while s.iter < tcfg.iters:
+        losses.append(run.iteration())
+        report.step()
+        if tcfg.ckpt_every and s.iter % tcfg.ckpt_every == 0 and s.iter < tcfg.iters:
+            s.seconds += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            run.save()
+    report.close()
+    s.seconds += time.perf_counter() - t0
+    return losses
+
+
+def _finish(run: TrainRun) -> str:
+    """The trained (non-EMA) weights' digest; under DDP each rank prints it (equal digests
+    show the ranks stayed in step) before the process group closes."""
+    digest = weights_digest(run.state.model)
+    if run.info.world > 1:
+        print(f"[rank {run.info.rank}] final weights digest: {digest}", flush=True)
+        dist.barrier()
+        dist.destroy_process_group()
+    return digest
+
+
 def train(
     cfg: PolicyConfig,
     tcfg: TrainConfig,
@@ -338,191 +654,19 @@ def train(
     also gets a plain line every ``log_every`` iterations (None or 0: every ~10% of the
     run) and at the end: ``iter 500/8000 loss 0.2134 lr 4.9e-04 2.1 it/s``."""
     out = Path(out)
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    info = init_distributed(device)
-    if cfg.is_visual and info.world > 1:
-        # the encoder runs outside the DDP-wrapped forward; not wired up or tested for DDP
-        raise TrainError("visual policies train in one process (no torchrun / DDP yet)")
-    dev = resolve_device(device, info)
-    torch.manual_seed(tcfg.seed)
-    precision, why = resolve_precision(tcfg.precision, dev)
-
-    def say(line: str) -> None:
-        if log is not None and info.is_main:
-            log(line)
-
-    say(f"rnrdp-train: precision {precision} ({why}); master weights, optimiser and EMA fp32")
-    warmup = tcfg.warmup_steps
-    if tcfg.iters < tcfg.warmup_steps:
-        warmup = max(1, tcfg.iters // 10)
-        say(
-            f"rnrdp-train: warning: --iters {tcfg.iters} is shorter than --warmup-steps {tcfg.warmup_steps}: "
-            f"warm-up scaled down to {warmup} step{'s' if warmup != 1 else ''} (a tenth of the run) so that the "
-            f"learning rate reaches --lr {tcfg.lr:g}; pass --warmup-steps below --iters to choose it"
-        )
-    rpath = resume_path(out)
-    st = load_resume(rpath, cfg, tcfg) if resume else None
-    if st is not None:
-        done = " (nothing left to train)" if int(st["iter"]) == tcfg.iters else ""
-        say(f"rnrdp-train: resuming from iteration {int(st['iter'])} of {tcfg.iters} ({rpath}){done}")
-
-    # Held-out episodes (the last ones) are only measured by the buffer-use diagnostic.
-    k_out = tcfg.holdout_episodes
-    if k_out and k_out >= len(episodes):
-        raise TrainError(f"holdout_episodes={k_out} leaves no episodes to train on (there are {len(episodes)})")
-    train_eps = list(episodes[:-k_out]) if k_out else list(episodes)
-    if k_out:
-        diag_eps = list(episodes[-k_out:])
-        diag_what = f"windows of {k_out} held-out episode{'s' if k_out != 1 else ''}"
-    else:
-        k = last_episodes(len(train_eps))
-        diag_eps = train_eps[-k:]
-        diag_what = f"windows of the last {k} training episode{'s' if k != 1 else ''}, not held out"
-    win = build_windows(train_eps, cfg)
-    obs_n = MinMaxNormalizer.fit(win.obs, min_range=tcfg.norm_min_range)
-    act_n = MinMaxNormalizer.fit(win.actions, min_range=tcfg.norm_min_range)
-    # Normalise the flat data once; windows are then pure gathers.
-    win.obs, win.actions = obs_n.normalize(win.obs), act_n.normalize(win.actions)
-
-    model = build_model(cfg).to(dev)
-    schedule = make_schedule(cfg.num_train_steps).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, warmup, tcfg.iters))
-    ema = EMA(model, tcfg.ema_power, tcfg.ema_max_decay) if info.is_main else None
-    stream = IndexStream(len(win), tcfg.seed)
-    gen = torch.Generator().manual_seed(tcfg.seed * 1_000 + info.rank)
-    start, loss_avg, t_spent = 0, None, 0.0
-    buffer_use: dict[str, Any] | None = None
-    camera_use: dict[str, Any] | None = None
-    losses: list[float] = []
-
-    if st is not None:
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["optimizer"])
-        sched.load_state_dict(st["lr_scheduler"])
-        stream.load_state_dict(st["stream"])
-        gen.set_state(st["generator"])
-        if ema is not None:
-            ema.load_state_dict(st["ema"])
-        start, loss_avg, t_spent = int(st["iter"]), st["loss_avg"], float(st["seconds"])
-
-    ddp_model: nn.Module = model
-    if info.world > 1:
-        ddp_model = nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-
-    if tcfg.batch_size % info.world:
-        raise TrainError(f"batch_size={tcfg.batch_size} must be divisible by the world size {info.world}")
-    local_batch = tcfg.batch_size // info.world
-
-    def provenance(it: int) -> dict[str, Any]:
-        return {
-            **(data_info or {}),
-            "iterations": it,
-            "final_loss": loss_avg,
-            "train_config": asdict(tcfg),
-            "warmup_steps_used": warmup,
-            "precision": precision,
-            "num_samples": len(win),
-            "num_episodes": len(train_eps),
-            "holdout_episodes": k_out,
-            **({"buffer_use": buffer_use} if buffer_use is not None else {}),
-            **({"camera_use": camera_use} if camera_use is not None else {}),
-            "world_size": info.world,
-            "train_seconds": round(t_spent, 1),
-            "torch": torch.__version__,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        }
-
-    def save(it: int) -> None:
-        if not info.is_main:
-            return
-        save_checkpoint(out, Checkpoint(cfg, dict(ema.shadow), obs_n, act_n, provenance(it)))
-        atomic_torch_save(
-            {
-                "config": cfg.to_json(),
-                "train_config": json.dumps(asdict(tcfg)),
-                "norm_min_range": tcfg.norm_min_range,
-                "holdout_episodes": k_out,
-                "iter": it,
-                "loss_avg": loss_avg,
-                "seconds": t_spent,
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "lr_scheduler": sched.state_dict(),
-                "stream": stream.state_dict(),
-                "generator": gen.get_state(),
-                "ema": ema.state_dict(),
-            },
-            rpath,
-        )
-
-    bar = tqdm(
-        total=tcfg.iters, initial=start, disable=not (progress and info.is_main), desc=f"train {cfg.kind}", unit="it"
-    )
-    every = log_every or max(1, round(tcfg.iters / 10))
-    plain = not progress and log is not None and info.is_main
-    model.train()
-    t0 = time.perf_counter()
-    t_line, it_line = t0, start
-    for it in range(start, tcfg.iters):
-        idx = stream.take(tcfg.batch_size)[info.rank :: info.world]
-        obs, actions = win.gather(idx[:local_batch])
-        images = win.gather_images(idx[:local_batch])
-        loss = diffusion_loss(ddp_model, cfg, tcfg, schedule, obs.to(dev), actions.to(dev), gen, precision, images)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        if ema is not None:
-            ema.update(model)
-        lv = float(loss.detach())
-        losses.append(lv)
-        loss_avg = lv if loss_avg is None else 0.98 * loss_avg + 0.02 * lv
-        if (it + 1) % tcfg.log_every == 0 or it + 1 == tcfg.iters:
-            bar.set_postfix(loss=f"{loss_avg:.4f}", lr=f"{sched.get_last_lr()[0]:.2e}")
-        bar.update(1)
-        if plain and ((it + 1) % every == 0 or it + 1 == tcfg.iters):
-            now = time.perf_counter()
-            rate = (it + 1 - it_line) / max(now - t_line, 1e-9)
-            t_line, it_line = now, it + 1
-            say(f"iter {it + 1}/{tcfg.iters} loss {loss_avg:.4f} lr {sched.get_last_lr()[0]:.1e} {rate:.3g} it/s")
-        if tcfg.ckpt_every and (it + 1) % tcfg.ckpt_every == 0 and it + 1 < tcfg.iters:
-            t_spent += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            save(it + 1)
-    bar.close()
-    t_spent += time.perf_counter() - t0
-    if info.is_main and tcfg.diag_windows:
-        # On the EMA weights, i.e. the network the checkpoint ships.
-        ema_model = build_model(cfg).to(dev)
-        ema_model.load_state_dict(ema.shadow)
-        buffer_use, lines = run_diagnostic(
-            ema_model, cfg, diag_eps, obs_n, act_n, windows=diag_what, n=tcfg.diag_windows, seed=tcfg.seed
-        )
-        for line in lines:
-            say(line)
-        if cfg.is_visual:
-            camera_use, lines = run_camera_use(
-                _eval_policy(cfg, ema_model, obs_n, act_n, dev), diag_eps, windows=diag_what, n=tcfg.diag_windows,
-                seed=tcfg.seed,
-            )
-            for line in lines:
-                say(line)
-    save(tcfg.iters)
-    digest = weights_digest(model)
-    if info.world > 1:
-        print(f"[rank {info.rank}] final weights digest: {digest}", flush=True)
-        dist.barrier()
-        dist.destroy_process_group()
+    run = _start(cfg, tcfg, episodes, out, device, resume, log, data_info)
+    losses = _iterate(run, ProgressReport(run, progress, log, log_every))
+    run.diagnostics()
+    run.save()
+    digest = _finish(run)
     return {
         "out": str(out),
-        "final_loss": loss_avg,
+        "final_loss": run.state.loss_avg,
         "iterations": tcfg.iters,
-        "seconds": t_spent,
+        "seconds": run.state.seconds,
         "digest": digest,
         "losses": losses,
-        "precision": precision,
-        "buffer_use": buffer_use,
-        "camera_use": camera_use,
+        "precision": run.precision,
+        "buffer_use": run.buffer_use,
+        "camera_use": run.camera_use,
     }

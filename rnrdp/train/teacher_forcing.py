@@ -15,6 +15,8 @@ Three measurements, each printed as one line:
   the demo's own next ``f`` actions noised at the buffer's levels instead of laddering, so a
   bad initial plan can be told from a bad relay.
 
+Run it as::
+
     python -m rnrdp.train.teacher_forcing --ckpt door-rgb-rnrdp.pt --data DEMOS [--episode 0] [--block 25]
 """
 

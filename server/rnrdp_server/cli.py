@@ -13,6 +13,10 @@
                 [--api-keys FILE] [--max-sessions-per-key N]
                 [--debug-forward-delay-ms 0] [--debug]
 
+The CLI only parses: the flags become one :class:`~rnrdp_server.config.ServerConfig`
+(:func:`server_config`), :mod:`rnrdp_server.loading` turns its model specs into served
+models, and :func:`serve` starts the engine and the transports.
+
 Model specs (``--ckpt``) are described in :mod:`rnrdp_server.config`.  Once everything
 listens the server prints one line to stdout::
 
@@ -31,7 +35,6 @@ more, to exercise real-time clients against a slow policy.  Never use it in prod
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import errno
 import logging
 import os
@@ -40,18 +43,27 @@ import socket
 import sys
 import threading
 
-from rnrdp_client.client import usable_cores
+from rnrdp_client.polling import usable_cores
 from rnrdp_server.auth import ENV_VAR, KeyRing
 from rnrdp_server.config import (
-    CkptSpec,
+    HttpConfig,
+    ModelsConfig,
     ServeConfig,
+    ServerConfig,
     SpecError,
-    default_name,
+    ZenohConfig,
     parse_action_horizons,
     parse_ckpt_spec,
+    parse_host_port,
     parse_samplers,
 )
+from rnrdp_server.loading import apply_precisions, load_models, load_served, resolve_device, torch_device_type
 from rnrdp_server.replica import check_replica_id, default_replica_id
+
+# load_models, apply_precisions, resolve_device, torch_device_type moved to rnrdp_server.loading;
+# they stay importable from here for the code and tests that import them so
+__all__ = ["build_parser", "main", "serve", "server_config", "argv_of", "bind_http", "listen_http", "resolve_device",
+           "load_models", "apply_precisions", "torch_device_type"]
 
 log = logging.getLogger("rnrdp_server")
 
@@ -170,46 +182,156 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _multicast(args) -> bool:
-    """Scouting like the client: on with no explicit endpoints, off with them."""
+def _multicast_flag(args) -> bool | None:
+    """``--zenoh-multicast`` -> True, ``--zenoh-no-multicast`` -> False, neither -> None."""
     if args.zenoh_multicast and args.zenoh_no_multicast:
         raise SpecError("--zenoh-multicast and --zenoh-no-multicast contradict each other")
-    if args.zenoh_multicast:
-        return True
-    if args.zenoh_no_multicast:
-        return False
-    return not (args.zenoh_listen or args.zenoh_connect)
+    return True if args.zenoh_multicast else False if args.zenoh_no_multicast else None
+
+
+def _multicast(args) -> bool:
+    """Scouting like the client: on with no explicit endpoints, off with them, unless
+    ``--zenoh-multicast`` / ``--zenoh-no-multicast`` says otherwise."""
+    flag = _multicast_flag(args)
+    return flag if flag is not None else not (args.zenoh_listen or args.zenoh_connect)
 
 
 def _host_port(s: str) -> tuple[str, int]:
-    host, sep, port = s.rpartition(":")
-    if not sep or not port.isdigit():
-        raise SpecError(f"--http expects HOST:PORT, got {s!r}")
-    return (host.strip("[]") or "127.0.0.1"), int(port)
+    return parse_host_port(s)
 
 
-def resolve_device(value: str) -> str:
-    """``--device`` -> a torch device string (``auto``: ``cuda`` when available, else ``cpu``);
-    SpecError for anything else, or for CUDA where this torch has none."""
+def server_config(args, device: str | None = None) -> ServerConfig:
+    """The :class:`ServerConfig` of parsed ``rnrdp-serve`` arguments; ``device`` the
+    resolved ``--device`` (default: as given)."""
+    engine = ServeConfig(
+        max_batch=args.max_batch,
+        max_wait_ms=args.max_wait_ms,
+        max_wait_frac=args.max_wait_frac,
+        inline=not args.no_inline,
+        max_sessions=args.max_sessions,
+        session_ttl_s=args.session_ttl_s,
+        max_body_bytes=args.max_body_bytes,
+        body_timeout_s=args.body_timeout_s,
+        max_sessions_per_key=args.max_sessions_per_key,
+        debug_forward_delay_ms=args.debug_forward_delay_ms,
+        fast_path=not args.no_fast_path,
+        shards=args.cpu_shards if args.cpu_shards is not None else usable_cores(),
+        min_shard=args.min_shard,
+        replica_id=check_replica_id(args.replica_id) if args.replica_id is not None else default_replica_id(),
+    )
+    return ServerConfig(
+        models=ModelsConfig(
+            ckpts=tuple(parse_ckpt_spec(s) for s in args.ckpt),
+            dp_samplers=tuple(parse_samplers(args.dp_samplers)),
+            dp_action_horizons=parse_action_horizons(args.dp_action_horizon),
+            init=args.init,
+            compile=not args.no_compile,
+        ),
+        engine=engine,
+        http=HttpConfig(bind=None if args.no_http else args.http, access_log=args.access_log),
+        zenoh=ZenohConfig(
+            enabled=args.zenoh,
+            mode=args.zenoh_mode,
+            connect=tuple(args.zenoh_connect),
+            listen=tuple(args.zenoh_listen),
+            multicast=_multicast_flag(args),
+            config_file=args.zenoh_config,
+            prefix=args.zenoh_prefix,
+        ),
+        device=device or args.device,
+        precision=args.precision,
+        api_keys=args.api_keys,
+        torch_threads=args.torch_threads,
+        switch_interval_ms=args.switch_interval_ms,
+    )
+
+
+def _spec_arg(spec) -> str:
+    out = f"{spec.name}={spec.path}" if spec.name is not None else spec.path
+    return f"{out}:{spec.sampler.suffix}" if spec.sampler is not None else out
+
+
+def argv_of(cfg: ServerConfig) -> list[str]:
+    """The ``rnrdp-serve`` arguments of ``cfg``: :func:`server_config` of them parsed is
+    ``cfg`` again (with ``$RNRDP_API_KEYS_FILE`` unset; an empty ``engine.replica_id`` gets a
+    fresh default).  ValueError for a setting no flag expresses."""
+    e, m, h, z = cfg.engine, cfg.models, cfg.http, cfg.zenoh
+    d, dh = ServeConfig(), HttpConfig()
+    no_flag = [f"engine.max_tombstones={e.max_tombstones}"] if e.max_tombstones != d.max_tombstones else []
+    no_flag += [f"http.keep_alive_s={h.keep_alive_s}"] if h.keep_alive_s != dh.keep_alive_s else []
+    no_flag += [f"zenoh.mode={z.mode!r}"] if z.mode not in ("peer", "client") else []
+    if no_flag:
+        raise ValueError("no rnrdp-serve flag sets " + ", ".join(no_flag))
+    out: list[str] = []
+    for spec in m.ckpts:
+        out += ["--ckpt", _spec_arg(spec)]
+    out += ["--dp-samplers", ",".join(x.suffix for x in m.dp_samplers), "--init", m.init]
+    if m.dp_action_horizons is not None:
+        out += ["--dp-action-horizon", ",".join(map(str, m.dp_action_horizons))]
+    out += ["--no-compile"] if not m.compile else []
+    out += ["--http", h.bind] if h.enabled else ["--no-http"]
+    out += ["--access-log"] if h.access_log else []
+    if z.enabled:
+        out.append("--zenoh")
+    out += ["--zenoh-mode", z.mode, "--zenoh-prefix", z.prefix]
+    for ep in z.connect:
+        out += ["--zenoh-connect", ep]
+    for ep in z.listen:
+        out += ["--zenoh-listen", ep]
+    out += {True: ["--zenoh-multicast"], False: ["--zenoh-no-multicast"], None: []}[z.multicast]
+    out += ["--zenoh-config", z.config_file] if z.config_file is not None else []
+    out += [
+        "--max-batch", str(e.max_batch), "--max-wait-ms", repr(e.max_wait_ms), "--max-wait-frac", repr(e.max_wait_frac),
+        "--max-sessions", str(e.max_sessions), "--session-ttl-s", repr(e.session_ttl_s),
+        "--max-body-bytes", str(e.max_body_bytes), "--body-timeout-s", repr(e.body_timeout_s),
+        "--debug-forward-delay-ms", repr(e.debug_forward_delay_ms), "--cpu-shards", str(e.shards),
+        "--min-shard", str(e.min_shard),
+    ]
+    out += ["--max-sessions-per-key", str(e.max_sessions_per_key)] if e.max_sessions_per_key is not None else []
+    out += ["--no-inline"] if not e.inline else []
+    out += ["--no-fast-path"] if not e.fast_path else []
+    out += ["--replica-id", e.replica_id] if e.replica_id else []
+    out += ["--device", cfg.device, "--precision", cfg.precision, "--switch-interval-ms", repr(cfg.switch_interval_ms)]
+    out += ["--api-keys", cfg.api_keys] if cfg.api_keys is not None else []
+    out += ["--torch-threads", str(cfg.torch_threads)] if cfg.torch_threads is not None else []
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    # Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning, for anyone who
+    # asks for --torch-threads > 1.  On a small machine shared with simulators and other
+    # processes, spinning teams starve each other (forwards 10-100x slower); an explicit
+    # OMP_WAIT_POLICY in the environment wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        # the device first: a machine without CUDA is said before any other complaint
+        cfg = server_config(args, device=resolve_device(args.device))
+        return serve(cfg, log_level=args.log_level)
+    except (SpecError, ValueError) as e:
+        if args.debug:  # the traceback, as Python prints it
+            raise
+        print(f"rnrdp-serve: error: {e}", file=sys.stderr)
+        return 2
+
+
+def serve(cfg: ServerConfig, log_level: str = "info") -> int:
+    """Run the server of ``cfg`` until SIGINT / SIGTERM; SpecError (before anything is
+    served) for what cannot be served as configured."""
     import torch
 
-    v = value.strip().lower()
-    if v == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
+    sys.setswitchinterval(max(cfg.switch_interval_ms, 0.05) / 1000.0)
+    device = resolve_device(cfg.device)
+    # Parallelism comes from shards (see the engine); each forward runs on one intra-op thread.
+    torch.set_num_threads(cfg.torch_threads or 1)
+    keys = _key_ring(cfg.api_keys)  # a bad keys file is said before the models load
+    sock = bind_http(cfg.http.bind) if cfg.http.enabled else None  # a busy port is said before the models load
     try:
-        dev = torch.device(v)
-    except (RuntimeError, ValueError, TypeError):
-        dev = None
-    if dev is None or dev.type not in ("cpu", "cuda"):
-        raise SpecError(f"--device expects auto, cpu, cuda or cuda:N, got {value!r}")
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            why = "this torch is a CPU-only build" if torch.version.cuda is None else "no CUDA device is visible"
-            raise SpecError(f"--device {value}: CUDA is not available ({why}); use --device cpu")
-        n = torch.cuda.device_count()
-        if dev.index is not None and dev.index >= n:
-            raise SpecError(f"--device {value}: this machine has {n} CUDA device{'s' if n != 1 else ''} (cuda:0..cuda:{n - 1})")
-    return v
+        return _serve_models(cfg, device, sock, keys, log_level)
+    finally:
+        if sock is not None:
+            sock.close()
 
 
 def _listen_error(addr: str, e: OSError) -> SpecError:
@@ -224,7 +346,7 @@ def bind_http(addr: str) -> socket.socket:
     """A socket bound to ``--http HOST:PORT`` (port 0: any free one), made before any model
     loads so that a busy port is reported at once (SpecError).  Until :func:`listen_http`
     connections to it are refused, as before the server is up."""
-    host, port = _host_port(addr)
+    host, port = parse_host_port(addr)
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)  # proto set: asyncio then sets TCP_NODELAY
     try:
@@ -244,154 +366,6 @@ def listen_http(sock: socket.socket, addr: str) -> None:
         raise _listen_error(addr, e) from None
 
 
-def load_models(
-    specs: list[CkptSpec], samplers_arg: str, device: str, init: str, compile: bool = True, action_horizons: list[int] | None = None,
-    precision: str = "fp32", max_batch: int = 32,
-):
-    """Load every checkpoint once and build the served models.  ``action_horizons``: the DP
-    ``T_a`` values to serve each DP (checkpoint, sampler) at (``None``: its own).
-    ``precision``: ``--precision`` (:func:`apply_precisions`)."""
-    from rnrdp.checkpoint import build_policy, load_checkpoint
-    from rnrdp.dp import DiffusionPolicy
-
-    from rnrdp_server.engine import ServedModel
-
-    samplers = parse_samplers(samplers_arg)
-    loaded: dict[str, object] = {}
-    shared_net: dict[str, object] = {}
-    out: list[ServedModel] = []
-    for spec in specs:
-        ckpt = loaded.get(spec.path)
-        if ckpt is None:
-            ckpt = loaded[spec.path] = load_checkpoint(spec.path)
-        cfg = ckpt.config
-        if cfg.kind == "rnrdp":
-            if spec.sampler is not None:
-                raise SpecError(f"{spec.path}: an RNR-DP checkpoint takes no sampler (got :{spec.sampler.suffix})")
-            pol = build_policy(ckpt, device=device, compile=compile, init=init)
-            name = spec.name or default_name(cfg.task, "rnrdp", None, obs_mode=cfg.obs_mode)
-            out.append(ServedModel(name, pol, checkpoint=spec.path, init=init))
-            continue
-        chosen = [spec.sampler] if spec.sampler is not None else samplers
-        horizons = action_horizons or [cfg.action_horizon]
-        if spec.name is not None and len(chosen) * len(horizons) > 1:
-            raise SpecError(
-                f"--ckpt {spec.name}={spec.path} names one model but --dp-samplers and --dp-action-horizon make "
-                f"{len(chosen) * len(horizons)}; write one --ckpt NAME=PATH:SAMPLER per sampler and one T_a"
-            )
-        for ta in horizons:
-            try:  # the network does not depend on T_a: only how much of each plan is executed
-                cfg_ta = dataclasses.replace(cfg, action_horizon=ta)
-            except ValueError as e:
-                raise SpecError(f"{spec.path}: --dp-action-horizon {ta}: {e}") from None
-            for smp in chosen:
-                kw = smp.policy_kwargs()
-                first = shared_net.get(spec.path)
-                if first is None:
-                    ck = ckpt if ta == cfg.action_horizon else dataclasses.replace(ckpt, config=cfg_ta)
-                    pol = shared_net[spec.path] = build_policy(ck, device=device, compile=compile, **kw)
-                else:  # same file, another sampler or T_a: share the network (and its compiled graph)
-                    pol = DiffusionPolicy(cfg_ta, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=device, **kw)
-                    pol.share_weights(first)
-                name = spec.name or default_name(
-                    cfg.task, "dp", smp, None if ta == cfg.action_horizon else ta, obs_mode=cfg.obs_mode
-                )
-                out.append(ServedModel(name, pol, checkpoint=spec.path))
-    names = [m.name for m in out]
-    dup = sorted({n for n in names if names.count(n) > 1})
-    if dup:
-        raise SpecError(f"several models would be named {dup}; give them names with --ckpt NAME=PATH")
-    apply_precisions(out, precision, max_batch)
-    if torch_device_type(device) == "cuda":
-        from rnrdp.cuda_graphs import attach
-
-        for m in out:  # RNR-DP relay steps replayed as CUDA graphs per batch bucket (captured on first use)
-            attach(m.policy, max_batch)
-    return out
-
-
-def torch_device_type(device: str) -> str:
-    return device.split(":", 1)[0]
-
-
-def apply_precisions(models, precision: str, max_batch: int) -> None:
-    """``--precision`` on every distinct network once (models sharing a network share its
-    choice), with a log line per network saying what it serves in and why."""
-    from rnrdp.precision import apply_precision
-
-    done: dict[int, object] = {}
-    for m in models:
-        pol = m.policy
-        first = done.get(id(pol.model))
-        if first is not None:  # another sampler / T_a of the same network
-            pol.share_weights(first.policy)
-            m.precision = first.precision
-            continue
-        m.precision = info = apply_precision(pol, precision, max_batch)
-        done[id(pol.model)] = m
-        if precision == "fp32":
-            continue
-        chk = info.check
-        gap = f"; bf16 vs fp32 actions: {chk['max_rel']:.2%} of the range at most ({chk['max_abs']:.4g} raw)" if chk else ""
-        if info.precision == "fp32":
-            log.warning("model %s: --precision %s: %s%s", m.name, precision, info.note, gap)
-        else:
-            log.info("model %s: --precision %s: %s, bf16 from batch %d%s", m.name, precision, info.precision, info.bf16_from_batch, gap)
-
-
-def main(argv: list[str] | None = None) -> int:
-    # Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning, for anyone who
-    # asks for --torch-threads > 1.  On a small machine shared with simulators and other
-    # processes, spinning teams starve each other (forwards 10-100x slower); an explicit
-    # OMP_WAIT_POLICY in the environment wins.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    try:
-        return _serve(args)
-    except (SpecError, ValueError) as e:
-        if args.debug:  # the traceback, as Python prints it
-            raise
-        print(f"rnrdp-serve: error: {e}", file=sys.stderr)
-        return 2
-
-
-def _serve(args) -> int:
-    import torch
-
-    sys.setswitchinterval(max(args.switch_interval_ms, 0.05) / 1000.0)
-    device = resolve_device(args.device)
-    shards = args.cpu_shards if args.cpu_shards is not None else usable_cores()
-    # Parallelism comes from shards (see the engine); each forward runs on one intra-op thread.
-    torch.set_num_threads(args.torch_threads or 1)
-    specs = [parse_ckpt_spec(s) for s in args.ckpt]
-    cfg = ServeConfig(
-        max_batch=args.max_batch,
-        max_wait_ms=args.max_wait_ms,
-        max_wait_frac=args.max_wait_frac,
-        inline=not args.no_inline,
-        max_sessions=args.max_sessions,
-        session_ttl_s=args.session_ttl_s,
-        max_body_bytes=args.max_body_bytes,
-        body_timeout_s=args.body_timeout_s,
-        max_sessions_per_key=args.max_sessions_per_key,
-        debug_forward_delay_ms=args.debug_forward_delay_ms,
-        fast_path=not args.no_fast_path,
-        shards=shards,
-        min_shard=args.min_shard,
-        replica_id=check_replica_id(args.replica_id) if args.replica_id is not None else default_replica_id(),
-    )
-    if args.no_http and not args.zenoh:
-        raise SpecError("nothing to serve on: --no-http without --zenoh")
-    keys = _key_ring(args.api_keys)  # a bad keys file is said before the models load
-    sock = None if args.no_http else bind_http(args.http)  # a busy port is said before the models load
-    try:
-        return _serve_models(args, cfg, specs, device, sock, keys)
-    finally:
-        if sock is not None:
-            sock.close()
-
-
 def _key_ring(path: str | None) -> KeyRing:
     """The API keys; SIGHUP re-reads them.  Without a file: one warning, an open server."""
     keys = KeyRing(path)
@@ -403,75 +377,71 @@ def _key_ring(path: str | None) -> KeyRing:
     return keys
 
 
-def _serve_models(args, cfg: ServeConfig, specs: list[CkptSpec], device: str, sock: socket.socket | None, keys: KeyRing) -> int:
-    from rnrdp.checkpoint import CheckpointError
-
+def _serve_models(cfg: ServerConfig, device: str, sock: socket.socket | None, keys: KeyRing, log_level: str) -> int:
     from rnrdp_server.engine import Engine
 
-    try:
-        models = load_models(
-            specs, args.dp_samplers, device, args.init, compile=not args.no_compile,
-            action_horizons=parse_action_horizons(args.dp_action_horizon),
-            precision=args.precision, max_batch=cfg.max_batch,
+    models = load_served(cfg, device)
+    if cfg.engine.debug_forward_delay_ms:
+        log.warning(
+            "TEST HOOK ACTIVE: every forward sleeps %.1f ms more (--debug-forward-delay-ms)", cfg.engine.debug_forward_delay_ms
         )
-    except CheckpointError as e:
-        raise SpecError(str(e)) from None
-    if cfg.debug_forward_delay_ms:
-        log.warning("TEST HOOK ACTIVE: every forward sleeps %.1f ms more (--debug-forward-delay-ms)", cfg.debug_forward_delay_ms)
-    engine = Engine(models, cfg)
+    engine = Engine(models, cfg.engine)
     engine.start()
     zfront = None
     try:
-        if args.zenoh:
-            from rnrdp_server.zenoh_transport import ZenohFrontend, make_config
-
-            zconf = make_config(
-                mode=args.zenoh_mode,
-                connect=args.zenoh_connect,
-                listen=args.zenoh_listen,
-                multicast_scouting=_multicast(args),
-                config_file=args.zenoh_config,
-            )
-            zfront = ZenohFrontend(engine, zconf, prefix=args.zenoh_prefix, keys=keys)
-            zfront.start()
+        if cfg.zenoh.enabled:
+            zfront = _start_zenoh(engine, cfg.zenoh, keys)
         names = ",".join(engine.runners)
-        if args.no_http:
+        if sock is None:
             _ready(None, zfront, names, device, engine.replica_id)
             stop = threading.Event()
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
             stop.wait()
         else:
-            import uvicorn
-
-            from rnrdp_server.http_app import build_app
-            from rnrdp_server.http_conn import head_timeout_protocol
-
-            host, _ = _host_port(args.http)
-            family = sock.family
-            port = sock.getsockname()[1]
-            listen_http(sock, args.http)
-            app = build_app(engine, keys)
-            config = uvicorn.Config(
-                app,
-                http=head_timeout_protocol(cfg.body_timeout_s),  # heads get the body's deadline too
-                log_level=args.log_level if args.log_level != "info" else "warning",
-                access_log=args.access_log,
-                timeout_keep_alive=75,
-                lifespan="off",
-            )
-            server = _UvicornServer(config)
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: server.request_exit())
-            url_host = f"[{host}]" if family == socket.AF_INET6 else host
-            server_started = threading.Thread(target=_announce_when_started, args=(server, f"http://{url_host}:{port}", zfront, names, device, engine.replica_id), daemon=True)
-            server_started.start()
-            server.run(sockets=[sock])
+            _run_http(engine, cfg, sock, keys, log_level, lambda url: _ready(url, zfront, names, device, engine.replica_id))
     finally:
         if zfront is not None:
             zfront.stop()
         engine.stop()
     return 0
+
+
+def _start_zenoh(engine, z: ZenohConfig, keys: KeyRing):
+    from rnrdp_server.zenoh_transport import ZenohFrontend, make_config
+
+    conf = make_config(
+        mode=z.mode, connect=z.connect, listen=z.listen, multicast_scouting=z.multicast_scouting, config_file=z.config_file
+    )
+    front = ZenohFrontend(engine, conf, prefix=z.prefix, keys=keys)
+    front.start()
+    return front
+
+
+def _run_http(engine, cfg: ServerConfig, sock: socket.socket, keys: KeyRing, log_level: str, on_ready) -> None:
+    """Serve HTTP on the bound ``sock`` until a signal; ``on_ready(url)`` once uvicorn listens."""
+    import uvicorn
+
+    from rnrdp_server.http_app import build_app
+    from rnrdp_server.http_conn import head_timeout_protocol
+
+    host, _ = cfg.http.host_port
+    port = sock.getsockname()[1]
+    listen_http(sock, cfg.http.bind)
+    config = uvicorn.Config(
+        build_app(engine, keys),
+        http=head_timeout_protocol(cfg.engine.body_timeout_s),  # heads get the body's deadline too
+        log_level=log_level if log_level != "info" else "warning",
+        access_log=cfg.http.access_log,
+        timeout_keep_alive=cfg.http.keep_alive_s,
+        lifespan="off",
+    )
+    server = _UvicornServer(config)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: server.request_exit())
+    url_host = f"[{host}]" if sock.family == socket.AF_INET6 else host
+    threading.Thread(target=_announce_when_started, args=(server, f"http://{url_host}:{port}", on_ready), daemon=True).start()
+    server.run(sockets=[sock])
 
 
 def _uvicorn_server_class():
@@ -502,14 +472,14 @@ def _UvicornServer(config):
     return _uvicorn_server_class()(config)
 
 
-def _announce_when_started(server, url: str, zfront, names: str, device: str, replica: str) -> None:
+def _announce_when_started(server, url: str, on_ready) -> None:
     import time
 
     while not server.started:
         if server.should_exit:
             return
         time.sleep(0.01)
-    _ready(url, zfront, names, device, replica)
+    on_ready(url)
 
 
 def _ready(url, zfront, names: str, device: str, replica: str) -> None:

@@ -22,14 +22,28 @@ Each ``--ckpt`` takes ``[NAME=]PATH[:SAMPLER]``:
   needs a single sampler (from ``:SAMPLER`` or a one-entry ``--dp-samplers``).
 
 A checkpoint file is loaded once however many models it serves.
+
+Server settings
+===============
+
+:class:`ServerConfig` is the whole server in one frozen value: the engine
+(:class:`ServeConfig`: batching, sessions, body limits), :class:`HttpConfig`,
+:class:`ZenohConfig`, :class:`ModelsConfig` (the ``--ckpt`` specs, DP samplers and
+``T_a``), device and precision.  ``rnrdp-serve`` builds it from argv
+(:func:`rnrdp_server.cli.server_config`); tests build it directly::
+
+    ServerConfig(models=ModelsConfig(["relocate.pt"]), http=HttpConfig("127.0.0.1:0"))
+
+Every section checks itself when built: a bad value raises :class:`SpecError` (a
+``ValueError``) naming the value and, where there is one, its flag.
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from rnrdp_client.protocol import valid_name
+from rnrdp_client.protocol import DEFAULT_PREFIX, valid_name
 from rnrdp_client.replicas import valid_replica_id
 
 _SAMPLER_RE = re.compile(r"^(ddpm|ddim(\d+))$")
@@ -180,3 +194,167 @@ class ServeConfig:
             problems.append(f"debug_forward_delay_ms={self.debug_forward_delay_ms} (>= 0)")
         if problems:
             raise ValueError("invalid server settings: " + "; ".join(problems))
+
+
+# -- the whole server ----------------------------------------------------------------------
+_DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+PRECISIONS = ("auto", "fp32", "bf16")
+INITS = ("ladder", "noise")
+ZENOH_MODES = ("peer", "client", "router")
+_KEY_EXPR_SPECIALS = set("*$?#")
+
+
+def _fail(problems: list[str]) -> None:
+    if problems:
+        raise SpecError("; ".join(problems))
+
+
+def parse_host_port(s: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:PORT`` for IPv6; an empty host is 127.0.0.1) -> (host, port)."""
+    host, sep, port = s.rpartition(":")
+    if not sep or not port.isdigit() or int(port) > 65535:
+        raise SpecError(f"--http expects HOST:PORT, got {s!r}")
+    return (host.strip("[]") or "127.0.0.1"), int(port)
+
+
+@dataclass(frozen=True)
+class HttpConfig:
+    """The HTTP transport.  Its body limit and deadline are the engine's
+    (``ServeConfig.max_body_bytes`` / ``body_timeout_s``), as they bound Zenoh payloads too."""
+
+    bind: str | None = "127.0.0.1:8000"  # HOST:PORT (port 0: any free one); None: no HTTP
+    access_log: bool = False  # log every request
+    keep_alive_s: float = 75.0  # an idle keep-alive connection is closed after this long
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.bind is not None:
+            try:
+                parse_host_port(self.bind)
+            except SpecError as e:
+                problems.append(str(e))
+        if not self.keep_alive_s > 0:
+            problems.append(f"http.keep_alive_s={self.keep_alive_s!r} (> 0)")
+        _fail(problems)
+
+    @property
+    def enabled(self) -> bool:
+        return self.bind is not None
+
+    @property
+    def host_port(self) -> tuple[str, int]:
+        assert self.bind is not None
+        return parse_host_port(self.bind)
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """The Zenoh transport (``--zenoh*``)."""
+
+    enabled: bool = False
+    mode: str = "peer"  # peer | client (of a router) | router
+    connect: tuple[str, ...] = ()  # endpoints, e.g. tcp/127.0.0.1:7447
+    listen: tuple[str, ...] = ()
+    multicast: bool | None = None  # scouting; None: on unless connect / listen name endpoints
+    config_file: str | None = None  # a JSON5 file to start from
+    prefix: str = DEFAULT_PREFIX  # key-expression prefix
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "connect", _str_tuple(self.connect))
+        object.__setattr__(self, "listen", _str_tuple(self.listen))
+        problems = []
+        if self.mode not in ZENOH_MODES:
+            problems.append(f"--zenoh-mode expects peer, client or router, got {self.mode!r}")
+        for flag, eps in (("--zenoh-connect", self.connect), ("--zenoh-listen", self.listen)):
+            bad = [e for e in eps if "/" not in e.strip("/")]
+            problems += [f"{flag} expects PROTOCOL/ADDRESS (e.g. tcp/127.0.0.1:7447), got {e!r}" for e in bad]
+        p = self.prefix.strip("/")
+        if not p or _KEY_EXPR_SPECIALS & set(p) or "//" in p:
+            problems.append(
+                f"--zenoh-prefix expects a key expression without wildcards (e.g. rnrdp or lab/rnrdp), got {self.prefix!r}"
+            )
+        _fail(problems)
+
+    @property
+    def multicast_scouting(self) -> bool:
+        """Like the client: on with no explicit endpoints, off with them, unless told."""
+        if self.multicast is not None:
+            return self.multicast
+        return not (self.connect or self.listen)
+
+
+def _str_tuple(v) -> tuple[str, ...]:
+    return (v,) if isinstance(v, str) else tuple(v)
+
+
+@dataclass(frozen=True)
+class ModelsConfig:
+    """What to serve.  ``ckpts`` are :class:`CkptSpec` s or ``[NAME=]PATH[:SAMPLER]``
+    strings, ``dp_samplers`` :class:`Sampler` s or ``"ddpm,ddim8"``, ``dp_action_horizons``
+    ints or ``"1,8"`` (``None``: each checkpoint's own ``T_a``); strings are parsed here."""
+
+    ckpts: tuple[CkptSpec, ...]
+    dp_samplers: tuple[Sampler, ...] = (Sampler("ddim", 8),)
+    dp_action_horizons: tuple[int, ...] | None = None
+    init: str = "ladder"  # RNR-DP buffer initialisation: ladder | noise
+    compile: bool = True  # forwards through frozen TorchScript graphs
+
+    def __post_init__(self) -> None:
+        ckpts = _str_tuple(self.ckpts)
+        object.__setattr__(self, "ckpts", tuple(parse_ckpt_spec(c) if isinstance(c, str) else c for c in ckpts))
+        if isinstance(self.dp_samplers, str):
+            object.__setattr__(self, "dp_samplers", tuple(parse_samplers(self.dp_samplers)))
+        else:
+            object.__setattr__(self, "dp_samplers", tuple(self.dp_samplers))
+        if isinstance(self.dp_action_horizons, str):
+            object.__setattr__(self, "dp_action_horizons", tuple(parse_action_horizons(self.dp_action_horizons)))
+        elif self.dp_action_horizons is not None:
+            object.__setattr__(self, "dp_action_horizons", tuple(self.dp_action_horizons))
+        problems = []
+        if not self.ckpts:
+            problems.append("models.ckpts is empty: give at least one --ckpt")
+        problems += [f"--ckpt expects [NAME=]PATH[:SAMPLER], got {c!r}" for c in self.ckpts if not isinstance(c, CkptSpec)]
+        if not self.dp_samplers or not all(isinstance(x, Sampler) for x in self.dp_samplers):
+            problems.append(f"--dp-samplers expects samplers such as ddim8 or ddpm,ddim8, got {self.dp_samplers!r}")
+        elif len({x.suffix for x in self.dp_samplers}) != len(self.dp_samplers):
+            problems.append(f"--dp-samplers {','.join(x.suffix for x in self.dp_samplers)!r} lists a sampler twice")
+        ta = self.dp_action_horizons
+        if ta is not None and (not ta or not all(isinstance(x, int) and x >= 1 for x in ta) or len(set(ta)) != len(ta)):
+            problems.append(f"--dp-action-horizon expects distinct ints >= 1, got {ta!r}")
+        if self.init not in INITS:
+            problems.append(f"--init expects ladder or noise, got {self.init!r}")
+        _fail(problems)
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Everything ``rnrdp-serve`` runs with (see the module docstring)."""
+
+    models: ModelsConfig
+    engine: ServeConfig = field(default_factory=ServeConfig)
+    http: HttpConfig = field(default_factory=HttpConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
+    precision: str = "auto"  # forward precision: auto | fp32 | bf16 (rnrdp.precision)
+    api_keys: str | None = None  # NAME:KEY file (rnrdp_server.auth); None: an open server
+    torch_threads: int | None = None  # intra-op threads per forward (None: 1)
+    switch_interval_ms: float = 1.0  # Python thread switch interval
+
+    def __post_init__(self) -> None:
+        problems = []
+        for name, kind in (("models", ModelsConfig), ("engine", ServeConfig), ("http", HttpConfig), ("zenoh", ZenohConfig)):
+            if not isinstance(getattr(self, name), kind):
+                problems.append(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        if not problems and not self.http.enabled and not self.zenoh.enabled:
+            problems.append("nothing to serve on: --no-http without --zenoh")
+        if not isinstance(self.device, str) or not _DEVICE_RE.match(self.device.strip().lower()):
+            problems.append(f"--device expects auto, cpu, cuda or cuda:N, got {self.device!r}")
+        if self.precision not in PRECISIONS:
+            problems.append(f"--precision expects auto, fp32 or bf16, got {self.precision!r}")
+        if self.torch_threads is not None and not (isinstance(self.torch_threads, int) and self.torch_threads >= 1):
+            problems.append(f"--torch-threads expects an int >= 1, got {self.torch_threads!r}")
+        if not self.switch_interval_ms >= 0:
+            problems.append(f"--switch-interval-ms expects a time >= 0, got {self.switch_interval_ms!r}")
+        if self.api_keys is not None and not (isinstance(self.api_keys, str) and self.api_keys.strip()):
+            problems.append(f"--api-keys expects a file, got {self.api_keys!r}")
+        _fail(problems)

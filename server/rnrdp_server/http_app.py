@@ -24,8 +24,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import logging
+import re
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi import FastAPI, Path, Request
@@ -357,6 +361,165 @@ def _allowed_methods(app, path: str) -> list[str]:
 
 _SID = Path(pattern=ID_PATTERN, description="Session id ([A-Za-z0-9_.-], at most 128 chars)")
 _NAME = Path(pattern=NAME_PATTERN, description="Model name")
+_PATH_PARAMS = {"session_id": _SID, "name": _NAME}
+
+
+@dataclass(frozen=True)
+class Call:
+    """What a route hands the engine: the path parameters, the caller's API key name and
+    the decoded body (``None``: no body, or a route that takes none)."""
+
+    owner: str | None
+    msg: Any = None
+    session_id: str | None = None
+    name: str | None = None
+
+
+@dataclass(frozen=True)
+class Route:
+    """One route of the API, declared once: the engine call and the OpenAPI description.
+
+    ``run(engine, call)`` returns the 200 body, or with ``deferred`` is
+    ``run(engine, call, done)`` and the engine answers ``done(status, body)`` later.
+    ``body`` names the request schema (``None``: the route reads no body); a body that is
+    not ``body_required`` may be empty, which means "no options".  The reply status of a
+    deferred route is the engine's; ``status_code`` is what the schema promises.
+    """
+
+    method: str
+    path: str
+    name: str  # the handler's name: the OpenAPI operationId is made from it
+    op: str  # the request metrics' op label
+    run: Callable[..., Any]
+    summary: str
+    reply: str  # schema of the success reply
+    reply_doc: str
+    errors: tuple[int, ...] = ()
+    deferred: bool = False
+    body: str | None = None
+    body_required: bool = False
+    status_code: int = 200
+    description: str | None = None
+    tag: str = "sessions"
+
+    @property
+    def params(self) -> list[str]:
+        return re.findall(r"{(\w+)}", self.path)
+
+
+_ALL_ERRORS = (400, 404, 408, 409, 410, 413, 415, 422, 429, 500, 503)
+
+ROUTES = (
+    Route(
+        "POST", "/session/{session_id}/act", "act", "act",
+        lambda e, c, done: e.act(c.session_id, c.msg, done, owner=c.owner), deferred=True,
+        summary="One observation in, one action out",
+        description=(
+            "Push the newest observation into the session and return its next action.  An unknown id creates the "
+            "session (unless create=false) and ladders on this first observation: an RNR-DP session's first act costs "
+            "f NFEs, later acts 1; a DP session's act costs K NFEs once per T_a acts, 0 otherwise."
+        ),
+        reply="ActReply", reply_doc="The action", errors=_ALL_ERRORS, body="ActRequest", body_required=True,
+    ),
+    Route(
+        "POST", "/session", "create", "create",
+        lambda e, c, done: e.create(c.msg, done, owner=c.owner), deferred=True,
+        summary="Create a session (optionally laddering on a first observation)",
+        reply="SessionSummary", reply_doc="The new session", status_code=201,
+        errors=(400, 404, 408, 409, 413, 415, 422, 429, 500, 503), body="CreateRequest",
+    ),
+    Route(
+        "POST", "/session/{session_id}/reset", "reset", "reset",
+        lambda e, c, done: e.reset(c.session_id, c.msg, done, owner=c.owner), deferred=True,
+        summary="Start a new episode in the session",
+        description="Fresh relay buffer / chunk queue and observation history; same seed unless given.  With obs it ladders at once.",
+        reply="SessionSummary", reply_doc="The reset session",
+        errors=(400, 404, 408, 409, 410, 413, 415, 422, 500, 503), body="ResetRequest",
+    ),
+    Route(
+        "GET", "/session/{session_id}", "get_session", "get", lambda e, c: e.get(c.session_id, c.owner),
+        summary="Session state summary", reply="SessionSummary", reply_doc="The session", errors=(404, 410, 422),
+    ),
+    Route(
+        "GET", "/session", "list_sessions", "sessions", lambda e, c: e.sessions(c.owner),
+        summary="The caller's sessions",
+        description="Summaries of the sessions of the caller's API key (on a server without keys: every session).",
+        reply="SessionList", reply_doc="The sessions",
+    ),
+    Route(
+        "DELETE", "/session/{session_id}", "delete_session", "delete", lambda e, c: e.delete(c.session_id, c.owner),
+        summary="Drop a session", reply="DeleteReply", reply_doc="The session is gone", errors=(404, 409, 410, 422),
+    ),
+    Route(
+        "GET", "/models", "models", "models", lambda e, c: e.models(),
+        summary="Every served model's metadata (fetch this first)", reply="ModelList", reply_doc="The models", tag="models",
+    ),
+    Route(
+        "GET", "/models/{name}", "model", "model", lambda e, c: e.model(c.name),
+        summary="One model's metadata", reply="ModelInfo", reply_doc="The model", errors=(404, 422), tag="models",
+    ),
+    Route(
+        "GET", "/healthz", "healthz", "healthz", lambda e, c: e.health(),
+        summary="Liveness", reply="Health", reply_doc="The server is up", tag="server",
+    ),
+)
+
+
+def add_route(app: FastAPI, api: Api, route: Route) -> None:
+    """Declare ``route`` on ``app``: one handler doing, in order, formats, body (read within
+    the limits, then decoded), the engine call, the reply encoding and the error mapping
+    (:meth:`Api.handle`).  The handler's signature is made from the path so that FastAPI
+    validates the path parameters (422) and documents them."""
+    engine = api.engine
+
+    async def handler(request: Request, **params: str) -> Response:
+        t0 = time.perf_counter()
+        fin, fout = formats(request)
+        owner = _owner(request.scope)
+        if route.body is None:
+            return _respond(*await api.handle(route.op, fout, lambda: route.run(engine, Call(owner, None, **params)), t0))
+
+        async def run() -> tuple[int, dict]:
+            msg = await _message(request, fin, api, route.body_required)
+            return await api.call_async(route.op, route.run, engine, Call(owner, msg, **params))
+
+        return _respond(*await api.handle(route.op, fout, run(), t0))
+
+    handler.__name__ = handler.__qualname__ = route.name
+    handler.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+        [inspect.Parameter("request", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Request)]
+        + [inspect.Parameter(p, inspect.Parameter.KEYWORD_ONLY, default=_PATH_PARAMS[p], annotation=str) for p in route.params]
+    )
+    app.add_api_route(
+        route.path, handler, methods=[route.method], name=route.name, status_code=route.status_code,
+        summary=route.summary, description=route.description, response_model=getattr(schemas, route.reply),
+        responses={route.status_code: _both(route.reply, route.reply_doc), **_errors(*route.errors)},
+        openapi_extra=_body(route.body, route.body_required) if route.body else None, tags=[route.tag],
+    )
+
+
+def formats(request: Request) -> tuple[str, str]:
+    """(body format, reply format); a body without a usable Content-Type is refused
+    (request_format) before it is decoded, and the reply is then JSON."""
+    fin = _media_of(request.headers.get("content-type")) or JSON
+    return fin, reply_format(request.headers.get("accept"), fin)
+
+
+def _respond(status: int, data: bytes, media: str, close: bool = False) -> Response:
+    return Response(data, status_code=status, media_type=media, headers={"connection": "close"} if close else None)
+
+
+async def _message(request: Request, fin: str, api: Api, required: bool) -> Any:
+    """The decoded body: read within the limits, then refused (415) without a usable
+    Content-Type.  An optional body may be absent (``None``) but not say null."""
+    body = await read_limited(request.stream(), request.headers.get("content-length"), api.limit, api.body_timeout_s)
+    if not body and not required:
+        return None
+    request_format(request.headers.get("content-type"))
+    msg = decode(body, fin)
+    if msg is None and not required:  # a body that says null is not the absent body (which means "no options")
+        raise ApiError("malformed_body", "the body is null; send a map (msgpack map / JSON object) or no body at all")
+    return msg
 
 
 def build_app(engine: Engine, keys: KeyRing | None = None) -> Any:
@@ -373,186 +536,9 @@ def build_app(engine: Engine, keys: KeyRing | None = None) -> Any:
         ),
     )
     app.state.engine = engine
-
-    async def body_of(request: Request) -> bytes:
-        return await read_limited(request.stream(), request.headers.get("content-length"), api.limit, api.body_timeout_s)
-
-    def formats(request: Request) -> tuple[str, str]:
-        """(body format, reply format); a body without a usable Content-Type is refused
-        (request_format) before it is decoded, and the reply is then JSON."""
-        fin = _media_of(request.headers.get("content-type")) or JSON
-        return fin, reply_format(request.headers.get("accept"), fin)
-
-    def respond(status: int, data: bytes, media: str, close: bool = False) -> Response:
-        return Response(data, status_code=status, media_type=media, headers={"connection": "close"} if close else None)
-
-    async def optional_msg(request: Request, fin: str) -> Any:
-        body = await body_of(request)
-        if not body:
-            return None
-        request_format(request.headers.get("content-type"))
-        msg = decode(body, fin)
-        if msg is None:  # a body that says null is not the absent body (which means "no options")
-            raise ApiError("malformed_body", "the body is null; send a map (msgpack map / JSON object) or no body at all")
-        return msg
-
-    @app.exception_handler(ApiError)
-    async def _api_error(request: Request, exc: ApiError):
-        return error_response(exc, formats(request)[1], close=getattr(exc, "close", False))
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation(request: Request, exc: RequestValidationError):
-        errs = exc.errors()
-        where = ".".join(str(x) for x in errs[0].get("loc", ())) if errs else "request"
-        code = "invalid_id" if errs and errs[0].get("loc", ("",))[0] == "path" else "invalid_request"
-        msg = f"{where}: {errs[0].get('msg', 'invalid')}" if errs else "invalid request"
-        return error_response(ApiError(code, msg, 422), formats(request)[1])
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http_error(request: Request, exc: StarletteHTTPException):
-        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "invalid_request")
-        resp = error_response(ApiError(code, str(exc.detail), exc.status_code), formats(request)[1])
-        resp.headers.update(exc.headers or {})
-        if exc.status_code == 405:  # Starlette's Allow names the first matching route's methods only
-            resp.headers["allow"] = ", ".join(_allowed_methods(app, request.url.path))
-        return resp
-
-    @app.exception_handler(Exception)
-    async def _crash(request: Request, exc: Exception):
-        log.exception("unhandled error")
-        return error_response(ApiError("internal_error", f"{type(exc).__name__}: {exc}"), formats(request)[1])
-
-    @app.post(
-        "/session/{session_id}/act",
-        summary="One observation in, one action out",
-        description=(
-            "Push the newest observation into the session and return its next action.  An unknown id creates the "
-            "session (unless create=false) and ladders on this first observation: an RNR-DP session's first act costs "
-            "f NFEs, later acts 1; a DP session's act costs K NFEs once per T_a acts, 0 otherwise."
-        ),
-        response_model=schemas.ActReply,
-        responses={200: _both("ActReply", "The action"), **_errors(400, 404, 408, 409, 410, 413, 415, 422, 429, 500, 503)},
-        openapi_extra=_body("ActRequest", True),
-        tags=["sessions"],
-    )
-    async def act(request: Request, session_id: str = _SID):
-        t0 = time.perf_counter()
-        fin, fout = formats(request)
-
-        async def run():
-            body = await body_of(request)
-            request_format(request.headers.get("content-type"))
-            return await api.act_body(session_id, body, fin, _owner(request.scope))
-
-        return respond(*await api.handle("act", fout, run(), t0))
-
-    @app.post(
-        "/session",
-        status_code=201,
-        summary="Create a session (optionally laddering on a first observation)",
-        response_model=schemas.SessionSummary,
-        responses={201: _both("SessionSummary", "The new session"), **_errors(400, 404, 408, 409, 413, 415, 422, 429, 500, 503)},
-        openapi_extra=_body("CreateRequest", False),
-        tags=["sessions"],
-    )
-    async def create(request: Request):
-        t0 = time.perf_counter()
-        fin, fout = formats(request)
-
-        async def run():
-            msg = await optional_msg(request, fin)
-            return await api.call_async("create", engine.create, msg, owner=_owner(request.scope))
-
-        return respond(*await api.handle("create", fout, run(), t0))
-
-    @app.post(
-        "/session/{session_id}/reset",
-        summary="Start a new episode in the session",
-        description="Fresh relay buffer / chunk queue and observation history; same seed unless given.  With obs it ladders at once.",
-        response_model=schemas.SessionSummary,
-        responses={200: _both("SessionSummary", "The reset session"), **_errors(400, 404, 408, 409, 410, 413, 415, 422, 500, 503)},
-        openapi_extra=_body("ResetRequest", False),
-        tags=["sessions"],
-    )
-    async def reset(request: Request, session_id: str = _SID):
-        t0 = time.perf_counter()
-        fin, fout = formats(request)
-
-        async def run():
-            msg = await optional_msg(request, fin)
-            return await api.call_async("reset", engine.reset, session_id, msg, owner=_owner(request.scope))
-
-        return respond(*await api.handle("reset", fout, run(), t0))
-
-    @app.get(
-        "/session/{session_id}",
-        summary="Session state summary",
-        response_model=schemas.SessionSummary,
-        responses={200: _both("SessionSummary", "The session"), **_errors(404, 410, 422)},
-        tags=["sessions"],
-    )
-    async def get_session(request: Request, session_id: str = _SID):
-        t0 = time.perf_counter()
-        owner = _owner(request.scope)
-        return respond(*await api.handle("get", formats(request)[1], lambda: engine.get(session_id, owner), t0))
-
-    @app.get(
-        "/session",
-        summary="The caller's sessions",
-        description="Summaries of the sessions of the caller's API key (on a server without keys: every session).",
-        response_model=schemas.SessionList,
-        responses={200: _both("SessionList", "The sessions")},
-        tags=["sessions"],
-    )
-    async def list_sessions(request: Request):
-        t0 = time.perf_counter()
-        owner = _owner(request.scope)
-        return respond(*await api.handle("sessions", formats(request)[1], lambda: engine.sessions(owner), t0))
-
-    @app.delete(
-        "/session/{session_id}",
-        summary="Drop a session",
-        response_model=schemas.DeleteReply,
-        responses={200: _both("DeleteReply", "The session is gone"), **_errors(404, 409, 410, 422)},
-        tags=["sessions"],
-    )
-    async def delete_session(request: Request, session_id: str = _SID):
-        t0 = time.perf_counter()
-        owner = _owner(request.scope)
-        return respond(*await api.handle("delete", formats(request)[1], lambda: engine.delete(session_id, owner), t0))
-
-    @app.get(
-        "/models",
-        summary="Every served model's metadata (fetch this first)",
-        response_model=schemas.ModelList,
-        responses={200: _both("ModelList", "The models")},
-        tags=["models"],
-    )
-    async def models(request: Request):
-        t0 = time.perf_counter()
-        return respond(*await api.handle("models", formats(request)[1], engine.models, t0))
-
-    @app.get(
-        "/models/{name}",
-        summary="One model's metadata",
-        response_model=schemas.ModelInfo,
-        responses={200: _both("ModelInfo", "The model"), **_errors(404, 422)},
-        tags=["models"],
-    )
-    async def model(request: Request, name: str = _NAME):
-        t0 = time.perf_counter()
-        return respond(*await api.handle("model", formats(request)[1], lambda: engine.model(name), t0))
-
-    @app.get(
-        "/healthz",
-        summary="Liveness",
-        response_model=schemas.Health,
-        responses={200: _both("Health", "The server is up")},
-        tags=["server"],
-    )
-    async def healthz(request: Request):
-        t0 = time.perf_counter()
-        return respond(*await api.handle("healthz", formats(request)[1], engine.health, t0))
+    _add_error_handlers(app)
+    for route in ROUTES:
+        add_route(app, api, route)
 
     @app.get(
         "/metrics",
@@ -581,3 +567,33 @@ def build_app(engine: Engine, keys: KeyRing | None = None) -> Any:
     out = ActFastPath(app, api) if engine.cfg.fast_path else app
     out = AuthGate(out, keys, engine.metrics) if keys.enabled else out
     return ReplicaHeader(out, engine.replica_id)
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """Every refusal, FastAPI's and Starlette's own included, as the API's error body."""
+
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError):
+        return error_response(exc, formats(request)[1], close=getattr(exc, "close", False))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        errs = exc.errors()
+        where = ".".join(str(x) for x in errs[0].get("loc", ())) if errs else "request"
+        code = "invalid_id" if errs and errs[0].get("loc", ("",))[0] == "path" else "invalid_request"
+        msg = f"{where}: {errs[0].get('msg', 'invalid')}" if errs else "invalid request"
+        return error_response(ApiError(code, msg, 422), formats(request)[1])
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "invalid_request")
+        resp = error_response(ApiError(code, str(exc.detail), exc.status_code), formats(request)[1])
+        resp.headers.update(exc.headers or {})
+        if exc.status_code == 405:  # Starlette's Allow names the first matching route's methods only
+            resp.headers["allow"] = ", ".join(_allowed_methods(app, request.url.path))
+        return resp
+
+    @app.exception_handler(Exception)
+    async def _crash(request: Request, exc: Exception):
+        log.exception("unhandled error")
+        return error_response(ApiError("internal_error", f"{type(exc).__name__}: {exc}"), formats(request)[1])

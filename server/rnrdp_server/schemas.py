@@ -65,7 +65,8 @@ Obs = Union[list[float], NdArray, ObsMap]
 
 class ActRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    obs: Obs = Field(description="The newest observation only: a (obs_dim,) vector or a map holding 'state' (and, for a visual model, one uint8/uint16 ndarray per camera in obs_spec)")
+    obs: Obs = Field(description="The newest observation only: a (obs_dim,) vector or a map holding 'state' "
+                                 "(and, for a visual model, one uint8/uint16 ndarray per camera in obs_spec)")
     model: Optional[str] = Field(None, description="Model name; needed when a new session is created on a multi-model server")
     seed: Seed = Field(None, **_seed_field)
     create: bool = Field(True, description="Create the session if the id is unknown (false: reply 404 unknown_session instead)")

@@ -90,6 +90,14 @@ class ServerProcess:
         self._log = tempfile.NamedTemporaryFile(prefix="rnrdp-serve-", suffix=".log", delete=False)
         self.log_path = self._log.name
 
+    @classmethod
+    def from_config(cls, cfg, extra_args: list[str] | None = None, **kw) -> "ServerProcess":
+        """The server of a :class:`~rnrdp_server.config.ServerConfig` (its flags:
+        :func:`rnrdp_server.cli.argv_of`), plus ``extra_args`` (e.g. ``--log-level``)."""
+        from rnrdp_server.cli import argv_of
+
+        return cls(argv_of(cfg) + list(extra_args or ()), **kw)
+
     def start(self) -> "ServerProcess":
         env = dict(os.environ if self.env is None else self.env)
         env.setdefault("PYTHONUNBUFFERED", "1")

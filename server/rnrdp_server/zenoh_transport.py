@@ -34,6 +34,7 @@ from rnrdp_server.replica import declare_zenoh
 log = logging.getLogger("rnrdp_server.zenoh")
 
 BATCH_REPLY_INLINE = 2  # replies of forwards with more sessions go through the replier thread
+SESSION_OPS = ("act", "reset", "get", "delete")  # <p>/<model>/session/<id>/<op>
 
 
 def make_config(
@@ -199,25 +200,20 @@ class ZenohFrontend:
                 if len(parts) != 2:
                     raise ApiError("not_found", f"no operation at key {key!r}; expected {base}<id>/(act|reset|get|delete)")
                 sid, op = parts
-                if op == "act":
-                    engine.act(
-                        sid, _with_model(msg, model), lambda st, b: self._answer(query, "act", st, b, t0), inline=True, owner=owner
-                    )
+                if op not in SESSION_OPS:
+                    raise ApiError("not_found", f"unknown operation {op!r}; expected act, reset, get or delete")
+
+                def done(status: int, body: dict) -> None:
+                    self._answer(query, op, status, body, t0)
+
+                if op == "act":  # the message carries the key's model: the engine refuses a session of another
+                    engine.act(sid, _with_model(msg, model), done, inline=True, owner=owner)
                     return
-                # the session must belong to the key's model
+                self._check_model(sid, model, owner)  # the session must belong to the key's model
                 if op == "reset":
-                    self._check_model(sid, model, owner)
-                    engine.reset(sid, msg, lambda st, b: self._answer(query, "reset", st, b, t0), owner=owner)
-                    return
-                if op == "get":
-                    self._check_model(sid, model, owner)
-                    self._answer(query, op, 200, engine.get(sid, owner), t0)
-                    return
-                if op == "delete":
-                    self._check_model(sid, model, owner)
-                    self._answer(query, op, 200, engine.delete(sid, owner), t0)
-                    return
-                raise ApiError("not_found", f"unknown operation {op!r}; expected act, reset, get or delete")
+                    engine.reset(sid, msg, done, owner=owner)
+                else:
+                    done(200, (engine.get if op == "get" else engine.delete)(sid, owner))
             except ApiError as e:
                 self._answer(query, op, e.status, e.body(), t0)
             except Exception as e:  # noqa: BLE001

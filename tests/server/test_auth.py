@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from rnrdp_client import BadRequest, PolicyClient, SessionLost, Unauthorized, list_models, wire
+from rnrdp_client import PolicyClient, SessionLost, Unauthorized, list_models, wire
 from rnrdp_client.protocol import ATTACHMENT_KEY, key_create, key_healthz, key_models, key_session
 from rnrdp_server.auth import KeyRing, KeysFileError, attachment_key, bearer_token, parse_keys
 from rnrdp_server.cli import build_parser

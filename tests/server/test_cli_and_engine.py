@@ -465,3 +465,59 @@ def test_multicast_scouting_default_follows_endpoints():
     assert _multicast(p.parse_args(["--ckpt", "x", "--zenoh", "--zenoh-no-multicast"])) is False
     with pytest.raises(SpecError):
         _multicast(p.parse_args(["--ckpt", "x", "--zenoh-multicast", "--zenoh-no-multicast"]))
+
+
+class CountingWaiter(Waiter):
+    """A done callback that also counts its calls (the engine promises exactly one)."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def __call__(self, status, body):
+        self.calls += 1
+        super().__call__(status, body)
+
+
+def test_every_job_is_answered_once_whatever_path_it_takes(engine, obs_seq, reference):
+    """Creates that ladder, acts that relay, DP acts popped from the queue without a forward
+    and new sessions, all at once through max_batch=4: one reply each, and the summaries'
+    phase and counters are the policies' own (laddering -> relaying, chunk queue)."""
+    obs = {i: obs_seq(3, seed=700 + i) for i in range(6)}
+    for i in range(2):  # two relaying sessions, two DP sessions with a full queue
+        assert _act(engine, f"r{i}", obs[i][0], model="r", seed=i).get()[0] == 200
+        assert _act(engine, f"d{i}", obs[i][0], model="d", seed=i).get()[0] == 200
+    ws = {}
+    for i in range(2):
+        ws[f"r{i}"] = w = CountingWaiter()
+        engine.act(f"r{i}", {"obs": obs[i][1]}, w)
+        ws[f"d{i}"] = w = CountingWaiter()
+        engine.act(f"d{i}", {"obs": obs[i][1]}, w)
+    for i in (2, 3):  # creates with a first observation: they ladder, then report
+        ws[f"p{i}"] = w = CountingWaiter()
+        engine.create({"session_id": f"p{i}", "model": "r", "seed": i, "obs": obs[i][0]}, w)
+    for i in (4, 5):  # brand-new sessions whose first act ladders
+        ws[f"n{i}"] = w = CountingWaiter()
+        engine.act(f"n{i}", {"obs": obs[i][0], "model": "r", "seed": i}, w)
+    replies = {k: w.get() for k, w in ws.items()}
+    time.sleep(0.2)  # a second, wrong answer would come in by now
+    assert {k: w.calls for k, w in ws.items()} == {k: 1 for k in ws}
+    for k, (st, body) in replies.items():
+        assert st == (201 if k.startswith("p") else 200), (k, body)
+    for i in range(2):
+        np.testing.assert_allclose(replies[f"r{i}"][1]["action"], reference("tiny-rnrdp", i, obs[i][:2])[0][1], **TOL)
+        assert replies[f"d{i}"][1]["nfe"] == 0  # popped from the chunk queue
+    for k in ("p2", "p3"):
+        body = replies[k][1]
+        assert body["nfe"] == 7 and body["phase"] == "relaying" and body["warmup_left"] == 0 and body["busy"] is False
+    for i in (4, 5):
+        assert replies[f"n{i}"][1]["nfe"] == 8
+        np.testing.assert_allclose(replies[f"n{i}"][1]["action"], reference("tiny-rnrdp", i, obs[i][:1])[0][0], **TOL)
+    d = engine.get("d0")
+    assert d["phase"] == "chunk" and d["denoise_step"] == 0 and d["queue_left"] == engine.runners["d"].policy.cfg.action_horizon - 2
+    fresh = _act(engine, "p9", obs[0][0], model="r", seed=9)
+    fresh.get()
+    engine.reset("p9", {}, CountingWaiter())
+    assert engine.get("p9")["phase"] == "fresh" and "warmup_left" not in engine.get("p9")
+    for k in [*ws, "p9"]:
+        engine.delete(k)

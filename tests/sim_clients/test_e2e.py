@@ -7,7 +7,6 @@ or two on 2 cores.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path

@@ -65,10 +65,10 @@ class RelocateTimedExpert:
     """The timed expert (phases on step counters, command integrators).
 
     Scripted feedback expert for ``AdroitHandRelocate-v1``.
-    
+
     Phases (switched on time and on the measured state, never on hidden info
     beyond the simulator state the observation already encodes):
-    
+
     1. ``reach``:   move the grasp site above the ball, palm level, fingers
        slightly curled and the thumb swung under the palm.
     2. ``descend``: lower the palm onto the ball (the arm tilts forward with
@@ -76,7 +76,7 @@ class RelocateTimedExpert:
     3. ``close``:   curl the fingers and thumb around the ball.
     4. ``carry``:   lift and move so the *ball* goes to the target (closed loop on
        the ball-to-target vector), then hold it there.
-    
+
     Arm and wrist joint targets come from IK on a private model copy; controls
     are gravity compensated (see ``adroit_common``).  Targets are rate limited so
     the actions are smooth.

@@ -83,7 +83,6 @@ def test_camera_use_needs_a_visual_policy_and_paired_windows():
 
 
 def test_run_camera_use_reads_episode_frames():
-    cfg = vcfg()
     g = torch.Generator().manual_seed(1)
     eps = [Episode(obs=torch.randn(13, 4, generator=g).numpy(), actions=(torch.rand(12, 2, generator=g) * 2 - 1).numpy(),
                    images={"front_rgb": ArrayFrames(torch.randint(0, 256, (13, H, W, 3), generator=g,

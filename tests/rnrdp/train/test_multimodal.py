@@ -1,5 +1,10 @@
 """Short training on a synthetic bimodal task: loss falls, RNR-DP rollouts commit to one
-mode for a whole episode, and different seeds pick different modes."""
+mode for a whole episode, and different seeds pick different modes.
+
+The rollout test measures rates over many seeds instead of asking every one of a few
+rollouts to clear a bar: a 500-iteration CPU training is not bitwise the same on every CPU,
+and a trained relay still leaves the odd episode undecided (|sum| 0.45 against a 0.48 bar
+failed on a fresh machine).  The margins are measured (see the constants below)."""
 
 import numpy as np
 import pytest
@@ -27,14 +32,38 @@ def bimodal_demos(n: int, seed: int = 0) -> list[Episode]:
     return eps
 
 
-def rollout(policy, seed: int) -> np.ndarray:
-    state = policy.new_state(seed)
-    y, actions = 0.0, []
-    for t in range(T):
-        a, _ = policy.act(state, torch.tensor([[y, t / T]], dtype=torch.float32))
-        y += float(a[0, 0])
-        actions.append(float(a[0, 0]))
-    return np.array(actions)
+# Rollouts, one session per seed.  Measured on nine trainings of this recipe (training seeds
+# 0-4 at lr 2e-3 and 0-3 at the former 1e-3: a CPU-to-CPU difference is of that kind): they
+# committed 95-100% of 40 episodes at lr 2e-3 (70-100% at 1e-3), with 22-45% of them on the
+# rarer mode (15-50% at 1e-3).  Relays broken on purpose on those checkpoints (patched in a
+# scratch process): the buffer redrawn every step commits 0%, fresh noise put at the head
+# 3-7%; the session seed ignored, or no noise at all, puts all 40 on one mode.
+N_ROLLOUTS = 40
+MIN_COMMITTED = 0.6  # of the episodes
+MIN_EACH_MODE = 4  # episodes on the rarer mode (10%)
+
+
+def rollout(policy, seeds: list[int]) -> np.ndarray:
+    """Actions ``(N, T)`` of ``N = len(seeds)`` episodes, stepped as one batch of sessions
+    (each draws from its own seed's stream, so batching changes no episode)."""
+    state = policy.new_state(seeds)
+    y = torch.zeros(len(seeds))
+    actions = []
+    with torch.no_grad():
+        for t in range(T):
+            a, _ = policy.act(state, torch.stack([y, torch.full_like(y, t / T)], 1))  # (N, 1)
+            y = y + a[:, 0]
+            actions.append(a[:, 0].numpy())
+    return np.stack(actions, 1)
+
+
+def committed(acts: np.ndarray) -> np.ndarray:
+    """Per episode of ``acts (N, T)``: it travels far one way (a unimodal regressor averages
+    the modes to ~0), and from a third of the way in nearly every step moves that way."""
+    sign = np.sign(acts.sum(1, keepdims=True))
+    far = np.abs(acts.sum(1)) > 0.4 * T * STEP
+    steady = np.mean(np.sign(acts[:, T // 3 :]) == sign, axis=1) >= 0.9
+    return far & steady
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +73,8 @@ def trained(tmp_path_factory):
         kind="rnrdp", obs_dim=2, action_dim=1, buffer_size=8, down_dims=(16, 32, 64), step_embed_dim=16,
         pad_mode="repeat", task="bimodal",
     )
-    tcfg = TrainConfig(iters=500, batch_size=32, lr=1e-3, warmup_steps=50, seed=0, ckpt_every=0)
+    # lr 2e-3: the same 500 iterations end at about half of 1e-3's loss, and commit more often
+    tcfg = TrainConfig(iters=500, batch_size=32, lr=2e-3, warmup_steps=50, seed=0, ckpt_every=0)
     summary = train(cfg, tcfg, bimodal_demos(40), out, device="cpu", progress=False)
     return out, summary
 
@@ -66,14 +96,9 @@ def test_checkpoint_records_provenance(trained):
 
 def test_rollouts_stay_on_one_mode_and_modes_differ_across_seeds(trained):
     out, _ = trained
-    policy = load_policy(out)
-    modes = []
-    for seed in range(10):
-        acts = rollout(policy, seed)
-        sign = np.sign(acts.sum())
-        # committed: the episode travels far one way, and from a third of the way in nearly
-        # every step moves that way (a unimodal regressor would average the modes to ~0)
-        assert abs(acts.sum()) > 0.4 * T * STEP, (seed, acts.round(3))
-        assert np.mean(np.sign(acts[T // 3 :]) == sign) >= 0.9, (seed, acts.round(3))
-        modes.append(sign)
-    assert {1.0, -1.0} <= set(modes), modes
+    acts = rollout(load_policy(out), list(range(N_ROLLOUTS)))
+    ok = committed(acts)
+    sums = acts.sum(1).round(2)
+    assert ok.mean() >= MIN_COMMITTED, (ok.mean(), sums, acts[~ok].round(3))
+    ups, downs = int((sums > 0).sum()), int((sums < 0).sum())
+    assert min(ups, downs) >= MIN_EACH_MODE, (ups, downs, sums)

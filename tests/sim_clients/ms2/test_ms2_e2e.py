@@ -10,7 +10,6 @@ file stays near a minute and a half on 2 cores.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path

@@ -1,0 +1,90 @@
+site_name: rnrdp
+site_description: Responsive Noise-Relaying Diffusion Policy, served
+# No site_url: the site is built to be read from disk or any host path.
+docs_dir: docs
+# docs/hooks.py expands the reference pages' module lists; it is not a page of the site
+hooks:
+  - docs/hooks.py
+exclude_docs: |
+  hooks.py
+strict: true
+theme:
+  name: material
+  # false: no font download from Google at build or view time; the system fonts are used
+  font: false
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+  palette:
+    - scheme: default
+      primary: indigo
+# Every link check is an error under --strict: a moved page must not leave a dead link.
+validation:
+  nav:
+    omitted_files: warn
+    not_found: warn
+    absolute_links: warn
+  links:
+    not_found: warn
+    anchors: warn
+    absolute_links: warn
+    unrecognized_links: warn
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.details
+  - pymdownx.snippets:
+      # the README's "Your own robot" loop is included, not copied: one source, one test
+      base_path: ["."]
+      check_paths: true
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [".", "server", "client", "sim_clients"]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            show_submodules: false
+            members_order: source
+            filters: ["!^_"]
+            show_if_no_docstring: false
+            heading_level: 2
+nav:
+  - Home: index.md
+  - Concepts: concepts.md
+  - Serve: serve.md
+  - Client: client.md
+  - Train: train.md
+  - Simulators: simulators.md
+  - Cameras and visual policies: visual.md
+  - API: api.md
+  - Deploy and security: deploy.md
+  - Benchmarks: benchmarks.md
+  - Results:
+      - results/index.md
+      - "2026-12-14 Demos a policy can learn": results/2026-12-14-learnable-demos.md
+      - "2026-12-14 Relocate ablations": results/2026-12-14-relocate-ablations.md
+      - "2026-12-15 The Relocate study": results/2026-12-15-relocate-study.md
+      - "2026-12-15 Why the RNR-DP settings differ": results/2026-12-15-rnrdp-settings.md
+      - "2026-12-15 Shipped state checkpoints": results/2026-12-15-shipped-checkpoints.md
+      - "2026-12-15 Visual Door checkpoints": results/2026-12-15-visual-door.md
+      - "2026-12-15 ManiSkill2 checkpoints": results/2026-12-15-maniskill2.md
+      - "2026-12-15 Simulator costs": results/2026-12-15-simulator-costs.md
+      - "2026-12-15 Many sessions: bf16 and scale": results/2026-12-15-scale.md
+      - "2026-12-15 Outages and soak": results/2026-12-15-reliability.md
+  - Reference:
+      - reference/index.md
+      - rnrdp (core): reference/rnrdp.md
+      - rnrdp_server: reference/server.md
+      - rnrdp_client: reference/client.md
+      - rnrdp_sim: reference/sim.md

@@ -1,0 +1,208 @@
+"""Model loading: ``--ckpt`` specs -> :class:`~rnrdp_server.engine.ServedModel` s.
+
+One pass per server start:
+
+1. each checkpoint file is read once (:class:`_Checkpoints`), however many models it serves;
+2. an RNR-DP checkpoint becomes one relay policy; a Diffusion Policy checkpoint becomes one
+   policy per (sampler, ``T_a``), all sharing the first one's network and compiled graph
+   (:meth:`rnrdp.policy.Policy.share_weights`);
+3. ``--precision`` is applied once per distinct network (:func:`apply_precisions`);
+4. on CUDA, relay steps get CUDA graphs per batch bucket (:func:`attach_cuda_graphs`).
+
+:func:`load_served` does all of it from a :class:`~rnrdp_server.config.ServerConfig`;
+:func:`load_models` is the same with loose arguments (tests, benchmarks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+from rnrdp_server.config import CkptSpec, Sampler, SpecError, default_name, parse_samplers
+
+if TYPE_CHECKING:
+    from rnrdp_server.config import ServerConfig
+    from rnrdp_server.engine import ServedModel
+
+log = logging.getLogger("rnrdp_server")
+
+
+def resolve_device(value: str) -> str:
+    """``--device`` -> a torch device string (``auto``: ``cuda`` when available, else ``cpu``);
+    SpecError for anything else, or for CUDA where this torch has none."""
+    import torch
+
+    v = value.strip().lower()
+    if v == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(v)
+    except (RuntimeError, ValueError, TypeError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise SpecError(f"--device expects auto, cpu, cuda or cuda:N, got {value!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch is a CPU-only build" if torch.version.cuda is None else "no CUDA device is visible"
+            raise SpecError(f"--device {value}: CUDA is not available ({why}); use --device cpu")
+        n = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= n:
+            raise SpecError(f"--device {value}: this machine has {n} CUDA device{'s' if n != 1 else ''} (cuda:0..cuda:{n - 1})")
+    return v
+
+
+def torch_device_type(device: str) -> str:
+    return device.split(":", 1)[0]
+
+
+class _Checkpoints:
+    """Each file read once; the first DP policy built from a file is the one its twins
+    (other samplers, other ``T_a``) share the network with."""
+
+    def __init__(self, device: str, compile: bool):
+        self.device = device
+        self.compile = compile
+        self._files: dict[str, object] = {}
+        self._first_dp: dict[str, object] = {}
+
+    def get(self, path: str):
+        from rnrdp.checkpoint import load_checkpoint
+
+        ckpt = self._files.get(path)
+        if ckpt is None:
+            ckpt = self._files[path] = load_checkpoint(path)
+        return ckpt
+
+    def relay_policy(self, path: str, init: str):
+        from rnrdp.checkpoint import build_policy
+
+        return build_policy(self.get(path), device=self.device, compile=self.compile, init=init)
+
+    def dp_policy(self, path: str, action_horizon: int, sampler: Sampler):
+        """A DP policy executing ``action_horizon`` actions per plan; the file's first one
+        builds (and compiles) the network, later ones share it."""
+        from rnrdp.checkpoint import build_policy
+        from rnrdp.dp import DiffusionPolicy
+
+        ckpt = self.get(path)
+        cfg = ckpt.config
+        try:  # the network does not depend on T_a: only how much of each plan is executed
+            cfg_ta = dataclasses.replace(cfg, action_horizon=action_horizon)
+        except ValueError as e:
+            raise SpecError(f"{path}: --dp-action-horizon {action_horizon}: {e}") from None
+        kw = sampler.policy_kwargs()
+        first = self._first_dp.get(path)
+        if first is None:
+            ck = ckpt if action_horizon == cfg.action_horizon else dataclasses.replace(ckpt, config=cfg_ta)
+            pol = self._first_dp[path] = build_policy(ck, device=self.device, compile=self.compile, **kw)
+            return pol
+        pol = DiffusionPolicy(cfg_ta, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=self.device, **kw)
+        pol.share_weights(first)
+        return pol
+
+
+def build_served(
+    specs: Sequence[CkptSpec], samplers: Sequence[Sampler], device: str, init: str, compile: bool = True,
+    action_horizons: Sequence[int] | None = None,
+) -> list[ServedModel]:
+    """The served models of ``specs``, in order, at fp32 and without CUDA graphs; SpecError
+    for a spec that cannot be served as written, or for two models of one name."""
+    from rnrdp_server.engine import ServedModel
+
+    files = _Checkpoints(device, compile)
+    out: list[ServedModel] = []
+    for spec in specs:
+        cfg = files.get(spec.path).config
+        if cfg.kind == "rnrdp":
+            if spec.sampler is not None:
+                raise SpecError(f"{spec.path}: an RNR-DP checkpoint takes no sampler (got :{spec.sampler.suffix})")
+            name = spec.name or default_name(cfg.task, "rnrdp", None, obs_mode=cfg.obs_mode)
+            out.append(ServedModel(name, files.relay_policy(spec.path, init), checkpoint=spec.path, init=init))
+            continue
+        chosen = [spec.sampler] if spec.sampler is not None else list(samplers)
+        horizons = list(action_horizons or [cfg.action_horizon])
+        if spec.name is not None and len(chosen) * len(horizons) > 1:
+            raise SpecError(
+                f"--ckpt {spec.name}={spec.path} names one model but --dp-samplers and --dp-action-horizon make "
+                f"{len(chosen) * len(horizons)}; write one --ckpt NAME=PATH:SAMPLER per sampler and one T_a"
+            )
+        for ta in horizons:
+            for smp in chosen:
+                pol = files.dp_policy(spec.path, ta, smp)
+                name = spec.name or default_name(
+                    cfg.task, "dp", smp, None if ta == cfg.action_horizon else ta, obs_mode=cfg.obs_mode
+                )
+                out.append(ServedModel(name, pol, checkpoint=spec.path))
+    names = [m.name for m in out]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise SpecError(f"several models would be named {dup}; give them names with --ckpt NAME=PATH")
+    return out
+
+
+def apply_precisions(models, precision: str, max_batch: int) -> None:
+    """``--precision`` on every distinct network once (models sharing a network share its
+    choice), with a log line per network saying what it serves in and why."""
+    from rnrdp.precision import apply_precision
+
+    done: dict[int, object] = {}
+    for m in models:
+        pol = m.policy
+        first = done.get(id(pol.model))
+        if first is not None:  # another sampler / T_a of the same network
+            pol.share_weights(first.policy)
+            m.precision = first.precision
+            continue
+        m.precision = info = apply_precision(pol, precision, max_batch)
+        done[id(pol.model)] = m
+        if precision == "fp32":
+            continue
+        chk = info.check
+        gap = f"; bf16 vs fp32 actions: {chk['max_rel']:.2%} of the range at most ({chk['max_abs']:.4g} raw)" if chk else ""
+        if info.precision == "fp32":
+            log.warning("model %s: --precision %s: %s%s", m.name, precision, info.note, gap)
+        else:
+            log.info("model %s: --precision %s: %s, bf16 from batch %d%s", m.name, precision, info.precision, info.bf16_from_batch, gap)
+
+
+def attach_cuda_graphs(models, device: str, max_batch: int) -> None:
+    """On CUDA: RNR-DP relay steps replayed as CUDA graphs per batch bucket
+    (:func:`rnrdp.cuda_graphs.attach`); nothing elsewhere."""
+    if torch_device_type(device) != "cuda":
+        return
+    from rnrdp.cuda_graphs import attach
+
+    for m in models:
+        attach(m.policy, max_batch)
+
+
+def load_models(
+    specs: Sequence[CkptSpec], samplers_arg: str | Sequence[Sampler], device: str, init: str, compile: bool = True,
+    action_horizons: Sequence[int] | None = None, precision: str = "fp32", max_batch: int = 32,
+) -> list[ServedModel]:
+    """Load every checkpoint once and build the served models.  ``samplers_arg``: the DP
+    samplers for specs without one (``"ddpm,ddim8"`` or :class:`Sampler` s);
+    ``action_horizons``: the DP ``T_a`` values to serve each DP (checkpoint, sampler) at
+    (``None``: its own); ``precision``: ``--precision`` (:func:`apply_precisions`)."""
+    samplers = parse_samplers(samplers_arg) if isinstance(samplers_arg, str) else list(samplers_arg)
+    out = build_served(specs, samplers, device, init, compile=compile, action_horizons=action_horizons)
+    apply_precisions(out, precision, max_batch)
+    attach_cuda_graphs(out, device, max_batch)
+    return out
+
+
+def load_served(cfg: ServerConfig, device: str | None = None) -> list[ServedModel]:
+    """The models of ``cfg.models`` on ``device`` (default: ``cfg.device`` resolved), at
+    ``cfg.precision``; a checkpoint that cannot be read is a SpecError (one CLI line)."""
+    from rnrdp.checkpoint import CheckpointError
+
+    m = cfg.models
+    try:
+        return load_models(
+            m.ckpts, m.dp_samplers, device or resolve_device(cfg.device), m.init, compile=m.compile,
+            action_horizons=m.dp_action_horizons, precision=cfg.precision, max_batch=cfg.engine.max_batch,
+        )
+    except CheckpointError as e:
+        raise SpecError(str(e)) from None

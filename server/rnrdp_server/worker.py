@@ -1,0 +1,384 @@
+"""One served model's worker thread: admits jobs, runs forwards, answers every job once.
+
+Each worker iteration
+
+1. takes the queued jobs (:meth:`Scheduler.take <rnrdp_server.scheduler.Scheduler.take>`,
+   at most one per session: the engine refuses a second one with 409) and pushes each
+   job's observation into its session;
+2. lets the scheduler pick up to ``max_batch`` sessions that need a network evaluation,
+   and runs exactly one forward over them (:class:`~rnrdp_server.executor.Executor`);
+3. answers every job whose session no longer needs a forward right away; laddering
+   sessions stay in flight for the next iterations.
+
+A transport may offer a job for *inline* execution (Zenoh does): when the model is idle,
+no other session is expected back within the wait, and the act needs at most one
+forward, the submitting thread runs it itself.  That saves two thread hand-offs
+(submit -> worker -> reply) on the latency-critical single-session path; the thread is
+held for at most one forward.
+
+Every successful job, wherever it ran (admission, after a forward, inline), is answered by
+:meth:`ModelRunner._complete`; every failed one by :meth:`ModelRunner._refuse`.  A
+session's actions depend only on its seed and observations (counter-based noise), so
+neither batching nor the inline path changes results.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+
+import numpy as np
+import torch
+
+from rnrdp_server.config import ServeConfig
+from rnrdp_server.errors import ApiError
+from rnrdp_server.executor import executor_for
+from rnrdp_server.metrics import Metrics
+from rnrdp_server.replies import act_reply, primed_reply
+from rnrdp_server.scheduler import Job, Scheduler
+from rnrdp_server.validate import ImageSpec
+
+log = logging.getLogger("rnrdp_server")
+
+
+class ModelRunner:
+    """One served model (:class:`rnrdp_server.engine.ServedModel`): its worker thread, its
+    scheduler, its executor."""
+
+    def __init__(self, model, cfg: ServeConfig, metrics: Metrics):
+        self.model = model
+        self.name = model.name
+        self.policy = model.policy
+        self.cfg = cfg
+        self.metrics = metrics
+        pc = model.policy.cfg
+        self.obs_dim = int(pc.obs_dim)
+        self.images: ImageSpec = {
+            k: (tuple(shp), np.dtype(np.uint16 if k.endswith("_depth") else np.uint8))
+            for k, shp in zip(pc.image_keys, pc.image_shapes)
+        }
+        self._meta = model.metadata()
+        self._meta["replica_id"] = cfg.replica_id
+        self._cond = threading.Condition(threading.Lock())
+        self.scheduler = Scheduler(cfg.max_batch, cfg.max_wait_ms / 1000.0, cfg.max_wait_frac)
+        delay_s = cfg.debug_forward_delay_ms / 1000.0
+        self.executor = executor_for(model.policy, cfg.shards, cfg.min_shard, delay_s, self.name)
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name=f"rnrdp-worker-{self.name}", daemon=True)
+        self._m_batch = metrics.child(metrics.batch, self.name)
+        self._m_forward = metrics.child(metrics.forward, self.name)
+        self._m_queue = metrics.child(metrics.queue, self.name)
+        self._m_compute = metrics.child(metrics.compute, self.name)
+        self._m_nfe = metrics.child(metrics.nfe, self.name)
+        self._m_inline = metrics.child(metrics.inline, self.name)
+        self.forwards = 0
+
+    @property
+    def metadata(self) -> dict:
+        return self._meta
+
+    def _groups(self, jobs: list) -> list[list]:
+        return self.executor.groups(jobs)
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self, warmup: bool = True) -> None:
+        self._warm = threading.Event()
+        self._do_warmup = warmup
+        self._thread.start()
+
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        return self._warm.wait(timeout)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        self.executor.stop()
+
+    # -- submission -----------------------------------------------------------------------------
+    def submit(self, job: Job, inline: bool = False) -> None:
+        """Queue ``job`` for the worker, or with ``inline`` run it on this thread when the
+        model is idle and nobody else is expected (see the module docstring)."""
+        job.t_submit = time.perf_counter()
+        sch = self.scheduler
+        with self._cond:
+            if self._stopping:
+                raise ApiError("shutting_down", "the server is stopping")
+            sch.arrive(job)
+            here: int | None = None
+            if inline and self.cfg.inline and sch.idle():
+                here = self._inline_forwards(job)
+                if here is not None and not sch.claim_inline(time.perf_counter()):
+                    here = None
+            if here is None:
+                sch.enqueue(job)
+                self._cond.notify()
+        if here is not None:
+            self._run_inline(job, here)
+
+    def _inline_forwards(self, job: Job) -> int | None:
+        """The forwards (0 or 1) an act needs if it may run inline, else ``None``."""
+        s = job.session
+        if job.kind != "act" or job.fresh or s.state is None:
+            return None
+        n = s.next_forwards
+        if n is None:
+            n = self.executor.forwards_before_action(s.state)
+        return n if n <= 1 else None
+
+    def _run_inline(self, job: Job, forwards: int) -> None:
+        """The single-session path, straight through: observe, at most one forward, reply.
+        ``forwards`` comes from the session's status, so after it the action is ready (if
+        not, ``pop_action`` refuses and the act fails cleanly)."""
+        ex = self.executor
+        try:
+            with torch.inference_mode():
+                st = job.session.state
+                fwd_s = 0.0
+                try:
+                    ex.observe(st, [job.obs])
+                    t0 = job.t_start = time.perf_counter()
+                    if forwards:
+                        ex.forward([st])
+                        fwd_s = time.perf_counter() - t0
+                        self.scheduler.forwarded(fwd_s)
+                        job.nfe, job.batch = 1, 1
+                except Exception as e:  # noqa: BLE001 - keep serving everyone else
+                    log.exception("inline act failed on model %s", self.name)
+                    self._fail([job], "forward failed", e)
+                    return
+                self._complete([job])
+                s = job.session
+                if s.state is st:  # off the critical path: what the session's next act will need
+                    s.next_forwards = ex.forwards_before_action(st)
+                if forwards:
+                    self._count_forward(1, fwd_s)
+        finally:
+            self._m_inline.inc()
+            with self._cond:
+                self.scheduler.inline_done()
+                if self.scheduler.pending:
+                    self._cond.notify()
+
+    # -- the worker loop ------------------------------------------------------------------------
+    def _take(self, have_inflight: bool) -> list[Job] | None:
+        """Block for work; ``None`` means stop."""
+        sch = self.scheduler
+        with self._cond:
+            if not have_inflight:
+                sch.worker_idle()
+                while not sch.has_work() and not self._stopping:
+                    self._cond.wait()
+                if self._stopping:
+                    return None
+                deadline = sch.open_window(time.perf_counter())
+                if deadline is not None:
+                    # the idle worker waits at most the window, and only for sessions predicted back by then
+                    while not self._stopping:
+                        now = time.perf_counter()
+                        if not sch.keep_waiting(now, deadline):
+                            break
+                        self._cond.wait(deadline - now)
+            elif self._stopping:
+                return None
+            return sch.take()
+
+    def _run(self) -> None:
+        with torch.inference_mode():
+            if self._do_warmup:
+                self.executor.warmup()
+            self._warm.set()
+            inflight: list[Job] = []
+            while True:
+                new = self._take(bool(inflight))
+                if new is None:
+                    break
+                if new:
+                    inflight.extend(self._admit(new))
+                if inflight:
+                    inflight = self._step(inflight)
+            with self._cond:
+                rest, self.scheduler.pending = list(self.scheduler.pending), collections.deque()
+            for j in inflight + rest:
+                self._refuse(j, ApiError("shutting_down", "the server stopped before this request finished"))
+
+    def _admit(self, jobs: list[Job]) -> list[Job]:
+        """Push each job's observation; answer the ones that need no forward; returns the
+        others."""
+        ex = self.executor
+        try:
+            for j in jobs:
+                s = j.session
+                if s.state is None or j.fresh:
+                    s.state = ex.new_state(s.seed)
+            batch = ex.stack_states([j.session.state for j in jobs])
+            ex.observe(batch, [j.obs for j in jobs])
+            status = ex.status(batch)
+            parts = ex.split(batch, len(jobs))
+        except Exception as e:  # noqa: BLE001 - keep serving everyone else
+            log.exception("observe failed on model %s", self.name)
+            self._fail(jobs, "observe failed", e)
+            return []
+        now = time.perf_counter()
+        need, ready = [], []
+        for j, part, f, w, r in zip(jobs, parts, status.needs_forward, status.discards_head, status.forwards_left):
+            j.session.state = part
+            if (j.kind == "act" and f) or (j.kind == "prime" and w):
+                j.remaining = r - 1 if j.kind == "prime" else r
+                need.append(j)
+            else:
+                j.t_start = now
+                ready.append(j)
+        if ready:
+            self._complete(ready)
+        return need
+
+    def _step(self, inflight: list[Job]) -> list[Job]:
+        """One forward over up to ``max_batch`` sessions; returns the jobs still in flight."""
+        todo, wait = self.scheduler.pick(inflight, time.perf_counter())
+        n = len(todo)
+        t0 = time.perf_counter()
+        for j in todo:
+            if j.t_start is None:
+                j.t_start = t0
+        ex = self.executor
+        try:
+            groups = ex.groups(todo)
+            batches = [ex.stack_states([j.session.state for j in g]) for g in groups]
+            ex.forward(batches)
+            t1 = time.perf_counter()
+            self.scheduler.forwarded(t1 - t0)
+        except Exception as e:  # noqa: BLE001
+            log.exception("forward failed on model %s (batch %d)", self.name, n)
+            self._fail(todo, "forward failed", e)  # possibly half-updated: the sessions start over
+            return wait
+        still = []
+        for g, batch in zip(groups, batches):
+            still += self._after_forward(g, batch, n)
+        self._count_forward(n, t1 - t0)  # after the replies: bookkeeping is off the critical path
+        return still + wait
+
+    def _after_forward(self, todo: list[Job], batch, n: int) -> list[Job]:
+        """Answer the jobs of one shard whose forward is done; returns those still in flight."""
+        try:
+            status = self.executor.status(batch)
+        except Exception as e:  # noqa: BLE001
+            log.exception("status failed on model %s", self.name)
+            self._fail(todo, "forward failed", e)
+            return []
+        done_flags = [
+            (not f) if j.kind == "act" else (not w) for j, f, w in zip(todo, status.needs_forward, status.discards_head)
+        ]
+        for j in todo:
+            j.nfe += 1
+            j.remaining = max(1, j.remaining - 1)
+            if n > j.batch:
+                j.batch = n
+        still = [j for j, d in zip(todo, done_flags) if not d]
+        if len(todo) > 1 and all(done_flags) and all(j.kind == "act" for j in todo):
+            # the steady state: every session relays once and gets its action -- pop batched
+            self._complete(todo, batch)
+            return []
+        primes, acts = [], []
+        for j, part, d in zip(todo, self.executor.split(batch, len(todo)), done_flags):
+            j.session.state = part
+            if d:
+                (acts if j.kind == "act" else primes).append(j)
+        if primes or acts:
+            self._complete(primes + acts)
+        return still
+
+    def _count_forward(self, n: int, seconds: float) -> None:
+        self.forwards += 1
+        self._m_batch.observe(n)
+        self._m_forward.observe(seconds)
+        self._m_nfe.inc(n)
+
+    # -- the one completion path ----------------------------------------------------------------
+    def _complete(self, jobs: list[Job], batch=None) -> None:
+        """Answer ``jobs``, whose sessions need no forward now: an act pops its action, a
+        prime reports its session.  ``batch``, when given, stacks every job's state in
+        order (all acts): their actions are popped in one go and the sessions get their
+        states back before any is released (a reset or GET may come in as soon as one
+        is).  Without it each job's session holds its own state and is answered in turn.
+        The metrics wait until the replies are out."""
+        answered: list[tuple[Job, dict]] = []
+        if batch is not None:
+            try:
+                actions = self.executor.pop_actions(batch)
+            except Exception as e:  # noqa: BLE001
+                log.exception("pop_action failed on model %s", self.name)
+                self._fail(jobs, "pop_action failed", e)
+                return
+            t = time.perf_counter()
+            bodies = [self._act_body(j, actions[i], t) for i, j in enumerate(jobs)]
+            if len(jobs) > 1:
+                for j, part in zip(jobs, batch.split()):
+                    j.session.state = part
+            now_mono = time.monotonic()
+            for j, body in zip(jobs, bodies):
+                self._release(j, now_mono)
+                self._reply(j, 200, body)
+            answered = list(zip(jobs, bodies))
+        else:
+            for j in jobs:
+                if j.kind == "act":
+                    try:
+                        actions = self.executor.pop_actions(j.session.state)
+                    except Exception as e:  # noqa: BLE001
+                        log.exception("pop_action failed on model %s", self.name)
+                        self._fail([j], "pop_action failed", e)
+                        continue
+                    body = self._act_body(j, actions[0], time.perf_counter())
+                    self._release(j, time.monotonic())
+                    answered.append((j, body))
+                else:
+                    t = time.perf_counter()
+                    self._release(j, time.monotonic())
+                    body = primed_reply(j.session, j.nfe, j.t_start - j.t_submit, t - j.t_start, j.batch)
+                self._reply(j, 200, body)
+        for _, body in answered:
+            self._m_queue.observe(body["timing"]["queue_ms"] / 1e3)
+            self._m_compute.observe(body["timing"]["compute_ms"] / 1e3)
+
+    def _act_body(self, j: Job, action: np.ndarray, t: float) -> dict:
+        s = j.session
+        step = s.step
+        s.step += 1
+        return act_reply(s, step, action, j.nfe, j.t_start - j.t_submit, t - j.t_start, j.batch)
+
+    def _release(self, j: Job, now_mono: float) -> None:
+        """A successful job's session: free for its next request."""
+        s = j.session
+        s.nfe_total += j.nfe
+        s.last_used = now_mono
+        s.next_forwards = None  # unknown until the inline path works it out
+        t_done = time.perf_counter()
+        with self._cond:  # an inline run and the worker both get here
+            self.scheduler.answered(j, t_done)
+        s.busy = False  # before replying: the client may send its next act at once
+
+    def _fail(self, jobs: list[Job], what: str, e: Exception) -> None:
+        """``jobs`` broke in ``what``: their sessions start over (their states may be
+        half-updated) and each gets a 500."""
+        for j in jobs:
+            j.session.state = None
+            self._refuse(j, ApiError("internal_error", f"{what}: {type(e).__name__}: {e}"))
+
+    def _refuse(self, j: Job, err: ApiError) -> None:
+        with self._cond:
+            self.scheduler.answered(j, None)
+        s = j.session
+        s.last_used = time.monotonic()
+        s.busy = False
+        self._reply(j, err.status, err.body())
+
+    def _reply(self, j: Job, status: int, body: dict) -> None:
+        try:
+            j.done(status, body)
+        except Exception:  # noqa: BLE001 - a broken transport callback must not kill the worker
+            log.exception("reply callback failed")
