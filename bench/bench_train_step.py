@@ -116,7 +116,7 @@ def eval_loss(trainer: Trainer, data, seed: int) -> float:
 def main(argv=None) -> dict:
     from rnrdp.config import PolicyConfig, TrainConfig
     from rnrdp.policy import build_model
-    from rnrdp.train.loop import cpu_bf16_flags
+    from rnrdp.train.device import cpu_bf16_flags
 
     args = parse_args(argv)
     torch.set_num_threads(args.threads)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 POLICY_KINDS = ("rnrdp", "dp")
-PRECISIONS = ("auto", "fp32", "bf16")  # training compute precision (rnrdp.train.loop.resolve_precision)
+PRECISIONS = ("auto", "fp32", "bf16")  # training compute precision (rnrdp.train.device.resolve_precision)
 PAD_MODES = ("delta", "repeat")  # how action windows are padded past an episode's end
 IMAGE_ENCODERS = ("small", "resnet18")  # rnrdp.vision.build_backbone
 IMAGE_CHANNELS = {"rgb": 3, "depth": 1}  # channels per image kind (rnrdp.data.frames.IMAGE_DTYPES)

@@ -16,7 +16,6 @@ and is waited out too.
 
 from __future__ import annotations
 
-import time
 from typing import Any, Callable
 
 from rnrdp_client.errors import ServerUnavailable, SessionBusy, SessionLost
@@ -24,33 +23,10 @@ from rnrdp_client.resilience import Attempts
 from rnrdp_client.session import RemoteSession
 from rnrdp_client.waiting import record_outage
 
-__all__ = ["RECOVERABLE", "act", "recover_act", "reset"]
+__all__ = ["RECOVERABLE", "recover_act", "reset"]
 
 
 RECOVERABLE = (SessionLost, SessionBusy, ServerUnavailable)  # what an act may recover from; the rest is raised
-
-
-def act(
-    session: RemoteSession,
-    payload: Any,
-    obs: Any,
-    *,
-    auto_recover: bool,
-    retry_s: float,
-    server: str,
-    outages: list[dict] | None = None,
-    on_recreate: Callable[[], None] | None = None,
-) -> tuple[dict, int, bool]:
-    """One act of ``session`` on ``payload`` (the wire form of ``obs``), recovering as the
-    module docstring says: ``(reply, extra_nfe, recovered)``, see :func:`recover_act`."""
-    started = time.monotonic()
-    try:
-        return session.act(payload), 0, False
-    except RECOVERABLE as e:
-        return recover_act(
-            e, session, payload, obs, auto_recover=auto_recover, retry_s=retry_s, server=server, started=started,
-            outages=outages, on_recreate=on_recreate,
-        )
 
 
 def recover_act(

@@ -3,7 +3,8 @@
 Launched plainly it trains on one device; under ``torchrun --nproc-per-node N`` the same
 call runs DistributedDataParallel (gloo on CPU, nccl on CUDA).  Every rank walks the same
 seeded index stream and takes its own shard of each global batch; rank 0 alone keeps the
-EMA and writes checkpoints.
+EMA and writes checkpoints.  Where it computes (device, ranks, bf16) is
+:mod:`rnrdp.train.device`; checking and loading a run to continue, :mod:`rnrdp.train.resume`.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,83 +29,14 @@ from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.policy import build_model
 from rnrdp.schedule import add_noise, make_schedule, prediction_target
 from rnrdp.train.camera_use import run_camera_use
+from rnrdp.train.device import DistInfo, init_distributed, resolve_device, resolve_precision
 from rnrdp.train.diagnostics import last_episodes, run_diagnostic
 from rnrdp.train.ema import EMA
+from rnrdp.train.errors import TrainError
 from rnrdp.train.levels import dp_levels, rnrdp_levels
+from rnrdp.train.resume import announce_resume, resume_path
 from rnrdp.train.windows import EpisodeLike, build_windows
 from rnrdp.vision import frame_conditioning
-
-
-class TrainError(ValueError):
-    """A problem with what training was asked to do (rnrdp-train prints it as one line)."""
-
-
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: str) -> DistInfo:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
-    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def resolve_device(device: str, info: DistInfo) -> torch.device:
-    """``device`` is ``cpu`` or ``cuda`` (``auto`` already resolved)."""
-    if device == "cuda":
-        if not torch.cuda.is_available():
-            raise TrainError("--device cuda requested but CUDA is not available")
-        torch.cuda.set_device(info.local_rank)
-        return torch.device("cuda", info.local_rank)
-    return torch.device(device)
-
-
-def cpu_bf16_flags(cpuinfo: str | None = None) -> list[str]:
-    """The bf16 matrix units this CPU advertises in ``/proc/cpuinfo`` (``amx_bf16``,
-    ``avx512_bf16``); empty where there are none or the file cannot be read (not Linux)."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return []
-    for line in cpuinfo.splitlines():
-        if line.startswith("flags"):
-            flags = set(line.partition(":")[2].split())
-            return [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
-    return []
-
-
-def resolve_precision(precision: str, dev: torch.device, cpuinfo: str | None = None) -> tuple[str, str]:
-    """``auto|fp32|bf16`` -> ``(fp32|bf16, why)``.
-
-    auto picks bf16 where the hardware has bf16 matrix units: a CPU with AMX-BF16 or
-    AVX512-BF16 (without them bf16 matmuls are converted in software and are no faster than
-    fp32) and a GPU that supports bf16.  At paper size (f = 84, UNet 64-128-256, batch 256)
-    bench/bench_train_step.py measures the gain; very small models (16-32-64) gain nothing.
-    """
-    if precision in ("fp32", "bf16"):
-        return precision, "requested"
-    if precision != "auto":
-        raise TrainError(f"precision must be auto, fp32 or bf16, got {precision!r}")
-    if dev.type == "cuda":
-        ok = torch.cuda.is_bf16_supported()
-        return ("bf16", "auto: the GPU supports bf16") if ok else ("fp32", "auto: the GPU has no bf16")
-    if dev.type == "cpu":
-        flags = cpu_bf16_flags(cpuinfo)
-        if flags:
-            return "bf16", f"auto: the CPU has {', '.join(f.upper().replace('_', '-') for f in flags)}"
-        return "fp32", "auto: the CPU has no AMX-BF16 or AVX512-BF16"
-    return "fp32", f"auto: no bf16 policy for device type {dev.type!r}"
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
@@ -210,16 +141,6 @@ def min_snr_weights(schedule, levels: Tensor, prediction_type: str, gamma: float
     return w.to(levels.device)[levels]
 
 
-def file_digest(path: str | Path | None) -> str | None:
-    if path is None or not Path(path).is_file():
-        return None
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def weights_digest(model: nn.Module) -> str:
     h = hashlib.sha256()
     for k, v in sorted(model.state_dict().items()):
@@ -237,95 +158,6 @@ def _eval_policy(cfg: PolicyConfig, model: torch.nn.Module, obs_n, act_n, dev):
     if cfg.kind == "rnrdp":
         return RelayPolicy(cfg, model, obs_n, act_n, device=dev)
     return DiffusionPolicy(cfg, model, obs_n, act_n, device=dev, sampler="ddim", num_inference_steps=8)
-
-
-def resume_path(out: Path) -> Path:
-    return out.with_name(out.name + ".resume")
-
-
-# Settings a resumed run must share with the saved one (the optimiser, LR schedule, EMA,
-# index stream, noise levels and normalisers continue from the saved state); iters may
-# grow, and ckpt_every, log_every, precision and diag_windows may change.
-RESUME_FIXED = (
-    "batch_size", "lr", "betas", "weight_decay", "warmup_steps", "ema_power", "ema_max_decay",
-    "schedule", "p_linear", "levels_per", "seed", "norm_min_range", "holdout_episodes",
-    "loss_weight", "snr_gamma", "state_dropout",
-)
-# rnrdp-train's flag for a setting, where it has one (for the hint of a refused resume).
-SETTING_FLAGS = {
-    "kind": "--policy", "env_id": "--env-id", "control_mode": "--control-mode", "obs_horizon": "--obs-horizon",
-    "buffer_size": "-f", "pred_horizon": "--pred-horizon", "action_horizon": "--action-horizon",
-    "prediction_type": "--prediction-type", "step_embed_dim": "--step-embed-dim", "down_dims": "--down-dims",
-    "batch_size": "--batch-size", "lr": "--lr", "warmup_steps": "--warmup-steps", "schedule": "--schedule",
-    "p_linear": "--p-linear", "levels_per": "--levels-per", "seed": "--seed", "norm_min_range": "--norm-min-range",
-    "holdout_episodes": "--holdout-episodes", "loss_weight": "--loss-weight", "snr_gamma": "--snr-gamma",
-    "state_dropout": "--state-dropout",
-}
-
-
-def _shown(name: str, v: Any) -> str:
-    if name == "norm_min_range" and v is None:
-        return "0"  # no floor, as --norm-min-range 0 asks for it
-    if isinstance(v, (list, tuple)):
-        return ",".join(_shown(name, x) for x in v)
-    if isinstance(v, float):
-        return f"{v:g}"
-    return str(v)
-
-
-def resume_mismatch(saved: dict[str, Any], now: dict[str, Any], where: Path) -> str | None:
-    """One line naming each setting that differs between ``saved`` and ``now`` (same keys
-    compared, plain JSON-like values), with the flags that restore the saved ones; None
-    when they agree."""
-    diff = [k for k in saved if k in now and saved[k] != now[k]]
-    if not diff:
-        return None
-    parts = [f"{k} {_shown(k, saved[k])} (saved) vs {_shown(k, now[k])} (now)" for k in diff]
-    fix = [f"{SETTING_FLAGS[k]} {_shown(k, saved[k])}" for k in diff if k in SETTING_FLAGS]
-    if "full_res_skip" in diff and saved["full_res_skip"]:
-        fix.append("--full-res-skip")
-    hint = f"pass {' '.join(fix)} to continue it, or" if fix else "pass the saved settings to continue it, or"
-    return f"--resume: settings differ from {where}: {', '.join(parts)}; {hint} train into another --out"
-
-
-def load_resume(rpath: Path, cfg: PolicyConfig, tcfg: TrainConfig) -> dict[str, Any]:
-    """The training state at ``rpath`` after checking that this run may continue it: the same
-    policy config and optimisation settings (TrainError naming only the fields that differ)
-    and an ``iters`` not below the saved iteration (TrainError: it would rewind; equal is a
-    finished run, which trains no further and is saved again)."""
-    if not rpath.is_file():
-        raise TrainError(f"--resume: no training state at {rpath} (train without --resume first)")
-    try:
-        st = torch.load(rpath, map_location="cpu", weights_only=True)
-        saved_cfg = json.loads(st["config"])
-        it = int(st["iter"])
-    except Exception as e:  # noqa: BLE001 - a truncated or foreign file
-        raise TrainError(f"--resume: {rpath} is not an rnrdp-train state ({type(e).__name__}: {e})") from None
-    if "train_config" in st:
-        saved_t = {k: v for k, v in json.loads(st["train_config"]).items() if k in RESUME_FIXED}
-        saved_t.setdefault("loss_weight", "uniform")  # states from before the option trained uniform
-        saved_t.setdefault("state_dropout", 0.0)
-    else:  # files from before the full settings were saved
-        saved_t = {"norm_min_range": st.get("norm_min_range"), "holdout_episodes": int(st.get("holdout_episodes", 0))}
-    # Both sides as JSON would store them: the config's tuples (image keys, shapes, crop)
-    # come back from the saved JSON as lists and must still compare equal.
-    now = json.loads(json.dumps({**cfg.to_dict(), **asdict(tcfg)}))
-    msg = resume_mismatch({**saved_cfg, **saved_t}, now, rpath)
-    if msg:
-        raise TrainError(msg)
-    if tcfg.iters < it:
-        raise TrainError(f"{rpath} is at iteration {it}, --iters {tcfg.iters} would rewind it; pass --iters > {it}")
-    return st
-
-
-def announce_resume(out: Path, cfg: PolicyConfig, tcfg: TrainConfig, say: Callable[[str], None]) -> dict[str, Any]:
-    """The saved training state beside ``out`` (``load_resume``), and a line saying where
-    the run continues from."""
-    rpath = resume_path(out)
-    st = load_resume(rpath, cfg, tcfg)
-    done = " (nothing left to train)" if int(st["iter"]) == tcfg.iters else ""
-    say(f"rnrdp-train: resuming from iteration {int(st['iter'])} of {tcfg.iters} ({rpath}){done}")
-    return st
 
 
 def effective_warmup(tcfg: TrainConfig, say: Callable[[str], None]) -> int:

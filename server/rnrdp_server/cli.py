@@ -196,10 +196,6 @@ def _multicast(args) -> bool:
     return flag if flag is not None else not (args.zenoh_listen or args.zenoh_connect)
 
 
-def _host_port(s: str) -> tuple[str, int]:
-    return parse_host_port(s)
-
-
 def server_config(args, device: str | None = None) -> ServerConfig:
     """The :class:`ServerConfig` of parsed ``rnrdp-serve`` arguments; ``device`` the
     resolved ``--device`` (default: as given)."""

@@ -34,11 +34,6 @@ def obs_batch(obs: list):
     return torch.from_numpy(np.stack(obs) if len(obs) > 1 else obs[0][None])
 
 
-def stack(states: list):
-    """One ``B = n`` state from ``n`` states (one state is returned as it is)."""
-    return type(states[0]).stack(states) if len(states) > 1 else states[0]
-
-
 def _forward_in_inference_mode(policy: Policy, state) -> None:
     with torch.inference_mode():  # thread-local: each shard thread enters it
         policy.forward(state)
@@ -70,8 +65,8 @@ class Executor:
         self.policy.observe(state, obs_batch(obs))
 
     def stack_states(self, states: list):
-        """One ``B = n`` state from the sessions' ``B = 1`` states."""
-        return stack(states)
+        """One ``B = n`` state from the sessions' ``B = 1`` states (one is returned as it is)."""
+        return type(states[0]).stack(states) if len(states) > 1 else states[0]
 
     def split(self, state, n: int) -> list:
         """``state``'s ``n`` rows as ``B = 1`` states of their own (no views into the batch)."""
@@ -116,6 +111,11 @@ class Executor:
         OpenMP team either sleeps between them (a wake-up per op: batched forwards 1.6x
         slower on this VM) or spins (several times slower as soon as another process wants
         the core).  Independent single-threaded forwards need neither."""
+        self._forward(states)
+        if self.delay_s:
+            time.sleep(self.delay_s)
+
+    def _forward(self, states: list) -> None:
         pol = self.policy
         rest = states[1:]
         futures = [self._pool.submit(_forward_in_inference_mode, pol, st) for st in rest] if rest else []
@@ -126,8 +126,6 @@ class Executor:
         for e in errors:
             if e is not None:
                 raise e
-        if self.delay_s:
-            time.sleep(self.delay_s)
 
     def warmup(self) -> None:
         """Throwaway forwards: the first calls into torch are slow (allocator, kernels),
@@ -141,16 +139,9 @@ class Executor:
             sts = [pol.new_state(list(range(self.min_shard))) for _ in range(n)]
             for x in sts:
                 pol.observe(x, pol.zero_obs(self.min_shard))
-            self._forward_no_delay(sts)
+            self._forward(sts)  # no --debug-forward-delay-ms: it stands in for slow real forwards only
         except Exception:  # noqa: BLE001 - a broken model reports on its first request
             log.exception("warm-up forward failed on model %s", self.name)
-
-    def _forward_no_delay(self, states: list) -> None:
-        delay, self.delay_s = self.delay_s, 0.0
-        try:
-            self.forward(states)
-        finally:
-            self.delay_s = delay
 
 
 def executor_for(policy: Any, shards: int, min_shard: int, delay_s: float, name: str) -> Executor:

@@ -10,7 +10,8 @@ from rnrdp.config import ConfigError, PolicyConfig, TrainConfig
 from rnrdp.data import Episode
 from rnrdp.train import cli
 from rnrdp.train.diagnostics import IGNORES_BUFFER_RATIO, _derangement, buffer_sensitivity, run_diagnostic
-from rnrdp.train.loop import TrainError, cpu_bf16_flags, diffusion_loss, resolve_precision, train
+from rnrdp.train.device import cpu_bf16_flags, resolve_precision
+from rnrdp.train.loop import TrainError, diffusion_loss, train
 
 TINY = dict(buffer_size=6, down_dims=(16, 32, 64), step_embed_dim=16, task="toy")
 
