@@ -82,6 +82,7 @@ nav:
       - "2026-12-15 Simulator costs": results/2026-12-15-simulator-costs.md
       - "2026-12-15 Many sessions: bf16 and scale": results/2026-12-15-scale.md
       - "2026-12-15 Outages and soak": results/2026-12-15-reliability.md
+      - "2026-12-21 Chaos: SIGTERM and SIGKILL": results/2026-12-21-chaos.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

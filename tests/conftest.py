@@ -46,6 +46,7 @@ SERVER_FIXTURES = {
     "tests/client/test_client.py::slow_server",
     "tests/server/test_auth.py::keyed",
     "tests/server/test_bounded_inputs.py::bounded",
+    "tests/server/test_drain_hole.py::drainable",
     "tests/server/test_limits.py::slow",
     "tests/server/test_precision.py::bf16_server",
     "tests/server/test_precision.py::default_server",
@@ -96,6 +97,9 @@ OVERRIDES = {
     # servers, routers, Zenoh sessions or torchrun started in the test body
     "tests/client/test_faults.py": "integration",
     "tests/server/test_replicas.py": "integration",
+    "tests/server/test_restarts.py": "integration",
+    "tests/server/test_rolling_upgrade.py": "integration",
+    "tests/bench/": "integration",
     "tests/rnrdp/train/test_distributed.py": "integration",
     "tests/server/test_auth.py::test_sighup_rereads_the_keys_file": "integration",
     "tests/server/test_auth.py::test_sighup_rereads_the_keys_file_of_a_zenoh_only_server": "integration",

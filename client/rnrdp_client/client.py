@@ -64,7 +64,7 @@ from rnrdp_client.http_transport import HttpTransport, _error_of  # noqa: F401
 from rnrdp_client.options import API_KEY_ENV, ZenohOptions, resolve_api_key, zenoh_options  # noqa: F401
 from rnrdp_client.polling import AUTO_SPIN_S, WAITS, check_wait, poll_readable, polled_replies, usable_cores  # noqa: F401
 from rnrdp_client.polling import Poll as _Poll  # noqa: F401
-from rnrdp_client.protocol import valid_id
+from rnrdp_client.protocol import id_refusal, valid_id
 from rnrdp_client.session import RemoteSession
 from rnrdp_client.session import obs_payload as _obs_payload
 from rnrdp_client.transport import Transport, check_server, connect
@@ -164,7 +164,7 @@ class PolicyClient:
         api_key: str | None = None,
     ):
         if session_id is not None and not valid_id(session_id):
-            raise ValueError(f"session_id {session_id!r} must match [A-Za-z0-9_.-]{{1,128}}")
+            raise ValueError(id_refusal(session_id, "session_id"))
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
             raise TypeError(f"seed must be an int, got {type(seed).__name__}")
         if retry_s is not None and not retry_s >= 0:

@@ -16,10 +16,20 @@ class ClientClosed(RnrdpError):
 class ServerUnavailable(RnrdpError):
     """The server could not be reached (connection refused, timeout, no Zenoh queryable)."""
 
-    def __init__(self, url: str, reason: str):
+    def __init__(self, url: str, reason: str, code: str | None = None):
         super().__init__(f"policy server {url} unavailable: {reason}")
         self.url = url
         self.reason = reason
+        self.code = code  # the server's error code when it said so (shutting_down, session_moving, ...)
+
+
+class SessionMoved(ServerUnavailable):
+    """The replica asked is draining and handed the session to replica ``moved_to``: the
+    same request goes there (the client does it, without re-creating the session)."""
+
+    def __init__(self, url: str, reason: str, moved_to: str):
+        super().__init__(url, reason, "session_moved")
+        self.moved_to = moved_to
 
 
 class ServerReplyError(RnrdpError):
@@ -64,10 +74,14 @@ class ServerError(ServerReplyError):
     """The server failed (5xx)."""
 
 
-def from_reply(status: int, code: str | None, message: str, url: str | None = None) -> ServerReplyError:
+def from_reply(status: int, code: str | None, message: str, url: str | None = None,
+               moved_to: str | None = None) -> ServerReplyError:
     code = code or f"http_{status}"
-    if code == "shutting_down":  # the server is going away: for the caller, as if already gone
-        return ServerUnavailable(url or "", f"[{status} {code}] {message}")  # type: ignore[return-value]
+    if code == "session_moved" and isinstance(moved_to, str):
+        return SessionMoved(url or "", f"[{status} {code}] {message}", moved_to)  # type: ignore[return-value]
+    if code in ("shutting_down", "session_moving", "session_moved"):
+        # the server is going away, or the session is on its way to another: retried as an outage
+        return ServerUnavailable(url or "", f"[{status} {code}] {message}", code)  # type: ignore[return-value]
     if code in LOST_CODES:
         return SessionLost(status, code, message, url)
     if code == "unauthorized":

@@ -34,7 +34,8 @@ def _error_of(status: int, data: bytes, ctype: str | None, url: str) -> ServerRe
         body = None
     err = body.get("error") if isinstance(body, dict) else None
     if isinstance(err, dict):
-        return from_reply(int(err.get("status", status)), err.get("code"), str(err.get("message", "")), url)
+        return from_reply(int(err.get("status", status)), err.get("code"), str(err.get("message", "")), url,
+                          err.get("moved_to"))
     text = data[:200].decode("utf-8", "replace") if data else ""
     return from_reply(status, None, f"HTTP {status}: {text}", url)
 
@@ -173,6 +174,10 @@ class HttpTransport:
 
     # -- the Transport protocol ----------------------------------------------------------
     def place(self, model: str) -> str | None:
+        return None
+
+    def locate(self, model: str, sid: str) -> str | None:
+        """Over HTTP the proxy finds the session's replica: nothing to ask."""
         return None
 
     def offers(self, model: str) -> list[dict]:

@@ -56,9 +56,13 @@ import string
 
 DEFAULT_PREFIX = "rnrdp"
 
-# Session ids and model names travel in URLs and key expressions: keep them to a safe set.
-ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
-NAME_PATTERN = r"^[A-Za-z0-9_.\-]{1,64}$"
+# Session ids and model names travel in URLs and key expressions: keep them to a safe set,
+# and not dots alone: "." and ".." are path segments that a normalising proxy (deploy/'s
+# nginx) resolves away, so it could never route such an id.  The patterns (OpenAPI, and
+# pydantic's regex engine, which has no look-ahead) say "some non-dot"; the length, at
+# most 128 (64), is valid_id's (valid_name's).
+ID_PATTERN = r"^\.{0,127}[A-Za-z0-9_\-][A-Za-z0-9_.\-]{0,127}$"
+NAME_PATTERN = r"^\.{0,63}[A-Za-z0-9_\-][A-Za-z0-9_.\-]{0,63}$"
 _SAFE_CHARS = string.ascii_letters + string.digits + "_.-"
 
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
@@ -67,6 +71,7 @@ JSON_TYPES = ("application/json",)
 # code -> (HTTP status, meaning)
 ERROR_CODES: dict[str, tuple[int, str]] = {
     "malformed_body": (400, "the body is not a valid msgpack/JSON message or not a map"),
+    "malformed_request": (400, "the HTTP request head could not be parsed"),
     "unauthorized": (401, "the API key is missing or unknown (the server runs with --api-keys)"),
     "invalid_request": (422, "a field is missing, unknown, or has the wrong type"),
     "invalid_obs": (422, "the observation has the wrong shape or dtype, or holds NaN/Inf"),
@@ -85,6 +90,8 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "method_not_allowed": (405, "the route does not take this method"),
     "internal_error": (500, "the model failed on this request"),
     "shutting_down": (503, "the server is stopping"),
+    "session_moving": (503, "the session is being handed to another replica; retry shortly"),
+    "session_moved": (503, "the session lives on another replica now (named in the error's replica_id); retry there"),
 }
 
 # The Zenoh query attachment that carries an API key: {ATTACHMENT_KEY: KEY}, msgpack.
@@ -98,21 +105,35 @@ LOST_CODES = ("unknown_session", "session_evicted")
 def _in_safe_set(s: object, max_len: int) -> bool:
     # str.strip instead of the regex: a few times cheaper on the per-act path, and no "$"
     # that would let a trailing newline through
-    return isinstance(s, str) and 0 < len(s) <= max_len and not s.strip(_SAFE_CHARS)
+    return isinstance(s, str) and 0 < len(s) <= max_len and not s.strip(_SAFE_CHARS) and bool(s.strip("."))
 
 
 def valid_id(s: object) -> bool:
-    """Whether ``s`` matches :data:`ID_PATTERN`."""
+    """Whether ``s`` matches :data:`ID_PATTERN` and has at most 128 characters."""
     return _in_safe_set(s, 128)
 
 
 def valid_name(s: object) -> bool:
-    """Whether ``s`` matches :data:`NAME_PATTERN`."""
+    """Whether ``s`` matches :data:`NAME_PATTERN` and has at most 64 characters."""
     return _in_safe_set(s, 64)
 
 
-def error_body(code: str, message: str, status: int | None = None) -> dict:
-    return {"error": {"status": status if status is not None else ERROR_CODES[code][0], "code": code, "message": message}}
+def id_refusal(s: object, what: str = "session id", max_len: int = 128) -> str:
+    """The message refusing ``s`` as a session id (``what="model name", max_len=64``: as a
+    model name)."""
+    if isinstance(s, str) and s and not s.strip("."):
+        return (f"{what} {s!r} is only dots, which a normalising proxy resolves as a path segment and "
+                f"cannot route; use at least one of [A-Za-z0-9_-]")
+    return f"{what} {s!r} must be 1 to {max_len} of [A-Za-z0-9_.-], not dots alone"
+
+
+def error_body(code: str, message: str, status: int | None = None, moved_to: str | None = None) -> dict:
+    """The error reply; ``moved_to`` (``session_moved`` only): the replica that holds the
+    session now."""
+    err = {"status": status if status is not None else ERROR_CODES[code][0], "code": code, "message": message}
+    if moved_to is not None:
+        err["moved_to"] = moved_to
+    return {"error": err}
 
 
 # -- Zenoh keys ----------------------------------------------------------------------------

@@ -1,7 +1,12 @@
 """What the client does when its session is lost: the recovery of an act and of a reset.
 
+A session that moved is followed first: a draining replica that handed it to another
+answers ``session_moved`` naming the new one, and once it is gone, Zenoh's ``locate``
+finds the holder; the act then goes there, and nothing is created again.
+
 A session is lost when the server evicted it, restarted (it answers ``unknown_session``),
-or, over Zenoh, when the replica that held it no longer answers offers.  An act then
+or, over Zenoh, when the replica that held it no longer answers offers and no other holds
+it.  An act then
 
 * re-creates the session and re-ladders it on the current observation, when
   ``auto_recover`` is on, or when the loss came out of an outage the act was riding out
@@ -18,7 +23,7 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from rnrdp_client.errors import ServerUnavailable, SessionBusy, SessionLost
+from rnrdp_client.errors import ServerUnavailable, SessionBusy, SessionLost, SessionMoved
 from rnrdp_client.resilience import Attempts
 from rnrdp_client.session import RemoteSession
 from rnrdp_client.waiting import record_outage
@@ -27,6 +32,11 @@ __all__ = ["RECOVERABLE", "recover_act", "reset"]
 
 
 RECOVERABLE = (SessionLost, SessionBusy, ServerUnavailable)  # what an act may recover from; the rest is raised
+MAX_FOLLOWS = 4  # replicas one act follows its session to (a hand-off moves it once; more is a loop)
+DRAINING_CODES = ("session_moving", "shutting_down")
+# A replica seen draining that then went away without handing the session on has written it
+# to its state dir: its restart brings it back, so the act waits this long before re-creating.
+DRAIN_GRACE_S = 20.0
 
 
 def recover_act(
@@ -81,6 +91,8 @@ def _must_recreate(e: Exception, tries: Attempts, session: RemoteSession, auto_r
     """After a failed attempt: whether to re-create the session before the next one
     (else just try again, after the backoff); raises when the act gives up."""
     if isinstance(e, SessionLost):
+        if _follow(session, tries, None):  # a replica restarted under the same id; another holds the session
+            return False
         # lost while the server was away (it restarted), or evicted / restarted unseen
         if not (auto_recover or (tries.failing and retry_s > 0)):
             session.forget()
@@ -93,13 +105,36 @@ def _must_recreate(e: Exception, tries: Attempts, session: RemoteSession, auto_r
         tries.failed(ServerUnavailable(session.transport.url, f"the timed-out act is still in flight ({e.message})"))
         return False
     assert isinstance(e, ServerUnavailable)
+    if isinstance(e, SessionMoved) and _follow(session, tries, e.moved_to):
+        tries.note(e)  # no backoff: the new holder has it now
+        return False
+    if getattr(e, "code", None) in DRAINING_CODES:
+        tries.saw_drain = True
     gone = session.replica_gone()
     if not gone:
+        if _follow(session, tries, None):  # its replica is up but does not answer for it: another holds it
+            tries.note(e)
+            return False
         tries.failed(e)  # sleeps, or raises after retry_s
         return False
     tries.note(e)
+    if _follow(session, tries, None):
+        return False
+    if tries.saw_drain and tries.spent() < min(retry_s, DRAIN_GRACE_S):
+        # the replica drained before it went: the session is in its state dir, back when it is
+        tries.failed(e)
+        return False
     if not (auto_recover or retry_s > 0):
         raise session.lost_with_replica(gone, server) from None
+    return True
+
+
+def _follow(session: RemoteSession, tries: Attempts, to: str | None) -> bool:
+    """Send the session's next attempt to replica ``to`` (``None``: the one that answers
+    ``locate``) if that is another than now, at most MAX_FOLLOWS times an act."""
+    if tries.follows >= MAX_FOLLOWS or not session.follow(to):
+        return False
+    tries.follows += 1
     return True
 
 

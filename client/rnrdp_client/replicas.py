@@ -17,12 +17,19 @@ Zenoh keys (``<p>`` is the prefix) next to the unaddressed ones of
 ``<p>/<model>/offer``                          every replica of the model answers with its load
 ``<p>/<model>/r/<replica>/session/create``     create on that replica only
 ``<p>/<model>/r/<replica>/session/<id>/<op>``  act / reset / get / delete there only
+``<p>/<model>/r/<replica>/adopt``              hand a session's state to that replica
+``<p>/<model>/locate/<id>``                    answered only by the replica holding the session
 =============================================  ==============================================
 
 A client asks ``offer``, creates on the replica with the fewest sessions and addresses
 every later request of the session to that replica's keys, which no other replica
 declares: a second replica never answers them, not even with a 404, so one joining
 mid-session cannot make the client see ``SessionLost``.
+
+A replica that drains (``rnrdp-serve --state-dir``, SIGTERM) hands each session to
+another replica (``adopt``); until it exits it answers the session's requests with 503
+``session_moved`` naming the new holder (``moved_to``), and after that ``locate`` finds
+it.  So a client follows its session to the new replica without creating it again.
 """
 
 from __future__ import annotations
@@ -74,11 +81,20 @@ def key_replica_session(model: str, replica: str, session_id: str, op: str, pref
     return f"{prefix}/{model}/r/{replica}/session/{session_id}/{op}"
 
 
+def key_adopt(model: str, replica: str, prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/{model}/r/{replica}/adopt"
+
+
+def key_locate(model: str, session_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    return f"{prefix}/{model}/locate/{session_id}"
+
+
 def pick_replica(offers: list[dict], rng: random.Random | None = None) -> dict | None:
     """The offer of the replica to create on: fewest sessions, then fewest busy ones, ties
     at random (so clients that start together spread out); a full replica only when every
     one is; ``None`` without offers."""
-    valid = [o for o in offers if valid_replica_id(o.get("replica_id"))]
+    # a draining replica takes no new sessions
+    valid = [o for o in offers if valid_replica_id(o.get("replica_id")) and o.get("status", "ok") == "ok"]
     # a full replica only when all are: its 429 then says so
     usable = [o for o in valid if o.get("sessions", 0) < o.get("max_sessions", 1 << 62)] or valid
     if not usable:

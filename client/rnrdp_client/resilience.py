@@ -30,6 +30,8 @@ class Attempts:
         self.n_failed = 0
         self.first_reason: str | None = None
         self.recreated = False
+        self.follows = 0  # replicas the session was followed to (rnrdp_client.recovery)
+        self.saw_drain = False  # a failure of these attempts said the replica was draining
         self._t_attempt = 0.0
         self._t_first: float | None = None
         self._wall_first: float | None = None
@@ -50,6 +52,10 @@ class Attempts:
             self._t_first, self._wall_first = self._t_attempt, time.time()
             self.first_reason = e.reason
         self.n_failed += 1
+
+    def spent(self) -> float:
+        """Seconds since the first failure began (0 before any)."""
+        return 0.0 if self._t_first is None else time.monotonic() - self._t_first
 
     def failed(self, e: ServerUnavailable) -> None:
         """:meth:`note`, then sleep the backoff; raise instead once ``retry_s`` is spent."""

@@ -117,6 +117,20 @@ class RemoteSession:
         self.transport.replica = None
         self._stale_id = not self._own_id
 
+    def follow(self, to: str | None = None) -> bool:
+        """Address the session's requests to replica ``to`` (``None``: ask which replica
+        holds it now) if that is another than now; whether it changed.  Only where the
+        client addresses replicas (Zenoh) and the session is live there."""
+        if self.transport.replica is None or not self.live or self.session_id is None:
+            return False
+        if to is None:
+            to = self.transport.locate(self.model, self.session_id)
+        if to is None or to == self.transport.replica:
+            return False
+        self.transport.replica = to
+        self.replica_seen = to
+        return True
+
     def replica_gone(self) -> list | None:
         """Over Zenoh, after a failed request: the replicas that answer offers now, if the
         session's replica is not among them (it stopped or was restarted: the session is

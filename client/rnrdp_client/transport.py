@@ -40,6 +40,10 @@ class Transport(Protocol):
     def offers(self, model: str) -> list[dict]:
         """Every replica's offer for a new session of ``model`` (empty where the server places sessions)."""
 
+    def locate(self, model: str, sid: str) -> str | None:
+        """The replica holding session ``sid`` now, where the client addresses replicas
+        (Zenoh: after a hand-off); ``None``: not found, or the server side routes."""
+
     def place(self, model: str) -> str | None:
         """The replica the session goes to, chosen now if not yet; ``None``: the server's choice."""
 

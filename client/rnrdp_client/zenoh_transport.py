@@ -16,7 +16,15 @@ from rnrdp_client.errors import RnrdpError, ServerReplyError, ServerUnavailable,
 from rnrdp_client.options import ZenohOptions
 from rnrdp_client.polling import Poll, check_wait, polled_replies
 from rnrdp_client.protocol import ATTACHMENT_KEY, key_create, key_healthz, key_models, key_session
-from rnrdp_client.replicas import key_offer, key_replica_create, key_replica_session, merge_models, pick_replica
+from rnrdp_client.replicas import (
+    key_locate,
+    key_offer,
+    key_replica_create,
+    key_replica_session,
+    merge_models,
+    pick_replica,
+    valid_replica_id,
+)
 
 __all__ = ["ZenohTransport", "ZENOH_RECONNECT"]
 
@@ -32,7 +40,7 @@ def _zenoh_refusal(err, url: str) -> ServerReplyError | None:
         body = None
     e = body.get("error") if isinstance(body, dict) else None
     if isinstance(e, dict):
-        return from_reply(int(e.get("status", 500)), e.get("code"), str(e.get("message", "")), url)
+        return from_reply(int(e.get("status", 500)), e.get("code"), str(e.get("message", "")), url, e.get("moved_to"))
     return None
 
 
@@ -197,6 +205,19 @@ class ZenohTransport:
             best = pick_replica(self.offers(model))
             self.replica = best["replica_id"] if best is not None else None
         return self.replica
+
+    def locate(self, model: str, sid: str) -> str | None:
+        """The replica that holds session ``sid`` now (only it answers), ``None`` if none does."""
+        try:
+            for body in self._all_replies(key_locate(model, sid, self.prefix), min(self.timeout_s, 2.0)):
+                rid = body.get("replica_id")
+                if body.get("session_id") == sid and valid_replica_id(rid):
+                    return rid
+        except RnrdpError:
+            return None
+        except Exception:  # noqa: BLE001 - zenoh raises its own error type
+            return None
+        return None
 
     def _skey(self, model: str, sid: str, op: str) -> str:
         if self.replica is not None:

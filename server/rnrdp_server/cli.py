@@ -42,6 +42,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 
 from rnrdp_client.polling import usable_cores
 from rnrdp_server.auth import ENV_VAR, KeyRing
@@ -154,6 +155,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-sessions-per-key", type=int, default=None, metavar="N",
         help="sessions one API key may hold (429 beyond; without --api-keys all clients count as one) (default: no limit)",
     )
+    r = p.add_argument_group("restarts (docs: deploy)")
+    r.add_argument(
+        "--state-dir", default=None, metavar="DIR",
+        help="on SIGTERM, finish the acts in flight and write every session here (or hand it to another replica over "
+             "Zenoh); at start, restore them: clients go on where they were (default: sessions die with the process)",
+    )
+    r.add_argument(
+        "--drain-timeout-s", type=float, default=d.drain_timeout_s, metavar="S",
+        help=f"on SIGTERM with --state-dir, how long the acts in flight may take to finish (default {d.drain_timeout_s:g})",
+    )
     a = p.add_argument_group("advanced (tuning and test hooks; the defaults suit most machines)")
     a.add_argument(
         "--cpu-shards", type=int, default=None,
@@ -214,6 +225,8 @@ def server_config(args, device: str | None = None) -> ServerConfig:
         shards=args.cpu_shards if args.cpu_shards is not None else usable_cores(),
         min_shard=args.min_shard,
         replica_id=check_replica_id(args.replica_id) if args.replica_id is not None else default_replica_id(),
+        state_dir=args.state_dir,
+        drain_timeout_s=args.drain_timeout_s,
     )
     return ServerConfig(
         models=ModelsConfig(
@@ -287,6 +300,7 @@ def argv_of(cfg: ServerConfig) -> list[str]:
     out += ["--no-inline"] if not e.inline else []
     out += ["--no-fast-path"] if not e.fast_path else []
     out += ["--replica-id", e.replica_id] if e.replica_id else []
+    out += ["--state-dir", e.state_dir, "--drain-timeout-s", repr(e.drain_timeout_s)] if e.state_dir else []
     out += ["--device", cfg.device, "--precision", cfg.precision, "--switch-interval-ms", repr(cfg.switch_interval_ms)]
     out += ["--api-keys", cfg.api_keys] if cfg.api_keys is not None else []
     out += ["--torch-threads", str(cfg.torch_threads)] if cfg.torch_threads is not None else []
@@ -322,12 +336,25 @@ def serve(cfg: ServerConfig, log_level: str = "info") -> int:
     # Parallelism comes from shards (see the engine); each forward runs on one intra-op thread.
     torch.set_num_threads(cfg.torch_threads or 1)
     keys = _key_ring(cfg.api_keys)  # a bad keys file is said before the models load
+    _check_state_dir(cfg.engine.state_dir)
     sock = bind_http(cfg.http.bind) if cfg.http.enabled else None  # a busy port is said before the models load
     try:
         return _serve_models(cfg, device, sock, keys, log_level)
     finally:
         if sock is not None:
             sock.close()
+
+
+def _check_state_dir(path: str | None) -> None:
+    """An unusable ``--state-dir`` is said before the models load (SpecError)."""
+    if path is None:
+        return
+    from rnrdp_server.state_store import StateDir
+
+    try:
+        StateDir(path, "check")
+    except OSError as e:
+        raise SpecError(f"--state-dir {path}: {e.strerror or e}") from None
 
 
 def _listen_error(addr: str, e: OSError) -> SpecError:
@@ -388,14 +415,20 @@ def _serve_models(cfg: ServerConfig, device: str, sock: socket.socket | None, ke
         if cfg.zenoh.enabled:
             zfront = _start_zenoh(engine, cfg.zenoh, keys)
         names = ",".join(engine.runners)
+        stopper = Stopper(engine, zfront)
+
+        def ready(url: str | None) -> None:
+            engine.migrator.serving()  # another replica may now send this one's sessions back here
+            _ready(url, zfront, names, device, engine.replica_id)
+
         if sock is None:
-            _ready(None, zfront, names, device, engine.replica_id)
+            ready(None)
             stop = threading.Event()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
+            stopper.install(stop.set)
             stop.wait()
+            stopper.wait()
         else:
-            _run_http(engine, cfg, sock, keys, log_level, lambda url: _ready(url, zfront, names, device, engine.replica_id))
+            _run_http(engine, cfg, sock, keys, log_level, ready, stopper)
     finally:
         if zfront is not None:
             zfront.stop()
@@ -414,7 +447,51 @@ def _start_zenoh(engine, z: ZenohConfig, keys: KeyRing):
     return front
 
 
-def _run_http(engine, cfg: ServerConfig, sock: socket.socket, keys: KeyRing, log_level: str, on_ready) -> None:
+DRAIN_LINGER_S = 1.5  # after a hand-off, how long the moved sessions' requests are still answered "moved to R"
+
+
+class Stopper:
+    """SIGINT / SIGTERM: without ``--state-dir`` stop at once (the acts in flight are
+    answered or refused); with it, drain first (:meth:`rnrdp_server.engine.Engine.drain`),
+    handing sessions to other replicas over Zenoh when there are any, then stop.  A second
+    signal stops at once."""
+
+    def __init__(self, engine, zfront):
+        self.engine = engine
+        self.zfront = zfront
+        self._exit = None
+        self._thread: threading.Thread | None = None
+
+    def install(self, exit_now) -> None:
+        self._exit = exit_now
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.signalled())
+
+    def signalled(self) -> None:
+        if self._thread is not None or not self.engine.cfg.state_dir:
+            self._exit()
+            return
+        self._thread = threading.Thread(target=self._drain_then_exit, name="rnrdp-drain", daemon=True)
+        self._thread.start()
+
+    def _drain_then_exit(self) -> None:
+        try:
+            handoff = self.zfront.handoff if self.zfront is not None else None
+            out = self.engine.drain(handoff)
+            if out["handed_off"]:
+                time.sleep(DRAIN_LINGER_S)
+        except Exception:  # noqa: BLE001 - the process must still stop
+            log.exception("drain failed")
+        finally:
+            self._exit()
+
+    def wait(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+
+def _run_http(engine, cfg: ServerConfig, sock: socket.socket, keys: KeyRing, log_level: str, on_ready,
+              stopper: Stopper) -> None:
     """Serve HTTP on the bound ``sock`` until a signal; ``on_ready(url)`` once uvicorn listens."""
     import uvicorn
 
@@ -426,18 +503,18 @@ def _run_http(engine, cfg: ServerConfig, sock: socket.socket, keys: KeyRing, log
     listen_http(sock, cfg.http.bind)
     config = uvicorn.Config(
         build_app(engine, keys),
-        http=head_timeout_protocol(cfg.engine.body_timeout_s),  # heads get the body's deadline too
+        http=head_timeout_protocol(cfg.engine.body_timeout_s, cfg.engine.max_body_bytes),  # heads and drains: the body's deadline
         log_level=log_level if log_level != "info" else "warning",
         access_log=cfg.http.access_log,
         timeout_keep_alive=cfg.http.keep_alive_s,
         lifespan="off",
     )
     server = _UvicornServer(config)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: server.request_exit())
+    stopper.install(server.request_exit)
     url_host = f"[{host}]" if sock.family == socket.AF_INET6 else host
     threading.Thread(target=_announce_when_started, args=(server, f"http://{url_host}:{port}", on_ready), daemon=True).start()
     server.run(sockets=[sock])
+    stopper.wait()
 
 
 def _uvicorn_server_class():

@@ -165,6 +165,8 @@ class ServeConfig:
     min_shard: int = 4  # sessions per shard, at least
     inline: bool = True  # a lone session's one-NFE act runs on the transport thread that got it
     replica_id: str = ""  # this server among replicas (rnrdp_server.replica); "" = a unique default
+    state_dir: str | None = None  # sessions are written here on SIGTERM and restored at start (rnrdp_server.state_store)
+    drain_timeout_s: float = 10.0  # on SIGTERM, how long the acts in flight may take to finish
 
     def __post_init__(self) -> None:
         problems = []
@@ -192,6 +194,10 @@ class ServeConfig:
             problems.append(f"replica_id={self.replica_id!r} ([A-Za-z0-9_-], at most 64 chars)")
         if self.debug_forward_delay_ms < 0:
             problems.append(f"debug_forward_delay_ms={self.debug_forward_delay_ms} (>= 0)")
+        if not self.drain_timeout_s > 0:
+            problems.append(f"drain_timeout_s={self.drain_timeout_s} (> 0)")
+        if self.state_dir is not None and not str(self.state_dir).strip():
+            problems.append(f"state_dir={self.state_dir!r} (a directory path)")
         if problems:
             raise ValueError("invalid server settings: " + "; ".join(problems))
 

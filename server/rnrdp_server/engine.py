@@ -27,11 +27,12 @@ from typing import Any
 
 import numpy as np
 
-from rnrdp_client.protocol import valid_id, valid_name
+from rnrdp_client.protocol import id_refusal, valid_id, valid_name
 from rnrdp_client.replicas import pinned_session_id
 from rnrdp_server.config import ServeConfig
 from rnrdp_server.errors import ApiError
 from rnrdp_server.metrics import Metrics
+from rnrdp_server.migration import Handoff, Migrator
 from rnrdp_server.replica import default_replica_id
 from rnrdp_server.replies import Done, deleted_reply, no_work_reply, with_status
 from rnrdp_server.scheduler import STARVE_S, Job, Scheduler
@@ -126,6 +127,7 @@ class Engine:
         self._sessions = SessionTable(self.cfg, self.metrics, list(self.runners))
         self._lock = self._sessions.lock
         self._running = False
+        self.migrator = Migrator(self)  # sessions in and out: drain, state dir, hand-offs
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self, warmup: bool = True, timeout: float = 120.0) -> None:
@@ -133,11 +135,36 @@ class Engine:
             r.start(warmup)
         for r in self.runners.values():
             r.wait_ready(timeout)
+        self.migrator.restore_all()
         self._sessions.start_janitor()
         self._running = True
 
+    def drain(self, handoff: Handoff | None = None, timeout_s: float | None = None) -> dict:
+        """Stop taking work, let the acts in flight finish, and hand every session to
+        another replica (``handoff``) or write it to the state dir
+        (:meth:`rnrdp_server.migration.Migrator.drain`)."""
+        return self.migrator.drain(handoff, timeout_s)
+
+    def adopt(self, data: bytes, owner: str | None = None, via: str = "hand-off") -> dict:
+        """Take the session of the state record ``data`` (another replica's hand-off); its
+        summary.  400 ``invalid_request`` for a record that does not fit this server."""
+        from rnrdp_server.state_store import StateError
+
+        with self._lock:
+            try:
+                s = self.migrator.adopt(data, via)
+            except StateError as e:
+                raise ApiError("invalid_request", f"state record refused: {e}") from None
+            return s.summary()
+
+    def holds(self, sid: str, owner: str | None) -> bool:
+        """Whether this server holds session ``sid`` of ``owner`` now (Zenoh ``locate``)."""
+        with self._lock:
+            return table_key(sid, owner) in self._sessions
+
     def stop(self) -> None:
         self._running = False
+        self.migrator.close()
         self._sessions.stop_janitor()
         for r in self.runners.values():
             r.stop()
@@ -157,13 +184,29 @@ class Engine:
             raise ApiError("unknown_model", f"unknown model {model!r}; served: {', '.join(self.runners)}")
         return r
 
-    def _lookup(self, sid: str, owner: str | None) -> Session:
-        """Caller holds the lock."""
-        return self._sessions.lookup(sid, owner, self.replica_id)
+    def _lookup(self, sid: str, owner: str | None, changes: bool = True) -> Session:
+        """Caller holds the lock.  A session of this server that is on its way elsewhere
+        (draining), or one another replica left in the state dir, is found here too;
+        ``changes``: the request would change the session (refused while draining)."""
+        s = self._sessions.get(table_key(sid, owner))
+        if s is None:
+            s = self.migrator.from_dir(table_key(sid, owner), sid)
+        if s is None:
+            return self._sessions.lookup(sid, owner, self.replica_id)
+        if changes:
+            self._refuse_if_draining(s)
+        return s
+
+    def _refuse_if_draining(self, s: Session) -> None:
+        if self.migrator.draining:
+            raise ApiError(
+                "session_moving", f"this replica is draining (a restart or upgrade): session {s.id!r} continues on the "
+                "replica that takes it, or here after the restart; retry in a moment",
+            )
 
     def _check_id(self, sid: Any) -> str:
         if not valid_id(sid):
-            raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
+            raise ApiError("invalid_id", id_refusal(sid))
         return sid
 
     def _new_session(self, sid: str, runner: ModelRunner, seed: int, owner: str | None) -> Session:
@@ -182,12 +225,17 @@ class Engine:
             key = table_key(sid, owner)
             s = self._sessions.get(key)
             if s is None:
+                s = self.migrator.from_dir(key, sid)
+            if s is None:
                 if self._sessions.evicted(key) or not req.create:
                     self._lookup(sid, owner)  # raises evicted / unknown
+                if self.migrator.draining:
+                    raise ApiError("shutting_down", "this replica is draining (a restart or upgrade): create the session on another")
                 runner = self._runner(req.model)
                 obs = runner_obs(runner, req.obs)
                 s = self._new_session(sid, runner, 0 if req.seed is None else req.seed, owner)
             else:
+                self._refuse_if_draining(s)
                 self._check_same(s, req.model, req.seed)
                 obs = runner_obs(s.runner, req.obs)
                 if s.busy:
@@ -200,6 +248,8 @@ class Engine:
         req = parse_create(msg)
         sid = self._check_id(req.session_id) if req.session_id is not None else pinned_session_id(self.replica_id)
         with self._lock:
+            if self.migrator.draining:
+                raise ApiError("shutting_down", "this replica is draining (a restart or upgrade): create the session on another")
             if table_key(sid, owner) in self._sessions:
                 raise ApiError("session_conflict", f"session {sid!r} already exists; reset it or pick another id")
             runner = self._runner(req.model)
@@ -236,7 +286,7 @@ class Engine:
     def get(self, sid: str, owner: str | None = None) -> dict:
         self._check_id(sid)
         with self._lock:
-            s = self._lookup(sid, owner)
+            s = self._lookup(sid, owner, changes=False)
             return s.summary()
 
     def sessions(self, owner: str | None = None) -> dict:
@@ -259,7 +309,7 @@ class Engine:
 
     def model(self, name: str) -> dict:
         if not valid_name(name):
-            raise ApiError("invalid_id", f"model name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
+            raise ApiError("invalid_id", id_refusal(name, "model name", 64))
         return self._runner(name).metadata
 
     def health(self) -> dict:
@@ -267,7 +317,7 @@ class Engine:
             n = len(self._sessions)
             busy = sum(1 for s in self._sessions if s.busy)
         return {
-            "status": "ok" if self._running else "stopping",
+            "status": "draining" if self.migrator.draining else "ok" if self._running else "stopping",
             "instance": self.instance,
             "replica_id": self.replica_id,
             "uptime_s": round(time.time() - self.started_at, 3),

@@ -9,14 +9,15 @@ from rnrdp_client.wire import NestingError, WireError
 class ApiError(Exception):
     """A request refused with an HTTP-style status and a stable error code."""
 
-    def __init__(self, code: str, message: str, status: int | None = None):
+    def __init__(self, code: str, message: str, status: int | None = None, moved_to: str | None = None):
         super().__init__(message)
         self.code = code
         self.message = message
         self.status = status if status is not None else ERROR_CODES[code][0]
+        self.moved_to = moved_to  # session_moved: the replica that holds the session now
 
     def body(self) -> dict:
-        return error_body(self.code, self.message, self.status)
+        return error_body(self.code, self.message, self.status, self.moved_to)
 
 
 def body_error(e: WireError) -> ApiError:

@@ -17,7 +17,8 @@ With API keys (:mod:`rnrdp_server.auth`) :class:`AuthGate`, outermost, refuses e
 request but ``GET /healthz`` that lacks ``Authorization: Bearer KEY`` of a known key (401)
 and puts the key's name in the scope; the session routes act for that owner only.  A body
 must arrive within ``--body-timeout-s`` (408, connection closed), so half-sent bodies do
-not hold connections.
+not hold connections; an oversized one gets its 413 at once, unread (what is left of it
+is bounded by the connection's protocol, :mod:`rnrdp_server.http_conn`).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from rnrdp_client import wire
-from rnrdp_client.protocol import ERROR_CODES, ID_PATTERN, JSON_TYPES, MSGPACK_TYPES, NAME_PATTERN, error_body, valid_id
+from rnrdp_client.protocol import ERROR_CODES, ID_PATTERN, JSON_TYPES, MSGPACK_TYPES, NAME_PATTERN, error_body, id_refusal, valid_id
 from rnrdp_server import schemas
 from rnrdp_server.auth import KeyRing, bearer_token
 from rnrdp_server.engine import Engine
@@ -99,8 +100,11 @@ def decode(data: bytes, fmt: str) -> Any:
         raise body_error(e) from None
 
 
-def _too_large(n: int, limit: int) -> ApiError:
-    return ApiError("body_too_large", f"body of {n} bytes exceeds the limit of {limit} bytes (--max-body-bytes)")
+def _too_large(n: int, limit: int, close: bool, at_least: bool = False) -> ApiError:
+    what = f"more than {limit}" if at_least else str(n)
+    err = ApiError("body_too_large", f"body of {what} bytes exceeds the limit of {limit} bytes (--max-body-bytes)")
+    err.close = close
+    return err
 
 
 def _content_length(value: str | None) -> int | None:
@@ -112,27 +116,33 @@ def _content_length(value: str | None) -> int | None:
     return int(v)
 
 
-DRAIN_FACTOR = 4  # a body up to 4x the limit is read and discarded so the 413 reaches the client
-DRAIN_SECONDS = 5.0
+# An oversized body is never read by the app: the 413 goes out at once.  Its remainder, up
+# to DRAIN_FACTOR x the limit, is discarded by the connection's protocol
+# (rnrdp_server.http_conn), which puts DRAIN_SCOPE_KEY in the scope of the requests it
+# can do that for; without it (another protocol, an in-process client) any oversized
+# body closes the connection.
+DRAIN_FACTOR = 4
+DRAIN_SCOPE_KEY = "rnrdp.drains"
 
 
-async def read_limited(chunks, content_length: str | None, limit: int, timeout_s: float | None = None) -> bytes:
+async def read_limited(
+    chunks, content_length: str | None, limit: int, timeout_s: float | None = None, drains: bool = False
+) -> bytes:
     """The body from the async iterator ``chunks``, at most ``limit`` bytes, within
     ``timeout_s`` seconds (``None``: no deadline).
 
-    Too large: ``ApiError(body_too_large)``.  A declared Content-Length over the limit is
-    refused before the body is read.  A moderately oversized body (up to
-    ``DRAIN_FACTOR x limit``) is drained, never stored, so the client gets the 413 on a
-    connection that stays usable; anything larger closes the connection
-    (``err.close = True``).  Not all there in time: ``ApiError(body_timeout)``, 408, and
-    the connection is closed (what is left of the body may never come).
+    Too large: ``ApiError(body_too_large)``, raised at once (a declared Content-Length over
+    the limit before any body byte is read), never waiting for the rest of the body.  With
+    ``drains`` (the connection's protocol discards an unread remainder, within the body
+    deadline and DRAIN_FACTOR x limit bytes) the connection stays usable after the 413
+    when the declared length is at most DRAIN_FACTOR x limit, or a body without a length
+    passes the limit; otherwise ``err.close = True`` and it is closed.  Not all there in
+    time: ``ApiError(body_timeout)``, 408, and the connection is closed (what is left of
+    the body may never come).
     """
     declared = _content_length(content_length)
-    cap = DRAIN_FACTOR * limit
     if declared is not None and declared > limit:
-        err = _too_large(declared, limit)
-        err.close = declared > cap or not await _drain(chunks, cap)
-        raise err
+        raise _too_large(declared, limit, close=not drains or declared > DRAIN_FACTOR * limit)
     parts, n = [], 0
     try:
         async with asyncio.timeout(timeout_s) if timeout_s is not None else contextlib.nullcontext():
@@ -147,21 +157,9 @@ async def read_limited(chunks, content_length: str | None, limit: int, timeout_s
         )
         err.close = True
         raise err from None
-    if n > limit:  # the drain has its own budget, outside the body deadline
-        err = _too_large(n if declared is None else declared, limit)
-        err.close = not await _drain(chunks, cap - n)
-        raise err
+    if n > limit:  # only a body without a Content-Length gets here (the parser holds others to it)
+        raise _too_large(n, limit, close=not drains, at_least=declared is None)
     return parts[0] if len(parts) == 1 else b"".join(parts)
-
-
-async def _drain(chunks, budget: int) -> bool:
-    """Read and drop the rest of the body; False when over ``budget`` bytes or time."""
-    deadline = time.monotonic() + DRAIN_SECONDS
-    async for chunk in chunks:
-        budget -= len(chunk)
-        if budget < 0 or time.monotonic() > deadline:
-            return False
-    return True
 
 
 async def _asgi_chunks(receive):
@@ -320,10 +318,11 @@ class ActFastPath:
         fmt_out = reply_format(accept, fmt_in or JSON)
 
         async def run():
-            body = await read_limited(_asgi_chunks(receive), clen, api.limit, api.body_timeout_s)
+            drains = scope.get(DRAIN_SCOPE_KEY, False)
+            body = await read_limited(_asgi_chunks(receive), clen, api.limit, api.body_timeout_s, drains)
             fmt = request_format(ctype)
             if not valid_id(sid):
-                raise ApiError("invalid_id", f"session id {sid!r} must match [A-Za-z0-9_.-]{{1,128}}")
+                raise ApiError("invalid_id", id_refusal(sid))
             return await api.act_body(sid, body, fmt, _owner(scope))
 
         status, data, media, close = await api.handle("act", fmt_out, run(), t0)
@@ -359,8 +358,8 @@ def _allowed_methods(app, path: str) -> list[str]:
     return sorted(out)
 
 
-_SID = Path(pattern=ID_PATTERN, description="Session id ([A-Za-z0-9_.-], at most 128 chars)")
-_NAME = Path(pattern=NAME_PATTERN, description="Model name")
+_SID = Path(pattern=ID_PATTERN, max_length=128, description="Session id ([A-Za-z0-9_.-], at most 128 chars, not dots alone)")
+_NAME = Path(pattern=NAME_PATTERN, max_length=64, description="Model name")
 _PATH_PARAMS = {"session_id": _SID, "name": _NAME}
 
 
@@ -512,7 +511,10 @@ def _respond(status: int, data: bytes, media: str, close: bool = False) -> Respo
 async def _message(request: Request, fin: str, api: Api, required: bool) -> Any:
     """The decoded body: read within the limits, then refused (415) without a usable
     Content-Type.  An optional body may be absent (``None``) but not say null."""
-    body = await read_limited(request.stream(), request.headers.get("content-length"), api.limit, api.body_timeout_s)
+    body = await read_limited(
+        request.stream(), request.headers.get("content-length"), api.limit, api.body_timeout_s,
+        request.scope.get(DRAIN_SCOPE_KEY, False),
+    )
     if not body and not required:
         return None
     request_format(request.headers.get("content-type"))
@@ -580,8 +582,12 @@ def _add_error_handlers(app: FastAPI) -> None:
     async def _validation(request: Request, exc: RequestValidationError):
         errs = exc.errors()
         where = ".".join(str(x) for x in errs[0].get("loc", ())) if errs else "request"
-        code = "invalid_id" if errs and errs[0].get("loc", ("",))[0] == "path" else "invalid_request"
+        loc = errs[0].get("loc", ("",)) if errs else ("",)
+        code = "invalid_id" if loc[0] == "path" else "invalid_request"
         msg = f"{where}: {errs[0].get('msg', 'invalid')}" if errs else "invalid request"
+        if code == "invalid_id" and len(loc) > 1:  # the path parameter's own refusal, not the regex
+            value = request.path_params.get(str(loc[1]))
+            msg = id_refusal(value) if loc[1] == "session_id" else id_refusal(value, "model name", 64)
         return error_response(ApiError(code, msg, 422), formats(request)[1])
 
     @app.exception_handler(StarletteHTTPException)

@@ -14,9 +14,13 @@ import os
 import secrets
 import socket
 
-from rnrdp_client.replicas import key_offer, key_replica_sessions, valid_replica_id
+from rnrdp_client.replicas import key_adopt, key_locate, key_offer, key_replica_sessions, valid_replica_id
 
 HEADER = b"x-rnrdp-replica"
+# With API keys, a hand-off (``adopt``) needs the key of this name; a draining replica
+# presents the key in this environment variable.
+REPLICA_KEY_NAME = "replica"
+REPLICA_KEY_ENV = "RNRDP_REPLICA_KEY"
 
 
 def default_replica_id() -> str:
@@ -47,13 +51,16 @@ def offer(engine, model: str) -> dict:
 
 def declare_zenoh(frontend) -> None:
     """The replica queryables of a :class:`~rnrdp_server.zenoh_transport.ZenohFrontend`:
-    one offer and one replica-addressed session tree per model."""
+    per model one offer, one replica-addressed session tree, the hand-off (``adopt``) and
+    ``locate``."""
     p, s, engine = frontend.prefix, frontend.session, frontend.engine
     rid = engine.replica_id
     for name in engine.runners:
         frontend._queryables.append(s.declare_queryable(key_offer(name, p), frontend._static(lambda n=name: offer(engine, n), "offer")))
         base = key_replica_sessions(name, rid, p)[: -len("**")]
         frontend._queryables.append(s.declare_queryable(key_replica_sessions(name, rid, p), frontend._session_cb(name, base)))
+        frontend._queryables.append(s.declare_queryable(key_adopt(name, rid, p), frontend._adopt_cb(name)))
+        frontend._queryables.append(s.declare_queryable(key_locate(name, "*", p), frontend._locate_cb(name)))
 
 
 class ReplicaHeader:

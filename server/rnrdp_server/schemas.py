@@ -74,7 +74,7 @@ class ActRequest(BaseModel):
 
 class CreateRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    session_id: Optional[str] = Field(None, pattern=ID_PATTERN, description="Id to use (a random one when absent)")
+    session_id: Optional[str] = Field(None, pattern=ID_PATTERN, max_length=128, description="Id to use (a random one when absent)")
     model: Optional[str] = None
     seed: Seed = Field(None, **_seed_field)
     obs: Optional[Obs] = Field(None, description="First observation: ladder (RNR-DP) before the control loop starts")

@@ -169,6 +169,64 @@ class ServerProcess:
         self.stop()
 
 
+class ActingClient:
+    """One session acting every ``period_s`` on its own observations ``obs`` (``(N, C_o)``)
+    in a thread, until stopped or out of observations: a control loop under load, for
+    restart tests and benches.  Keeps every action, NFE count, step and replica of the
+    replies, and the exception that ended it (``errors``); ``client_kw`` go to
+    :class:`~rnrdp_client.PolicyClient` (e.g. ``retry_s``)."""
+
+    def __init__(self, url: str, seed: int, obs, period_s: float = 0.03, **client_kw):
+        import threading
+
+        from rnrdp_client import PolicyClient
+
+        self.pc = PolicyClient(url, seed=seed, **client_kw)
+        self.obs, self.seed, self.period_s = obs, seed, period_s
+        self.actions: list = []
+        self.nfes: list[int] = []
+        self.steps: list[int] = []
+        self.replicas: list[str] = []
+        self.times: list[float] = []  # time.monotonic() of each reply
+        self.errors: list[Exception] = []
+        self.stop_event = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> "ActingClient":
+        self.thread.start()
+        return self
+
+    def stop(self, timeout: float = 60.0) -> None:
+        self.stop_event.set()
+        self.thread.join(timeout)
+
+    @staticmethod
+    def stop_all(clients: list["ActingClient"], close: bool = True) -> None:
+        """Stop every loop (all signalled first, then joined), and close their clients."""
+        for c in clients:
+            c.stop_event.set()
+        for c in clients:
+            c.stop()
+            if close:
+                c.pc.close()
+
+    def _run(self) -> None:
+        t = 0
+        while not self.stop_event.is_set() and t < len(self.obs):
+            try:
+                self.actions.append(self.pc.act(self.obs[t]))
+            except Exception as e:  # noqa: BLE001 - kept for the caller, which wants none
+                self.errors.append(e)
+                return
+            lt = self.pc.last_timing
+            self.nfes.append(lt["nfe"])
+            self.steps.append(lt["step"])
+            self.replicas.append(lt["replica_id"])
+            self.times.append(time.monotonic())
+            t += 1
+            time.sleep(self.period_s)
+
+
 def metric(http_base: str, name: str, **labels: str) -> float:
     """One sample of a server's ``/metrics``, e.g. ``metric(url, "rnrdp_batch_size_sum",
     model="relocate")``; 0 when the series does not exist (yet)."""

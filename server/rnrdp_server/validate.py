@@ -161,7 +161,9 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
             "invalid_obs",
             f"obs holds NaN/Inf (or values beyond float32) at index {bad[:8].tolist()}{'...' if bad.size > 8 else ''}",
         )
-    big = np.abs(a) > OBS_ABS_MAX  # before the cast: float32 rounds 1000000001 to 1e9
+    # before the cast (float32 rounds 1000000001 to 1e9), and both sides without np.abs,
+    # which leaves an integer type's minimum negative (np.abs(int64 min) is int64 min)
+    big = (a > OBS_ABS_MAX) | (a < -OBS_ABS_MAX)
     if big.any():
         bad = np.flatnonzero(big)
         raise ApiError(

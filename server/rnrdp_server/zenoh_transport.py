@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -25,11 +26,12 @@ from typing import Any, Iterable
 import zenoh
 
 from rnrdp_client import wire
-from rnrdp_client.protocol import DEFAULT_PREFIX, error_body
+from rnrdp_client.protocol import ATTACHMENT_KEY, DEFAULT_PREFIX, error_body
+from rnrdp_client.replicas import key_adopt, key_offer
 from rnrdp_server.auth import KeyRing, attachment_key
 from rnrdp_server.engine import Engine
 from rnrdp_server.errors import ApiError, body_error
-from rnrdp_server.replica import declare_zenoh
+from rnrdp_server.replica import REPLICA_KEY_ENV, REPLICA_KEY_NAME, declare_zenoh
 
 log = logging.getLogger("rnrdp_server.zenoh")
 
@@ -221,6 +223,110 @@ class ZenohFrontend:
                 self._answer(query, op, 500, error_body("internal_error", f"{type(e).__name__}: {e}"), t0)
 
         return cb
+
+    # -- hand-offs between replicas -------------------------------------------------------------
+    def _adopt_cb(self, model: str):
+        """``<p>/<model>/r/<this replica>/adopt``: take the session of the state record in
+        the payload.  With API keys only the key named :data:`REPLICA_KEY_NAME` may."""
+        def cb(query) -> None:
+            t0 = time.perf_counter()
+            try:
+                if self.keys.enabled and self._owner(query) != REPLICA_KEY_NAME:
+                    raise ApiError("unauthorized", f"a hand-off needs the API key named {REPLICA_KEY_NAME!r}")
+                data = self._payload(query)
+                if not data:
+                    raise ApiError("malformed_body", "a hand-off carries a state record; the payload is empty")
+                body = self.engine.adopt(data)
+                if body["model"] != model:  # the record named another served model than the key
+                    raise ApiError("invalid_request", f"the record is of model {body['model']!r}, the key names {model!r}")
+                status = 200
+            except ApiError as e:
+                status, body = e.status, e.body()
+            except Exception as e:  # noqa: BLE001
+                log.exception("zenoh adopt failed")
+                status, body = 500, error_body("internal_error", f"{type(e).__name__}: {e}")
+            self._answer(query, "adopt", status, body, t0)
+
+        return cb
+
+    def _locate_cb(self, model: str):
+        """``<p>/<model>/locate/<id>``: only the replica holding the session answers (the
+        others drop the query unanswered, so the asker hears from the holder alone)."""
+        base = f"{self.prefix}/{model}/locate/"
+
+        def cb(query) -> None:
+            t0 = time.perf_counter()
+            try:
+                sid = str(query.key_expr)[len(base):]
+                owner = self._owner(query)
+                if self.engine.holds(sid, owner):
+                    self._answer(query, "locate", 200, {"session_id": sid, "replica_id": self.engine.replica_id}, t0)
+                    return
+            except ApiError:
+                pass  # not for this asker: no answer at all
+            except Exception:  # noqa: BLE001
+                log.exception("zenoh locate failed")
+            try:
+                query.drop()
+            except Exception:  # noqa: BLE001
+                pass
+
+        return cb
+
+    def handoff(self, model: str, record: bytes) -> str | None:
+        """Hand the session of ``record`` to the least loaded other replica of ``model``
+        that takes it: that replica's id, or ``None`` when none does."""
+        att = os.environ.get(REPLICA_KEY_ENV)
+        attachment = wire.encode({ATTACHMENT_KEY: att}) if att else None
+        offers = self._handoff_offers(model, attachment)
+        for o in sorted(offers, key=lambda o: (o.get("sessions", 0), o.get("busy_sessions", 0))):
+            rid = o["replica_id"]
+            try:
+                replies = list(self.session.get(key_adopt(model, rid, self.prefix), payload=record, timeout=5.0,
+                                                attachment=attachment))
+            except Exception:  # noqa: BLE001
+                log.debug("hand-off query to %s failed", rid, exc_info=True)
+                continue
+            for r in replies:
+                if r.ok is not None:
+                    o["sessions"] = o.get("sessions", 0) + 1
+                    return rid
+                log.warning("replica %s refused a hand-off: %s", rid, r.err.payload.to_bytes()[:300].decode("utf-8", "replace"))
+        return None
+
+    def _handoff_offers(self, model: str, attachment) -> list[dict]:
+        """The other replicas of ``model`` that take sessions now, asked once per drain
+        (three tries a moment apart when none answers: a busy replica's reply may be late)."""
+        cache = getattr(self, "_offers_cache", None)
+        if cache is not None and cache[0] == model and time.monotonic() - cache[1] < 5.0:
+            return cache[2]
+        seen: list = []
+        out: list[dict] = []
+        for attempt in range(3):
+            seen = []
+            try:
+                for r in self.session.get(key_offer(model, self.prefix), timeout=2.0, attachment=attachment,
+                                          consolidation=zenoh.ConsolidationMode.NONE):
+                    if r.ok is None:
+                        seen.append("error reply")
+                        continue
+                    try:
+                        o = wire.decode(r.ok.payload.to_bytes())
+                    except wire.WireError:
+                        seen.append("undecodable reply")
+                        continue
+                    seen.append((o.get("replica_id"), o.get("status")) if isinstance(o, dict) else type(o).__name__)
+                    if isinstance(o, dict) and o.get("status") == "ok" and o.get("replica_id") not in (None, self.engine.replica_id):
+                        out.append(o)
+            except Exception as e:  # noqa: BLE001
+                seen.append(f"{type(e).__name__}: {e}")
+            if out:
+                break
+            time.sleep(0.2 * (attempt + 1))
+        if not out:
+            log.warning("no other replica of %s takes sessions (offers: %s)", model, seen or "none")
+        self._offers_cache = (model, time.monotonic(), out)
+        return out
 
     def _check_model(self, sid: str, model: str, owner: str | None) -> None:
         info = self.engine.get(sid, owner)  # raises unknown / evicted / invalid id

@@ -87,3 +87,58 @@ def test_nginx_routes_every_request_of_a_session_to_its_replica(tmp_path):
         nginx.wait(10)
         assert a.stop() == 0, a.log_tail()
         assert b.stop() == 0, b.log_tail()
+
+
+def test_rolling_restart_behind_nginx_loses_no_session(tmp_path):
+    """Two replicas sharing one --state-dir behind nginx, 16 sessions under load, each
+    replica SIGTERMed and started again in turn: 0 failed acts, 0 re-ladders, and every
+    session's actions bit-identical to the in-process policy's (--max-batch 1: every
+    forward at B = 1, as in process)."""
+    import torch
+
+    from rnrdp.checkpoint import load_policy
+    from rnrdp_server.testing import ActingClient
+
+    ckpt = make_checkpoint(tmp_path / "t.pt", "rnrdp", obs_dim=5, action_dim=3, buffer_size=4)
+    ports = {"gpu1": free_port(), "gpu2": free_port()}
+    proxy_port, sdir = free_port(), tmp_path / "state"
+
+    def replica(rid: str) -> ServerProcess:
+        return ServerProcess(["--ckpt", ckpt, "--torch-threads", "1", "--precision", "fp32", "--max-batch", "1",
+                              "--http", f"127.0.0.1:{ports[rid]}", "--replica-id", rid, "--state-dir", str(sdir)]).start()
+
+    reps = {rid: replica(rid) for rid in ports}
+    nginx = _nginx(tmp_path, proxy_port, ports["gpu1"], ports["gpu2"])
+    rng = np.random.default_rng(0)
+    loops = [ActingClient(f"http://127.0.0.1:{proxy_port}", 500 + i, rng.normal(size=(4000, 5)).astype(np.float32),
+                          0.03, retry_s=60) for i in range(16)]
+    logs = {}
+    try:
+        for lp in loops:
+            lp.start()
+        time.sleep(0.7)
+        for rid in ("gpu1", "gpu2"):
+            assert reps[rid].stop(timeout=30) == 0, reps[rid].log_tail()
+            logs[rid] = reps[rid].log_tail(20000)
+            reps[rid] = replica(rid)
+            time.sleep(0.7)
+        ActingClient.stop_all(loops, close=False)
+    finally:
+        ActingClient.stop_all(loops)
+        nginx.terminate()
+        nginx.wait(10)
+        for srv in reps.values():
+            srv.stop()
+    for rid, log in logs.items():
+        assert "drained:" in log and " 0 lost" in log, log[-3000:]
+    policy = load_policy(ckpt)
+    for lp in loops:
+        assert lp.errors == [], lp.errors[:1]
+        n = len(lp.actions)
+        assert n > 20 and lp.steps == list(range(n))
+        assert lp.nfes[1:] == [1] * (n - 1) and lp.pc.recoveries == 0
+        st = policy.new_state(lp.seed)
+        with torch.no_grad():
+            want = np.stack([policy.act(st, torch.from_numpy(o[None]))[0][0].numpy() for o in lp.obs[:n]])
+        np.testing.assert_array_equal(np.stack(lp.actions), want)
+    assert list(sdir.glob("*.state")) == []  # every session is held by a replica again, none left behind

@@ -83,6 +83,37 @@ def reference(policies):
     return run
 
 
+class Bystander:
+    """A session of ``tiny-rnrdp`` that acts between bad requests: each :meth:`check` is one
+    act whose action and step must be exactly the in-process policy's, so nothing in
+    between touched it.  ``pc`` is its client (close it when done)."""
+
+    def __init__(self, url: str, seed: int, obs, want):
+        from rnrdp_client import PolicyClient
+
+        self.pc = PolicyClient(url, model="tiny-rnrdp", seed=seed)
+        self.obs, self.want, self.i = obs, want, 0
+
+    def check(self) -> None:
+        a = self.pc.act(self.obs[self.i])
+        np.testing.assert_allclose(a, self.want[self.i], rtol=1e-5, atol=1e-5)
+        assert self.pc.last_timing["step"] == self.i
+        self.i += 1
+
+
+@pytest.fixture(scope="session")
+def bystander(obs_seq, reference):
+    """``bystander(url, seed, n=80)``: a :class:`Bystander` on that server, checked once."""
+
+    def make(url: str, seed: int, n: int = 80) -> Bystander:
+        obs = obs_seq(n, seed=seed)
+        b = Bystander(url, seed, obs, reference("tiny-rnrdp", seed, obs)[0])
+        b.check()
+        return b
+
+    return make
+
+
 class Raw:
     """Bare HTTP requests (any body, any headers) on one connection."""
 

@@ -6,6 +6,7 @@ action it would have got without the bad request in between.
 
 from __future__ import annotations
 
+import json
 import socket
 from urllib.parse import urlsplit
 
@@ -15,42 +16,19 @@ import pytest
 
 from rnrdp_client import BadRequest, ModelNotFound, PolicyClient, SessionLost, wire
 
-TOL = dict(rtol=1e-5, atol=1e-5)
-N = 80
-
-
-class Victim:
-    def __init__(self, url, seed, obs, want):
-        self.pc = PolicyClient(url, model="tiny-rnrdp", seed=seed)
-        self.obs, self.want, self.i = obs, want, 0
-
-    def check(self):
-        """The next act is exactly the reference's: nothing in between touched the session."""
-        a = self.pc.act(self.obs[self.i])
-        np.testing.assert_allclose(a, self.want[self.i], **TOL)
-        assert self.pc.last_timing["step"] == self.i
-        self.i += 1
-
-
-def _watched(server, obs_seq, reference, seed: int):
-    obs = obs_seq(N, seed=seed)
-    want, _ = reference("tiny-rnrdp", seed, obs)
-    v = Victim(server.http, seed, obs, want)
-    v.check()
-    return v
 
 
 @pytest.fixture(scope="module")
-def victim(server, obs_seq, reference):
-    v = _watched(server, obs_seq, reference, 77)
+def victim(server, bystander):
+    v = bystander(server.http, 77)
     yield v
     v.pc.close()
 
 
 @pytest.fixture(scope="module")
-def target(server, obs_seq, reference):
+def target(server, bystander):
     """A second session that receives the bad requests itself."""
-    v = _watched(server, obs_seq, reference, 78)
+    v = bystander(server.http, 78)
     yield v
     v.pc.close()
 
@@ -79,6 +57,11 @@ BAD_BODIES = [
     ("Inf obs", wire.encode({"obs": np.array([0, 0, np.inf, 0, 0], np.float64)}), 422, "invalid_obs"),
     ("+Inf and -Inf float32 obs", wire.encode({"obs": np.array([0, np.inf, -np.inf, 0, 0], np.float32)}), 422, "invalid_obs"),
     ("float64 beyond float32", wire.encode({"obs": np.array([0, 0, 0, 0, 1e300])}), 422, "invalid_obs"),
+    # an integer type's minimum, whose absolute value does not fit the type
+    ("int64 minimum obs list", wire.encode({"obs": [-(2**63)] * 5}), 422, "invalid_obs"),
+    ("int64 minimum obs", wire.encode({"obs": np.full(5, -(2**63), np.int64)}), 422, "invalid_obs"),
+    ("int32 minimum obs", wire.encode({"obs": np.array([0, 0, -(2**31), 0, 0], np.int32)}), 422, "invalid_obs"),
+    ("uint64 maximum obs", wire.encode({"obs": np.array([0, 0, 0, 0, 2**64 - 1], np.uint64)}), 422, "invalid_obs"),
     ("obs map without state", wire.encode({"obs": {"rgb": np.zeros((2, 2), np.uint8)}}), 422, "invalid_obs"),
     ("object dtype", raw_msgpack({"obs": {"__ndarray__": True, "dtype": "|O", "shape": [5], "data": b"\0" * 40}}), 400, "malformed_body"),
     ("complex dtype", raw_msgpack({"obs": {"__ndarray__": True, "dtype": "<c8", "shape": [5], "data": b"\0" * 40}}), 400, "malformed_body"),
@@ -190,7 +173,7 @@ def test_bodiless_posts_need_no_content_type(raw, code_of):
     assert raw.request("DELETE", f"/session/{sid}", None, {"Content-Type": None, "Accept": None})[0] == 200
 
 
-@pytest.mark.parametrize("sid", ["a b", "x" * 129, "semi;colon", "star*", "trailing-newline\n", "caf\u00e9"])
+@pytest.mark.parametrize("sid", ["a b", "x" * 129, "semi;colon", "star*", "trailing-newline\n", "caf\u00e9", ".", "..", "..."])
 def test_invalid_session_ids(raw, victim, code_of, sid):
     from urllib.parse import quote
 
@@ -290,4 +273,94 @@ def test_client_exceptions(server, victim):
         with pytest.raises(SessionLost) as el:
             pc.act(GOOD)
         assert el.value.reason == "unknown_session"
+    victim.check()
+
+
+@pytest.mark.parametrize(
+    "obs,index",
+    [
+        ([-(2**63)] * 5, "[0, 1, 2, 3, 4]"),
+        (np.array([0, -(2**63), 0, 0, 0], "<i8"), "[1]"),
+        (np.array([0, 0, -(2**31), 0, 0], "<i4"), "[2]"),
+        (np.array([0, 0, 0, 0, 2**64 - 1], "<u8"), "[4]"),
+    ],
+    ids=["json list int64 min", "<i8 min", "<i4 min", "<u8 max"],
+)
+def test_integer_extremes_are_beyond_the_bound(raw, victim, code_of, obs, index):
+    """np.abs leaves an integer type's minimum negative: the bound must hold on both sides."""
+    if isinstance(obs, list):
+        st, rep, _ = raw.json("POST", "/session/int-extreme/act", {"obs": obs, "model": "tiny-rnrdp"})
+    else:
+        st, rep, _ = raw.msg("POST", "/session/int-extreme/act", {"obs": obs, "model": "tiny-rnrdp"})
+    assert st == 422 and code_of(rep) == "invalid_obs", rep
+    assert "beyond +-1e+09" in rep["error"]["message"] and f"at index {index}" in rep["error"]["message"], rep
+    assert raw.request("GET", "/session/int-extreme")[0] == 404
+    victim.check()
+
+
+DOTS = (".", "..", "...")
+
+
+@pytest.mark.parametrize("raw_sid", ["%2e%2e", "%2E%2E", ".%2e", "%2e", "%2e%2e%2e"])
+def test_dot_only_ids_never_become_sessions(raw, victim, code_of, raw_sid):
+    """Percent-encoded dots are decoded by the HTTP stack: whatever route that lands on, no
+    session of a dot-only id may come of it."""
+    body = wire.encode({"obs": GOOD, "model": "tiny-rnrdp"})
+    for method, path, b in (("POST", f"/session/{raw_sid}/act", body), ("POST", f"/session/{raw_sid}/reset", None),
+                            ("GET", f"/session/{raw_sid}", None), ("DELETE", f"/session/{raw_sid}", None)):
+        st, rep, ctype = raw.request(method, path, b, {"Accept": "application/json"})
+        assert 400 <= st < 500 and "json" in ctype, (method, path, st, rep)
+        code_of(rep)  # the documented error body
+    st, listed, _ = raw.request("GET", "/session")
+    assert st == 200
+    assert not [s for s in listed["sessions"] if not s["session_id"].strip(".")], listed
+    victim.check()
+
+
+def test_dot_only_act_is_refused_saying_why(raw, code_of):
+    for sid in DOTS:
+        st, rep, _ = raw.msg("POST", f"/session/{sid}/act", {"obs": GOOD, "model": "tiny-rnrdp"})
+        assert st == 422 and code_of(rep) == "invalid_id", rep
+        assert "only dots" in rep["error"]["message"] and "proxy" in rep["error"]["message"], rep
+    st, rep, _ = raw.msg("POST", "/session/.x./act", {"obs": GOOD, "model": "tiny-rnrdp"})  # dots among others: fine
+    assert st == 200, rep
+    assert raw.request("DELETE", "/session/.x.")[0] == 200
+
+
+MALFORMED_HEADS = (
+    b"GARBAGE\r\n\r\n",
+    b"GET /healthz HTTP/1.1\r\nHost: x\r\nno colon in this header line\r\n\r\n",
+    b"GET /a\x00b HTTP/1.1\r\nHost: x\r\n\r\n",
+)
+
+
+def _reply_then_close(base: str, data: bytes) -> bytes:
+    u = urlsplit(base)
+    with socket.create_connection((u.hostname, u.port), timeout=10) as s:
+        s.sendall(data)
+        out = b""
+        while chunk := s.recv(65536):
+            out += chunk
+    return out
+
+
+def test_malformed_heads_get_the_json_400_and_few_log_lines(server, victim):
+    from pathlib import Path
+
+    def warnings() -> int:
+        return Path(server.log_path).read_text(errors="replace").count("Invalid HTTP request received")
+
+    before = warnings()
+    for i in range(300):
+        data = _reply_then_close(server.http, MALFORMED_HEADS[i % len(MALFORMED_HEADS)])
+        head, _, body = data.partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 400 "), data[:200]
+        lower = head.lower()
+        assert b"content-type: application/json" in lower and b"connection: close" in lower, head
+        err = json.loads(body)["error"]
+        assert (err["status"], err["code"]) == (400, "malformed_request") and err["message"], err
+        if i % 100 == 0:
+            victim.check()
+    # at most one line per 10 s; the run above takes seconds
+    assert warnings() - before <= 2, server.log_tail()
     victim.check()

@@ -21,7 +21,6 @@ from rnrdp_client import PolicyClient, list_models, wire
 from rnrdp_client.protocol import key_session
 from rnrdp_server.testing import ServerProcess, free_port
 
-TOL = dict(rtol=1e-5, atol=1e-5)
 LIMIT = 8192
 BODY_TIMEOUT_S = 1.0
 GOOD = np.zeros(5, np.float32)
@@ -44,22 +43,11 @@ def bounded(ckpts):
 
 
 @pytest.fixture(scope="module")
-def watched(bounded, obs_seq, reference):
+def watched(bounded, bystander):
     """``watched()``: the watched session's next act equals the in-process policy's."""
-    obs = obs_seq(60, seed=90)
-    want, _ = reference("tiny-rnrdp", 91, obs)
-    pc = PolicyClient(bounded.http, seed=91)
-    i = [0]
-
-    def check():
-        a = pc.act(obs[i[0]])
-        np.testing.assert_allclose(a, want[i[0]], **TOL)
-        assert pc.last_timing["step"] == i[0]
-        i[0] += 1
-
-    check()
-    yield check
-    pc.close()
+    v = bystander(bounded.http, 91, 60)
+    yield v.check
+    v.pc.close()
 
 
 @pytest.fixture(scope="module")
@@ -329,3 +317,12 @@ def test_openapi_admits_what_this_server_accepts(bounded, raw_for):
     assert "/session" in doc["paths"] and "get" in doc["paths"]["/session"]
     assert "408" in doc["paths"]["/session/{session_id}/act"]["post"]["responses"]
     assert "securitySchemes" not in doc.get("components", {})  # no keys: nothing to send
+
+
+@pytest.mark.parametrize("sid", [".", "..", "..."])
+def test_dot_only_session_keys_are_refused_over_zenoh(bounded, zs, watched, code_of, sid):
+    ok, body = zget(zs, key_session("tiny-rnrdp", sid, "act"), wire.encode({"obs": GOOD}))
+    assert not ok and body["error"]["status"] == 422 and code_of(body) == "invalid_id", body
+    ok, body = zget(zs, key_session("tiny-rnrdp", sid, "get"), None)
+    assert not ok and body["error"]["status"] in (404, 422), body  # never a session
+    watched()

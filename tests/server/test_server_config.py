@@ -53,6 +53,8 @@ def _models() -> ModelsConfig:
         (lambda: ServerConfig(_models(), http=HttpConfig(None)), "nothing to serve on: --no-http without --zenoh"),
         (lambda: ServerConfig(_models(), engine={"max_batch": 4}), "engine must be a ServeConfig, got dict"),
         (lambda: ServerConfig(_models(), engine=ServeConfig(max_batch=0)), "max_batch=0"),
+        (lambda: ServeConfig(drain_timeout_s=0), "drain_timeout_s=0 (> 0)"),
+        (lambda: ServeConfig(state_dir=" "), "state_dir=' '"),
     ],
 )
 def test_a_bad_value_is_named_in_the_error(build, named):
@@ -98,7 +100,8 @@ def test_flags_and_config_map_onto_each_other(monkeypatch):
                             dp_action_horizons=(1, 8), init="noise", compile=False),
         engine=ServeConfig(max_batch=7, max_wait_ms=0.5, max_wait_frac=0.0, max_sessions=9, max_sessions_per_key=3,
                            session_ttl_s=12.5, max_body_bytes=4096, body_timeout_s=3.0, debug_forward_delay_ms=1.5,
-                           fast_path=False, shards=3, min_shard=2, inline=False, replica_id="rep-1"),
+                           fast_path=False, shards=3, min_shard=2, inline=False, replica_id="rep-1",
+                           state_dir="/var/lib/rnrdp/s", drain_timeout_s=7.5),
         http=HttpConfig("127.0.0.1:0", access_log=True),
         zenoh=ZenohConfig(enabled=True, mode="client", connect=("tcp/127.0.0.1:7447",), listen=("tcp/127.0.0.1:7448",),
                           multicast=False, config_file="z.json5", prefix="lab/rnrdp"),
