@@ -145,14 +145,15 @@ class Engine:
         (:meth:`rnrdp_server.migration.Migrator.drain`)."""
         return self.migrator.drain(handoff, timeout_s)
 
-    def adopt(self, data: bytes, owner: str | None = None, via: str = "hand-off") -> dict:
-        """Take the session of the state record ``data`` (another replica's hand-off); its
-        summary.  400 ``invalid_request`` for a record that does not fit this server."""
+    def adopt(self, data: bytes, model: str | None = None, via: str = "hand-off") -> dict:
+        """Take the session of the state record ``data`` (another replica's hand-off; of
+        ``model`` when given); its summary.  422 ``invalid_request`` for a record that does
+        not fit this server."""
         from rnrdp_server.state_store import StateError
 
         with self._lock:
             try:
-                s = self.migrator.adopt(data, via)
+                s = self.migrator.adopt(data, via, model)
             except StateError as e:
                 raise ApiError("invalid_request", f"state record refused: {e}") from None
             return s.summary()

@@ -10,7 +10,7 @@ uvicorn's httptools protocol
   arrives, disarmed when its head is complete; on expiry the connection is closed (no
   reply: the request has no method or path to answer yet);
 - a drain deadline and budget: when a reply is complete before its request's body is
-  (:func:`rnrdp_server.http_app.read_limited` answers an oversized body with 413 at
+  (:func:`rnrdp_server.http_body.read_limited` answers an oversized body with 413 at
   once), uvicorn keeps parsing and discarding the rest so that the connection stays
   usable; that rest must end within the same ``timeout_s`` and within ``DRAIN_FACTOR x
   max_body_bytes`` body bytes, or the connection is closed.  Only then does the app keep
@@ -22,7 +22,7 @@ uvicorn's httptools protocol
   (and about unsupported upgrades) logged at most once per :data:`THROTTLE_S`, naming how
   many were held back.
 
-The body itself has its deadline in :func:`~rnrdp_server.http_app.read_limited`.  Without
+The body itself has its deadline in :func:`~rnrdp_server.http_body.read_limited`.  Without
 httptools, uvicorn's own protocol (``"auto"``) has none of this: the app then closes the
 connection after any oversized body, and heads have no deadline.
 """
@@ -35,7 +35,7 @@ import logging
 import time
 
 from rnrdp_client.protocol import error_body
-from rnrdp_server.http_app import DRAIN_FACTOR, DRAIN_SCOPE_KEY
+from rnrdp_server.http_body import DRAIN_FACTOR, DRAIN_SCOPE_KEY
 
 log = logging.getLogger("rnrdp_server.http")
 

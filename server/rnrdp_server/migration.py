@@ -102,13 +102,15 @@ class Migrator:
         tmpl = {k: v.cpu().numpy() for k, v in self._template(runner).items()}
         return runner, check_record(msg, runner.name, self.fingerprint(runner), tmpl)
 
-    def adopt(self, data: bytes, via: str) -> "Session":
-        """Make the session of record ``data`` one of this server's (caller holds the lock).
-        StateError for a record that does not fit; ApiError 409 when the id exists here,
-        429 over quota, 503 while draining."""
+    def adopt(self, data: bytes, via: str, model: str | None = None) -> "Session":
+        """Make the session of record ``data`` (of ``model``, when given) one of this
+        server's (caller holds the lock).  StateError for a record that does not fit;
+        ApiError 409 when the id exists here, 429 over quota, 503 while draining."""
         if self.draining:
             raise ApiError("shutting_down", "this replica is draining: it takes no sessions")
         runner, rec = self._check(data)
+        if model is not None and rec.model != model:
+            raise StateError(f"the record is of model {rec.model!r}, the hand-off names {model!r}")
         table = self.engine._sessions
         key = table_key(rec.session_id, rec.owner)
         if key in table:

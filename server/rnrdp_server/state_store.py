@@ -57,6 +57,8 @@ def model_fingerprint(policy: Any) -> str:
     """What a state depends on, as a digest: the network's weights, the normalisers and
     the policy's configuration.  A state saved by a server of another checkpoint (or the
     same checkpoint under another sampler) is refused: its buffer means something else."""
+    import torch  # here: the record and directory code needs no torch
+
     h = hashlib.sha256()
     cfg = dataclasses.asdict(policy.cfg) if dataclasses.is_dataclass(policy.cfg) else vars(policy.cfg)
     meta = {k: v for k, v in policy.metadata().items() if isinstance(v, (str, int, float, bool, type(None)))}
@@ -67,14 +69,8 @@ def model_fingerprint(policy: Any) -> str:
             t = sd[k].detach().cpu().contiguous()
             h.update(k.encode())
             h.update(str(t.dtype).encode())
-            h.update(t.view(-1).view(dtype=_byte_dtype()).numpy().tobytes() if t.numel() else b"")
+            h.update(t.view(-1).view(dtype=torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
-
-
-def _byte_dtype():
-    import torch
-
-    return torch.uint8
 
 
 def session_record(

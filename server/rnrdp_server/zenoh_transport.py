@@ -74,6 +74,7 @@ class ZenohFrontend:
         # forward at once; a lone reply is sent inline (one thread hop less).
         self._replies: queue.SimpleQueue = queue.SimpleQueue()
         self._replier = threading.Thread(target=self._reply_loop, name="rnrdp-zenoh-replier", daemon=True)
+        self._offers_cache: tuple[str, float, list[dict]] | None = None  # a drain asks the offers once
 
     def start(self) -> None:
         self._replier.start()
@@ -236,9 +237,7 @@ class ZenohFrontend:
                 data = self._payload(query)
                 if not data:
                     raise ApiError("malformed_body", "a hand-off carries a state record; the payload is empty")
-                body = self.engine.adopt(data)
-                if body["model"] != model:  # the record named another served model than the key
-                    raise ApiError("invalid_request", f"the record is of model {body['model']!r}, the key names {model!r}")
+                body = self.engine.adopt(data, model)
                 status = 200
             except ApiError as e:
                 status, body = e.status, e.body()
@@ -297,7 +296,7 @@ class ZenohFrontend:
     def _handoff_offers(self, model: str, attachment) -> list[dict]:
         """The other replicas of ``model`` that take sessions now, asked once per drain
         (three tries a moment apart when none answers: a busy replica's reply may be late)."""
-        cache = getattr(self, "_offers_cache", None)
+        cache = self._offers_cache
         if cache is not None and cache[0] == model and time.monotonic() - cache[1] < 5.0:
             return cache[2]
         seen: list = []
