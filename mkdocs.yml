@@ -63,6 +63,7 @@ nav:
   - Home: index.md
   - Concepts: concepts.md
   - Serve: serve.md
+  - Real time and delay: realtime.md
   - Client: client.md
   - Train: train.md
   - Simulators: simulators.md
@@ -83,6 +84,8 @@ nav:
       - "2026-12-15 Many sessions: bf16 and scale": results/2026-12-15-scale.md
       - "2026-12-15 Outages and soak": results/2026-12-15-reliability.md
       - "2026-12-21 Chaos: SIGTERM and SIGKILL": results/2026-12-21-chaos.md
+      - "2026-12-21 Execution under delay": results/2026-12-21-delay.md
+      - "2026-12-22 Laddering labels, DDIM steps": results/2026-12-22-laddering.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

@@ -1,6 +1,6 @@
 """bf16 against fp32 on the shipped checkpoints: the gap between their executed actions.
 
-    .venv/bin/python bench/bf16_check.py [checkpoints/*.pt]
+    .venv/bin/python bench/bf16_check.py [checkpoints/NAME ...]
 
 For each checkpoint, :func:`rnrdp.precision.check_actions` as ``rnrdp-serve --precision``
 runs it at load (4 fixed sessions on fixed observations; RNR-DP: 8 acts after laddering,
@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import glob
 import time
+from pathlib import Path
 
 import torch
 
@@ -26,11 +27,11 @@ def main() -> int:
     ap.add_argument("paths", nargs="*")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    paths = args.paths or sorted(glob.glob("checkpoints/*.pt"))
+    paths = args.paths or sorted(str(Path(p).parent) for p in glob.glob("checkpoints/*/config.json"))
     print(f"bf16 vs fp32 executed actions, tolerance {TOLERANCE:.0%} of the action range")
     for path in paths:
         t = time.perf_counter()
-        pol = load_policy(path, sampler="ddim", num_inference_steps=8) if path.endswith("-dp.pt") else load_policy(path)
+        pol = load_policy(path, sampler="ddim", num_inference_steps=8) if path.removesuffix(".pt").rstrip("/").endswith("-dp") else load_policy(path)
         r = check_actions(pol, pol.net, bf16_net(pol))
         print(f"  {path:40s} max {r['max_abs']:.4f} raw = {r['max_rel']:.2%} of the range (mean {r['mean_rel']:.3%}), "
               f"{r['acts']} acts x {r['sessions']} sessions  {'OK' if r['max_rel'] <= TOLERANCE else 'FAILS'}  "

@@ -7,7 +7,7 @@ replica SIGTERMed or killed with SIGKILL and started again; what each kind of ev
     .venv/bin/python bench/chaos.py --minutes 1 --sigterm-frac 1      # SIGTERM only: must lose nothing
     .venv/bin/python bench/chaos.py --json runs/chaos.json --plot docs/chaos.png
 
-``--replicas`` replicas of ``--ckpt`` (the shipped ``relocate-rnrdp.pt`` by default), each
+``--replicas`` replicas of ``--ckpt`` (the shipped ``relocate-rnrdp`` by default), each
 with its own ``--replica-id`` and ``--state-dir``, ``--max-batch 1`` by default so that every
 forward is the in-process one and a session's actions can be checked for exact equality.
 ``--sessions`` ``PolicyClient`` loops act at ``--hz`` on their own observation sequences
@@ -429,12 +429,15 @@ def run(args) -> tuple[dict, list[Loop], list[Event], float]:
             keep = Path(args.logs) if args.logs else None
             if chaos_thread is not None:  # an event in progress ends with its replica started again
                 chaos_thread.join(10 if interrupted else fleet.drain_timeout_s + 150)
+            # The loops end their act in flight while every replica still serves: closing the
+            # fleet under it would make it retry against nothing for retry_s and count a
+            # failure that no event caused.
+            for lp in loops:
+                lp.thread.join(1 if interrupted else 70)  # an act rides out at most retry_s = 60 s
             fleet.close(keep)
             if chaos_thread is not None and chaos_thread.is_alive():
                 chaos_thread.join(150)  # a replica it was starting: ended once started
                 fleet.close(keep)
-            for lp in loops:
-                lp.thread.join(1 if interrupted else 70)  # an act rides out at most retry_s = 60 s
             for lp in loops:
                 if not lp.thread.is_alive():  # one still in an act holds its client's lock: left to the exit
                     lp.pc.close()
@@ -457,7 +460,7 @@ def main(argv=None) -> int:
     p.add_argument("--replicas", type=int, default=2)
     p.add_argument("--sessions", type=int, default=16)
     p.add_argument("--hz", type=float, default=20.0, help="each session's control rate")
-    p.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "relocate-rnrdp.pt"))
+    p.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "relocate-rnrdp"))
     p.add_argument("--max-batch", type=int, default=1, help="1: actions checked for exact equality (else within 1e-3)")
     p.add_argument("--mean-gap-s", type=float, default=8.0, help="mean seconds between events (exponential)")
     p.add_argument("--fixed-gap", action="store_true", help="every gap is --mean-gap-s (short reproducible runs)")
@@ -479,8 +482,8 @@ def main(argv=None) -> int:
             p.error(f"--{name.replace('_', '-')} {getattr(args, name)} is too small (replicas >= 2, sessions and max-batch >= 1)")
     if not 0 <= args.sigterm_frac <= 1:
         p.error(f"--sigterm-frac must be within [0, 1], got {args.sigterm_frac!r}")
-    if not Path(args.ckpt).is_file():
-        p.error(f"--ckpt {args.ckpt}: no such file")
+    if not Path(args.ckpt).exists():
+        p.error(f"--ckpt {args.ckpt}: no such checkpoint file or folder")
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     print(f"chaos: {args.minutes:g} min, {args.replicas} replicas, {args.sessions} sessions at {args.hz:g} Hz, "
           f"--max-batch {args.max_batch}, mean gap {args.mean_gap_s:g} s, SIGTERM share {args.sigterm_frac:g}, "

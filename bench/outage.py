@@ -6,7 +6,7 @@ measure what ``PolicyClient(retry_s=...)`` lost.
     .venv/bin/python bench/outage.py                  # HTTP and Zenoh, 3 trials each, ~2 minutes
     .venv/bin/python bench/outage.py --trials 5 --down-s 2
 
-Per trial: a server with the shipped ``relocate-rnrdp.pt`` (f = 32), one session acting
+Per trial: a server with the shipped ``relocate-rnrdp`` (f = 32), one session acting
 in lock-step; at act ``--kill-at`` the server gets SIGKILL, stays down ``--down-s``
 seconds and is started again (its own start: load, compile, warm-up).  Printed per
 transport, medians over the trials: the seconds the client lost (first failed attempt to
@@ -85,7 +85,7 @@ def main(argv=None) -> int:
     p.add_argument("--kill-at", type=int, default=40)
     p.add_argument("--down-s", type=float, default=1.0, help="seconds between the kill and the restart")
     p.add_argument("--transport", nargs="+", choices=("http", "zenoh"), default=["http", "zenoh"])
-    p.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "relocate-rnrdp.pt"))
+    p.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "relocate-rnrdp"))
     args = p.parse_args(argv)
     print(f"outage: kill -9 at act {args.kill_at}, restart after {args.down_s:g} s, {args.trials} trials, "
           f"{Path(args.ckpt).name}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")

@@ -24,7 +24,7 @@ from pathlib import Path
 from rnrdp_server.testing import ServerProcess
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_MODELS = f"rnrdp={ROOT}/checkpoints/relocate-rnrdp.pt,ddim8={ROOT}/checkpoints/relocate-dp.pt:ddim8"
+DEFAULT_MODELS = f"rnrdp={ROOT}/checkpoints/relocate-rnrdp,ddim8={ROOT}/checkpoints/relocate-dp:ddim8"
 
 
 def run_rates(server: str, model: str, env: str, rates: list[float], episodes: int, sessions: int, seed: int,

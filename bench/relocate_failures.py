@@ -1,8 +1,8 @@
 """How a Relocate checkpoint fails: for each failed episode, whether the hand stalled at the
 ball or lost it, and whether the failure comes back under other policy-noise seeds.
 
-    .venv/bin/python bench/relocate_failures.py --ckpt checkpoints/relocate-rnrdp.pt --seed 1000 --episodes 100
-    .venv/bin/python bench/relocate_failures.py --ckpt checkpoints/relocate-dp.pt:ddim8 --reseeds 0
+    .venv/bin/python bench/relocate_failures.py --ckpt checkpoints/relocate-rnrdp --seed 1000 --episodes 100
+    .venv/bin/python bench/relocate_failures.py --ckpt checkpoints/relocate-dp:ddim8 --reseeds 0
 
 Relocate's 39-dim observation ends with palm - ball, palm - target and ball - target (3 each),
 so the trace needs no simulator internals.  Episode ``i`` uses env seed ``seed + i``; its

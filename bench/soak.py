@@ -168,7 +168,7 @@ def main(argv=None) -> int:
     p.add_argument("--minutes", type=float, default=2.0)
     p.add_argument("--interval-s", type=float, default=60.0, help="length of one row (default a minute)")
     p.add_argument("--transport", choices=("http", "zenoh"), default="http")
-    p.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "relocate-rnrdp.pt"))
+    p.add_argument("--ckpt", default=str(ROOT / "checkpoints" / "relocate-rnrdp"))
     p.add_argument("--server-arg", action="append", default=[], help="extra rnrdp-serve argument (repeatable)")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the rows and settings here")
     p.add_argument("--hog-at-s", type=float, default=None, metavar="T",

@@ -330,11 +330,18 @@ class TrainConfig:
     schedule: str = "mixture"  # mixture | linear | random (RNR-DP per-slot levels)
     p_linear: float = 0.4
     levels_per: str = "sample"  # sample (paper Algorithm 2) | batch (authors' release)
+    # RNR-DP: share of samples trained on a laddering pattern max(j, w) (rnrdp.train.levels);
+    # 0 = the paper's schedules only
+    p_ladder: float = 0.0
     # Per-element loss weight by noise level: "uniform" (the paper's plain MSE) or "min-snr"
     # (Hang et al. 2023: the weight that makes the loss equal to an x0 loss weighted by
     # min(SNR, snr_gamma)), which stops the nearly-pure-noise slots from dominating the loss.
     loss_weight: str = "uniform"
     snr_gamma: float = 5.0
+    # RNR-DP: slot j's loss is weighted slot_decay ** j (normalised to mean 1 over the
+    # slots), so the slots nearest execution count more; 1.0 = every slot alike (the paper).
+    # Not in the paper: only slot 0 is ever executed, but every slot passes through it.
+    slot_decay: float = 1.0
     # Visual policies: the share of training samples whose state window is blanked (set to
     # the normalised range's centre, 0), so the network must also learn to act from its
     # camera; without it the robot's own state can fit the demos alone (rnrdp.train.camera_use).
@@ -366,6 +373,8 @@ class TrainConfig:
             problems.append(f"schedule={self.schedule!r} (expected mixture|linear|random)")
         if not 0.0 <= self.p_linear <= 1.0:
             problems.append(f"p_linear={self.p_linear}")
+        if not 0.0 <= self.p_ladder <= 1.0:
+            problems.append(f"p_ladder={self.p_ladder} (expected 0 <= p <= 1)")
         if self.levels_per not in ("sample", "batch"):
             problems.append(f"levels_per={self.levels_per!r} (expected sample|batch)")
         if self.warmup_steps < 0:
@@ -374,6 +383,8 @@ class TrainConfig:
             problems.append(f"loss_weight={self.loss_weight!r} (expected {'|'.join(LOSS_WEIGHTS)})")
         if not (math.isfinite(self.snr_gamma) and self.snr_gamma > 0):
             problems.append(f"snr_gamma={self.snr_gamma} (expected > 0)")
+        if not (math.isfinite(self.slot_decay) and 0.0 < self.slot_decay <= 1.0):
+            problems.append(f"slot_decay={self.slot_decay} (expected 0 < d <= 1)")
         if not (math.isfinite(self.state_dropout) and 0.0 <= self.state_dropout < 1.0):
             problems.append(f"state_dropout={self.state_dropout} (expected 0 <= p < 1)")
         m = self.norm_min_range

@@ -79,6 +79,17 @@ class DiffusionPolicy(Policy[ChunkState]):
     @torch.no_grad()
     def forward(self, state: ChunkState) -> None:
         c = self.cfg
+        done = self._denoise_step(state)
+        start = c.obs_horizon - 1
+        chunk = state.chunk
+        state.queue = torch.where(done[:, None, None], chunk[:, start : start + c.action_horizon], state.queue)
+        state.queue_left = torch.where(done, torch.full_like(state.queue_left, c.action_horizon), state.queue_left)
+        state.k = torch.where(done, torch.zeros_like(state.k), state.k)
+
+    def _denoise_step(self, state: ChunkState) -> Tensor:
+        """One NFE on every row's chunk: fresh noise for the rows starting one, the network,
+        the sampler's step.  ``(B,)`` bool: the chunks now finished (their ``k`` not reset)."""
+        c = self.cfg
         shape = (c.pred_horizon, c.action_dim)
         starting = state.k == 0
         if bool(starting.any()):
@@ -86,20 +97,19 @@ class DiffusionPolicy(Policy[ChunkState]):
             fresh = self._noise(state, shape, rows=starting)
             state.chunk = torch.where(starting[:, None, None], fresh, state.chunk)
         t = self.timesteps[state.k]  # (B,)
-        levels = t[:, None].expand(-1, c.pred_horizon)
-        eps = self.net(state.chunk, levels, self._obs_cond(state))
+        out = self._net_output(state, t[:, None].expand(-1, c.pred_horizon), t)
         if self.sampler == "ddpm":
             step_noise = self._noise(state, shape)
-            chunk = ddpm_step(self.schedule, eps, state.chunk, t[:, None], step_noise, c.prediction_type)
+            chunk = ddpm_step(self.schedule, out, state.chunk, t[:, None], step_noise, c.prediction_type)
         else:
-            chunk = ddim_step(self.schedule, eps, state.chunk, t[:, None], self.stride, c.prediction_type)
+            chunk = ddim_step(self.schedule, out, state.chunk, t[:, None], self.stride, c.prediction_type)
         state.chunk = chunk
         state.k = state.k + 1
-        done = state.k == self.num_inference_steps
-        start = c.obs_horizon - 1
-        state.queue = torch.where(done[:, None, None], chunk[:, start : start + c.action_horizon], state.queue)
-        state.queue_left = torch.where(done, torch.full_like(state.queue_left, c.action_horizon), state.queue_left)
-        state.k = torch.where(done, torch.zeros_like(state.k), state.k)
+        return state.k == self.num_inference_steps
+
+    def _net_output(self, state: ChunkState, levels: Tensor, t: Tensor) -> Tensor:
+        """The network's output for every row's chunk at ``levels`` ``(B, T_p)``."""
+        return self.net(state.chunk, levels, self._obs_cond(state))
 
     def _take_action(self, state: ChunkState) -> Tensor:
         idx = self.cfg.action_horizon - state.queue_left  # (B,)

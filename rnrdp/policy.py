@@ -147,6 +147,14 @@ class Policy(ABC, Generic[S]):
         observation)."""
         return [{} for _ in range(state.batch_size)]
 
+    background = False  # True: forwards may run between acts (rnrdp.dp_async, rnrdp.relay_pipelined)
+    execution = "sync"  # how actions are executed: "sync", DP's "async" / "rtc", RNR-DP's "pipelined"
+
+    def wants_background(self, state: S) -> Tensor:
+        """``(B,)`` bool: the session has a forward to run that no act waits for yet (a
+        server runs it between acts).  Never for a policy without :attr:`background`."""
+        return torch.zeros(state.batch_size, dtype=torch.bool)
+
     init: str | None = None  # RNR-DP's initialisation mode ("ladder" / "noise"); None for other kinds
 
     @property
@@ -366,4 +374,5 @@ class Policy(ABC, Generic[S]):
             "nfe_per_action": self.nfe_per_action(),
             "max_episode_steps": c.max_episode_steps,
             "control_hz": c.control_hz,
+            "execution": self.execution,
         }

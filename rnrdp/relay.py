@@ -8,6 +8,12 @@ the tail.
 
 Laddering initialisation runs ``f - 1`` relay steps on the first observation, discarding
 the head each time, so a session's first act costs ``f`` NFEs and every later act 1.
+``init="ladder"`` labels those steps' slots ``0..f-1`` as the authors' release does, though
+the buffer starts as pure noise everywhere.  ``init="ladder-matched"`` labels each slot with
+the level it really holds, as the paper's text describes the laddering: all slots start at
+the top level ``f - 1`` and each is lowered one level per step until it reaches its own,
+so with ``w`` warm-up steps left slot ``j`` is labelled ``max(j, w)`` (derivation in
+docs/concepts.md, "Laddering labels").  ``init="noise"`` skips the laddering: the first act costs 1 NFE.
 """
 
 from __future__ import annotations
@@ -19,11 +25,12 @@ from rnrdp.policy import Policy, StepStatus
 from rnrdp.schedule import ddpm_step
 from rnrdp.state import RelayState
 
-INIT_MODES = ("ladder", "noise")
+INIT_MODES = ("ladder", "ladder-matched", "noise")
 
 
 class RelayPolicy(Policy[RelayState]):
     state_cls = RelayState
+    execution = "relay"
     graphs = None  # rnrdp.cuda_graphs.BucketedRelayStep once attached (CUDA): the relay step replayed
 
     def __init__(self, *args, init: str = "ladder", **kwargs):
@@ -40,7 +47,7 @@ class RelayPolicy(Policy[RelayState]):
         f, ca = self.cfg.buffer_size, self.cfg.action_dim
         buffer = self._draw(seed, counter, (f, ca))
         counter += 1
-        warm = f - 1 if self.init == "ladder" else 0
+        warm = 0 if self.init == "noise" else f - 1
         return dict(
             buffer=buffer,
             warmup=torch.full((batch,), warm, dtype=torch.long, device=self.device),
@@ -56,7 +63,7 @@ class RelayPolicy(Policy[RelayState]):
 
     @property
     def first_act_nfe(self) -> int:
-        return self.cfg.buffer_size if self.init == "ladder" else 1
+        return 1 if self.init == "noise" else self.cfg.buffer_size
 
     @property
     def uses_cuda_graphs(self) -> bool:
@@ -76,10 +83,19 @@ class RelayPolicy(Policy[RelayState]):
     def progress(self, state: RelayState) -> list[dict[str, int]]:
         return [{"warmup_left": w} if h else {} for w, h in zip(state.warmup.tolist(), state.has_obs.tolist())]
 
-    def relay_step(self, buffer: Tensor, obs_cond: Tensor, step_noise: Tensor) -> Tensor:
-        """One NFE: ``buffer (B, f, C_a)`` at levels ``[0..f-1]`` -> denoised ``(B, f, C_a)``
-        at levels ``[clean, 0, ..., f-2]``."""
-        levels = self.levels[None]  # (1, f): every session's slots carry the same labels
+    def labels(self, warmup: Tensor) -> Tensor:
+        """The slots' noise labels for rows with ``warmup (B,)`` warm-up steps left: ``(1, f)``
+        ``[0..f-1]`` shared by every row, or with ``ladder-matched`` while any row ladders,
+        ``(B, f)`` ``max(j, warmup)``."""
+        if self.init != "ladder-matched" or not bool((warmup > 0).any()):
+            return self.levels[None]
+        return torch.maximum(self.levels[None], warmup[:, None])
+
+    def relay_step(self, buffer: Tensor, obs_cond: Tensor, step_noise: Tensor, levels: Tensor | None = None) -> Tensor:
+        """One NFE: ``buffer (B, f, C_a)`` at ``levels`` (``(1|B, f)``, default ``[0..f-1]``)
+        -> denoised ``(B, f, C_a)``, every slot one level lower (``[clean, 0, ..., f-2]``)."""
+        if levels is None:
+            levels = self.levels[None]  # (1, f): every session's slots carry the same labels
         eps = self.net(buffer, levels, obs_cond)
         return ddpm_step(self.schedule, eps, buffer, levels, step_noise, self.cfg.prediction_type)
 
@@ -95,14 +111,15 @@ class RelayPolicy(Policy[RelayState]):
     def _relay_outputs(self, state: RelayState) -> tuple[Tensor, Tensor]:
         """The denoised buffer ``(B, f, C_a)`` and the fresh tail ``(B, 1, C_a)``: draws
         ``counter`` (step noise) and ``counter + 1`` (tail) of every session's stream."""
-        if self.graphs is not None:
+        levels = self.labels(state.warmup)
+        if self.graphs is not None and levels.shape[0] == 1:  # the graphs are captured on the shared labels
             out, tail = self.graphs(state.buffer, self._obs_cond(state), state.seed, state.counter)
             state.counter = state.counter + 2
             return out, tail
         f, ca = self.cfg.buffer_size, self.cfg.action_dim
         step_noise = self._noise(state, (f, ca))
         tail = self._noise(state, (1, ca))
-        return self.relay_step(state.buffer, self._obs_cond(state), step_noise), tail
+        return self.relay_step(state.buffer, self._obs_cond(state), step_noise, levels), tail
 
     def _take_action(self, state: RelayState) -> Tensor:
         state.has_head = torch.zeros_like(state.has_head)

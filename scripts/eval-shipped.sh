@@ -4,7 +4,7 @@
 # in lock-step and in --realtime mode, then prints the table docs/results/2026-12-15-shipped-checkpoints.md shows.
 #   TASKS="stackcube relocate door" EPISODES=100 SESSIONS=4 MODES="sync realtime" bash scripts/eval-shipped.sh
 #   CKPTS=runs/door12k TASKS=door MODES=realtime OUT=runs/eval-door12k bash scripts/eval-shipped.sh   (a candidate pair)
-# TASKS may also name the ManiSkill2 tasks stackcube-v0, turnfaucet, pushchair (client from .venv-ms2).
+# TASKS may also name rollball (ManiSkill3 RollBall-v1) and the ManiSkill2 tasks stackcube-v0, turnfaucet, pushchair (client from .venv-ms2).
 # (lock-step outcomes equal the in-process ones: rnrdp-client --ckpt, much faster for DP-DDPM)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -14,7 +14,7 @@ SESSIONS=${SESSIONS:-4}
 MODES=${MODES:-"sync realtime"}
 DP_SAMPLERS=${DP_SAMPLERS:-ddim8,ddpm}  # DP_SAMPLERS=ddim8 skips the slow 100-NFE DDPM runs
 OUT=${OUT:-runs/eval}
-CKPTS=${CKPTS:-checkpoints}  # where <task>-rnrdp.pt and <task>-dp.pt are (a candidate pair before it ships)
+CKPTS=${CKPTS:-checkpoints}  # where <task>-rnrdp and <task>-dp are (a candidate pair before it ships)
 PY=.venv/bin/python
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 mkdir -p "$OUT"
@@ -25,6 +25,7 @@ for task in $TASKS; do
     stackcube) ENV_NAME=StackCube ;;
     relocate) ENV_NAME=Relocate ;;
     door) ENV_NAME=Door ;;
+    rollball) ENV_NAME=RollBall ;;
     # ManiSkill2 tasks: the client from .venv-ms2 (scripts/setup-ms2.sh); the server stays in .venv.
     # TurnFaucet / PushChair use $MS2_ASSET_DIR's models (stand-in assets where no real ones are).
     stackcube-v0) ENV_NAME=StackCube-v0; CLIENT=.venv-ms2/bin/rnrdp-client ;;
@@ -33,7 +34,7 @@ for task in $TASKS; do
     *) echo "unknown task $task" >&2; exit 2 ;;
   esac
   PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-  .venv/bin/rnrdp-serve --ckpt "$CKPTS/$task-rnrdp.pt" --ckpt "$CKPTS/$task-dp.pt" \
+  .venv/bin/rnrdp-serve --ckpt "$CKPTS/$task-rnrdp" --ckpt "$CKPTS/$task-dp" \
     --dp-samplers "$DP_SAMPLERS" --http "127.0.0.1:$PORT" > "$OUT/$task-server.log" 2>&1 &
   SERVER=$!
   trap 'kill "$SERVER" 2>/dev/null || true' EXIT

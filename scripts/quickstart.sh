@@ -2,17 +2,17 @@
 # The main job on the shipped default: set everything up, serve the shipped RNR-DP Relocate
 # checkpoint, run a handful of real Adroit Relocate episodes against it over HTTP, print the
 # report and where the plots are, and stop the server.
-#   EPISODES=5 CKPT=checkpoints/relocate-rnrdp.pt ENV=Relocate bash scripts/quickstart.sh
+#   EPISODES=5 CKPT=checkpoints/relocate-rnrdp ENV=Relocate bash scripts/quickstart.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPISODES=${EPISODES:-5}
-CKPT=${CKPT:-checkpoints/relocate-rnrdp.pt}
+CKPT=${CKPT:-checkpoints/relocate-rnrdp}
 ENV_NAME=${ENV:-Relocate}
 OUT=${OUT:-runs/quickstart}
 
 bash scripts/setup.sh
 PY=.venv/bin/python
-[ -f "$CKPT" ] || { echo "quickstart: $CKPT is missing (see docs/results/2026-12-15-shipped-checkpoints.md)" >&2; exit 1; }
+[ -e "$CKPT" ] || { echo "quickstart: $CKPT is missing (see docs/results/2026-12-15-shipped-checkpoints.md)" >&2; exit 1; }
 PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 URL="http://127.0.0.1:$PORT"
 mkdir -p "$OUT"

@@ -4,7 +4,7 @@
 # over HTTP (4 sessions, seeds from 1000) on the demos the checkpoints are trained on.
 # ManiSkill2 (.venv-ms2 client): the shipped recipe with epsilon prediction at f = 32 or sample
 # prediction at f = 56.  ManiSkill3 StackCube (.venv client): the shipped Adroit recipe (sample,
-# f = 24, min-SNR loss) against stackcube-rnrdp.pt's prediction and f (epsilon, f = 32; the
+# f = 24, min-SNR loss) against stackcube-rnrdp's prediction and f (epsilon, f = 32; the
 # recipe's min-SNR loss) and the same at f = 56, and DP with the Adroit recipe (sample).  Demos:
 #   .venv-ms2/bin/rnrdp-demos ms2-assets --out data
 #   .venv-ms2/bin/rnrdp-demos ms2 --env StackCube-v0 --n 300 --out data/stackcube-v0   (TurnFaucet, PushChair: --n 100)

@@ -47,6 +47,8 @@ fi
 setup_main
 bash scripts/setup-demos.sh
 bash scripts/setup-ms2.sh
+# tests/server/test_openpi_ws.py drives the real openpi-client package from its own venv
+bash scripts/setup-openpi.sh
 # tests/deploy/test_http_routing.py runs deploy/nginx-rnrdp.conf in a real nginx (its own
 # prefix and loopback port); the package's own service is kept from starting (policy-rc.d).
 if ! command -v nginx >/dev/null && [ ! -x /usr/sbin/nginx ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then

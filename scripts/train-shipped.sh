@@ -19,7 +19,7 @@
 # 27 joint positions; rnrdp-demos adroit --env Door --obs rgb --size 84), same recipe, small-CNN
 # encoder, whole frames (--crop none: the camera is fixed and the door moves a few pixels
 # between episodes, less than random 73x73 crops shift it; DP 53% without crops, 22% with):
-# checkpoints/door-rgb-rnrdp.pt and door-rgb-dp.pt.
+# checkpoints/door-rgb-rnrdp/ and door-rgb-dp/.
 # Pass --resume to continue interrupted runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,13 +30,14 @@ VISUAL_ITERS=${VISUAL_ITERS:-4000}
 RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
+ROLLBALL=${ROLLBALL:-data/rollball/trajectory.h5}  # rnrdp-demos ms3 --env RollBall --n 500 --out data/rollball
 COMMON=(--iters "$ITERS" --batch-size 64 --lr 5e-4 --down-dims 32,64,128 --full-res-skip
         --prediction-type sample --precision auto --device cpu --ckpt-every 500 --no-progress "$@")
 export OMP_NUM_THREADS=1
 mkdir -p checkpoints/logs
 train() {  # name data task policy [extra...]
   local name=$1 data=$2 task=$3 policy=$4; shift 4
-  .venv/bin/rnrdp-train --data "$data" --task "$task" --policy "$policy" --out "checkpoints/$name.pt" \
+  .venv/bin/rnrdp-train --data "$data" --task "$task" --policy "$policy" --out "checkpoints/$name" \
     "${COMMON[@]}" "$@" > "checkpoints/logs/$name.log" 2>&1
   echo "[train-shipped] $name done: $(tail -n 1 "checkpoints/logs/$name.log")"
 }
@@ -51,9 +52,17 @@ if [ "$LANE" = all ] || [ "$LANE" = door ]; then
   ( train door-dp "$DOOR" Door dp ) &
   wait
 fi
+if [ "$LANE" = rollball ]; then  # not part of "all": the ManiSkill3 RollBall pair (DP: the preset's T_a = 4)
+  ( train rollball-rnrdp "$ROLLBALL" RollBall rnrdp --buffer-size 24 --loss-weight min-snr ) &
+  ( train rollball-dp "$ROLLBALL" RollBall dp ) &
+  wait
+fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
+  # --p-ladder 0.3: 30% of samples on the laddering's level patterns, so a fresh session's
+  # plan comes from the observation: 25% with --init ladder-matched, 8% without
+  # (docs/results/2026-12-22-laddering.md)
   ( train door-rgb-rnrdp "$DOOR_RGB" Door rnrdp --buffer-size 24 --loss-weight min-snr --image-encoder small \
-      --crop none --iters "$VISUAL_ITERS" ) &
+      --crop none --p-ladder 0.3 --iters "$VISUAL_ITERS" ) &
   ( train door-rgb-dp "$DOOR_RGB" Door dp --image-encoder small --crop none --iters "$VISUAL_ITERS" ) &
   wait
 fi

@@ -30,6 +30,9 @@ import pytest
 # MuJoCo picks its GL backend when ``mujoco`` is first imported, whichever test module does
 # it first; the Adroit camera tests render offscreen, headless, so EGL (rnrdp_sim's default).
 os.environ.setdefault("MUJOCO_GL", "egl")
+# rnrdp_server.testing.ServerProcess: servers run fp32 unless a test names a precision (the
+# bf16 sweep of --precision auto costs seconds per start; tests/server/test_precision.py runs it)
+os.environ.setdefault("RNRDP_TEST_SERVER_DEFAULTS", "--precision fp32")
 
 TIERS = ("unit", "integration", "sim", "deploy")
 
@@ -82,10 +85,13 @@ OVERRIDES = {
     # simulators driven in the test body, or by the CLIs the tests run
     "tests/sim_clients/ms2/": "sim",
     "tests/sim_clients/demos/": "sim",
+    "tests/sim_clients/demos/test_lerobot_export.py": "unit",  # writes and reads files, no simulator
     "tests/sim_clients/test_e2e.py": "sim",
+    "tests/sim_clients/test_used_by.py": "sim",
     "tests/sim_clients/test_faults.py": "sim",
     "tests/sim_clients/test_inprocess.py": "sim",
     "tests/sim_clients/test_visual_client.py": "sim",
+    "tests/sim_clients/test_ms3_experts.py": "sim",
     "tests/sim_clients/test_cameras.py::test_maniskill_rgbd_observation": "sim",
     "tests/sim_clients/test_units.py::test_adroit_env_real_dims_and_lengths": "sim",
     "tests/sim_clients/test_units.py::test_run_episodes_concurrent_deterministic_seeds": "sim",
@@ -98,6 +104,7 @@ OVERRIDES = {
     "tests/client/test_faults.py": "integration",
     "tests/server/test_replicas.py": "integration",
     "tests/server/test_restarts.py": "integration",
+    "tests/server/test_execution.py": "integration",
     "tests/server/test_rolling_upgrade.py": "integration",
     "tests/bench/": "integration",
     "tests/rnrdp/train/test_distributed.py": "integration",
@@ -115,6 +122,7 @@ OVERRIDES = {
     # 500-iteration training to a learned outcome, torch.compile, the bf16 check's sweeps, and
     # served-model loading (which compiles and runs that check on every network it loads)
     "tests/rnrdp/train/test_multimodal.py": "integration",
+    "tests/rnrdp/test_rtc.py::test_guidance_reduces_the_prefix_mismatch_of_a_trained_dp": "integration",
     "tests/rnrdp/test_precision.py::test_auto_measures_a_sweep_and_picks_its_threshold": "integration",
     "tests/rnrdp/test_vision.py::test_bf16_serving_check_runs_on_a_visual_policy": "integration",
     "tests/server/test_loading.py::test_one_file_one_network_however_many_models": "integration",

@@ -18,8 +18,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 README = ROOT / "README.md"
-CKPT = ROOT / "checkpoints" / "door-rnrdp.pt"
-VIS_CKPT = ROOT / "checkpoints" / "door-rgb-rnrdp.pt"
+CKPT = ROOT / "checkpoints" / "door-rnrdp"
+VIS_CKPT = ROOT / "checkpoints" / "door-rgb-rnrdp"
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 HAVE_MKDOCS = all(importlib.util.find_spec(m) for m in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers"))
 
@@ -126,7 +126,7 @@ def visual_page() -> str:
 
 
 @pytest.mark.sim  # an Adroit env and a real server, started in the test body
-@pytest.mark.skipif(not CKPT.exists(), reason="needs the shipped checkpoints/door-rnrdp.pt")
+@pytest.mark.skipif(not CKPT.exists(), reason="needs the shipped checkpoints/door-rnrdp")
 def test_your_own_robot_loop_runs_against_a_real_server():
     pytest.importorskip("gymnasium_robotics")
     pytest.importorskip("mujoco")
@@ -144,14 +144,14 @@ def test_your_own_robot_loop_runs_against_a_real_server():
 
 
 @pytest.mark.sim  # an Adroit env and a real server, started in the test body
-@pytest.mark.skipif(not VIS_CKPT.exists(), reason="needs the shipped checkpoints/door-rgb-rnrdp.pt")
+@pytest.mark.skipif(not VIS_CKPT.exists(), reason="needs the shipped checkpoints/door-rgb-rnrdp")
 def test_visual_policies_camera_loop_runs_against_a_real_server():
     pytest.importorskip("gymnasium_robotics")
     pytest.importorskip("mujoco")
     from rnrdp_server.testing import ServerProcess
 
     code = python_block(section(visual_page(), "Visual policies"))
-    assert "rnrdp-serve --ckpt\ncheckpoints/door-rgb-rnrdp.pt`" in visual_page()
+    assert "rnrdp-serve --ckpt\ncheckpoints/door-rgb-rnrdp`" in visual_page()
     with ServerProcess(["--ckpt", str(VIS_CKPT), "--http", "127.0.0.1:0"], env=ENV) as srv:  # served as door-rgb-rnrdp
         code = code.replace("http://127.0.0.1:8000", srv.http).replace("max_episode_steps=300", "max_episode_steps=20")
         r = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=300, env=ENV)

@@ -1,7 +1,9 @@
-"""Demonstration loaders: ManiSkill3 trajectories, Minari datasets, D4RL flat HDF5.
+"""Demonstration loaders: ManiSkill3 trajectories, Minari datasets, D4RL flat HDF5,
+LeRobot datasets.
 
 ``load_demos(path)`` looks at what the path holds and picks the loader:
 
+- a directory holding ``meta/info.json``: a LeRobot dataset (:mod:`rnrdp.data.lerobot`);
 - a directory holding ``data/main_data.hdf5`` (or ``main_data.hdf5``): Minari;
 - an HDF5 file whose top-level groups are ``traj_N`` (or that has a ManiSkill
   ``.json`` beside it): ManiSkill, with the sibling ``.json``;
@@ -19,6 +21,8 @@ from pathlib import Path
 
 from .d4rl import is_d4rl_file, load_d4rl
 from .episodes import DatasetError, DemoSet, Episode, check_task, open_hdf5
+from .lerobot import INFO as LEROBOT_INFO
+from .lerobot import is_lerobot_dir, load_lerobot
 from .maniskill import json_path_for, load_maniskill
 from .minari import MAIN_DATA, find_minari_datasets, is_minari_dir, load_minari, minari_env_id
 
@@ -31,22 +35,29 @@ __all__ = [
     "find_dataset",
     "load_demos",
     "load_d4rl",
+    "load_lerobot",
     "load_maniskill",
     "load_minari",
 ]
 
 
 def detect_format(path: str | Path) -> str:
-    """``"maniskill"``, ``"minari"`` or ``"d4rl"`` for what ``path`` holds; else DatasetError."""
+    """``"maniskill"``, ``"minari"``, ``"d4rl"`` or ``"lerobot"`` for what ``path`` holds; else
+    DatasetError."""
     p = Path(path)
     if not p.exists():
         raise DatasetError(f"{p}: no such file or directory")
     if p.is_dir():
+        if is_lerobot_dir(p):
+            return "lerobot"
         if is_minari_dir(p):
             return "minari"
+        if (p / "meta").is_dir():
+            raise DatasetError(f"{p / LEROBOT_INFO}: missing: a LeRobot dataset folder needs meta/info.json "
+                               "(codebase_version, fps, features)")
         raise DatasetError(
-            f"{p}: key 'data/{MAIN_DATA}' is missing: a directory must be a Minari dataset; "
-            "pass a ManiSkill .h5 or a D4RL .hdf5 file directly"
+            f"{p}: key 'data/{MAIN_DATA}' is missing: a directory must be a Minari dataset (or a LeRobot "
+            f"dataset, with '{LEROBOT_INFO}'); pass a ManiSkill .h5 or a D4RL .hdf5 file directly"
         )
     with open_hdf5(p) as h5:
         keys = list(h5.keys())
@@ -73,7 +84,7 @@ def find_dataset(path: str | Path, env_id: str | None = None) -> tuple[Path, str
     it, or the one recording ``env_id`` among several; ``why`` says which rule picked it.
     Several candidates (or none) raise :class:`DatasetError` naming them."""
     p = Path(path)
-    if not p.is_dir() or is_minari_dir(p):
+    if not p.is_dir() or is_minari_dir(p) or is_lerobot_dir(p):
         return p, None
     found = find_minari_datasets(p)
     if not found:
@@ -92,7 +103,7 @@ def find_dataset(path: str | Path, env_id: str | None = None) -> tuple[Path, str
     raise DatasetError(f"{p} holds {len(found)} Minari datasets: {names}; pass one of them")
 
 
-_LOADERS = {"maniskill": load_maniskill, "minari": load_minari, "d4rl": load_d4rl}
+_LOADERS = {"maniskill": load_maniskill, "minari": load_minari, "d4rl": load_d4rl, "lerobot": load_lerobot}
 
 
 def load_demos(path: str | Path, *, max_episodes: int | None = None) -> DemoSet:

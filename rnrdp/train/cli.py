@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", required=True, help="paper task short name (Relocate, StackCube, ...) or env id")
     p.add_argument("--env-id", help="for a task outside the paper's tables: its env id (the task name is then free)")
     p.add_argument("--policy", choices=["rnrdp", "dp"], default="rnrdp", help="RNR-DP or Diffusion Policy")
-    p.add_argument("--out", required=True, help="checkpoint path to write (e.g. relocate.pt)")
+    p.add_argument("--out", required=True, help="the checkpoint to write: a folder (relocate: model.safetensors + JSON) or a .pt file (relocate.pt)")
     p.add_argument(
         "--size", choices=["auto", "cpu", "paper"], default="auto",
         help="the recipe the flags below default to (each flag given wins):\n"
@@ -147,6 +147,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--p-linear", type=float, default=0.4, help="mixture: probability of the linear levels")
     t.add_argument(
+        "--p-ladder", type=float, default=0.0, metavar="P",
+        help="RNR-DP: train this share of samples on the laddering's level patterns max(j, w), the labels\n"
+        "of --init ladder-matched's warm-up steps, whose noisiest slots hold no signal (default 0; not in the paper)",
+    )
+    t.add_argument(
         "--levels-per", choices=["sample", "batch"], default="sample",
         help="mixture levels drawn per sample (paper Algorithm 2) or one vector per batch (the authors' release)",
     )
@@ -157,6 +162,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: --size's for RNR-DP, min-snr cpu / uniform paper; uniform for DP)",
     )
     t.add_argument("--snr-gamma", type=float, default=5.0, help="min-snr: the SNR cap gamma")
+    t.add_argument(
+        "--slot-decay", type=float, default=1.0, metavar="D",
+        help="RNR-DP: weight slot j's loss D**j (mean 1), so the slots nearest execution count more;\n"
+        "1 = every slot alike, the paper's (default). Not in the paper",
+    )
     t.add_argument(
         "--state-dropout", type=float, default=0.0, metavar="P",
         help="visual policies: blank the state window of this share of training samples, so the network\n"
@@ -315,6 +325,11 @@ def main(argv: list[str] | None = None) -> int:
             full_res_skip=args.full_res_skip,
             **image_options(args, getattr(demos, "image_keys", {}) or {}),
         )
+        if args.p_ladder and cfg.kind != "rnrdp":
+            raise ConfigError(f"--p-ladder {args.p_ladder:g} applies to RNR-DP's buffer levels; DP draws one level per chunk")
+        if args.slot_decay != 1.0 and cfg.kind != "rnrdp":
+            raise ConfigError(f"--slot-decay {args.slot_decay:g} applies to RNR-DP's buffer slots; DP trains every "
+                              "chunk position alike")
         if args.state_dropout and not cfg.is_visual:
             raise ConfigError(f"--state-dropout {args.state_dropout:g} applies to visual policies; this one has no "
                               "camera (its demos have no camera stream, or --image-keys none)")
@@ -328,9 +343,11 @@ def main(argv: list[str] | None = None) -> int:
             warmup_steps=args.warmup_steps,
             schedule=args.schedule,
             p_linear=args.p_linear,
+            p_ladder=args.p_ladder,
             levels_per=args.levels_per,
             loss_weight=args.loss_weight,
             snr_gamma=args.snr_gamma,
+            slot_decay=args.slot_decay,
             state_dropout=args.state_dropout,
             seed=args.seed,
             ckpt_every=args.ckpt_every,
@@ -341,7 +358,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     except (ConfigError, DatasetError) as e:
         return fail(e)
-    data_info = {"data_file": str(data), "data_sha256": demos.sha256, "data_env_id": demos.env_id}
+    # a format's own record (a LeRobot dataset's codebase version, fps and stats) goes with it
+    data_info = {"data_file": str(data), "data_sha256": demos.sha256, "data_env_id": demos.env_id,
+                 **getattr(demos, "provenance", {})}
     try:
         summary = train(
             cfg,
@@ -355,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
             log=lambda line: print(line, flush=True),
             log_every=args.log_every or None,
         )
-    except TrainError as e:
+    except (TrainError, DatasetError) as e:  # DatasetError: a frame stream found damaged when read
         return fail(e)
     if rank0:
         print(json.dumps({k: summary[k] for k in ("out", "iterations", "final_loss", "seconds", "precision", "buffer_use")}))

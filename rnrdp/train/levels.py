@@ -6,6 +6,12 @@ RNR-DP levels are per slot, ``(B, f)``:
 * ``random``  -- every slot uniform in ``[0, f)``;
 * ``mixture`` -- linear with probability ``p_linear`` (0.4), random otherwise.
 
+``p_ladder`` (0 by default, not in the paper) replaces that share of the rows with a
+laddering pattern ``max(j, w)``, ``w`` uniform in ``[1, f)``: the labels a
+``ladder-matched`` session's warm-up steps see (``rnrdp.relay``), whose top-level slots
+carry no signal, so the plan must come from the observation.  Nothing extra is drawn when
+it is 0, so existing recipes keep their random streams.
+
 ``per="sample"`` draws the choice for every sample (the paper's Algorithm 2);
 ``per="batch"`` draws one level vector for the whole batch (the authors' release).
 Diffusion Policy uses one level per chunk, broadcast over its ``T_p`` slots.
@@ -18,7 +24,8 @@ from torch import Tensor
 
 
 def rnrdp_levels(
-    batch: int, f: int, schedule: str, p_linear: float, per: str, generator: torch.Generator | None = None
+    batch: int, f: int, schedule: str, p_linear: float, per: str, generator: torch.Generator | None = None,
+    p_ladder: float = 0.0,
 ) -> Tensor:
     """``(batch, f)`` long levels."""
     rows = batch if per == "sample" else 1
@@ -35,6 +42,10 @@ def rnrdp_levels(
         raise ValueError(f"schedule must be mixture|linear|random, got {schedule!r}")
     if per not in ("sample", "batch"):
         raise ValueError(f"per must be sample|batch, got {per!r}")
+    if p_ladder > 0 and f > 1:
+        pick = torch.rand(rows, 1, generator=generator) < p_ladder
+        w = torch.randint(1, f, (rows, 1), generator=generator)
+        levels = torch.where(pick, torch.maximum(linear, w), levels)
     return levels.expand(batch, f).clone()
 
 

@@ -101,7 +101,7 @@ def diffusion_loss(
     """
     b, L = actions.shape[:2]
     if cfg.kind == "rnrdp":
-        levels = rnrdp_levels(b, L, tcfg.schedule, tcfg.p_linear, tcfg.levels_per, gen)
+        levels = rnrdp_levels(b, L, tcfg.schedule, tcfg.p_linear, tcfg.levels_per, gen, tcfg.p_ladder)
     else:
         levels = dp_levels(b, L, cfg.num_train_steps, gen)
     levels = levels.to(actions.device)
@@ -115,10 +115,21 @@ def diffusion_loss(
             obs = frame_conditioning(model.obs_encoder, obs, {k: v.to(actions.device) for k, v in images.items()}, gen)
         pred = model(noisy, levels, obs.flatten(1))
     target = prediction_target(schedule, actions, noise, levels, cfg.prediction_type)
-    if tcfg.loss_weight == "uniform":
+    decay = tcfg.slot_decay if cfg.kind == "rnrdp" else 1.0
+    if tcfg.loss_weight == "uniform" and decay == 1.0:
         return F.mse_loss(pred.float(), target)
-    w = min_snr_weights(schedule, levels, cfg.prediction_type, tcfg.snr_gamma)
+    w = torch.ones_like(levels, dtype=torch.float32)
+    if tcfg.loss_weight == "min-snr":
+        w = min_snr_weights(schedule, levels, cfg.prediction_type, tcfg.snr_gamma)
+    if decay != 1.0:
+        w = w * slot_weights(L, decay).to(w.device)
     return ((pred.float() - target) ** 2 * w.unsqueeze(-1)).mean()
+
+
+def slot_weights(length: int, decay: float) -> Tensor:
+    """``(L,)`` weights ``decay ** j`` normalised to mean 1, so the loss keeps its scale."""
+    w = decay ** torch.arange(length, dtype=torch.float64)
+    return (w / w.mean()).float()
 
 
 def min_snr_weights(schedule, levels: Tensor, prediction_type: str, gamma: float) -> Tensor:

@@ -15,6 +15,8 @@ from rnrdp.train.errors import TrainError
 
 
 def resume_path(out: Path) -> Path:
+    """``OUT.resume``, beside the checkpoint for both forms (a ``.pt`` file or a folder): a
+    folder is replaced whole at every save, so state kept inside it would be dropped."""
     return out.with_name(out.name + ".resume")
 
 

@@ -17,7 +17,7 @@ Three measurements, each printed as one line:
 
 Run it as::
 
-    python -m rnrdp.train.teacher_forcing --ckpt door-rgb-rnrdp.pt --data DEMOS [--episode 0] [--block 25]
+    python -m rnrdp.train.teacher_forcing --ckpt checkpoints/door-rgb-rnrdp --data DEMOS [--episode 0] [--block 25]
 """
 
 from __future__ import annotations

@@ -3,15 +3,18 @@
 ::
 
     rnrdp-serve --ckpt relocate.pt [--ckpt door.pt ...] [--ckpt NAME=PATH[:SAMPLER] ...]
-                [--dp-samplers ddim8 | ddpm,ddim8] [--dp-action-horizon 1,8]
+                [--dp-samplers ddim8 | ddpm,ddim8 | ddim8,ddim8-async,ddim8-rtc] [--dp-action-horizon 1,8]
+                [--rnrdp-modes relay,pipelined] [--dp-delay-steps auto|N] [--expected-latency-ms 0]
+                [--rtc-overlap N] [--rtc-beta 5]
                 [--http HOST:PORT | --no-http] [--zenoh] [--zenoh-mode peer|client]
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
-                [--device auto|cpu|cuda[:N]] [--init ladder|noise] [--cpu-shards N] [--min-shard 4] [--torch-threads N]
+                [--openpi-ws HOST:PORT] [--openpi-model NAME] [--openpi-obs-map FILE]
+                [--device auto|cpu|cuda[:N]] [--init ladder|ladder-matched|noise] [--cpu-shards N] [--min-shard 4] [--torch-threads N]
                 [--max-batch 32] [--precision auto|fp32|bf16] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-compile] [--no-inline] [--max-sessions 10000]
                 [--session-ttl-s 600] [--max-body-bytes 4194304] [--body-timeout-s 10]
                 [--api-keys FILE] [--max-sessions-per-key N]
-                [--debug-forward-delay-ms 0] [--debug]
+                [--forward-delay-ms 0] [--debug]
 
 The CLI only parses: the flags become one :class:`~rnrdp_server.config.ServerConfig`
 (:func:`server_config`), :mod:`rnrdp_server.loading` turns its model specs into served
@@ -28,8 +31,10 @@ stderr (exit 2); ``--debug`` shows the traceback instead.
 ``--api-keys FILE`` (or ``RNRDP_API_KEYS_FILE``) turns on API keys (:mod:`rnrdp_server.auth`);
 SIGHUP re-reads the file.  Without it the server is open to anyone who can reach it and
 says so once at start.
-``--debug-forward-delay-ms MS`` is a **test hook**: every forward sleeps MS milliseconds
-more, to exercise real-time clients against a slow policy.  Never use it in production.
+``--forward-delay-ms MS`` (old name ``--debug-forward-delay-ms``) is a **benchmark knob**:
+every forward takes MS milliseconds longer, standing in for slower hardware, so real-time
+clients and ``bench/delay_sweep.py --axis forward`` can try a policy at the latency of a
+smaller machine.  Never use it in production.
 """
 
 from __future__ import annotations
@@ -45,10 +50,13 @@ import threading
 import time
 
 from rnrdp_client.polling import usable_cores
+from rnrdp_server import execution
 from rnrdp_server.auth import ENV_VAR, KeyRing
 from rnrdp_server.config import (
+    INITS,
     HttpConfig,
     ModelsConfig,
+    OpenpiConfig,
     ServeConfig,
     ServerConfig,
     SpecError,
@@ -93,7 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="DP: actions executed per plan (T_a) instead of each checkpoint's own; a list serves every DP model once "
              "per value (1,8: re-plan every step and every 8); a value other than the checkpoint's adds -ta<T_a> to the name",
     )
-    p.add_argument("--init", choices=("ladder", "noise"), default="ladder", help="RNR-DP buffer initialisation (default ladder)")
+    p.add_argument("--init", choices=INITS, default="ladder",
+                   help="RNR-DP buffer initialisation: ladder (the release's labels, default), ladder-matched "
+                        "(labels that follow the levels the slots hold), noise (no laddering)")
+    execution.add_arguments(p)
     p.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N (default: auto)")
     p.add_argument(
         "--replica-id", default=None, metavar="ID",
@@ -118,6 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--zenoh-multicast", action="store_true", help="multicast scouting on even with explicit endpoints")
     z.add_argument("--zenoh-prefix", default="rnrdp", help="key-expression prefix (default rnrdp)")
     z.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file to start from")
+    o = p.add_argument_group("openpi clients (docs: client)")
+    o.add_argument("--openpi-ws", default=None, metavar="HOST:PORT", help="also speak openpi's websocket protocol here (port 0 = any free)")
+    o.add_argument("--openpi-model", default=None, metavar="NAME", help="the model of a connection that names none")
+    o.add_argument("--openpi-obs-map", default=None, metavar="FILE", help="JSON: openpi observation key -> model key (default rule: docs)")
     b = p.add_argument_group("batching and limits")
     d = ServeConfig()
     b.add_argument("--max-batch", type=int, default=d.max_batch, help=f"sessions per forward (default {d.max_batch})")
@@ -187,8 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--no-fast-path", action="store_true", help="serve HTTP acts through FastAPI's router too (slower; same behaviour)")
     a.add_argument("--switch-interval-ms", type=float, default=1.0, help="Python thread switch interval (default 1 ms)")
     a.add_argument(
-        "--debug-forward-delay-ms", type=float, default=0.0,
-        help="TEST HOOK: sleep this long inside every forward, to try clients against a slow policy (default 0; never in production)",
+        "--forward-delay-ms", "--debug-forward-delay-ms", dest="forward_delay_ms", type=float, default=0.0, metavar="MS",
+        help="BENCHMARK KNOB: every forward takes MS ms longer, standing in for slower hardware (default 0; never in "
+             "production; the old name --debug-forward-delay-ms still works)",
     )
     return p
 
@@ -220,7 +236,7 @@ def server_config(args, device: str | None = None) -> ServerConfig:
         max_body_bytes=args.max_body_bytes,
         body_timeout_s=args.body_timeout_s,
         max_sessions_per_key=args.max_sessions_per_key,
-        debug_forward_delay_ms=args.debug_forward_delay_ms,
+        forward_delay_ms=args.forward_delay_ms,
         fast_path=not args.no_fast_path,
         shards=args.cpu_shards if args.cpu_shards is not None else usable_cores(),
         min_shard=args.min_shard,
@@ -235,6 +251,7 @@ def server_config(args, device: str | None = None) -> ServerConfig:
             dp_action_horizons=parse_action_horizons(args.dp_action_horizon),
             init=args.init,
             compile=not args.no_compile,
+            **execution.models_fields(args),
         ),
         engine=engine,
         http=HttpConfig(bind=None if args.no_http else args.http, access_log=args.access_log),
@@ -247,6 +264,7 @@ def server_config(args, device: str | None = None) -> ServerConfig:
             config_file=args.zenoh_config,
             prefix=args.zenoh_prefix,
         ),
+        openpi=OpenpiConfig(bind=args.openpi_ws, model=args.openpi_model, obs_map=args.openpi_obs_map),
         device=device or args.device,
         precision=args.precision,
         api_keys=args.api_keys,
@@ -257,6 +275,8 @@ def server_config(args, device: str | None = None) -> ServerConfig:
 
 def _spec_arg(spec) -> str:
     out = f"{spec.name}={spec.path}" if spec.name is not None else spec.path
+    if spec.rnrdp_mode is not None:
+        return f"{out}:{spec.rnrdp_mode}"
     return f"{out}:{spec.sampler.suffix}" if spec.sampler is not None else out
 
 
@@ -277,6 +297,7 @@ def argv_of(cfg: ServerConfig) -> list[str]:
     out += ["--dp-samplers", ",".join(x.suffix for x in m.dp_samplers), "--init", m.init]
     if m.dp_action_horizons is not None:
         out += ["--dp-action-horizon", ",".join(map(str, m.dp_action_horizons))]
+    out += execution.argv_of(m)
     out += ["--no-compile"] if not m.compile else []
     out += ["--http", h.bind] if h.enabled else ["--no-http"]
     out += ["--access-log"] if h.access_log else []
@@ -289,11 +310,13 @@ def argv_of(cfg: ServerConfig) -> list[str]:
         out += ["--zenoh-listen", ep]
     out += {True: ["--zenoh-multicast"], False: ["--zenoh-no-multicast"], None: []}[z.multicast]
     out += ["--zenoh-config", z.config_file] if z.config_file is not None else []
+    for flag, v in (("--openpi-ws", cfg.openpi.bind), ("--openpi-model", cfg.openpi.model), ("--openpi-obs-map", cfg.openpi.obs_map)):
+        out += [flag, v] if v is not None else []
     out += [
         "--max-batch", str(e.max_batch), "--max-wait-ms", repr(e.max_wait_ms), "--max-wait-frac", repr(e.max_wait_frac),
         "--max-sessions", str(e.max_sessions), "--session-ttl-s", repr(e.session_ttl_s),
         "--max-body-bytes", str(e.max_body_bytes), "--body-timeout-s", repr(e.body_timeout_s),
-        "--debug-forward-delay-ms", repr(e.debug_forward_delay_ms), "--cpu-shards", str(e.shards),
+        "--forward-delay-ms", repr(e.forward_delay_ms), "--cpu-shards", str(e.shards),
         "--min-shard", str(e.min_shard),
     ]
     out += ["--max-sessions-per-key", str(e.max_sessions_per_key)] if e.max_sessions_per_key is not None else []
@@ -404,22 +427,27 @@ def _serve_models(cfg: ServerConfig, device: str, sock: socket.socket | None, ke
     from rnrdp_server.engine import Engine
 
     models = load_served(cfg, device)
-    if cfg.engine.debug_forward_delay_ms:
+    if cfg.engine.forward_delay_ms:
         log.warning(
-            "TEST HOOK ACTIVE: every forward sleeps %.1f ms more (--debug-forward-delay-ms)", cfg.engine.debug_forward_delay_ms
+            "BENCHMARK KNOB ACTIVE: every forward takes %.1f ms longer (--forward-delay-ms)", cfg.engine.forward_delay_ms
         )
     engine = Engine(models, cfg.engine)
     engine.start()
-    zfront = None
+    zfront = ofront = None
     try:
         if cfg.zenoh.enabled:
             zfront = _start_zenoh(engine, cfg.zenoh, keys)
+        if cfg.openpi.enabled:
+            from rnrdp_server.openpi_ws import OpenpiFrontend
+
+            ofront = OpenpiFrontend(engine, cfg.openpi, keys)
+            ofront.start()
         names = ",".join(engine.runners)
         stopper = Stopper(engine, zfront)
 
         def ready(url: str | None) -> None:
             engine.migrator.serving()  # another replica may now send this one's sessions back here
-            _ready(url, zfront, names, device, engine.replica_id)
+            _ready(url, zfront, names, device, engine.replica_id, ofront.url if ofront is not None else None)
 
         if sock is None:
             ready(None)
@@ -430,6 +458,8 @@ def _serve_models(cfg: ServerConfig, device: str, sock: socket.socket | None, ke
         else:
             _run_http(engine, cfg, sock, keys, log_level, ready, stopper)
     finally:
+        if ofront is not None:
+            ofront.stop()
         if zfront is not None:
             zfront.stop()
         engine.stop()
@@ -555,10 +585,11 @@ def _announce_when_started(server, url: str, on_ready) -> None:
     on_ready(url)
 
 
-def _ready(url, zfront, names: str, device: str, replica: str) -> None:
+def _ready(url, zfront, names: str, device: str, replica: str, openpi: str | None = None) -> None:
     parts = ["rnrdp-serve ready"]
     parts.append(f"http={url}" if url else "http=off")
     parts.append(f"zenoh={zfront.prefix}" if zfront is not None else "zenoh=off")
+    parts += [f"openpi={openpi}"] if openpi else []
     parts.append(f"models={names}")
     parts.append(f"device={device}")
     parts.append(f"replica={replica}")

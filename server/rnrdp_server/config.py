@@ -46,7 +46,9 @@ from dataclasses import dataclass, field
 from rnrdp_client.protocol import DEFAULT_PREFIX, valid_name
 from rnrdp_client.replicas import valid_replica_id
 
-_SAMPLER_RE = re.compile(r"^(ddpm|ddim(\d+))$")
+_SAMPLER_RE = re.compile(r"^(ddpm|ddim(\d+))(?:-(sync|async|rtc))?$")
+DP_EXECUTIONS = ("sync", "async", "rtc")  # rnrdp.dp_async
+RNRDP_EXECUTIONS = ("relay", "pipelined")  # rnrdp.relay_pipelined ("relay": the plain relay step)
 
 
 class SpecError(ValueError):
@@ -57,27 +59,45 @@ class SpecError(ValueError):
 class Sampler:
     kind: str  # "ddpm" | "ddim"
     steps: int | None = None  # DDIM steps
+    execution: str = "sync"  # "sync" | "async" | "rtc" (rnrdp.dp_async)
 
     @property
     def suffix(self) -> str:
-        return "ddpm" if self.kind == "ddpm" else f"ddim{self.steps}"
+        base = "ddpm" if self.kind == "ddpm" else f"ddim{self.steps}"
+        return base if self.execution == "sync" else f"{base}-{self.execution}"
 
     def policy_kwargs(self) -> dict:
-        if self.kind == "ddpm":
-            return {"sampler": "ddpm"}
-        return {"sampler": "ddim", "num_inference_steps": self.steps}
+        kw = {"sampler": "ddpm"} if self.kind == "ddpm" else {"sampler": "ddim", "num_inference_steps": self.steps}
+        if self.execution != "sync":
+            kw["execution"] = self.execution
+        return kw
 
 
 def parse_sampler(s: str) -> Sampler:
+    """``ddpm`` / ``ddimN``, optionally ``-async`` or ``-rtc`` (DP executed asynchronously,
+    with real-time chunking: :mod:`rnrdp.dp_async`)."""
     m = _SAMPLER_RE.match(s.strip().lower())
     if not m:
-        raise SpecError(f"unknown sampler {s!r}: expected 'ddpm' or 'ddimN' (e.g. ddim8)")
+        raise SpecError(f"unknown sampler {s!r}: expected 'ddpm' or 'ddimN' (e.g. ddim8), optionally with -async or -rtc "
+                        "(ddim8-rtc)")
+    execution = m.group(3) or "sync"
     if m.group(1) == "ddpm":
-        return Sampler("ddpm")
+        return Sampler("ddpm", execution=execution)
     n = int(m.group(2))
     if n < 1:
         raise SpecError(f"sampler {s!r}: DDIM needs at least 1 step")
-    return Sampler("ddim", n)
+    return Sampler("ddim", n, execution)
+
+
+def parse_rnrdp_modes(s: str) -> list[str]:
+    """``--rnrdp-modes``: ``relay`` and/or ``pipelined``, comma-separated."""
+    out = [x.strip().lower() for x in s.split(",") if x.strip()]
+    bad = [x for x in out if x not in RNRDP_EXECUTIONS]
+    if not out or bad:
+        raise SpecError(f"--rnrdp-modes expects relay and/or pipelined separated by commas, got {s!r}")
+    if len(set(out)) != len(out):
+        raise SpecError(f"--rnrdp-modes {s!r} lists a mode twice")
+    return out
 
 
 def parse_samplers(s: str) -> list[Sampler]:
@@ -108,6 +128,7 @@ class CkptSpec:
     path: str
     name: str | None = None
     sampler: Sampler | None = None
+    rnrdp_mode: str | None = None  # RNR-DP checkpoints: "relay" | "pipelined" (None: --rnrdp-modes)
 
 
 def parse_ckpt_spec(spec: str) -> CkptSpec:
@@ -120,14 +141,16 @@ def parse_ckpt_spec(spec: str) -> CkptSpec:
         name, spec = spec.split("=", 1)
         if not valid_name(name):
             raise SpecError(f"model name {name!r} must match [A-Za-z0-9_.-]{{1,64}}")
-    sampler = None
+    sampler = mode = None
     if ":" in spec:
         head, tail = spec.rsplit(":", 1)
         if _SAMPLER_RE.match(tail.lower()):
             spec, sampler = head, parse_sampler(tail)
+        elif tail.lower() in RNRDP_EXECUTIONS:
+            spec, mode = head, tail.lower()
     if not spec:
         raise SpecError("--ckpt has no path")
-    return CkptSpec(path=spec, name=name, sampler=sampler)
+    return CkptSpec(path=spec, name=name, sampler=sampler, rnrdp_mode=mode)
 
 
 def default_name(
@@ -158,7 +181,7 @@ class ServeConfig:
     session_ttl_s: float = 600.0  # idle sessions are evicted after this long
     max_body_bytes: int = 4 * 1024 * 1024  # HTTP bodies and Zenoh payloads
     body_timeout_s: float = 10.0  # an HTTP body must arrive within this long
-    debug_forward_delay_ms: float = 0.0  # test hook: sleep inside every forward
+    forward_delay_ms: float = 0.0  # benchmark knob: every forward takes this much longer (slower hardware)
     max_tombstones: int = 100_000  # evicted ids remembered (their acts get 410)
     fast_path: bool = True  # serve POST /session/{id}/act below FastAPI (same behaviour)
     shards: int = 1  # CPU: a big forward is split into up to this many parallel shards
@@ -192,8 +215,8 @@ class ServeConfig:
             problems.append(f"min_shard={self.min_shard} (>= 1)")
         if self.replica_id and not valid_replica_id(self.replica_id):
             problems.append(f"replica_id={self.replica_id!r} ([A-Za-z0-9_-], at most 64 chars)")
-        if self.debug_forward_delay_ms < 0:
-            problems.append(f"debug_forward_delay_ms={self.debug_forward_delay_ms} (>= 0)")
+        if self.forward_delay_ms < 0:
+            problems.append(f"forward_delay_ms={self.forward_delay_ms} (>= 0)")
         if not self.drain_timeout_s > 0:
             problems.append(f"drain_timeout_s={self.drain_timeout_s} (> 0)")
         if self.state_dir is not None and not str(self.state_dir).strip():
@@ -205,7 +228,7 @@ class ServeConfig:
 # -- the whole server ----------------------------------------------------------------------
 _DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 PRECISIONS = ("auto", "fp32", "bf16")
-INITS = ("ladder", "noise")
+INITS = ("ladder", "ladder-matched", "noise")
 ZENOH_MODES = ("peer", "client", "router")
 _KEY_EXPR_SPECIALS = set("*$?#")
 
@@ -289,6 +312,30 @@ class ZenohConfig:
         return not (self.connect or self.listen)
 
 
+@dataclass(frozen=True)
+class OpenpiConfig:
+    """openpi's websocket protocol (``--openpi-ws``, :mod:`rnrdp_server.openpi_ws`)."""
+
+    bind: str | None = None  # HOST:PORT (port 0: any free one); None: not served
+    model: str | None = None  # a connection that names no model gets this one (--openpi-model)
+    obs_map: str | None = None  # JSON file, openpi observation key -> model key (--openpi-obs-map)
+
+    def __post_init__(self) -> None:
+        problems = []
+        if self.bind is not None:
+            try:
+                parse_host_port(self.bind)
+            except SpecError:
+                problems.append(f"--openpi-ws expects HOST:PORT, got {self.bind!r}")
+        if self.model is not None and not valid_name(self.model):
+            problems.append(f"--openpi-model {self.model!r} must match [A-Za-z0-9_.-]{{1,64}}")
+        _fail(problems)
+
+    @property
+    def enabled(self) -> bool:
+        return self.bind is not None
+
+
 def _str_tuple(v) -> tuple[str, ...]:
     return (v,) if isinstance(v, str) else tuple(v)
 
@@ -302,8 +349,13 @@ class ModelsConfig:
     ckpts: tuple[CkptSpec, ...]
     dp_samplers: tuple[Sampler, ...] = (Sampler("ddim", 8),)
     dp_action_horizons: tuple[int, ...] | None = None
-    init: str = "ladder"  # RNR-DP buffer initialisation: ladder | noise
+    init: str = "ladder"  # RNR-DP buffer initialisation: ladder | ladder-matched | noise
     compile: bool = True  # forwards through frozen TorchScript graphs
+    rnrdp_modes: tuple[str, ...] = ("relay",)  # how RNR-DP checkpoints given without a mode are served
+    delay_steps: int | None = None  # DP async / rtc: d; None = from the measured chunk time (rnrdp_server.execution)
+    expected_latency_ms: float = 0.0  # DP async / rtc: the client's own latency, counted into the automatic d
+    rtc_overlap: int | None = None  # RTC: guided actions from the current step (None: T_p - T_o + 1 - T_a)
+    rtc_beta: float = 5.0  # RTC: guidance-weight clip
 
     def __post_init__(self) -> None:
         ckpts = _str_tuple(self.ckpts)
@@ -328,7 +380,19 @@ class ModelsConfig:
         if ta is not None and (not ta or not all(isinstance(x, int) and x >= 1 for x in ta) or len(set(ta)) != len(ta)):
             problems.append(f"--dp-action-horizon expects distinct ints >= 1, got {ta!r}")
         if self.init not in INITS:
-            problems.append(f"--init expects ladder or noise, got {self.init!r}")
+            problems.append(f"--init expects one of {', '.join(INITS)}, got {self.init!r}")
+        if isinstance(self.rnrdp_modes, str):
+            object.__setattr__(self, "rnrdp_modes", tuple(parse_rnrdp_modes(self.rnrdp_modes)))
+        if not self.rnrdp_modes or any(m not in RNRDP_EXECUTIONS for m in self.rnrdp_modes):
+            problems.append(f"--rnrdp-modes expects relay and/or pipelined, got {self.rnrdp_modes!r}")
+        if self.delay_steps is not None and (not isinstance(self.delay_steps, int) or self.delay_steps < 1):
+            problems.append(f"--dp-delay-steps expects an int >= 1 or auto, got {self.delay_steps!r}")
+        if not (self.expected_latency_ms >= 0 and self.expected_latency_ms < 1e6):
+            problems.append(f"--expected-latency-ms expects a number of ms >= 0, got {self.expected_latency_ms!r}")
+        if self.rtc_overlap is not None and (not isinstance(self.rtc_overlap, int) or self.rtc_overlap < 1):
+            problems.append(f"--rtc-overlap expects an int >= 1, got {self.rtc_overlap!r}")
+        if not (self.rtc_beta > 0 and self.rtc_beta < 1e6):
+            problems.append(f"--rtc-beta expects a number > 0, got {self.rtc_beta!r}")
         _fail(problems)
 
 
@@ -340,6 +404,7 @@ class ServerConfig:
     engine: ServeConfig = field(default_factory=ServeConfig)
     http: HttpConfig = field(default_factory=HttpConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    openpi: OpenpiConfig = field(default_factory=OpenpiConfig)
     device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
     precision: str = "auto"  # forward precision: auto | fp32 | bf16 (rnrdp.precision)
     api_keys: str | None = None  # NAME:KEY file (rnrdp_server.auth); None: an open server
@@ -348,11 +413,12 @@ class ServerConfig:
 
     def __post_init__(self) -> None:
         problems = []
-        for name, kind in (("models", ModelsConfig), ("engine", ServeConfig), ("http", HttpConfig), ("zenoh", ZenohConfig)):
+        for name, kind in (("models", ModelsConfig), ("engine", ServeConfig), ("http", HttpConfig), ("zenoh", ZenohConfig),
+                           ("openpi", OpenpiConfig)):
             if not isinstance(getattr(self, name), kind):
                 problems.append(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
-        if not problems and not self.http.enabled and not self.zenoh.enabled:
-            problems.append("nothing to serve on: --no-http without --zenoh")
+        if not problems and not (self.http.enabled or self.zenoh.enabled or self.openpi.enabled):
+            problems.append("nothing to serve on: --no-http without --zenoh or --openpi-ws")
         if not isinstance(self.device, str) or not _DEVICE_RE.match(self.device.strip().lower()):
             problems.append(f"--device expects auto, cpu, cuda or cuda:N, got {self.device!r}")
         if self.precision not in PRECISIONS:

@@ -69,6 +69,7 @@ class ServedModel:
     checkpoint: str | None = None
     init: str | None = None
     precision: Any = None  # rnrdp.precision.PrecisionInfo (None: fp32, never checked)
+    delay_source: str | None = None  # DP async / rtc: how d was chosen (rnrdp_server.execution)
 
     def metadata(self) -> dict:
         m = dict(self.policy.metadata())
@@ -85,6 +86,8 @@ class ServedModel:
         m.update(_precision_fields(self.precision))
         m["cuda_graphs"] = p.uses_cuda_graphs
         m["checkpoint"] = self.checkpoint
+        if p.background:
+            m["delay_source"] = self.delay_source
         return m
 
 
@@ -126,6 +129,8 @@ class Engine:
         self.started_at = time.time()
         self._sessions = SessionTable(self.cfg, self.metrics, list(self.runners))
         self._lock = self._sessions.lock
+        for r in self.runners.values():
+            r.session_lock = self._lock  # background results are written back under it
         self._running = False
         self.migrator = Migrator(self)  # sessions in and out: drain, state dir, hand-offs
 
@@ -275,6 +280,7 @@ class Engine:
                 s.seed = req.seed
             s.step = 0
             s.last_used = time.monotonic()
+            s.epoch += 1  # background work on the old state must not write it back
             if obs is None:
                 s.state = None
             else:
@@ -295,6 +301,28 @@ class Engine:
         with self._lock:
             mine = [s.summary() for s in self._sessions if s.owner == owner]
         return {"sessions": mine}
+
+    def take_queued(self, sid: str, owner: str | None = None) -> np.ndarray:
+        """A synchronous DP session's actions still queued after its last act, ``(q, C_a)``
+        float32 in the raw action space, taken as executed: its next act plans a new chunk
+        on that act's observation.  For clients that execute a chunk themselves (openpi's
+        ``infer``).  ``(0, C_a)`` for RNR-DP and for DP run in the background (async, rtc),
+        whose chunks the server itself switches."""
+        self._check_id(sid)
+        with self._lock:
+            s = self._lookup(sid, owner)
+            if s.busy:
+                raise ApiError("session_busy", f"session {sid!r} has a request in flight")
+            policy, st = s.runner.policy, s.state
+            ca = int(policy.cfg.action_dim)
+            if st is None or not hasattr(st, "queue_left") or policy.background:
+                return np.zeros((0, ca), np.float32)
+            q, ta = int(st.queue_left[0]), int(st.queue.shape[1])
+            rows = st.queue[0, ta - q :].clone()
+            st.queue_left = st.queue_left.new_zeros(st.queue_left.shape)
+            st.steps = st.steps + q  # executed, by the client
+            s.step += q
+        return policy.action_normalizer.unnormalize(rows).float().cpu().numpy()
 
     def delete(self, sid: str, owner: str | None = None) -> dict:
         self._check_id(sid)
@@ -327,6 +355,7 @@ class Engine:
             "busy_sessions": busy,
             "max_sessions": self.cfg.max_sessions,
             "forwards": {name: r.forwards for name, r in self.runners.items()},
+            "background_jobs": {name: r.background_jobs for name, r in self.runners.items() if r.background},
         }
 
     def session_count(self) -> int:

@@ -46,7 +46,7 @@ class Executor:
         self.policy = policy
         self.name = name
         self.min_shard = min_shard
-        self.delay_s = delay_s  # --debug-forward-delay-ms: every forward made this much longer
+        self.delay_s = delay_s  # --forward-delay-ms: every forward made this much longer
         self.shards = max(1, shards)
         self._pool = (
             ThreadPoolExecutor(self.shards - 1, thread_name_prefix=f"rnrdp-shard-{name}") if self.shards > 1 else None
@@ -139,7 +139,7 @@ class Executor:
             sts = [pol.new_state(list(range(self.min_shard))) for _ in range(n)]
             for x in sts:
                 pol.observe(x, pol.zero_obs(self.min_shard))
-            self._forward(sts)  # no --debug-forward-delay-ms: it stands in for slow real forwards only
+            self._forward(sts)  # no --forward-delay-ms: it stands in for slow real forwards only
         except Exception:  # noqa: BLE001 - a broken model reports on its first request
             log.exception("warm-up forward failed on model %s", self.name)
 

@@ -3,11 +3,13 @@
 One pass per server start:
 
 1. each checkpoint file is read once (:class:`_Checkpoints`), however many models it serves;
-2. an RNR-DP checkpoint becomes one relay policy; a Diffusion Policy checkpoint becomes one
-   policy per (sampler, ``T_a``), all sharing the first one's network and compiled graph
+2. an RNR-DP checkpoint becomes one relay policy per mode (``relay``, ``pipelined``); a
+   Diffusion Policy checkpoint becomes one policy per (sampler and execution, ``T_a``), all
+   sharing the first one's network and compiled graph
    (:meth:`rnrdp.policy.Policy.share_weights`);
 3. ``--precision`` is applied once per distinct network (:func:`apply_precisions`);
-4. on CUDA, relay steps get CUDA graphs per batch bucket (:func:`attach_cuda_graphs`).
+4. on CUDA, relay steps get CUDA graphs per batch bucket (:func:`attach_cuda_graphs`);
+5. DP ``async`` / ``rtc`` models get their delay ``d`` (:mod:`rnrdp_server.execution`).
 
 :func:`load_served` does all of it from a :class:`~rnrdp_server.config.ServerConfig`;
 :func:`load_models` is the same with loose arguments (tests, benchmarks).
@@ -21,6 +23,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from rnrdp_server.config import CkptSpec, Sampler, SpecError, default_name, parse_samplers
+from rnrdp_server.execution import ExecutionSettings, resolve_delays
 
 if TYPE_CHECKING:
     from rnrdp_server.config import ServerConfig
@@ -66,6 +69,8 @@ class _Checkpoints:
         self.compile = compile
         self._files: dict[str, object] = {}
         self._first_dp: dict[str, object] = {}
+        self._first_relay: dict[tuple, object] = {}
+        self.rtc_beta = 5.0
 
     def get(self, path: str):
         from rnrdp.checkpoint import load_checkpoint
@@ -75,16 +80,27 @@ class _Checkpoints:
             ckpt = self._files[path] = load_checkpoint(path)
         return ckpt
 
-    def relay_policy(self, path: str, init: str):
+    def relay_policy(self, path: str, init: str, mode: str = "relay"):
+        """``mode`` ``pipelined`` shares the ``relay`` policy's network (built first)."""
         from rnrdp.checkpoint import build_policy
+        from rnrdp.relay_pipelined import PipelinedRelayPolicy
 
-        return build_policy(self.get(path), device=self.device, compile=self.compile, init=init)
+        key = (path, init)
+        first = self._first_relay.get(key)
+        if first is None:
+            first = self._first_relay[key] = build_policy(self.get(path), device=self.device, compile=self.compile, init=init)
+        if mode == "relay":
+            return first
+        ckpt = self.get(path)
+        pol = PipelinedRelayPolicy(ckpt.config, first.model, ckpt.obs_normalizer, ckpt.action_normalizer,
+                                   device=self.device, init=init)
+        pol.share_weights(first)
+        return pol
 
     def dp_policy(self, path: str, action_horizon: int, sampler: Sampler):
         """A DP policy executing ``action_horizon`` actions per plan; the file's first one
         builds (and compiles) the network, later ones share it."""
-        from rnrdp.checkpoint import build_policy
-        from rnrdp.dp import DiffusionPolicy
+        from rnrdp.checkpoint import build_policy, policy_class
 
         ckpt = self.get(path)
         cfg = ckpt.config
@@ -93,34 +109,57 @@ class _Checkpoints:
         except ValueError as e:
             raise SpecError(f"{path}: --dp-action-horizon {action_horizon}: {e}") from None
         kw = sampler.policy_kwargs()
+        execution = kw.pop("execution", "sync")
+        if execution != "sync":  # a provisional d: resolve_delays sets the real one
+            kw.update(mode=execution, delay_steps=1, beta=self.rtc_beta)
         first = self._first_dp.get(path)
         if first is None:
             ck = ckpt if action_horizon == cfg.action_horizon else dataclasses.replace(ckpt, config=cfg_ta)
-            pol = self._first_dp[path] = build_policy(ck, device=self.device, compile=self.compile, **kw)
-            return pol
-        pol = DiffusionPolicy(cfg_ta, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=self.device, **kw)
+            sync_kw = {k: v for k, v in sampler.policy_kwargs().items() if k != "execution"}
+            first = self._first_dp[path] = build_policy(ck, device=self.device, compile=self.compile, **sync_kw)
+            if execution == "sync":
+                return first
+        cls = policy_class("dp", execution)
+        try:
+            pol = cls(cfg_ta, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=self.device, **kw)
+        except ValueError as e:
+            raise SpecError(f"{path}: {sampler.suffix}: {e}") from None
         pol.share_weights(first)
         return pol
 
 
 def build_served(
     specs: Sequence[CkptSpec], samplers: Sequence[Sampler], device: str, init: str, compile: bool = True,
-    action_horizons: Sequence[int] | None = None,
+    action_horizons: Sequence[int] | None = None, execution: ExecutionSettings | None = None,
 ) -> list[ServedModel]:
     """The served models of ``specs``, in order, at fp32 and without CUDA graphs; SpecError
     for a spec that cannot be served as written, or for two models of one name."""
     from rnrdp_server.engine import ServedModel
 
+    ex = execution or ExecutionSettings()
     files = _Checkpoints(device, compile)
+    files.rtc_beta = ex.rtc_beta
     out: list[ServedModel] = []
     for spec in specs:
         cfg = files.get(spec.path).config
         if cfg.kind == "rnrdp":
             if spec.sampler is not None:
-                raise SpecError(f"{spec.path}: an RNR-DP checkpoint takes no sampler (got :{spec.sampler.suffix})")
-            name = spec.name or default_name(cfg.task, "rnrdp", None, obs_mode=cfg.obs_mode)
-            out.append(ServedModel(name, files.relay_policy(spec.path, init), checkpoint=spec.path, init=init))
+                why = ("async and rtc are Diffusion Policy executions; RNR-DP is served relay or pipelined"
+                       if spec.sampler.execution != "sync" else "an RNR-DP checkpoint takes no sampler")
+                raise SpecError(f"{spec.path}: {why} (got :{spec.sampler.suffix})")
+            modes = [spec.rnrdp_mode] if spec.rnrdp_mode is not None else list(ex.rnrdp_modes)
+            if spec.name is not None and len(modes) > 1:
+                raise SpecError(f"--ckpt {spec.name}={spec.path} names one model but --rnrdp-modes makes {len(modes)}; "
+                                "write one --ckpt NAME=PATH:MODE per mode")
+            for mode in modes:
+                name = spec.name or default_name(cfg.task, "rnrdp", None, obs_mode=cfg.obs_mode)
+                if mode != "relay" and spec.name is None:
+                    name = f"{name}-{mode}"
+                out.append(ServedModel(name, files.relay_policy(spec.path, init, mode), checkpoint=spec.path, init=init))
             continue
+        if spec.rnrdp_mode is not None:
+            raise SpecError(f"{spec.path}: :{spec.rnrdp_mode} is an RNR-DP execution; a DP checkpoint takes a sampler "
+                            "such as ddim8, ddim8-async or ddim8-rtc")
         chosen = [spec.sampler] if spec.sampler is not None else list(samplers)
         horizons = list(action_horizons or [cfg.action_horizon])
         if spec.name is not None and len(chosen) * len(horizons) > 1:
@@ -181,15 +220,21 @@ def attach_cuda_graphs(models, device: str, max_batch: int) -> None:
 def load_models(
     specs: Sequence[CkptSpec], samplers_arg: str | Sequence[Sampler], device: str, init: str, compile: bool = True,
     action_horizons: Sequence[int] | None = None, precision: str = "fp32", max_batch: int = 32,
+    execution: ExecutionSettings | None = None,
 ) -> list[ServedModel]:
     """Load every checkpoint once and build the served models.  ``samplers_arg``: the DP
     samplers for specs without one (``"ddpm,ddim8"`` or :class:`Sampler` s);
     ``action_horizons``: the DP ``T_a`` values to serve each DP (checkpoint, sampler) at
     (``None``: its own); ``precision``: ``--precision`` (:func:`apply_precisions`)."""
     samplers = parse_samplers(samplers_arg) if isinstance(samplers_arg, str) else list(samplers_arg)
-    out = build_served(specs, samplers, device, init, compile=compile, action_horizons=action_horizons)
+    out = build_served(specs, samplers, device, init, compile=compile, action_horizons=action_horizons,
+                       execution=execution)
     apply_precisions(out, precision, max_batch)
     attach_cuda_graphs(out, device, max_batch)
+    try:
+        resolve_delays(out, execution or ExecutionSettings())
+    except ValueError as e:
+        raise SpecError(str(e)) from None
     return out
 
 
@@ -203,6 +248,8 @@ def load_served(cfg: ServerConfig, device: str | None = None) -> list[ServedMode
         return load_models(
             m.ckpts, m.dp_samplers, device or resolve_device(cfg.device), m.init, compile=m.compile,
             action_horizons=m.dp_action_horizons, precision=cfg.precision, max_batch=cfg.engine.max_batch,
+            execution=ExecutionSettings(m.rnrdp_modes, m.delay_steps, m.expected_latency_ms, m.rtc_overlap, m.rtc_beta,
+                                        cfg.engine.forward_delay_ms),
         )
     except CheckpointError as e:
         raise SpecError(str(e)) from None

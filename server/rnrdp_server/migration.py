@@ -253,9 +253,11 @@ class Migrator:
         if self.dir is not None:
             self.dir.announce("draining")
         deadline = t0 + timeout_s
+        for r in eng.runners.values():
+            r.pause_background()  # background forwards stop too: a record is a settled state
         while time.monotonic() < deadline:
             with eng._lock:
-                if not any(s.busy for s in eng._sessions):
+                if not any(s.busy for s in eng._sessions) and not any(r.background_jobs for r in eng.runners.values()):
                     break
             time.sleep(0.002)
         records, lost = [], 0

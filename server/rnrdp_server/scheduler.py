@@ -40,9 +40,10 @@ Done = Callable[[int, dict], None]  # (HTTP status, reply body), called exactly 
 
 @dataclass(eq=False)
 class Job:
-    """One request on a session: an ``act``, or a ``prime`` (create / reset with an obs)."""
+    """One request on a session: an ``act``, or a ``prime`` (create / reset with an obs); or
+    the worker's own ``bg`` job, a session's background forwards (:mod:`rnrdp_server.worker`)."""
 
-    kind: str  # "act" | "prime"
+    kind: str  # "act" | "prime" | "bg"
     session: Any  # rnrdp_server.sessions.Session (the scheduler reads key, t_done, think)
     obs: Any  # (C_o,) float32, or check_visual_obs's map of arrays
     done: Done
@@ -54,6 +55,9 @@ class Job:
     batch: int = 0  # largest forward this job rode in
     seq: int = 0
     by_worker: bool = False  # taken by the worker (counted in Scheduler.open)
+    epoch: int = 0  # background jobs: the session's epoch when made (a reset ends them)
+    cancelled: bool = False  # background jobs: dropped before their next forward
+    counted: bool = False  # background jobs: counted in the worker's background_jobs
 
 
 class Scheduler:

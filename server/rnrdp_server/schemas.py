@@ -154,6 +154,9 @@ class ModelInfo(BaseModel):
     pred_horizon: Optional[int] = Field(None, description="T_p (DP)")
     action_horizon: int = Field(description="T_a (DP; 1 for RNR-DP)")
     nfe_per_action: float
+    execution: Optional[str] = Field(
+        None, description="relay | pipelined (RNR-DP), sync | async | rtc (DP): how actions are executed (docs: realtime)"
+    )
     sampler: Optional[str] = None
     num_inference_steps: Optional[int] = None
     init: Optional[str] = None
@@ -192,6 +195,10 @@ class Health(BaseModel):
     busy_sessions: int
     max_sessions: int
     forwards: dict[str, int]
+    background_jobs: dict[str, int] = Field(
+        default_factory=dict,
+        description="Per model with background work (DP async / rtc, RNR-DP pipelined): sessions whose owed forwards run between acts",
+    )
 
 
 class ErrorInfo(BaseModel):

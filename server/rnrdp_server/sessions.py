@@ -52,6 +52,9 @@ class Session:
         "t_done",
         "think",
         "next_forwards",
+        "closed",
+        "bg",
+        "epoch",
     )
 
     def __init__(self, sid: str, runner: "ModelRunner", seed: int, owner: str | None = None):
@@ -69,6 +72,9 @@ class Session:
         self.t_done: float | None = None  # perf_counter of the last reply (batching heuristic)
         self.think: float | None = None  # EMA of reply -> next request
         self.next_forwards: int | None = None  # forwards the next act needs, when known (inline path)
+        self.closed = False  # dropped from the table (deleted, evicted, drained): its background work stops
+        self.bg = None  # the worker's background job on this session (rnrdp_server.worker), if any
+        self.epoch = 0  # bumped when the state is replaced from outside the worker (reset)
 
     def summary(self) -> dict:
         return session_summary(self)
@@ -158,6 +164,7 @@ class SessionTable:
         return s
 
     def drop(self, s: Session) -> None:
+        s.closed = True
         if self._sessions.pop(s.key, None) is not None:
             self.churn += 1
             self._owned[s.owner] -= 1

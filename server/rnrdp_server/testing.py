@@ -72,14 +72,34 @@ def serve_command() -> list[str]:
     return [found] if found else [sys.executable, "-m", "rnrdp_server.cli"]
 
 
+# The suite's servers run fp32 unless a test names a precision: --precision auto measures a
+# bf16 sweep at start (seconds per server, and the suite starts about a hundred), which only
+# the tests of that choice need (they pass --precision auto, or defaults=False).
+# tests/conftest.py sets this; it is a list of FLAG VALUE pairs.
+SUITE_DEFAULTS_ENV = "RNRDP_TEST_SERVER_DEFAULTS"
+
+
+def suite_defaults(args: list[str]) -> list[str]:
+    """The ``FLAG VALUE`` pairs of ``$RNRDP_TEST_SERVER_DEFAULTS`` whose flag ``args`` lacks."""
+    words = os.environ.get(SUITE_DEFAULTS_ENV, "").split()
+    have = {a.split("=", 1)[0] for a in args if a.startswith("--")}
+    out: list[str] = []
+    for flag, value in zip(words[::2], words[1::2]):
+        if flag not in have:
+            out += [flag, value]
+    return out
+
+
 class ServerProcess:
     """``rnrdp-serve ARGS`` as a subprocess; ``start()`` returns once it printed its ready line.
 
     ``http`` is the base URL (``None`` without HTTP).  stderr goes to ``log_path``.
     """
 
-    def __init__(self, args: list[str], ready_timeout: float = 90.0, env: dict | None = None):
+    def __init__(self, args: list[str], ready_timeout: float = 90.0, env: dict | None = None, defaults: bool = True):
         self.args = list(args)
+        if defaults:
+            self.args += suite_defaults(self.args)
         self.ready_timeout = ready_timeout
         self.env = env
         self.proc: subprocess.Popen | None = None

@@ -20,6 +20,15 @@ Every successful job, wherever it ran (admission, after a forward, inline), is a
 :meth:`ModelRunner._complete`; every failed one by :meth:`ModelRunner._refuse`.  A
 session's actions depend only on its seed and observations (counter-based noise), so
 neither batching nor the inline path changes results.
+
+**Background forwards.**  A policy with :attr:`~rnrdp.policy.Policy.background` (DP
+``async`` / ``rtc``, RNR-DP ``pipelined``) may owe a session forwards that no act is
+waiting for yet.  After answering a job the worker gives such a session one background
+job (kind ``"bg"``, never answered) that rides in the next forwards beside the acts, until
+the session wants no more.  An act that needs those forwards takes the job's place; a
+deleted, evicted, reset or draining session's job is dropped before its next forward, and
+its result is never written back.  These models take no inline path (the worker owns
+every state that has background work).
 """
 
 from __future__ import annotations
@@ -43,6 +52,10 @@ from rnrdp_server.validate import ImageSpec
 log = logging.getLogger("rnrdp_server")
 
 
+def _no_reply(status: int, body: dict) -> None:
+    """A background job answers nobody."""
+
+
 class ModelRunner:
     """One served model (:class:`rnrdp_server.engine.ServedModel`): its worker thread, its
     scheduler, its executor."""
@@ -63,7 +76,7 @@ class ModelRunner:
         self._meta["replica_id"] = cfg.replica_id
         self._cond = threading.Condition(threading.Lock())
         self.scheduler = Scheduler(cfg.max_batch, cfg.max_wait_ms / 1000.0, cfg.max_wait_frac)
-        delay_s = cfg.debug_forward_delay_ms / 1000.0
+        delay_s = cfg.forward_delay_ms / 1000.0
         self.executor = executor_for(model.policy, cfg.shards, cfg.min_shard, delay_s, self.name)
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name=f"rnrdp-worker-{self.name}", daemon=True)
@@ -74,6 +87,11 @@ class ModelRunner:
         self._m_nfe = metrics.child(metrics.nfe, self.name)
         self._m_inline = metrics.child(metrics.inline, self.name)
         self.forwards = 0
+        self.background = bool(getattr(model.policy, "background", False))
+        self.background_jobs = 0  # background jobs in flight (the worker's own count)
+        self._bg_new: list[Job] = []  # background jobs made by _complete, joined to the inflight list by the loop
+        self._bg_paused = False
+        self.session_lock = threading.Lock()  # the engine's session lock once served (Engine sets it)
 
     @property
     def metadata(self) -> dict:
@@ -123,7 +141,7 @@ class ModelRunner:
     def _inline_forwards(self, job: Job) -> int | None:
         """The forwards (0 or 1) an act needs if it may run inline, else ``None``."""
         s = job.session
-        if job.kind != "act" or job.fresh or s.state is None:
+        if job.kind != "act" or job.fresh or s.state is None or self.background:
             return None
         n = s.next_forwards
         if n is None:
@@ -199,12 +217,17 @@ class ModelRunner:
                     break
                 if new:
                     inflight.extend(self._admit(new))
+                if self.background:
+                    inflight = self._live(inflight + self._take_bg())
                 if inflight:
                     inflight = self._step(inflight)
+                    if self._bg_new:
+                        inflight += self._take_bg()
             with self._cond:
                 rest, self.scheduler.pending = list(self.scheduler.pending), collections.deque()
             for j in inflight + rest:
-                self._refuse(j, ApiError("shutting_down", "the server stopped before this request finished"))
+                if j.kind != "bg":
+                    self._refuse(j, ApiError("shutting_down", "the server stopped before this request finished"))
 
     def _admit(self, jobs: list[Job]) -> list[Job]:
         """Push each job's observation; answer the ones that need no forward; returns the
@@ -229,6 +252,9 @@ class ModelRunner:
             j.session.state = part
             if (j.kind == "act" and f) or (j.kind == "prime" and w):
                 j.remaining = r - 1 if j.kind == "prime" else r
+                if j.session.bg is not None:  # this act waits for the background forwards: it runs them itself
+                    j.session.bg.cancelled = True
+                    j.session.bg = None
                 need.append(j)
             else:
                 j.t_start = now
@@ -273,6 +299,9 @@ class ModelRunner:
         done_flags = [
             (not f) if j.kind == "act" else (not w) for j, f, w in zip(todo, status.needs_forward, status.discards_head)
         ]
+        if self.background:
+            bg = self.policy.wants_background(batch).tolist()
+            done_flags = [not b if j.kind == "bg" else d for j, d, b in zip(todo, done_flags, bg)]
         for j in todo:
             j.nfe += 1
             j.remaining = max(1, j.remaining - 1)
@@ -285,12 +314,74 @@ class ModelRunner:
             return []
         primes, acts = [], []
         for j, part, d in zip(todo, self.executor.split(batch, len(todo)), done_flags):
+            if j.kind == "bg":
+                self._bg_written(j, part)
+                continue
             j.session.state = part
             if d:
                 (acts if j.kind == "act" else primes).append(j)
         if primes or acts:
             self._complete(primes + acts)
-        return still
+        return [j for j in still if j.kind != "bg" or not j.cancelled]
+
+    # -- background forwards (module docstring) ------------------------------------------------
+    def pause_background(self) -> None:
+        """Drop every background job before its next forward, and make no more (drain)."""
+        self._bg_paused = True
+        with self._cond:
+            self._cond.notify()
+
+    def _spawn_bg(self, jobs: list[Job]) -> None:
+        """Answered ``jobs``' sessions that owe background forwards get a job each."""
+        if self._bg_paused:
+            return
+        for j in jobs:
+            s = j.session
+            if s.bg is None and not s.closed and s.state is not None and bool(self.policy.wants_background(s.state)[0]):
+                # remaining=2 and the last seq: behind every one-NFE act in Scheduler.pick
+                bg = Job("bg", s, None, _no_reply, epoch=s.epoch, counted=True, t_submit=time.perf_counter(),
+                         remaining=2, seq=1 << 62)
+                s.bg = bg
+                self.background_jobs += 1
+                self._bg_new.append(bg)
+
+    def _take_bg(self) -> list[Job]:
+        new, self._bg_new = self._bg_new, []
+        return new
+
+    def _bg_valid(self, j: Job) -> bool:
+        s = j.session
+        return not (j.cancelled or self._bg_paused or s.closed or s.epoch != j.epoch or s.state is None)
+
+    def _live(self, inflight: list[Job]) -> list[Job]:
+        """``inflight`` without the background jobs that must not run (module docstring)."""
+        out = []
+        for j in inflight:
+            if j.kind == "bg" and not self._bg_valid(j):
+                self._bg_end(j)
+                continue
+            out.append(j)
+        return out
+
+    def _bg_written(self, j: Job, part) -> None:
+        """A background job's forward is done (``part``: the session's new state; ``None``:
+        it failed): written back unless the session moved on meanwhile; the job ends once
+        the session owes nothing more."""
+        s = j.session
+        with self.session_lock:  # a reset or delete on a transport thread cannot slip in between
+            if self._bg_valid(j):
+                s.state = part
+                s.nfe_total += 1
+        if part is None or not self._bg_valid(j) or not bool(self.policy.wants_background(part)[0]):
+            self._bg_end(j)
+
+    def _bg_end(self, j: Job) -> None:
+        j.cancelled = True
+        if j.session.bg is j:
+            j.session.bg = None
+        if j.counted:
+            j.counted = False
+            self.background_jobs -= 1
 
     def _count_forward(self, n: int, seconds: float) -> None:
         self.forwards += 1
@@ -341,6 +432,8 @@ class ModelRunner:
                     self._release(j, time.monotonic())
                     body = primed_reply(j.session, j.nfe, j.t_start - j.t_submit, t - j.t_start, j.batch)
                 self._reply(j, 200, body)
+        if self.background:
+            self._spawn_bg(jobs)
         for _, body in answered:
             self._m_queue.observe(body["timing"]["queue_ms"] / 1e3)
             self._m_compute.observe(body["timing"]["compute_ms"] / 1e3)
@@ -366,6 +459,9 @@ class ModelRunner:
         """``jobs`` broke in ``what``: their sessions start over (their states may be
         half-updated) and each gets a 500."""
         for j in jobs:
+            if j.kind == "bg":
+                self._bg_written(j, None)
+                continue
             j.session.state = None
             self._refuse(j, ApiError("internal_error", f"{what}: {type(e).__name__}: {e}"))
 

@@ -9,9 +9,12 @@ Three families:
 * ``adroit``      -- gymnasium-robotics (MuJoCo); needs only pip.
 * ``maniskill3``  -- mani-skill 3 / sapien 3; needs a Vulkan device even for state
                      observations (Mesa 25 lavapipe on a GPU-less machine).
-* ``maniskill2``  -- mani-skill2 / sapien 2 in its own venv (sapien 2 and 3 cannot share
-                     one), with the project's Vulkan layer on lavapipe; PushChair /
-                     TurnFaucet need PartNet-Mobility models or the project's stand-ins.
+* ``maniskill2``  -- mani-skill2 / sapien 2 in its own venv, ``.venv-ms2`` (sapien 2 and 3
+                     cannot share one), with the project's Vulkan layer on lavapipe;
+                     PushChair / TurnFaucet use PartNet-Mobility models, or the project's
+                     stand-ins (written once to a cache folder when none are found).
+                     ``rnrdp-client`` run from another venv re-runs itself in
+                     ``.venv-ms2`` (:func:`maniskill2_client`).
 
 When a simulator, its assets or its rendering device is missing, :class:`EnvUnavailable`
 carries a message saying what is missing and how to get it.  Nothing here imports torch:
@@ -21,8 +24,11 @@ ManiSkill returns torch tensors, which are converted through the array protocol.
 from __future__ import annotations
 
 import importlib.util
+import os
 import re
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -345,22 +351,75 @@ def _installed_version(dist: str) -> str:
         return "(installed)"
 
 
+# Where .venv-ms2 is when not beside the checkout, and the mark of a process that is itself
+# the re-run (it must not re-run again: a .venv-ms2 without mani_skill2 would loop).
+MS2_VENV_VAR = "RNRDP_MS2_VENV"
+MS2_RERUN_VAR = "RNRDP_MS2_RERUN"
+MS2_SETUP = "bash scripts/setup-ms2.sh"
+_CHECKOUT = Path(__file__).resolve().parents[2]  # an editable install's checkout
+
+
+def maniskill2_setup_command() -> str:
+    """The command that makes ``.venv-ms2``, as typed from the working folder."""
+    script = _CHECKOUT / "scripts" / "setup-ms2.sh"
+    if script.is_file() and Path.cwd().resolve() != _CHECKOUT:
+        return f"bash {script}"
+    return MS2_SETUP
+
+
 def maniskill2_missing_message(spec: EnvSpec, what: str) -> str:
+    """One line: what is missing, and the command that makes ``.venv-ms2``."""
     assets = MANISKILL2_ASSETS.get(spec.env_id)
-    lines = [
-        f"{spec.name} ({spec.env_id}) runs on ManiSkill2, and {what}.",
-        "ManiSkill2 needs sapien 2, which cannot share a Python environment with ManiSkill3's sapien 3, "
-        "so it lives in its own environment: bash scripts/setup-ms2.sh (as root) makes .venv-ms2 with "
-        "the [maniskill2] extra and the Vulkan layer sapien 2 needs on lavapipe, then",
-        "  .venv-ms2/bin/rnrdp-client --env " + spec.name + " ...",
-    ]
+    line = (f"{spec.name} ({spec.env_id}) runs on ManiSkill2, and {what}: ManiSkill2 needs sapien 2, which cannot "
+            f"share an environment with ManiSkill3's sapien 3, so it runs from .venv-ms2 (the [maniskill2] extra "
+            f"and the Vulkan layer sapien 2 needs on lavapipe); make it with `{maniskill2_setup_command()}` (as root)")
     if assets:
-        lines.append(
-            f"{spec.env_id} also needs PartNet-Mobility models under $MS2_ASSET_DIR (default ./data): the real ones "
-            f"(.venv-ms2/bin/python -m mani_skill2.utils.download_asset {assets}) or the project's stand-in assets "
-            "(rnrdp-demos ms2-assets --out \"${MS2_ASSET_DIR:-data}\")."
-        )
-    return "\n".join(lines)
+        # the stand-ins are written on first use; the real models are the user's to fetch
+        line += (f"; its PartNet-Mobility models are optional (.venv-ms2/bin/python -m "
+                 f"mani_skill2.utils.download_asset {assets}; stand-ins are used without them)")
+    return line
+
+
+def maniskill2_assets_message(spec: EnvSpec, e: Exception) -> str:
+    """One line: the models are missing and the stand-in cache could not stand in."""
+    assets = MANISKILL2_ASSETS.get(spec.env_id)
+    return (f"{spec.name} ({spec.env_id}): {e}; download the real ones into $MS2_ASSET_DIR (.venv-ms2/bin/python -m "
+            f"mani_skill2.utils.download_asset {assets}) or write the project's stand-ins there "
+            f"(rnrdp-demos ms2-assets --out \"${{MS2_ASSET_DIR:-data}}\")")
+
+
+def needs_maniskill2_venv(spec: EnvSpec) -> bool:
+    """``spec`` runs on ManiSkill2 and this interpreter lacks it (so its command belongs in ``.venv-ms2``)."""
+    return spec.family == "maniskill2" and _missing_module("mani_skill2")
+
+
+def maniskill2_venv() -> Path:
+    """``$RNRDP_MS2_VENV``, else the ``.venv-ms2`` beside this checkout (``scripts/setup-ms2.sh``
+    makes it there), else the one in the working folder."""
+    given = os.environ.get(MS2_VENV_VAR)
+    if given:
+        return Path(given)
+    checkout = _CHECKOUT / ".venv-ms2"
+    return checkout if checkout.is_dir() or not (Path.cwd() / ".venv-ms2").is_dir() else Path.cwd() / ".venv-ms2"
+
+
+def maniskill2_client(spec: EnvSpec, tool: str = "rnrdp-client") -> Path:
+    """``.venv-ms2``'s ``tool`` to re-run a command for ``spec`` with, or :class:`EnvUnavailable`
+    (one line) when there is none, or when this process already is that re-run."""
+    venv = maniskill2_venv()
+    exe = venv / "bin" / tool
+    if os.environ.get(MS2_RERUN_VAR):
+        raise EnvUnavailable(
+            f"{spec.name} ({spec.env_id}) runs on ManiSkill2, but this command was already re-run in {sys.prefix} "
+            f"({MS2_RERUN_VAR} is set) and mani_skill2 is not installed there either: repair {venv} with "
+            f"`{maniskill2_setup_command()}` (as root)")
+    if not os.access(exe, os.X_OK):
+        raise EnvUnavailable(
+            f"{spec.name} ({spec.env_id}) runs on ManiSkill2, which needs an environment of its own (sapien 2 cannot "
+            f"share one with ManiSkill3's sapien 3); mani_skill2 is not installed here and there is no {exe}: make "
+            f".venv-ms2 (the [maniskill2] extra) with `{maniskill2_setup_command()}` (as root), then run this command "
+            "again")
+    return exe
 
 
 class ManiSkill2Env(SimEnv):
@@ -390,7 +449,10 @@ class ManiSkill2Env(SimEnv):
             try:
                 models = ms2_assets.models_for(spec.env_id)
             except ms2_assets.AssetsMissing as e:
-                raise EnvUnavailable(maniskill2_missing_message(spec, str(e))) from None
+                raise EnvUnavailable(maniskill2_assets_message(spec, e)) from None
+            if models.written:  # once per cache; later runs are silent, their reports still say so
+                print(f"note: no PartNet-Mobility models for {spec.env_id} under {ms2_assets.asset_dir()}/: using the "
+                      f"project's {models.label}, written once to {models.root}", file=sys.stderr, flush=True)
             kwargs.update(models.env_kwargs)
             self.assets = models.label
         if spec.control_mode:

@@ -19,8 +19,15 @@ What the env code reads, and so what the stand-ins give it:
   (``[link, "hinge", "switch"]``), needs a revolute joint with limits on each, and
   scales the model by ``scale`` and lifts it by ``offset``.
 
-:func:`models_for` picks the real models where ``$MS2_ASSET_DIR`` holds them and the
-stand-ins otherwise.  Only numpy and the standard library are used here.
+:func:`models_for` picks the real models where ``$MS2_ASSET_DIR`` holds them, else
+stand-ins written there (``rnrdp-demos ms2-assets``), else the stand-ins of the **cache
+folder** :func:`standin_cache` (``${XDG_CACHE_HOME:-~/.cache}/rnrdp/ms2-assets``), which
+it writes on first use (about 0.1 s; :attr:`Models.written` says so, and the env prints one
+notice line).  The cache, not ``$MS2_ASSET_DIR``: that folder is the user's, for real
+models (mani_skill2's downloader writes there), and its default ``./data`` is relative to
+wherever the command runs, so writing there would leave one copy per working folder.
+``RNRDP_MS2_STANDINS=0`` turns the cache off (real models or an error).  Only numpy and
+the standard library are used here.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,8 +50,14 @@ META = {
 }
 
 
+# Bump when the stand-ins the generator writes change: a cache of another version is rewritten.
+STANDIN_VERSION = 1
+STAMP = "rnrdp_standin_version.json"
+CACHE_SWITCH = "RNRDP_MS2_STANDINS"  # "0" / "off" / "no": never write or use the cache
+
+
 class AssetsMissing(RuntimeError):
-    """Neither the real models nor the stand-ins are under the asset folder."""
+    """Neither the real models nor the stand-ins are under the asset folder, and the cache is off or unwritable."""
 
 
 @dataclass
@@ -50,11 +65,25 @@ class Models:
     label: str  # REAL_LABEL or STANDIN_LABEL
     ids: list[str]
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    root: Path | None = None  # the folder the models are in
+    written: bool = False  # this call wrote the stand-ins into the cache
 
 
 def asset_dir() -> Path:
     """ManiSkill2's asset folder: ``$MS2_ASSET_DIR``, default ``./data`` (as mani_skill2 has it)."""
     return Path(os.environ.get("MS2_ASSET_DIR", "data"))
+
+
+def standin_cache() -> Path:
+    """The stand-ins' cache folder: ``$XDG_CACHE_HOME/rnrdp/ms2-assets``, default ``~/.cache/rnrdp/ms2-assets``."""
+    base = os.environ.get("XDG_CACHE_HOME", "")
+    # the XDG spec: a relative value is invalid and is ignored
+    root = Path(base) if os.path.isabs(base) else Path.home() / ".cache"
+    return root / "rnrdp" / "ms2-assets"
+
+
+def cache_enabled() -> bool:
+    return os.environ.get(CACHE_SWITCH, "1").strip().lower() not in ("0", "off", "no", "false")
 
 
 def _package_meta(name: str) -> Path:
@@ -67,8 +96,68 @@ def _present(root: Path, ids, urdfs) -> list[str]:
     return [i for i in ids if any((root / "partnet_mobility" / "dataset" / str(i) / u).is_file() for u in urdfs)]
 
 
-def models_for(env_id: str, root: Path | None = None) -> Models:
-    """The models ``env_id`` will use under ``root`` (default :func:`asset_dir`) and the env kwargs for them."""
+def _standins(root: Path, env_id: str) -> Models | None:
+    """The stand-ins written under ``root`` for ``env_id``, or None."""
+    _, standin_meta, urdfs = META[env_id]
+    meta = root / "partnet_mobility" / "meta" / standin_meta
+    if not meta.is_file():
+        return None
+    with open(meta) as f:
+        ids = _present(root, sorted(json.load(f)), urdfs)
+    if not ids:
+        return None
+    kw = dict(model_json=str(meta.resolve()), model_ids=ids,
+              # the env looks for the models under $MS2_ASSET_DIR unless told where they are
+              asset_root=str((root / "partnet_mobility" / "dataset").resolve()))
+    return Models(STANDIN_LABEL, ids, kw, root=root)
+
+
+def _cache_complete(cache: Path) -> bool:
+    try:
+        stamp = json.loads((cache / STAMP).read_text())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(stamp, dict) or stamp.get("version") != STANDIN_VERSION:
+        return False
+    return all(_standins(cache, env_id) is not None for env_id in META)
+
+
+def ensure_standins(cache: Path) -> bool:
+    """Write the stand-ins under ``cache`` unless a complete set of this version is there;
+    whether this call wrote them.  Written beside it and renamed into place, so a second
+    process running at the same time sees either nothing or the whole set."""
+    cache = Path(cache)
+    if _cache_complete(cache):
+        return False
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp: Path | None = Path(tempfile.mkdtemp(prefix=f".{cache.name}-", dir=cache.parent))
+    try:
+        tmp.chmod(0o755)  # a folder like any other, not mkdtemp's private one
+        write_standins(tmp)
+        (tmp / STAMP).write_text(json.dumps({"version": STANDIN_VERSION}) + "\n")
+        if _cache_complete(cache):  # another process finished first: its files may be in use
+            return False
+        if cache.exists():  # another version, or a set left half-written by hand
+            old = Path(tempfile.mkdtemp(prefix=f".{cache.name}-old-", dir=cache.parent))
+            os.rename(cache, old / "x")
+            shutil.rmtree(old, ignore_errors=True)
+        try:
+            os.rename(tmp, cache)
+        except OSError:
+            if _cache_complete(cache):  # another process put its set there first
+                return False
+            raise
+        tmp = None
+        return True
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def models_for(env_id: str, root: Path | None = None, *, cache: Path | None = None) -> Models:
+    """The models ``env_id`` will use and the env kwargs for them: real ones under ``root``
+    (default :func:`asset_dir`), else stand-ins there, else those of ``cache`` (default
+    :func:`standin_cache`, written when missing) unless ``$RNRDP_MS2_STANDINS`` is 0."""
     root = Path(root) if root is not None else asset_dir()
     real_meta, standin_meta, urdfs = META[env_id]
     with open(_package_meta(real_meta)) as f:
@@ -76,18 +165,24 @@ def models_for(env_id: str, root: Path | None = None) -> Models:
     real = _present(root, real_ids, urdfs)
     if real:
         # Only the downloaded ones: the env refuses to start when any listed model is missing.
-        return Models(REAL_LABEL, real, dict(model_ids=real))
-    meta = root / "partnet_mobility" / "meta" / standin_meta
-    if meta.is_file():
-        with open(meta) as f:
-            ids = sorted(json.load(f))
-        ids = _present(root, ids, urdfs)
-        if ids:
-            return Models(STANDIN_LABEL, ids, dict(model_json=str(meta.resolve()), model_ids=ids))
-    raise AssetsMissing(
-        f"its PartNet-Mobility models are missing (none of {real_meta}'s ids under "
-        f"{root}/partnet_mobility/dataset/, and no stand-ins in {meta})"
-    )
+        return Models(REAL_LABEL, real, dict(model_ids=real), root=root)
+    found = _standins(root, env_id)
+    if found is not None:
+        return found
+    missing = (f"its PartNet-Mobility models are missing (none of {real_meta}'s ids under "
+               f"{root}/partnet_mobility/dataset/, and no stand-ins in {root}/partnet_mobility/meta/{standin_meta})")
+    if not cache_enabled():
+        raise AssetsMissing(f"{missing}, and {CACHE_SWITCH}={os.environ.get(CACHE_SWITCH)} keeps the stand-in cache off")
+    cache = Path(cache) if cache is not None else standin_cache()
+    try:
+        written = ensure_standins(cache)
+    except OSError as e:
+        raise AssetsMissing(f"{missing}, and the stand-ins cannot be written to {cache}: {e}") from None
+    found = _standins(cache, env_id)
+    if found is None:  # pragma: no cover - ensure_standins checked the whole set
+        raise AssetsMissing(f"{missing}, and the stand-in cache {cache} is incomplete")
+    found.written = written
+    return found
 
 
 # ---------------------------------------------------------------------------- meshes

@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from rnrdp_sim.expert_rollout import run_episode  # noqa: F401 - the experts' episode runner
+
 
 def _toward(delta: np.ndarray, step_m: float, gain: float = 1.0) -> np.ndarray:
     """Normalised delta-position action (``step_m`` metres per unit) moving along ``delta``."""
@@ -225,25 +227,3 @@ def expert_for(env):
         return _EXPERTS[env.spec.env_id](env)
     except KeyError:
         raise ValueError(f"no scripted expert for {env.spec.env_id}; there are: {', '.join(_EXPERTS)}") from None
-
-
-def run_episode(env, expert, seed: int, max_steps: int | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
-    """One expert episode from ``seed``: observations (T+1 rows), actions (T rows), success.
-
-    It stops at the first successful step, as ManiSkill's own demonstrations do.
-    """
-    obs = env.reset(seed)
-    expert.reset()
-    observations, actions, success = [obs], [], False
-    for _ in range(max_steps or env.max_episode_steps):
-        a = env.clip(expert.act(obs))
-        out = env.step(a)
-        obs = out.obs
-        observations.append(obs)
-        actions.append(a)
-        if out.success:
-            success = True
-            break
-        if out.terminated or out.truncated:
-            break
-    return np.stack(observations).astype(np.float32), np.stack(actions).astype(np.float32), success

@@ -12,10 +12,15 @@ against the deadline -- Diffusion Policy's first chunk included, since it is the
 cost as every later re-plan.  In real-time mode the clock starts when the first act's
 reply arrives, so that one act is not judged.  A client without ``reset`` falls back to
 treating the first act as the warm-up.
+
+A real-time run may add a fixed latency to every reply (``added_latency_ms``), as a network
+hop would: the control loop sees a reply that long after it arrived, and its recorded round
+trip includes it.  The warm-up reset is not delayed (the clock is not running yet).
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -154,11 +159,25 @@ class _Reply:
     error: BaseException | None = None
 
 
-class _InFlight:
-    """One background thread holding at most one request in flight to the server."""
+def check_added_latency(ms: float) -> float:
+    """``ms`` as a float, or a ValueError naming it (negative, NaN or infinite)."""
+    v = float(ms)
+    if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"added latency must be a finite number of ms >= 0, got {ms!r}")
+    return v
 
-    def __init__(self, client: Client):
+
+class _InFlight:
+    """One background thread holding at most one request in flight to the server.
+
+    ``delay_s``: each reply is handed to the control loop that long after it arrived.  The
+    thread itself waits: with one request in flight, nothing else is sent meanwhile, so a
+    held-back reply is exactly a slower downlink.
+    """
+
+    def __init__(self, client: Client, delay_s: float = 0.0):
         self.client = client
+        self.delay_s = delay_s
         self._req: queue.Queue = queue.Queue(maxsize=1)
         self._rep: queue.Queue = queue.Queue(maxsize=1)
         self.busy = False
@@ -173,9 +192,16 @@ class _InFlight:
             tick, obs = item
             try:
                 a, rtt, tm = _timed_act(self.client, obs)
-                self._rep.put(_Reply(tick, a, rtt, tm, time.perf_counter()))
+                err = None
             except BaseException as e:  # noqa: BLE001 - handed to the control loop
-                self._rep.put(_Reply(tick, None, 0.0, {}, time.perf_counter(), e))
+                a, rtt, tm, err = None, 0.0, {}, e
+            arrived = time.perf_counter()
+            if self.delay_s:
+                _sleep_until(arrived + self.delay_s)
+                delivered = time.perf_counter()
+                rtt += (delivered - arrived) * 1e3  # the round trip as the control loop sees it
+                arrived = delivered
+            self._rep.put(_Reply(tick, a, rtt, tm, arrived, err))
 
     def submit(self, tick: int, obs: np.ndarray) -> None:
         assert not self.busy
@@ -222,20 +248,24 @@ def run_episode_realtime(
     rate_hz: float,
     timeout_s: float = 10.0,
     stop: threading.Event | None = None,
+    added_latency_ms: float = 0.0,
 ) -> EpisodeResult:
     """The world does not wait: the env is stepped every ``1/rate_hz`` s of wall clock.
 
     At each tick, if the reply to the request in flight has arrived its action is applied
     (and the newest obs is sent); otherwise the previous action is applied again and the
     tick counts as a deadline miss.  One request is in flight at a time, always carrying
-    the newest observation.
+    the newest observation.  ``added_latency_ms``: every reply arrives that much later
+    (see the module docstring); the wait for a reply is extended by as much.
     """
+    delay_s = check_added_latency(added_latency_ms) / 1e3
+    timeout_s = timeout_s + delay_s
     period = 1.0 / float(rate_hz)
     obs = env.reset(seed)
     res = EpisodeResult(index=index, seed=seed, session=session, success=False, ret=0.0, length=0, terminated=False)
     _warm_up(client, res, obs)
     res.session_id = getattr(client, "session_id", None)
-    fl = _InFlight(client)
+    fl = _InFlight(client, delay_s)
     try:
         # The robot waits for its first action before the clock starts.
         fl.submit(0, obs)
@@ -320,6 +350,7 @@ class RunSpec:
     rate_hz: float = 100.0
     deadline_ms: float = 10.0
     timeout_s: float = 10.0
+    added_latency_ms: float = 0.0  # real-time: every reply delivered this much later
 
 
 def run_episodes(
@@ -369,6 +400,7 @@ def run_episodes(
                     r = run_episode_realtime(
                         env, client, index=i, seed=seed, session=w, max_steps=spec.max_steps,
                         rate_hz=spec.rate_hz, timeout_s=spec.timeout_s, stop=stop,
+                        added_latency_ms=spec.added_latency_ms,
                     )
                 else:
                     r = run_episode_sync(

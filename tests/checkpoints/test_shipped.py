@@ -17,6 +17,9 @@ BIN = Path(sys.executable).parent
 SHIPPED = {
     "stackcube-rnrdp": ("StackCube-v1", "pd_ee_delta_pos", "rnrdp", 48, 4),
     "stackcube-dp": ("StackCube-v1", "pd_ee_delta_pos", "dp", 48, 4),
+    # RollBall-v1 (the scripted expert of rnrdp_sim.ms3_experts); DP executes the preset's T_a = 4
+    "rollball-rnrdp": ("RollBall-v1", "pd_ee_delta_pos", "rnrdp", 44, 4),
+    "rollball-dp": ("RollBall-v1", "pd_ee_delta_pos", "dp", 44, 4),
     "relocate-rnrdp": ("AdroitHandRelocate-v1", None, "rnrdp", 39, 30),
     "relocate-dp": ("AdroitHandRelocate-v1", None, "dp", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
@@ -38,22 +41,23 @@ ADROIT = ("relocate-rnrdp", "relocate-dp", "door-rnrdp", "door-dp")
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_metadata_size_and_provenance(name):
-    path = ROOT / "checkpoints" / f"{name}.pt"
-    assert path.stat().st_size <= 25 * 1024 * 1024
+    path = ROOT / "checkpoints" / name
+    assert sorted(f.name for f in path.iterdir()) == ["config.json", "model.safetensors", "provenance.json"]
+    assert sum(f.stat().st_size for f in path.iterdir()) <= 25 * 1024 * 1024
     ck = load_checkpoint(path)
     env_id, mode, kind, obs_dim, act_dim = SHIPPED[name]
     c = ck.config
     assert (c.env_id, c.control_mode, c.kind, c.obs_dim, c.action_dim) == (env_id, mode, kind, obs_dim, act_dim)
     assert ck.provenance["iterations"] >= 1000 and len(ck.provenance["data_sha256"]) == 64
     if kind == "dp":
-        assert (c.obs_horizon, c.pred_horizon, c.action_horizon) == (2, 16, 8)
+        assert (c.obs_horizon, c.pred_horizon, c.action_horizon) == (2, 16, 4 if name.startswith("rollball") else 8)
 
 
 @pytest.mark.parametrize("name", ADROIT)
 def test_adroit_recipe_is_recorded(name):
     """The Adroit pairs share one recipe (scripts/train-shipped.sh), the normaliser floor is
     in the checkpoint, and every RNR-DP carries its buffer-use measurement."""
-    ck = load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
+    ck = load_checkpoint(ROOT / "checkpoints" / name)
     c, prov = ck.config, ck.provenance
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
     # one budget for both kinds and both tasks, 12000 iterations (at 4000: Relocate DP 80% /
@@ -72,6 +76,7 @@ def test_adroit_recipe_is_recorded(name):
 
 
 @pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("stackcube", "StackCube"),
+                                      ("rollball", "RollBall"),
                                       ("stackcube-v0", "StackCube-v0"), ("turnfaucet", "TurnFaucet"),
                                       ("pushchair", "PushChair")])
 def test_short_episode_through_the_server(tmp_path, task, env):
@@ -86,7 +91,7 @@ def test_short_episode_through_the_server(tmp_path, task, env):
             subprocess.run([str(MS2_CLIENT.parent / "rnrdp-demos"), "ms2-assets", "--out", str(assets)],
                            check=True, capture_output=True, timeout=60)
             envvars["MS2_ASSET_DIR"] = str(assets)
-    args = ["--ckpt", str(ROOT / "checkpoints" / f"{task}-rnrdp.pt"), "--ckpt", str(ROOT / "checkpoints" / f"{task}-dp.pt"),
+    args = ["--ckpt", str(ROOT / "checkpoints" / f"{task}-rnrdp"), "--ckpt", str(ROOT / "checkpoints" / f"{task}-dp"),
             "--dp-samplers", "ddim8", "--http", "127.0.0.1:0"]
     with ServerProcess(args, env=envvars) as srv:
         for model in (f"{task}-rnrdp", f"{task}-dp-ddim8"):
@@ -108,7 +113,7 @@ VISUAL = ("door-rgb-rnrdp", "door-rgb-dp")
 def test_visual_pair_recipe_and_cameras_are_recorded(name):
     """The visual pair: the Door camera at 84x84 with the hand's 27 joint positions, the
     small-CNN encoder (ResNet-18 would not fit 25 MB), the Adroit recipe at one budget."""
-    ck = load_checkpoint(ROOT / "checkpoints" / f"{name}.pt")
+    ck = load_checkpoint(ROOT / "checkpoints" / name)
     c, prov = ck.config, ck.provenance
     assert c.image_keys == ("vil_camera_rgb",) and c.image_shapes == ((84, 84, 3),)
     assert c.image_encoder == "small" and c.image_crop is None  # whole frames: the fixed camera's door moves little
@@ -116,15 +121,18 @@ def test_visual_pair_recipe_and_cameras_are_recorded(name):
     assert prov["train_config"]["batch_size"] == 64 and prov["iterations"] == 4000
     if c.kind == "rnrdp":
         assert c.buffer_size == 24 and prov["train_config"]["loss_weight"] == "min-snr"
-    other = load_checkpoint(ROOT / "checkpoints" / f"{VISUAL[0] if name == VISUAL[1] else VISUAL[1]}.pt")
+        # trained on the laddering's patterns too: 25% with --init ladder-matched, 14% with
+        # ladder, against 8% without (docs/results/2026-12-22-laddering.md)
+        assert prov["train_config"]["p_ladder"] == 0.3
+    other = load_checkpoint(ROOT / "checkpoints" / (VISUAL[0] if name == VISUAL[1] else VISUAL[1]))
     assert other.provenance["iterations"] == prov["iterations"]  # same budget for both
 
 
 def test_visual_pair_short_episode_through_the_server(tmp_path):
     envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
     # unnamed: a visual checkpoint's default name carries its obs mode (door-rgb-<kind>)
-    args = ["--ckpt", str(ROOT / "checkpoints" / "door-rgb-rnrdp.pt"),
-            "--ckpt", f"{ROOT / 'checkpoints' / 'door-rgb-dp.pt'}:ddim8", "--http", "127.0.0.1:0"]
+    args = ["--ckpt", str(ROOT / "checkpoints" / "door-rgb-rnrdp"),
+            "--ckpt", f"{ROOT / 'checkpoints' / 'door-rgb-dp'}:ddim8", "--http", "127.0.0.1:0"]
     with ServerProcess(args, env=envvars) as srv:
         for model in ("door-rgb-rnrdp", "door-rgb-dp-ddim8"):
             out = tmp_path / model

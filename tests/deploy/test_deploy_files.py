@@ -54,7 +54,7 @@ def test_unit_command_line_parses_with_the_real_cli():
     assert Path(args.zenoh_config).name == "zenoh-client.json5"
     # systemd's %l is the short host name: a fixed replica id per machine, valid as one
     assert args.replica_id == "%l" and check_replica_id(socket.gethostname().split(".")[0])
-    for name in ("relocate-rnrdp.pt", "relocate-dp.pt"):  # the shipped checkpoints it names
+    for name in ("relocate-rnrdp", "relocate-dp"):  # the shipped checkpoints it names
         assert (DEPLOY.parent / "checkpoints" / name).exists()
 
 

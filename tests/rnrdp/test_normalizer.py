@@ -1,5 +1,6 @@
 """MinMaxNormalizer: the range floor, round trips, constant dims, and pre-floor state dicts."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,7 @@ from rnrdp.config import PolicyConfig
 from rnrdp.normalizer import DEFAULT_MIN_RANGE, MinMaxNormalizer
 from rnrdp.policy import build_model
 
-SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "stackcube-rnrdp.pt"  # trained before the floor
+SHIPPED = Path(__file__).resolve().parents[2] / "checkpoints" / "stackcube-rnrdp"  # trained before the floor
 
 
 def _old_scale_offset(low, high):
@@ -148,12 +149,14 @@ def test_checkpoint_versions(tmp_path):
         assert torch.equal(ck.obs_normalizer.normalize(d), n.normalize(d))
 
 
-@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped checkpoint")
+@pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped checkpoint")
 def test_shipped_pre_floor_checkpoint_loads_without_a_floor():
-    raw = torch.load(SHIPPED, weights_only=True)
+    raw = json.loads((SHIPPED / "config.json").read_text())
+    assert raw["version"] == 1  # no floor: the version every reader knows
     ck = load_checkpoint(SHIPPED)
     for key, n in [("obs_normalizer", ck.obs_normalizer), ("action_normalizer", ck.action_normalizer)]:
-        assert "min_range" not in raw[key]
+        assert raw[key]["min_range"] is None and raw[key]["dtype"] == "float32"
         assert n.min_range is None
-        scale, offset = _old_scale_offset(raw[key]["low"], raw[key]["high"])
+        low, high = (torch.tensor(raw[key][k], dtype=torch.float32) for k in ("low", "high"))
+        scale, offset = _old_scale_offset(low, high)
         assert torch.equal(n.scale, scale) and torch.equal(n.offset, offset)

@@ -90,6 +90,59 @@ def test_pure_noise_init_costs_one_nfe(policy_factory):
     assert nfe.tolist() == [1]
 
 
+def test_matched_laddering_labels_follow_the_levels_the_slots_hold(policy_factory):
+    """ladder-matched: with w warm-up steps left slot j is labelled max(j, w), so the first
+    forward sees the all-noise buffer at the top level everywhere and the f-th forward the
+    steady-state labels; replayed by hand from the noise stream, the served head and buffer
+    are that laddering's, and they differ from the release's labels (ladder)."""
+    p = policy_factory("rnrdp", cfg=dict(buffer_size=8), init="ladder-matched")
+    f, ca = p.cfg.buffer_size, p.cfg.action_dim
+    assert p.labels(torch.tensor([f - 1]))[0].tolist() == [f - 1] * f
+    assert p.labels(torch.tensor([3, 0])).tolist() == [[3, 3, 3, 3, 4, 5, 6, 7], list(range(f))]
+    assert p.labels(torch.tensor([0, 0])).shape == (1, f)  # no row ladders: the shared labels
+    obs = torch.randn(1, p.cfg.obs_dim, generator=torch.Generator().manual_seed(4))
+    st = p.new_state(3)
+    buf, counter = st.buffer.clone(), st.counter.clone()
+    a, nfe = p.act(st, obs)
+    assert nfe.tolist() == [f]
+    for w in range(f - 1, -1, -1):
+        step_noise = noise.draw(st.seed, counter, (f, ca))
+        tail = noise.draw(st.seed, counter + 1, (1, ca))
+        counter = counter + 2
+        labels = torch.maximum(torch.arange(f), torch.tensor(w))[None]
+        out = p.relay_step(buf, st.obs.flatten(1), step_noise, labels)
+        buf = torch.cat([out[:, 1:], tail], dim=1)
+    torch.testing.assert_close(st.buffer, buf)
+    torch.testing.assert_close(a, p.action_normalizer.unnormalize(out[:, 0]))
+    plain = policy_factory("rnrdp", cfg=dict(buffer_size=8), init="ladder")
+    plain.net.load_state_dict(p.net.state_dict())
+    st2 = plain.new_state(3)
+    plain.act(st2, obs)
+    assert not torch.allclose(st2.buffer, st.buffer)
+
+
+def test_matched_laddering_row_batched_with_relaying_rows_acts_as_alone(policy_factory):
+    """A session laddering with matched labels ((B, f) labels) in one forward with sessions
+    already relaying gets the actions it gets alone, and so do they."""
+    p = policy_factory("rnrdp", cfg=dict(buffer_size=8), init="ladder-matched")
+    torch.manual_seed(2)
+    obs_seq = torch.randn(6, p.cfg.obs_dim)
+
+    def alone(seed, start):
+        st = p.new_state(seed)
+        return torch.cat([p.act(st, o[None])[0] for o in obs_seq[start:]])
+
+    st = p.new_state([5, 6])
+    old = [p.act(st, obs_seq[k][None].expand(2, -1))[0] for k in range(2)]
+    late = p.new_state(7)  # joins at step 2, while 5 and 6 relay
+    both = RelayState.stack([st, late])
+    got = [p.act(both, obs_seq[k][None].expand(3, -1))[0] for k in range(2, 6)]
+    seq = torch.stack(old + [g[:2] for g in got], 1)
+    for i, s in enumerate((5, 6)):
+        torch.testing.assert_close(seq[i], alone(s, 0))
+    torch.testing.assert_close(torch.stack([g[2] for g in got]), alone(7, 2))
+
+
 def test_actions_are_a_function_of_seed_and_obs_only(relay_policy):
     p = relay_policy
     torch.manual_seed(1)

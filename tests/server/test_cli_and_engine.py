@@ -100,7 +100,7 @@ def test_cli_reports_bad_arguments(tmp_path, capsys):
     assert main(["--ckpt", "x.pt", "--max-wait-frac", "1.5", "--http", "127.0.0.1:0"]) == 2
     assert "max_wait_frac=1.5" in capsys.readouterr().err
     help_text = build_parser().format_help()
-    for flag in ("--debug-forward-delay-ms", "--dp-samplers", "--zenoh-connect", "--zenoh-listen", "--session-ttl-s",
+    for flag in ("--forward-delay-ms", "--debug-forward-delay-ms", "--dp-samplers", "--zenoh-connect", "--zenoh-listen", "--session-ttl-s",
                  "--max-sessions", "--max-body-bytes", "--max-batch", "--max-wait-ms", "--max-wait-frac", "--no-inline",
                  "--cpu-shards", "--min-shard"):
         assert flag in help_text
@@ -158,7 +158,7 @@ def test_cli_busy_port_is_reported_before_the_models_load(tmp_path, capsys):
         assert "checkpoint" not in err
 
 
-ADVANCED = {"--switch-interval-ms", "--no-fast-path", "--debug-forward-delay-ms", "--min-shard", "--cpu-shards",
+ADVANCED = {"--switch-interval-ms", "--no-fast-path", "--forward-delay-ms", "--min-shard", "--cpu-shards",
             "--torch-threads", "--max-wait-frac", "--no-inline"}
 
 
@@ -287,7 +287,7 @@ def test_batching_wait_grows_with_the_forward_time(policies):
     def mean_batch(frac: float) -> float:
         eng = Engine(
             [ServedModel("r", policies["tiny-rnrdp"])],
-            ServeConfig(max_batch=4, max_wait_ms=0, max_wait_frac=frac, debug_forward_delay_ms=40),
+            ServeConfig(max_batch=4, max_wait_ms=0, max_wait_frac=frac, forward_delay_ms=40),
         )
         eng.start(warmup=False)
         sizes: list[int] = []
@@ -421,7 +421,7 @@ def test_state_is_off_the_shared_batch(engine, obs_seq):
 def test_engine_serves_one_nfe_acts_before_laddering_ones(policies):
     """max_batch=2 with three sessions laddering (8 NFEs each): a relaying session's act
     rides in the next forward instead of waiting for the ladders."""
-    eng = Engine([ServedModel("r", policies["tiny-rnrdp"])], ServeConfig(max_batch=2, max_wait_ms=0, debug_forward_delay_ms=10))
+    eng = Engine([ServedModel("r", policies["tiny-rnrdp"])], ServeConfig(max_batch=2, max_wait_ms=0, forward_delay_ms=10))
     eng.start(warmup=False)
     try:
         assert _act(eng, "relay", np.zeros(5, np.float32), seed=1).get()[0] == 200

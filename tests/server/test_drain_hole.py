@@ -55,6 +55,29 @@ def open_fds(srv: ServerProcess) -> int:
     return len(os.listdir(f"/proc/{srv.proc.pid}/fd"))
 
 
+class PeakFds:
+    """The most descriptors the server held while the block ran, sampled every 10 ms: one
+    count after the opening loop can miss connections already answered and closed."""
+
+    def __init__(self, srv: ServerProcess):
+        self.srv, self.peak, self._stop = srv, 0, threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, open_fds(self.srv))
+            self._stop.wait(0.01)
+
+    def __enter__(self) -> "PeakFds":
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._t.join()
+        self.peak = max(self.peak, open_fds(self.srv))
+
+
 def fds_settle(srv: ServerProcess, at_most: int, within_s: float) -> int:
     deadline = time.monotonic() + within_s
     while (n := open_fds(srv)) > at_most and time.monotonic() < deadline:
@@ -150,12 +173,13 @@ def test_hundreds_of_oversized_bodies_get_413_at_once_and_are_all_closed(drainab
     stop = _trickle(trickled)
     everyone = list(trickled)
     try:
-        for kind, n in (("silent 2x", 2 * LIMIT), ("silent 4x", 4 * LIMIT)):
-            everyone += [f.add(_open(drainable.http, kind, f"Content-Length: {n}\r\n")) for _ in range(200)]
-        for path in ("/session/big/act", "/session"):
-            everyone += [f.add(_open(drainable.http, "chunked", "Transfer-Encoding: chunked\r\n",
-                                     _chunk(b"\0" * (LIMIT + 1)), path=path)) for _ in range(10)]
-        peak = open_fds(drainable)
+        with PeakFds(drainable) as fds:
+            for kind, n in (("silent 2x", 2 * LIMIT), ("silent 4x", 4 * LIMIT)):
+                everyone += [f.add(_open(drainable.http, kind, f"Content-Length: {n}\r\n")) for _ in range(200)]
+            for path in ("/session/big/act", "/session"):
+                everyone += [f.add(_open(drainable.http, "chunked", "Transfer-Encoding: chunked\r\n",
+                                         _chunk(b"\0" * (LIMIT + 1)), path=path)) for _ in range(10)]
+        peak = fds.peak
         watched()  # served meanwhile
         f.until_all_closed(within_s=BODY_TIMEOUT_S + SLACK_S + 10)
     finally:

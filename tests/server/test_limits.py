@@ -1,5 +1,5 @@
 """Limits of a server with a short TTL, few sessions, a small body limit and the
-``--debug-forward-delay-ms`` test hook: eviction, 429, 409 on concurrent acts, a slow
+``--forward-delay-ms`` knob: eviction, 429, 409 on concurrent acts, a slow
 forward stalling neither /healthz nor other models."""
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def slow(ckpts):
     srv.zenoh = f"zenoh:tcp/127.0.0.1:{zport}"
     yield srv
     assert srv.stop() == 0, srv.log_tail()
-    assert "TEST HOOK ACTIVE" in srv.log_tail(100_000)
+    assert "BENCHMARK KNOB ACTIVE" in srv.log_tail(100_000)
 
 
 def test_debug_forward_delay_slows_every_forward(slow):

@@ -63,7 +63,7 @@ def test_models_report_bf16_and_its_check(bf16_server, raw_for):
 def default_server(ckpts):
     """``rnrdp-serve`` with no --precision flag: auto."""
     srv = ServerProcess(["--ckpt", ckpts["rnrdp"], "--ckpt", f"dp={ckpts['dp']}:ddim8", "--http", "127.0.0.1:0",
-                         *SERVER_THREADS]).start()
+                         *SERVER_THREADS], defaults=False).start()
     yield srv
     assert srv.stop() == 0, srv.log_tail()
 

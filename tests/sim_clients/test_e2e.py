@@ -234,13 +234,15 @@ def test_dims_mismatch_refused(ckpt_dir, tmp_path):
     assert "Traceback" not in r.stderr
 
 
-def test_maniskill2_missing_is_explained(server):
+def test_maniskill2_missing_is_explained(server, tmp_path):
+    """With no ManiSkill2 venv to re-run in (RNRDP_MS2_VENV names none), one line says how to make it."""
+    env = dict(sim_env(), RNRDP_MS2_VENV=str(tmp_path / "no-venv"))
     for name in ("TurnFaucet", "StackCube-v0", "PushChair-v1"):
-        r = run_cli(["--env", name, "--server", server.http, "--episodes", "1"])
+        r = run_cli(["--env", name, "--server", server.http, "--episodes", "1"], env=env)
         assert r.returncode == 3, r.stderr
-        assert "mani_skill2 is not installed" in r.stderr and "[maniskill2]" in r.stderr
-        assert "Traceback" not in r.stderr
-    assert "partnet_mobility_faucet" in run_cli(["--env", "TurnFaucet", "--server", server.http]).stderr
+        assert "mani_skill2 is not installed" in r.stderr and "bash scripts/setup-ms2.sh" in r.stderr, r.stderr
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
 
 
 def test_missing_vulkan_is_explained(server):

@@ -6,7 +6,7 @@ around them.
     rnrdp-client run --env Door --obs rgb --server http://127.0.0.1:8000     # camera frames (visual model)
     rnrdp-client compare runs/a/report.json runs/b [--png cmp.png]
     rnrdp-client models --server http://127.0.0.1:8000 [--json]
-    rnrdp-client eval --ckpt checkpoints/relocate-dp.pt:ddim8 --episodes 50   # in process, no server
+    rnrdp-client eval --ckpt checkpoints/relocate-dp:ddim8 --episodes 50      # in process, no server
 
 Each subcommand lives in its own module with ``add_arguments(parser)``, an optional
 ``check(parser, args)`` for the rules between options, and ``run(args) -> int``.  A line

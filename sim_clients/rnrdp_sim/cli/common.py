@@ -43,19 +43,20 @@ class CliParser(argparse.ArgumentParser):
 
 
 def number(kind: type, option: str, *, ge: float | None = None, gt: float | None = None,
-           le: float | None = None, unit: str = "") -> Callable[[str], Any]:
+           le: float | None = None, unit: str = "", show: bool = False) -> Callable[[str], Any]:
     """An argparse ``type=``: ``kind(text)`` checked against the bounds, or an error that
-    names ``option`` ("--episodes must be >= 1")."""
+    names ``option`` ("--episodes must be >= 1"; with ``show``, the value too: "... (got -5)")."""
 
     def parse(text: str):
         v = kind(text)  # a ValueError: argparse's "invalid int value: 'x'"
+        got = f" (got {text})" if show else ""
         # `not v >= lo` (rather than `v < lo`) also refuses nan
         if ge is not None and le is not None and not ge <= v <= le:
-            raise argparse.ArgumentTypeError(f"{option} must be in [{ge:g}, {le:g}]{unit}")
+            raise argparse.ArgumentTypeError(f"{option} must be in [{ge:g}, {le:g}]{unit}{got}")
         if ge is not None and le is None and not v >= ge:
-            raise argparse.ArgumentTypeError(f"{option} must be >= {ge:g}")
+            raise argparse.ArgumentTypeError(f"{option} must be >= {ge:g}{got}")
         if gt is not None and not v > gt:
-            raise argparse.ArgumentTypeError(f"{option} must be > {gt:g}")
+            raise argparse.ArgumentTypeError(f"{option} must be > {gt:g}{got}")
         return v
 
     parse.__name__ = kind.__name__  # argparse names the type in "invalid int value"

@@ -20,8 +20,9 @@ def add_own_options(p: argparse.ArgumentParser, *, required: bool = True) -> Non
     """The options only eval has (the flat legacy form takes them too, none required)."""
     p.add_argument("--ckpt", required=required, default=None, metavar="PATH[:SAMPLER]",
                    help="the checkpoint; DP takes a sampler: PATH:ddpm, PATH:ddim8")
-    p.add_argument("--init", choices=("ladder", "noise"), default=None,
-                   help="RNR-DP: laddering (default) or pure-noise start")
+    p.add_argument("--init", choices=("ladder", "ladder-matched", "noise"), default=None,
+                   help="RNR-DP: laddering with the release's labels (default), with labels matching the "
+                        "slots' levels, or a pure-noise start")
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
                    help="also write the result to PATH (no PATH: print it as JSON instead of the line)")
 

@@ -4,12 +4,18 @@
 The steps: resolve the env (and check that its simulator is there) before the server is
 asked anything, pick the served model that fits it, check the live env's observation and
 dims against the model's, then run the episodes at each rate and write the report.
+
+A ManiSkill2 env run from an environment without mani_skill2 (the main ``.venv``) re-runs
+the same command line with ``.venv-ms2/bin/rnrdp-client`` (:func:`rerun_in_maniskill2_venv`).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import signal
+import subprocess
 import sys
 import threading
 import time
@@ -23,6 +29,7 @@ from rnrdp_sim.cli.common import (
 )
 
 HELP = "run simulator episodes against a running rnrdp-serve (success, latency, deadline misses)"
+MAX_ADDED_LATENCY_MS = 60_000.0  # a minute: far past any control period, short of a hang
 
 
 def add_own_options(p: argparse.ArgumentParser) -> None:
@@ -34,6 +41,11 @@ def add_own_options(p: argparse.ArgumentParser) -> None:
                    help="step the env on the wall clock; a late action means the previous one is held")
     p.add_argument("--rate", type=number(float, "--rate values", gt=0), nargs="+", metavar="HZ",
                    help="control rate(s) for --realtime (default: the env's, Adroit 100, ManiSkill 20)")
+    p.add_argument("--added-latency-ms", type=number(float, "--added-latency-ms", ge=0, le=MAX_ADDED_LATENCY_MS,
+                                                     unit=" ms", show=True),
+                   default=0.0, metavar="D",
+                   help="with --realtime: deliver every reply D ms after it arrived, as a network hop would (the "
+                        "round trips recorded include it; default 0)")
     p.add_argument("--control-mode", default=None, help="override the env's control mode (ManiSkill)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
     p.add_argument("--wait", choices=("auto", "spin", "block"), default="auto",
@@ -56,6 +68,8 @@ def check(p: argparse.ArgumentParser, args) -> None:
     """The rules between options (each option's own range is its ``type=``)."""
     if args.rate and not args.realtime:
         p.error("--rate needs --realtime (lock-step runs judge replies against the env's own control rate)")
+    if args.added_latency_ms and not args.realtime:
+        p.error(f"--added-latency-ms {args.added_latency_ms:g} needs --realtime (in lock-step the sim waits anyway)")
     if args.obs == "state" and (args.camera or args.size is not None):
         p.error("--camera and --size go with --obs rgb|rgbd")
 
@@ -90,14 +104,55 @@ def _progress(total: int, desc: str, disable: bool):
     return tqdm(total=total, desc=desc, unit="ep", disable=disable, file=sys.stderr, dynamic_ncols=True)
 
 
+def rerun_in_maniskill2_venv(spec, argv: list[str]) -> int:
+    """This command again, ``rnrdp-client ARGV``, with ``.venv-ms2``'s interpreter.
+
+    When this process is that command (its own ``sys.argv``), it becomes the other one
+    (``os.execve``): the same PID, terminal and working folder, so Ctrl-C and a
+    supervisor's signals reach the ManiSkill2 client itself, its exit code is the
+    command's, and a relative ``--out`` lands where it would have.  (A child would need
+    every signal forwarded, and ``subprocess.run`` kills its child 0.25 s after Ctrl-C,
+    before the client has closed its server session.)  Called from Python (``main(argv)``
+    in a test or a notebook) the caller's process must live on, so there it is a child
+    with this process's stdin, stdout and stderr, and its exit code is returned.
+    Raises :class:`~rnrdp_sim.envs.EnvUnavailable` (one line) when there is no ``.venv-ms2``.
+    """
+    from rnrdp_sim.envs import MS2_RERUN_VAR, EnvUnavailable, maniskill2_client, maniskill2_setup_command
+
+    exe = maniskill2_client(spec)
+    err(f"{spec.name} runs on ManiSkill2 (sapien 2): re-running this command with {exe}")
+    env = {**os.environ, MS2_RERUN_VAR: "1"}
+    cmd = [str(exe), *argv]
+    try:
+        if sys.argv[1:] == argv:
+            sys.stdout.flush()
+            os.execve(cmd[0], cmd, env)
+        child = subprocess.Popen(cmd, env=env)
+    except OSError as e:  # a broken .venv-ms2 (its interpreter gone, say)
+        raise EnvUnavailable(f"cannot run {exe} ({e}): repair .venv-ms2 with `{maniskill2_setup_command()}`") from None
+    with child:
+        try:
+            rc = child.wait()
+        except KeyboardInterrupt:
+            # a terminal's Ctrl-C reached the child too: give it time to close its session
+            try:
+                rc = child.wait(10.0)
+            except subprocess.TimeoutExpired:
+                child.send_signal(signal.SIGINT)
+                rc = child.wait()
+    return rc if rc >= 0 else 128 - rc  # killed by signal N: the shell's 128 + N
+
+
 def run(args) -> int:
     rc = check_api_key(args)
     if rc:
         return rc
-    from rnrdp_sim.envs import EnvUnavailable, check_available, resolve_env
+    from rnrdp_sim.envs import EnvUnavailable, check_available, needs_maniskill2_venv, resolve_env
 
     try:
         spec = resolve_env(args.env, control_mode=args.control_mode, max_episode_steps=args.max_steps)
+        if needs_maniskill2_venv(spec):
+            return rerun_in_maniskill2_venv(spec, list(args.argv))
         check_available(spec)  # before the server is asked anything
     except EnvUnavailable as e:
         err(str(e))
@@ -229,7 +284,7 @@ def _episodes(args, spec, meta: dict[str, Any], envs: list, PolicyClient) -> int
         # a real-time loop waits for a reply as long as the client may spend retrying
         rs = RunSpec(episodes=args.episodes, seed=args.seed, max_steps=max_steps, sessions=args.sessions,
                      realtime=args.realtime, rate_hz=rate, deadline_ms=deadline_ms,
-                     timeout_s=args.timeout + args.retry_s)
+                     timeout_s=args.timeout + args.retry_s, added_latency_ms=args.added_latency_ms)
         mode = f"real-time {rate:g} Hz" if args.realtime else "lock-step"
         bar = _progress(args.episodes, f"{spec.name} {mode}", args.no_progress)
         lock = threading.Lock()
@@ -264,6 +319,17 @@ def _episodes(args, spec, meta: dict[str, Any], envs: list, PolicyClient) -> int
     return 0
 
 
+def mark_added_latency(report: dict[str, Any], ms: float) -> None:
+    """``added_latency_ms`` in ``report`` at the top, in each run and its summary, and in
+    each episode's record: every figure there was measured with it."""
+    report["added_latency_ms"] = ms
+    for run in report.get("runs", []):
+        run["added_latency_ms"] = ms
+        run["summary"]["added_latency_ms"] = ms
+        for ep in run.get("episodes", []):
+            ep["added_latency_ms"] = ms
+
+
 def _report(args, spec, model_name: str | None, model_info: dict[str, Any], env0, runs: list, rates: list[float],
             max_steps: int, clients: list) -> None:
     """Write report.json, the steps CSV and the plots; print the table and where they are."""
@@ -276,9 +342,11 @@ def _report(args, spec, model_name: str | None, model_info: dict[str, Any], env0
     env_info = env0.describe()
     mode = "realtime" if args.realtime else "sync"  # report.json's value (older reports too); shown as mode_label()
     settings = {"episodes": args.episodes, "seed": args.seed, "sessions": args.sessions, "max_steps": max_steps,
-                "rates_hz": rates, "timeout_s": args.timeout, "retry_s": args.retry_s, "realtime": args.realtime}
+                "rates_hz": rates, "timeout_s": args.timeout, "retry_s": args.retry_s, "realtime": args.realtime,
+                "added_latency_ms": args.added_latency_ms}
     report = build_report(env=env_info, model=model_info, server=args.server, mode=mode, runs=runs,
                           settings=settings, argv=redact_argv(list(args.argv), args.api_key))
+    mark_added_latency(report, args.added_latency_ms)
     report["outages"] = outage_report(clients)
     p50 = ((report["runs"][0].get("summary") or {}).get("latency_ms") or {}).get("p50") if report.get("runs") else None
     wire["image_codec_share_of_rtt_p50"] = wire["image_codec_ms"] / p50 if p50 else None

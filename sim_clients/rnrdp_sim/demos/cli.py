@@ -5,7 +5,9 @@
     rnrdp-demos adroit ...   [--obs rgb|rgbd --camera vil_camera --size 84]
     rnrdp-demos ms2 --env StackCube-v0 --n 300 --out data/stackcube-v0   (.venv-ms2)
     rnrdp-demos ms2-assets --out data
+    rnrdp-demos ms3 --env RollBall --n 500 --out data/rollball
     rnrdp-demos check --env Relocate --data DIR [--minutes 3] [--seeds 7000:7020]
+    rnrdp-demos export-lerobot --data H5_OR_DIR --out DIR   (a LeRobot v3.0 dataset)
 
 Each subcommand lives in its own module with ``add_arguments(parser)`` and
 ``run(args) -> int``; the adroit one is imported only when asked for.
@@ -26,8 +28,10 @@ SUBCOMMANDS = {
     "ms2": ("rnrdp_sim.demos.ms2", "ManiSkill2 demos from the project's scripted experts (run with .venv-ms2)"),
     "ms2-assets": ("rnrdp_sim.demos.ms2_assets",
                    "stand-in chairs and faucets for ManiSkill2's PushChair / TurnFaucet (no PartNet-Mobility)"),
+    "ms3": ("rnrdp_sim.demos.ms3", "ManiSkill3 demos from the project's scripted experts (RollBall)"),
     "check": ("rnrdp_sim.demos.learnability",
-              "learnability check: an MLP regressor trained on Adroit demos, closed loop on held-out seeds"),
+              "learnability check: an MLP regressor trained on Adroit or ManiSkill3 RollBall demos, closed loop on held-out seeds"),
+    "export-lerobot": ("rnrdp_sim.demos.lerobot_export", "write demos (any format rnrdp-train reads) as a LeRobot v3.0 dataset"),
 }
 
 

@@ -1,4 +1,4 @@
-"""Learnability check for Adroit demos: can a plain MLP regressor clone them?
+"""Learnability check for Adroit and ManiSkill3 RollBall demos: can a plain MLP regressor clone them?
 
 ``rnrdp-demos adroit ... --check`` (after writing) and ``rnrdp-demos check --data PATH``
 train a small regressor ``obs(t) -> action(t)`` on the demonstrations for a wall-clock
@@ -39,15 +39,36 @@ ExpertArg = Union[None, str, Callable]
 
 
 # ----------------------------------------------------------------------------
+# Tasks: Adroit's (rnrdp_sim.demos.adroit) and the ManiSkill3 ones (rnrdp_sim.demos.ms3)
+# ----------------------------------------------------------------------------
+def known_tasks() -> dict:
+    """Task name -> its ``env_id``, default ``expert`` spec and (ManiSkill3) ``control_mode``."""
+    from .adroit import TASKS as ADROIT
+    from .ms3 import TASKS as MS3
+
+    return {**ADROIT, **MS3}
+
+
+def _family(task: str):
+    """The module that makes ``task``'s env and runs its expert."""
+    from . import adroit, ms3
+
+    return ms3 if task in ms3.TASKS else adroit
+
+
+# ----------------------------------------------------------------------------
 # Data
 # ----------------------------------------------------------------------------
 def resolve_dataset(path: Union[str, Path], task: Optional[str] = None) -> Path:
-    """The dataset at ``path``: a Minari dataset directory, its ``main_data.hdf5``, or a
-    datasets root (``--out`` of ``rnrdp-demos adroit``) holding ``task``'s default id."""
+    """The dataset at ``path``: a Minari dataset directory, its ``main_data.hdf5``, a
+    datasets root (``--out`` of ``rnrdp-demos adroit``) holding ``task``'s default id, or a
+    ManiSkill ``trajectory.h5`` or the directory holding it (``--out`` of ``rnrdp-demos ms3``)."""
     from .adroit import dataset_id_for
 
     p = Path(path)
     if p.is_dir() and not (p / "data" / "main_data.hdf5").is_file() and not (p / "main_data.hdf5").is_file():
+        if (p / "trajectory.h5").is_file():
+            return p / "trajectory.h5"
         if task is not None and (p / dataset_id_for(task) / "data" / "main_data.hdf5").is_file():
             return p / dataset_id_for(task)
     return p
@@ -173,8 +194,9 @@ def run_policy(env, act: Callable[[np.ndarray], np.ndarray], seed: int) -> bool:
 def _expert_factory(expert: ExpertArg, task: str, dataset: Optional[Path]) -> tuple[Callable, str]:
     """``(env, seed) -> expert`` and its name, from a factory, a ``module:Class`` spec, the
     dataset's recorded expert, or the task's default."""
-    from .adroit import TASKS, _load_expert_class
+    from .adroit import _load_expert_class
 
+    TASKS = known_tasks()
     if callable(expert):
         return expert, getattr(expert, "__name__", type(expert).__name__)
     spec = expert or (recorded_expert(dataset) if dataset is not None else None)
@@ -193,8 +215,11 @@ def _expert_factory(expert: ExpertArg, task: str, dataset: Optional[Path]) -> tu
 
 def expert_successes(task: str, seeds: Iterable[int], expert_factory: Callable) -> list[bool]:
     """The expert's success on each of ``seeds`` (``adroit.rollout``, nothing recorded)."""
+    from . import ms3
     from .adroit import make_task_env, rollout
 
+    if task in ms3.TASKS:
+        return ms3.expert_successes(task, seeds, expert_factory)
     env = make_task_env(task)
     try:
         return [bool(rollout(env, expert_factory(env, s), int(s), record=False).success) for s in seeds]
@@ -234,10 +259,10 @@ def check_learnability(dataset_dir_or_file, task: str, minutes: Optional[float] 
 
     from rnrdp.data import check_task, load_demos
 
-    from .adroit import TASKS, make_task_env
-
+    TASKS = known_tasks()
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r} (one of {', '.join(sorted(TASKS))})")
+    make_task_env = _family(task).make_task_env
     if minutes is None and max_iters is None:
         raise ValueError("give a time budget (minutes) or max_iters")
     if minutes is not None and not minutes > 0:
@@ -247,7 +272,7 @@ def check_learnability(dataset_dir_or_file, task: str, minutes: Optional[float] 
     seeds = [int(s) for s in seeds]
     path = resolve_dataset(dataset_dir_or_file, task)
     demos = load_demos(path)
-    check_task(demos, TASKS[task]["env_id"], None)
+    check_task(demos, TASKS[task]["env_id"], TASKS[task].get("control_mode"))
     dataset_dir = path if path.is_dir() else path.parent
     if expert:  # resolved first, so a bad expert spec fails before minutes of training
         factory, exp_name = _expert_factory(expert_factory, task, dataset_dir)
@@ -388,13 +413,12 @@ def check_after_write(args, path, task: str) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``rnrdp-demos check``."""
-    from .adroit import TASKS
-
     parser.add_argument("--data", required=True,
                         help="Minari dataset directory, its main_data.hdf5, or the datasets root "
-                             "(--out of rnrdp-demos adroit)")
-    parser.add_argument("--env", choices=sorted(TASKS), default=None,
-                        help="Adroit task (default: from the dataset's env id)")
+                             "(--out of rnrdp-demos adroit); or a ManiSkill3 trajectory.h5 / its directory "
+                             "(--out of rnrdp-demos ms3)")
+    parser.add_argument("--env", choices=sorted(known_tasks()), default=None,
+                        help="Adroit or ManiSkill3 task (default: from the dataset's env id)")
     parser.add_argument("--minutes", type=float, default=3.0, help="training budget, wall clock (default 3)")
     parser.add_argument("--iters", type=int, default=None,
                         help="stop after this many iterations (with --minutes: whichever comes first)")
@@ -413,19 +437,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _task_for(data: Path) -> str:
     from rnrdp.data import load_demos
 
-    from .adroit import TASKS, dataset_id_for
+    from .adroit import TASKS as ADROIT
+    from .adroit import dataset_id_for
 
+    TASKS = known_tasks()
     if data.is_dir() and not (data / "data" / "main_data.hdf5").is_file():
-        found = [t for t in TASKS if (data / dataset_id_for(t) / "data" / "main_data.hdf5").is_file()]
+        found = [t for t in ADROIT if (data / dataset_id_for(t) / "data" / "main_data.hdf5").is_file()]
         if len(found) == 1:
             return found[0]
         if found:
             raise ValueError(f"{data} holds datasets for {', '.join(found)}: pass --env")
-    env_id = load_demos(data, max_episodes=1).env_id
+    env_id = load_demos(resolve_dataset(data), max_episodes=1).env_id
     for t, cfg in TASKS.items():
         if cfg["env_id"] == env_id:
             return t
-    raise ValueError(f"{data}: env id {env_id!r} is not an Adroit task here; pass --env")
+    raise ValueError(f"{data}: env id {env_id!r} is not a task the check knows ({', '.join(TASKS)}); pass --env")
 
 
 def run(args) -> int:

@@ -14,12 +14,10 @@ Run it with the ManiSkill2 interpreter: ``.venv-ms2/bin/rnrdp-demos ms2 ...``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import time
 from pathlib import Path
 
-NAME = "trajectory"
+from rnrdp_sim.demos.trajectory import collect, write_trajectory
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,39 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _write(out: Path, spec, env, eps: list[dict], assets: str | None, attempts: int) -> Path:
-    import h5py
-
-    h5_path = out / f"{NAME}.h5"
-    with h5py.File(h5_path, "w") as h5:
-        for i, ep in enumerate(eps):
-            g = h5.create_group(f"traj_{i}")
-            g.create_dataset("obs", data=ep["obs"])
-            g.create_dataset("actions", data=ep["actions"])
-            steps = len(ep["actions"])
-            succ = [False] * (steps - 1) + [True]
-            g.create_dataset("success", data=succ)
-            g.create_dataset("terminated", data=succ)
-            g.create_dataset("truncated", data=[False] * steps)
-    meta = {
-        "env_info": {
-            "env_id": spec.env_id,
-            "max_episode_steps": env.max_episode_steps,
-            "env_kwargs": {"obs_mode": "state", "control_mode": env.control_mode},
-        },
-        "source_type": "scripted",
-        "source_desc": f"rnrdp's scripted {spec.env_id} expert (rnrdp_sim.ms2_experts), successful episodes only",
-        "rnrdp_assets": assets,
-        "rnrdp_expert": {"attempts": attempts, "successes": len(eps)},
-        "episodes": [
-            {"episode_id": i, "episode_seed": ep["seed"], "reset_kwargs": {"seed": ep["seed"]},
-             "control_mode": env.control_mode, "elapsed_steps": len(ep["actions"]), "success": True}
-            for i, ep in enumerate(eps)
-        ],
-    }
-    with open(h5_path.with_suffix(".json"), "w") as f:
-        json.dump(meta, f, indent=1)
-        f.write("\n")
-    return h5_path
+    return write_trajectory(out, spec.env_id, env, eps, "rnrdp_sim.ms2_experts", {
+        "rnrdp_assets": assets, "rnrdp_expert": {"attempts": attempts, "successes": len(eps)}})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,37 +50,15 @@ def run(args: argparse.Namespace) -> int:
     except EnvUnavailable as e:
         print(f"rnrdp-demos ms2: {e}", file=sys.stderr)
         return 3
-    from rnrdp_sim.ms2_experts import expert_for, run_episode
+    from rnrdp_sim.ms2_experts import expert_for
 
-    expert = expert_for(env)
     max_attempts = args.max_attempts if args.max_attempts is not None else 2 * args.n + 20
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=args.n, desc=f"expert {spec.name}", unit="demo", dynamic_ncols=True)
-    eps: list[dict] = []
-    attempts, t0 = 0, time.perf_counter()
-    seed = args.seed
-    try:
-        while len(eps) < args.n and attempts < max_attempts:
-            obs, actions, ok = run_episode(env, expert, seed)
-            attempts += 1
-            if ok:
-                eps.append({"obs": obs, "actions": actions, "seed": seed})
-                if bar is not None:
-                    bar.update(1)
-            if bar is not None:
-                bar.set_postfix(success=f"{len(eps)}/{attempts}")
-            seed += 1
-    finally:
-        if bar is not None:
-            bar.close()
+    eps, attempts, secs = collect(env, expert_for(env), spec.name, args.n, args.seed, max_attempts, not args.no_progress)
     assets = getattr(env, "assets", None)
     env.close()
     label = f" on {assets}" if assets == "stand-in assets" else ""
     print(f"[demos] {spec.env_id} scripted expert{label}: {len(eps)}/{attempts} successful "
-          f"({len(eps) / max(attempts, 1):.1%}) in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+          f"({len(eps) / max(attempts, 1):.1%}) in {secs:.1f} s", file=sys.stderr)
     if not eps:
         return 1
     args.out.mkdir(parents=True, exist_ok=True)

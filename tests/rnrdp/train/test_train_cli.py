@@ -277,3 +277,8 @@ def test_state_dropout_without_a_camera_is_a_one_line_error(tmp_path, data, caps
     assert cli.main(base(data, tmp_path / "s.pt", "--iters", "2", "--state-dropout", "0.3")) == 2
     err = one_line_error(capsys)
     assert "--state-dropout 0.3 applies to visual policies; this one has no camera" in err
+
+
+def test_slot_decay_on_dp_is_a_one_line_error(tmp_path, data, capsys):
+    assert cli.main(base(data, tmp_path / "s.pt", "--iters", "2", "--policy", "dp", "--slot-decay", "0.9")) == 2
+    assert "--slot-decay 0.9 applies to RNR-DP's buffer slots" in one_line_error(capsys)

@@ -331,3 +331,55 @@ def test_min_snr_loss_is_the_weighted_mse_and_trains(tmp_path):
         TrainConfig(snr_gamma=0.0)
     out, summary = _train(tmp_path, loss_weight="min-snr", iters=3)
     assert load_checkpoint(out).provenance["train_config"]["loss_weight"] == "min-snr"
+
+
+def test_slot_decay_weights_the_slots_nearest_execution(tmp_path):
+    """--slot-decay D: slot j's squared error weighs D**j (mean 1), on top of min-SNR; DP and
+    an out-of-range D are refused."""
+    from rnrdp.policy import build_model
+    from rnrdp.schedule import add_noise, make_schedule
+    from rnrdp.train.levels import rnrdp_levels
+    from rnrdp.train.loop import min_snr_weights, slot_weights
+
+    w = slot_weights(6, 0.5)
+    assert torch.allclose(w.mean(), torch.tensor(1.0)) and torch.allclose(w[1:] / w[:-1], torch.full((5,), 0.5))
+    cfg = PolicyConfig(kind="rnrdp", obs_dim=3, action_dim=3, prediction_type="sample", **TINY)
+    model = build_model(cfg)
+    obs, act = torch.randn(4, 2, 3), torch.rand(4, 6, 3) * 2 - 1
+    tc = TrainConfig(loss_weight="min-snr", slot_decay=0.5)
+    got = diffusion_loss(model, cfg, tc, make_schedule(6), obs, act, torch.Generator().manual_seed(1))
+    gen = torch.Generator().manual_seed(1)
+    levels = rnrdp_levels(4, 6, tc.schedule, tc.p_linear, tc.levels_per, gen)
+    noise = torch.randn(act.shape, generator=gen)
+    with torch.no_grad():
+        pred = model(add_noise(make_schedule(6), act, noise, levels), levels, obs.flatten(1))
+    want = ((pred - act) ** 2 * (min_snr_weights(make_schedule(6), levels, "sample", 5.0) * w)[..., None]).mean()
+    assert torch.isclose(got, want, rtol=1e-5)
+    plain = diffusion_loss(model, cfg, TrainConfig(loss_weight="min-snr"), make_schedule(6), obs, act,
+                           torch.Generator().manual_seed(1))
+    assert not torch.isclose(got, plain)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="slot_decay"):
+            TrainConfig(slot_decay=bad)
+    out, _ = _train(tmp_path, slot_decay=0.9)
+    assert load_checkpoint(out).provenance["train_config"]["slot_decay"] == 0.9
+
+
+def test_p_ladder_trains_on_the_laddering_patterns_and_leaves_the_stream_alone_at_0():
+    from rnrdp.train.levels import rnrdp_levels
+
+    def draw(p, seed=3):
+        return rnrdp_levels(4000, 8, "mixture", 0.4, "sample", torch.Generator().manual_seed(seed), p)
+
+    base = rnrdp_levels(4000, 8, "mixture", 0.4, "sample", torch.Generator().manual_seed(3))
+    assert torch.equal(draw(0.0), base)  # off: the same random stream as before the option
+    lad = draw(0.5)
+    j = torch.arange(8)
+    w = lad.min(1).values
+    is_pattern = (lad == torch.maximum(j, w[:, None])).all(1) & (w >= 1)
+    share = is_pattern.float().mean().item()
+    assert 0.45 < share < 0.56, share  # 0.5 asked, plus the rare random row that looks like one
+    assert set(w[is_pattern].tolist()) == set(range(1, 8))  # every warm-up step's pattern, w = 1..7
+    assert (lad[is_pattern, -1] == 7).all()
+    with pytest.raises(ConfigError, match="p_ladder"):
+        TrainConfig(p_ladder=1.5)

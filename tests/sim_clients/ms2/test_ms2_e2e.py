@@ -167,7 +167,7 @@ def test_experts_succeed_on_a_few_seeds(assets, tmp_path):
 
 def test_missing_assets_are_explained(server, tmp_path):
     r = ms2("rnrdp-client", ["--env", "PushChair", "--server", server.http, "--episodes", "1"],
-            env=ms2_env(MS2_ASSET_DIR=str(tmp_path / "empty")))
+            env=ms2_env(MS2_ASSET_DIR=str(tmp_path / "empty"), RNRDP_MS2_STANDINS="0"))  # no stand-in cache
     assert r.returncode == 3, r.stderr[-2000:]
     assert "PartNet-Mobility models are missing" in r.stderr and "rnrdp-demos ms2-assets" in r.stderr
     assert "partnet_mobility_chair" in r.stderr and "Traceback" not in r.stderr

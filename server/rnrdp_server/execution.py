@@ -1,0 +1,148 @@
+"""How served models execute: DP ``async`` / ``rtc`` delay settings and RNR-DP ``pipelined``.
+
+The policies (:mod:`rnrdp.dp_async`, :mod:`rnrdp.relay_pipelined`) count the delay ``d`` in
+acts.  Here it is set once per served model at start:
+
+* ``--dp-delay-steps N``: as given;
+* otherwise (``auto``) from a chunk's measured time at batch 1, the ``--forward-delay-ms``
+  knob for each of its NFEs, and the client's ``--expected-latency-ms``, over the task's
+  control period: ``d = ceil((chunk + NFE * forward_delay + latency) / period)``, clamped to
+  the chunk's bounds (the RTC paper counts ``d`` the same way).
+
+``/models`` reports each model's ``execution``, ``delay_steps`` with how it was chosen
+(``delay_source``), and RTC's ``overlap`` and ``rtc_beta``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import statistics
+import time
+from dataclasses import dataclass
+
+log = logging.getLogger("rnrdp_server")
+
+
+@dataclass(frozen=True)
+class ExecutionSettings:
+    """The execution flags of ``rnrdp-serve`` (:class:`rnrdp_server.config.ModelsConfig`)."""
+
+    rnrdp_modes: tuple[str, ...] = ("relay",)
+    delay_steps: int | None = None  # None: auto
+    expected_latency_ms: float = 0.0
+    rtc_overlap: int | None = None
+    rtc_beta: float = 5.0
+    forward_delay_ms: float = 0.0  # the engine's --forward-delay-ms (counted into auto d)
+
+
+def add_arguments(parser) -> None:
+    """``rnrdp-serve``'s execution flags (one argument group)."""
+    x = parser.add_argument_group("execution under delay (docs: realtime)")
+    x.add_argument(
+        "--rnrdp-modes", default="relay", metavar="MODE[,MODE]",
+        help="RNR-DP checkpoints given without a mode: relay (a relay step before each reply) and/or pipelined (the head "
+             "at once, the next step after the reply: <task>-rnrdp-pipelined) (default relay)",
+    )
+    x.add_argument(
+        "--dp-delay-steps", default="auto", metavar="N|auto",
+        help="DP -async / -rtc samplers (ddim8-rtc): control steps d between a chunk's start and its switch (default auto: "
+             "from the measured chunk time, --forward-delay-ms and --expected-latency-ms over the control period)",
+    )
+    x.add_argument(
+        "--expected-latency-ms", type=float, default=0.0, metavar="MS",
+        help="DP -async / -rtc: the client's round-trip latency, counted into the automatic d (default 0)",
+    )
+    x.add_argument(
+        "--rtc-overlap", type=int, default=None, metavar="N",
+        help="RTC: actions from the current step guided towards the previous chunk (default T_p - T_o + 1 - T_a)",
+    )
+    x.add_argument("--rtc-beta", type=float, default=5.0, metavar="B", help="RTC: guidance-weight clip (default 5)")
+
+
+def parse_delay_steps(value: str) -> int | None:
+    """``--dp-delay-steps``: ``auto`` -> ``None``, else an int >= 1 (SpecError otherwise)."""
+    from rnrdp_server.config import SpecError
+
+    v = value.strip().lower()
+    if v == "auto":
+        return None
+    if not v.isdigit() or int(v) < 1:
+        raise SpecError(f"--dp-delay-steps expects auto or an int >= 1, got {value!r}")
+    return int(v)
+
+
+def models_fields(args) -> dict:
+    """The :class:`~rnrdp_server.config.ModelsConfig` fields of parsed execution flags."""
+    return dict(rnrdp_modes=args.rnrdp_modes, delay_steps=parse_delay_steps(args.dp_delay_steps),
+                expected_latency_ms=args.expected_latency_ms, rtc_overlap=args.rtc_overlap, rtc_beta=args.rtc_beta)
+
+
+def argv_of(m) -> list[str]:
+    """The execution flags of a :class:`~rnrdp_server.config.ModelsConfig` ``m``."""
+    out = ["--rnrdp-modes", ",".join(m.rnrdp_modes), "--dp-delay-steps", str(m.delay_steps or "auto"),
+           "--expected-latency-ms", repr(m.expected_latency_ms), "--rtc-beta", repr(m.rtc_beta)]
+    return out + (["--rtc-overlap", str(m.rtc_overlap)] if m.rtc_overlap is not None else [])
+
+
+def auto_delay(chunk_ms: float, nfe: int, forward_delay_ms: float, latency_ms: float, control_hz: float,
+               dmax: int) -> tuple[int, str]:
+    """``(d, why)``: the control steps a chunk's computation and the client's latency span."""
+    period_ms = 1000.0 / control_hz
+    total = chunk_ms + nfe * forward_delay_ms + latency_ms
+    want = max(1, math.ceil(total / period_ms - 1e-9))
+    d = min(want, dmax)
+    why = (f"auto: chunk {chunk_ms:.1f} ms + {nfe} x {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency = "
+           f"{total:.1f} ms over a {period_ms:.1f} ms period")
+    if want > dmax:
+        why += f" wants {want}, capped at {dmax} (switches wait for the rest)"
+    return d, why
+
+
+def chunk_ms(policy, reps: int = 4) -> float:
+    """Median wall time of one whole background chunk of a ``B = 1`` session (every NFE,
+    RTC's guidance included; no knob)."""
+    import torch
+
+    times = []
+    with torch.inference_mode():
+        st = policy.new_state(0)
+        obs = policy.zero_obs(1)
+        for _ in range(reps + 1):
+            while True:  # acts until one starts the next chunk in the background (or must wait for it)
+                policy.observe(st, obs)
+                if bool(policy.wants_background(st).any()) or bool(policy.needs_forward(st).any()):
+                    break
+                policy.pop_action(st)
+            t0 = time.perf_counter()
+            while bool(policy.wants_background(st).any()) or bool(policy.needs_forward(st).any()):
+                policy.forward(st)
+            times.append((time.perf_counter() - t0) * 1e3)
+            policy.pop_action(st)
+    return statistics.median(times[1:])  # the first chunk warms up (and has no plan to guide towards)
+
+
+def resolve_delays(models, settings: ExecutionSettings) -> None:
+    """Set ``d`` on every served DP ``async`` / ``rtc`` model (module docstring); ValueError
+    (one line) for a given ``d`` or overlap that does not fit a chunk."""
+    from rnrdp.dp_async import AsyncDiffusionPolicy, max_delay
+
+    for m in models:
+        pol = m.policy
+        if not isinstance(pol, AsyncDiffusionPolicy):
+            continue
+        pol.prepare()
+        c = pol.cfg
+        dmax = max_delay(c.pred_horizon, c.obs_horizon, c.action_horizon)
+        if settings.delay_steps is not None:
+            d, why = settings.delay_steps, "given (--dp-delay-steps)"
+        else:
+            d, why = auto_delay(chunk_ms(pol), pol.num_inference_steps, settings.forward_delay_ms,
+                                settings.expected_latency_ms, float(c.control_hz or 20.0), dmax)
+        try:
+            pol.set_delay(d, settings.rtc_overlap)
+        except ValueError as e:
+            raise ValueError(f"model {m.name}: {e}") from None
+        m.delay_source = why
+        log.info("model %s: %s execution, d = %d control steps (%s)%s", m.name, pol.execution, d, why,
+                 f", RTC overlap {pol.overlap}, beta {pol.beta:g}" if pol.execution == "rtc" else "")

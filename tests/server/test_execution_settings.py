@@ -1,0 +1,40 @@
+"""The automatic delay of DP async / rtc (rnrdp_server.execution.auto_delay), on given
+(fake-clock) times: control steps counted as the RTC paper counts them."""
+
+import pytest
+
+from rnrdp_server.config import ModelsConfig, SpecError, parse_ckpt_spec, parse_sampler
+from rnrdp_server.execution import auto_delay
+
+
+@pytest.mark.parametrize("chunk,knob,latency,hz,want", [
+    (38.6, 0, 0, 100, 4),     # 8 NFEs of 4.8 ms at 100 Hz: the chunk spans 4 control steps
+    (40.0, 0, 0, 100, 4),     # exactly 4 periods is 4, not 5
+    (12.0, 0, 0, 20, 1),      # faster than one period: still at least 1
+    (10.0, 2.5, 10, 50, 2),   # 10 + 8 * 2.5 + 10 = 40 ms at 50 Hz: two periods
+    (10.0, 2.5, 11, 50, 3),
+])
+def test_auto_delay_counts_control_steps(chunk, knob, latency, hz, want):
+    d, why = auto_delay(chunk, 8, knob, latency, hz, dmax=7)
+    assert d == want
+    assert why.startswith("auto:") and f"{1000 / hz:.1f} ms period" in why and "capped" not in why
+
+
+def test_auto_delay_past_the_chunk_is_capped_and_says_so():
+    d, why = auto_delay(163.4, 8, 0, 0, 100, dmax=7)
+    assert d == 7 and "wants 17, capped at 7" in why
+
+
+def test_specs_name_executions():
+    assert parse_sampler("ddim8-rtc").suffix == "ddim8-rtc" and parse_sampler("DDPM-async").execution == "async"
+    assert parse_sampler("ddim8").execution == "sync"
+    spec = parse_ckpt_spec("fast=relocate.pt:pipelined")
+    assert (spec.path, spec.name, spec.rnrdp_mode, spec.sampler) == ("relocate.pt", "fast", "pipelined", None)
+    with pytest.raises(SpecError, match="unknown sampler 'ddim8-later'"):
+        parse_sampler("ddim8-later")
+    with pytest.raises(SpecError, match="--dp-delay-steps expects an int >= 1 or auto, got 0"):
+        ModelsConfig(["x.pt"], delay_steps=0)
+    with pytest.raises(SpecError, match="--rnrdp-modes expects relay and/or pipelined"):
+        ModelsConfig(["x.pt"], rnrdp_modes="relay,rtc")
+    with pytest.raises(SpecError, match="--rtc-beta expects a number > 0"):
+        ModelsConfig(["x.pt"], rtc_beta=float("nan"))
