@@ -6,7 +6,8 @@ release (the same forward + ``diffusers.DDPMScheduler.step`` slot by slot), side
 Paper's Relocate model: f = 84, C_a = 30, C_o = 39, T_o = 2, UNet 64-128-256.  Prints
 medians of interleaved repetitions and their ratio (target: ours <= 0.5 x reference),
 ours again with the network's frozen TorchScript graph (what ``load_policy`` and the
-server run), then one relay step at batch 1, 8 and 32 (module and graph) with the peak
+server run), and with its forward on each other runtime installed (``rnrdp-serve
+--runtime openvino|onnxruntime``, :mod:`rnrdp.runtime`; target <= 0.2 x reference), then one relay step at batch 1, 8 and 32 (module and graph) with the peak
 RSS of a process doing only that.
 diffusers is a dev-only dependency: it is the oracle, not part of rnrdp.
 
@@ -17,7 +18,8 @@ and way of running the network, all in this process, interleaved per batch size:
     .venv/bin/python bench/bench_relay_step.py --sweep --device cuda --batches 1,32,256,1024
 
 Variants: ``module`` (eager PyTorch), ``graph`` (the frozen TorchScript graph the server
-runs; bf16: the second graph traced under autocast, rnrdp.precision) and, on CUDA,
+runs; bf16: the second graph traced under autocast, rnrdp.precision), ``openvino`` and
+``onnxruntime`` (fp32, CPU; :mod:`rnrdp.runtime`) and, on CUDA,
 ``cudagraphs`` (the graph replayed per batch bucket, rnrdp.cuda_graphs).  Prints medians,
 bf16 / fp32 ratios and the batching ceiling (B actions per step against one).
 """
@@ -70,37 +72,72 @@ def reference_step(policy, scheduler, buffer, obs_cond, gen):
     return out[:, 0], torch.cat([out[:, 1:], tail], dim=1)
 
 
-def side_by_side(reps: int) -> dict:
+def runtime_policy(runtime: str):
+    """The compiled policy with its fp32 forward on ``runtime`` (rnrdp.runtime; exports cached
+    in a temporary folder), or None when that runtime is not installed here."""
+    import tempfile
+    from pathlib import Path
+
+    from rnrdp.runtime import RuntimeUnavailable, apply_runtime
+
+    pol = make_policy(compiled=True)
+    if runtime == "torch":
+        return pol
+    try:
+        info = apply_runtime(pol, runtime, cache_dir=Path(tempfile.mkdtemp(prefix="rnrdp-bench-runtime-")))
+    except RuntimeUnavailable as e:
+        print(f"  ({runtime} left out: {e})")
+        return None
+    if info.runtime != runtime:
+        raise SystemExit(f"{runtime}: {info.note}")
+    return pol
+
+
+def side_by_side(reps: int, runtimes: tuple[str, ...] = ("openvino", "onnxruntime"), block: int = 10) -> dict:
+    """Ours (module, compiled graph, and each of ``runtimes``) and the release's step,
+    interleaved in blocks of ``block`` steps so background load hits them alike; the median
+    is over the blocks' mean step times.  Blocks, not single steps: a server runs one
+    network's steps back to back, while single interleaved steps would each start with its
+    weights evicted from the cache by the others' (about 1.3 ms more for an OpenVINO step)."""
     import diffusers
 
-    policy, graph = make_policy(), make_policy(compiled=True)
+    pols = {"ours": make_policy(), "compiled": make_policy(compiled=True)}
+    for rt in runtimes:
+        pol = runtime_policy(rt)
+        if pol is not None:
+            pols[rt] = pol
     sched = diffusers.DDPMScheduler(
         num_train_timesteps=F, beta_schedule="squaredcos_cap_v2", clip_sample=True, prediction_type="epsilon"
     )
     sched.set_timesteps(F)
     gen = torch.Generator().manual_seed(0)
-    state, gstate = policy.new_state(0), graph.new_state(0)
+    states = {k: p.new_state(0) for k, p in pols.items()}
     obs = torch.zeros(1, C_O)
     with torch.no_grad():
-        policy.act(state, obs)  # ladder once
-        graph.act(gstate, obs)
-        ref_buffer, obs_cond = state.buffer.clone(), state.obs.flatten(1)
-        ours_t, ref_t, graph_t = [], [], []
-        for i in range(reps + 10):
+        for k, p in pols.items():
+            p.act(states[k], obs)  # ladder once
+        ref_buffer, obs_cond = states["ours"].buffer.clone(), states["ours"].obs.flatten(1)
+        times = {k: [] for k in ("reference", *pols)}
+        for i in range(reps // block + 2):
+            for k, p in pols.items():
+                t0 = time.perf_counter()
+                for _ in range(block):
+                    _step(p, states[k], obs)
+                if i >= 2:
+                    times[k].append((time.perf_counter() - t0) * 1e3 / block)
             t0 = time.perf_counter()
-            _step(policy, state, obs)
-            t1 = time.perf_counter()
-            _, ref_buffer = reference_step(policy, sched, ref_buffer, obs_cond, gen)
-            t2 = time.perf_counter()
-            _step(graph, gstate, obs)
-            t3 = time.perf_counter()
-            if i >= 10:
-                ours_t.append((t1 - t0) * 1e3)
-                ref_t.append((t2 - t1) * 1e3)
-                graph_t.append((t3 - t2) * 1e3)
-    ours, ref, comp = statistics.median(ours_t), statistics.median(ref_t), statistics.median(graph_t)
-    return {"ours_ms": ours, "reference_ms": ref, "ratio": ours / ref, "compiled_ms": comp,
-            "compiled_ratio": comp / ref, "reps": reps}
+            for _ in range(block):
+                _, ref_buffer = reference_step(pols["ours"], sched, ref_buffer, obs_cond, gen)
+            if i >= 2:
+                times["reference"].append((time.perf_counter() - t0) * 1e3 / block)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    ref = med["reference"]
+    out = {"ours_ms": med["ours"], "reference_ms": ref, "ratio": med["ours"] / ref, "compiled_ms": med["compiled"],
+           "compiled_ratio": med["compiled"] / ref, "reps": len(times["reference"]) * block, "block": block}
+    for rt in runtimes:
+        if rt in med:
+            out[f"{rt}_ms"], out[f"{rt}_ratio"] = med[rt], med[rt] / ref
+    return out
 
 
 def one_batch(batch: int, reps: int) -> dict:
@@ -128,6 +165,10 @@ def _sweep_policy(device: str, variant: str, prec: str, max_batch: int):
     from rnrdp.cuda_graphs import attach
     from rnrdp.precision import apply_precision
 
+    if variant in ("openvino", "onnxruntime"):
+        if device != "cpu" or prec != "fp32":
+            return None  # CPU float32 only
+        return runtime_policy(variant)
     pol = make_policy(compiled=variant != "module")
     if device != "cpu":
         from rnrdp.relay import RelayPolicy
@@ -146,6 +187,7 @@ def sweep(device: str, batches: list[int], precisions: list[str], variants: list
     """Median relay-step times; per batch size every (variant, precision) in turn, repeated."""
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     pols = {(v, p): _sweep_policy(device, v, p, max(batches)) for v in variants for p in precisions}
+    pols = {k: p for k, p in pols.items() if p is not None}
     rows = []
     for b in batches:
         obs = torch.zeros(b, C_O, device=device)
@@ -196,18 +238,20 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--block", type=int, default=10, help="steps of one variant in a row (see side_by_side)")
     ap.add_argument("--child-batch", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--sweep", action="store_true", help="relay step by batch size x precision x variant (see the docstring)")
     ap.add_argument("--device", default="cpu", help="--sweep: cpu or cuda")
     ap.add_argument("--batches", default="1,8,32,128", help="--sweep: batch sizes")
     ap.add_argument("--precisions", default="fp32,bf16", help="--sweep: fp32,bf16")
-    ap.add_argument("--variants", default=None, help="--sweep: module,graph[,cudagraphs] (default: all this device has)")
+    ap.add_argument("--variants", default=None, help="--sweep: module,graph[,cudagraphs][,openvino][,onnxruntime] (default: all this device has)")
     ap.add_argument("--budget-s", type=float, default=4.0, help="--sweep: seconds of repetitions per batch size, about")
     ap.add_argument("--json", default=None, help="--sweep: also write the rows to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.sweep:
-        variants = (args.variants or ("module,graph,cudagraphs" if args.device.startswith("cuda") else "module,graph")).split(",")
+        variants = (args.variants or ("module,graph,cudagraphs" if args.device.startswith("cuda")
+                                     else "module,graph,openvino,onnxruntime")).split(",")
         batches = [int(x) for x in args.batches.split(",")]
         name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"CPU, {args.threads} thread(s)"
         print(f"relay step sweep, f={F}, C_a={C_A}, UNet 64-128-256, on {name}, torch {torch.__version__}")
@@ -221,12 +265,17 @@ def main() -> None:
         print(json.dumps(one_batch(args.child_batch, max(10, args.reps // max(1, args.child_batch // 4)))))
         return
 
-    r = side_by_side(args.reps)
-    print(f"relay step, f={F}, C_a={C_A}, UNet 64-128-256, batch 1, {args.threads} threads, {r['reps']} interleaved reps")
+    r = side_by_side(args.reps, block=args.block)
+    print(f"relay step, f={F}, C_a={C_A}, UNet 64-128-256, batch 1, {args.threads} threads, {r['reps']} steps each, "
+          f"interleaved in blocks of {r['block']}")
     print(f"  ours (forward + vectorised step)          median {r['ours_ms']:7.2f} ms")
     print(f"  reference (forward + diffusers per slot)  median {r['reference_ms']:7.2f} ms")
     print(f"  ratio ours / reference                    {r['ratio']:7.3f}   (target <= 0.5)")
     print(f"  ours, compiled graph                      median {r['compiled_ms']:7.2f} ms   ratio {r['compiled_ratio']:.3f}")
+    for rt in ("openvino", "onnxruntime"):
+        if f"{rt}_ms" in r:
+            print(f"  ours, --runtime {rt:<12s}              median {r[f'{rt}_ms']:7.2f} ms   ratio {r[f'{rt}_ratio']:.3f}"
+                  "   (target <= 0.2)")
     print("one relay step by batch (each in its own process, peak RSS of that process):")
     rows = []
     for b in (1, 8, 32):

@@ -11,7 +11,8 @@
                 [--zenoh-no-multicast | --zenoh-multicast] [--zenoh-prefix rnrdp] [--zenoh-config FILE]
                 [--openpi-ws HOST:PORT] [--openpi-model NAME] [--openpi-obs-map FILE]
                 [--device auto|cpu|cuda[:N]] [--init ladder|ladder-matched|noise] [--cpu-shards N] [--min-shard 4] [--torch-threads N]
-                [--max-batch 32] [--precision auto|fp32|bf16] [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-compile] [--no-inline] [--max-sessions 10000]
+                [--max-batch 32] [--precision auto|fp32|bf16] [--runtime torch|openvino|onnxruntime]
+                [--max-wait-ms 2] [--max-wait-frac 0.15] [--no-compile] [--no-inline] [--max-sessions 10000]
                 [--session-ttl-s 600] [--max-body-bytes 4194304] [--body-timeout-s 10]
                 [--api-keys FILE] [--max-sessions-per-key N]
                 [--forward-delay-ms 0] [--debug]
@@ -54,6 +55,7 @@ from rnrdp_server import execution
 from rnrdp_server.auth import ENV_VAR, KeyRing
 from rnrdp_server.config import (
     INITS,
+    RUNTIMES,
     HttpConfig,
     ModelsConfig,
     OpenpiConfig,
@@ -143,6 +145,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--no-compile", action="store_true",
         help="run forwards through the PyTorch modules (default: their frozen TorchScript graphs, same results, faster)",
+    )
+    b.add_argument(
+        "--runtime", choices=RUNTIMES, default="torch",
+        help="what runs the fp32 forward on the CPU: torch (the TorchScript graph), openvino or onnxruntime (the "
+             "network exported to ONNX once, cached next to the checkpoint); a runtime whose actions fail the check "
+             "against torch is not used (default: torch)",
     )
     b.add_argument(
         "--precision", choices=("auto", "fp32", "bf16"), default="auto",
@@ -267,6 +275,7 @@ def server_config(args, device: str | None = None) -> ServerConfig:
         openpi=OpenpiConfig(bind=args.openpi_ws, model=args.openpi_model, obs_map=args.openpi_obs_map),
         device=device or args.device,
         precision=args.precision,
+        runtime=args.runtime,
         api_keys=args.api_keys,
         torch_threads=args.torch_threads,
         switch_interval_ms=args.switch_interval_ms,
@@ -324,7 +333,8 @@ def argv_of(cfg: ServerConfig) -> list[str]:
     out += ["--no-fast-path"] if not e.fast_path else []
     out += ["--replica-id", e.replica_id] if e.replica_id else []
     out += ["--state-dir", e.state_dir, "--drain-timeout-s", repr(e.drain_timeout_s)] if e.state_dir else []
-    out += ["--device", cfg.device, "--precision", cfg.precision, "--switch-interval-ms", repr(cfg.switch_interval_ms)]
+    out += ["--device", cfg.device, "--precision", cfg.precision, "--runtime", cfg.runtime,
+            "--switch-interval-ms", repr(cfg.switch_interval_ms)]
     out += ["--api-keys", cfg.api_keys] if cfg.api_keys is not None else []
     out += ["--torch-threads", str(cfg.torch_threads)] if cfg.torch_threads is not None else []
     return out

@@ -228,6 +228,7 @@ class ServeConfig:
 # -- the whole server ----------------------------------------------------------------------
 _DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
 PRECISIONS = ("auto", "fp32", "bf16")
+RUNTIMES = ("torch", "openvino", "onnxruntime")  # rnrdp.runtime.RUNTIMES, without importing torch here
 INITS = ("ladder", "ladder-matched", "noise")
 ZENOH_MODES = ("peer", "client", "router")
 _KEY_EXPR_SPECIALS = set("*$?#")
@@ -407,6 +408,7 @@ class ServerConfig:
     openpi: OpenpiConfig = field(default_factory=OpenpiConfig)
     device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
     precision: str = "auto"  # forward precision: auto | fp32 | bf16 (rnrdp.precision)
+    runtime: str = "torch"  # what runs the fp32 forward: torch | openvino | onnxruntime (rnrdp.runtime)
     api_keys: str | None = None  # NAME:KEY file (rnrdp_server.auth); None: an open server
     torch_threads: int | None = None  # intra-op threads per forward (None: 1)
     switch_interval_ms: float = 1.0  # Python thread switch interval
@@ -423,6 +425,8 @@ class ServerConfig:
             problems.append(f"--device expects auto, cpu, cuda or cuda:N, got {self.device!r}")
         if self.precision not in PRECISIONS:
             problems.append(f"--precision expects auto, fp32 or bf16, got {self.precision!r}")
+        if self.runtime not in RUNTIMES:
+            problems.append(f"--runtime expects {', '.join(RUNTIMES)}, got {self.runtime!r}")
         if self.torch_threads is not None and not (isinstance(self.torch_threads, int) and self.torch_threads >= 1):
             problems.append(f"--torch-threads expects an int >= 1, got {self.torch_threads!r}")
         if not self.switch_interval_ms >= 0:

@@ -69,6 +69,7 @@ class ServedModel:
     checkpoint: str | None = None
     init: str | None = None
     precision: Any = None  # rnrdp.precision.PrecisionInfo (None: fp32, never checked)
+    runtime: Any = None  # rnrdp.runtime.RuntimeInfo (None: torch)
     delay_source: str | None = None  # DP async / rtc: how d was chosen (rnrdp_server.execution)
 
     def metadata(self) -> dict:
@@ -84,6 +85,8 @@ class ServedModel:
         m["device"] = str(p.device)
         m["compiled"] = p.compiled
         m.update(_precision_fields(self.precision))
+        m["runtime"] = self.runtime.runtime if self.runtime is not None else "torch"
+        m["runtime_detail"] = self.runtime.as_dict() if self.runtime is not None else None
         m["cuda_graphs"] = p.uses_cuda_graphs
         m["checkpoint"] = self.checkpoint
         if p.background:

@@ -7,7 +7,8 @@ One pass per server start:
    Diffusion Policy checkpoint becomes one policy per (sampler and execution, ``T_a``), all
    sharing the first one's network and compiled graph
    (:meth:`rnrdp.policy.Policy.share_weights`);
-3. ``--precision`` is applied once per distinct network (:func:`apply_precisions`);
+3. ``--runtime`` and then ``--precision`` are applied once per distinct network
+   (:func:`apply_runtimes`, :func:`apply_precisions`);
 4. on CUDA, relay steps get CUDA graphs per batch bucket (:func:`attach_cuda_graphs`);
 5. DP ``async`` / ``rtc`` models get their delay ``d`` (:mod:`rnrdp_server.execution`).
 
@@ -181,6 +182,34 @@ def build_served(
     return out
 
 
+def apply_runtimes(models, runtime: str) -> None:
+    """``--runtime`` on every distinct network once, with a log line per network saying what
+    runs its fp32 forward and why; SpecError where the runtime cannot run here at all."""
+    if runtime == "torch":
+        return
+    from rnrdp.runtime import RuntimeUnavailable, apply_runtime
+
+    done: dict[int, object] = {}
+    for m in models:
+        pol = m.policy
+        first = done.get(id(pol.model))
+        if first is not None:  # another sampler / T_a of the same network
+            pol.share_weights(first.policy)
+            m.runtime = first.runtime
+            continue
+        try:
+            m.runtime = info = apply_runtime(pol, runtime, checkpoint=m.checkpoint)
+        except RuntimeUnavailable as e:
+            raise SpecError(str(e)) from None
+        done[id(pol.model)] = m
+        gap = f"; actions vs torch: {info.check['max_rel']:.2e} of the range at most" if info.check else ""
+        how = "exported to" if info.exported else "read from the cache"
+        if info.runtime != runtime:
+            log.warning("model %s: --runtime %s: %s%s", m.name, runtime, info.note, gap)
+        else:
+            log.info("model %s: --runtime %s (%s %s)%s", m.name, runtime, how, ", ".join(info.exports), gap)
+
+
 def apply_precisions(models, precision: str, max_batch: int) -> None:
     """``--precision`` on every distinct network once (models sharing a network share its
     choice), with a log line per network saying what it serves in and why."""
@@ -220,15 +249,18 @@ def attach_cuda_graphs(models, device: str, max_batch: int) -> None:
 def load_models(
     specs: Sequence[CkptSpec], samplers_arg: str | Sequence[Sampler], device: str, init: str, compile: bool = True,
     action_horizons: Sequence[int] | None = None, precision: str = "fp32", max_batch: int = 32,
-    execution: ExecutionSettings | None = None,
+    execution: ExecutionSettings | None = None, runtime: str = "torch",
 ) -> list[ServedModel]:
     """Load every checkpoint once and build the served models.  ``samplers_arg``: the DP
     samplers for specs without one (``"ddpm,ddim8"`` or :class:`Sampler` s);
     ``action_horizons``: the DP ``T_a`` values to serve each DP (checkpoint, sampler) at
-    (``None``: its own); ``precision``: ``--precision`` (:func:`apply_precisions`)."""
+    (``None``: its own); ``precision``: ``--precision`` (:func:`apply_precisions`);
+    ``runtime``: ``--runtime`` (:func:`apply_runtimes`), applied first, so a bf16 check and
+    sweep compare against the runtime's fp32 forward."""
     samplers = parse_samplers(samplers_arg) if isinstance(samplers_arg, str) else list(samplers_arg)
     out = build_served(specs, samplers, device, init, compile=compile, action_horizons=action_horizons,
                        execution=execution)
+    apply_runtimes(out, runtime)
     apply_precisions(out, precision, max_batch)
     attach_cuda_graphs(out, device, max_batch)
     try:
@@ -248,7 +280,7 @@ def load_served(cfg: ServerConfig, device: str | None = None) -> list[ServedMode
         return load_models(
             m.ckpts, m.dp_samplers, device or resolve_device(cfg.device), m.init, compile=m.compile,
             action_horizons=m.dp_action_horizons, precision=cfg.precision, max_batch=cfg.engine.max_batch,
-            execution=ExecutionSettings(m.rnrdp_modes, m.delay_steps, m.expected_latency_ms, m.rtc_overlap, m.rtc_beta,
+            runtime=cfg.runtime, execution=ExecutionSettings(m.rnrdp_modes, m.delay_steps, m.expected_latency_ms, m.rtc_overlap, m.rtc_beta,
                                         cfg.engine.forward_delay_ms),
         )
     except CheckpointError as e:

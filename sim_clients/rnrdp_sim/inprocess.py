@@ -83,13 +83,16 @@ def evaluate_checkpoint(
     obs: str | None = None,
     camera: str | None = None,
     size: int | None = None,
+    runtime: str = "torch",
 ) -> EvalResult:
     """Run ``episodes`` closed-loop episodes of the checkpoint's policy in its env.
 
     ``sampler`` (DP only): ``ddpm`` / ``ddimN`` as for ``rnrdp-serve``; ``init`` (RNR-DP):
     ``ladder`` or ``noise``.  ``batch``: episodes per lock-step group (default: all).
     A visual checkpoint's env renders the cameras its obs spec names; ``obs`` / ``camera``
-    / ``size`` (``rnrdp-client --obs --camera --size``) must then agree with it."""
+    / ``size`` (``rnrdp-client --obs --camera --size``) must then agree with it.
+    ``runtime``: what runs the forward, as ``rnrdp-serve --runtime`` (:mod:`rnrdp.runtime`);
+    ValueError when it cannot run or fails its check against torch."""
     import torch
 
     from rnrdp.checkpoint import build_policy, load_checkpoint
@@ -109,6 +112,15 @@ def evaluate_checkpoint(
             raise ValueError(f"{ckpt} is a DP checkpoint: --init applies to RNR-DP only")
         kwargs["init"] = init
     policy = build_policy(ck, device="cpu", compile=True, **kwargs)
+    if runtime != "torch":
+        from rnrdp.runtime import RuntimeUnavailable, apply_runtime
+
+        try:
+            info = apply_runtime(policy, runtime, checkpoint=ckpt)
+        except RuntimeUnavailable as e:
+            raise ValueError(str(e)) from None
+        if info.runtime != runtime:
+            raise ValueError(info.note)
     spec = resolve_env(env_name or ck.config.env_id, max_episode_steps=max_steps or ck.config.max_episode_steps)
     make = _env_factory(policy, spec, obs, camera, size)
     # the name rnrdp-serve would give it (door-rgb-rnrdp, relocate-dp-ddim8)

@@ -58,3 +58,13 @@ def test_cli_errors_are_one_line(ckpt_dir, tmp_path):
         assert r.returncode != 0
         lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "Dense" not in ln]
         assert len(lines) == 1 and lines[0].startswith("rnrdp-client: "), r.stderr
+
+
+def test_runtime_openvino_gives_the_torch_episodes(ckpt_dir, tmp_path, monkeypatch):
+    monkeypatch.setenv("RNRDP_RUNTIME_CACHE", str(tmp_path / "cache"))
+    ckpt = str(ckpt_dir / "relocate.pt")
+    torch_r = evaluate_checkpoint(ckpt, "Relocate", episodes=2, seed=40, max_steps=25, progress=False)
+    ov_r = evaluate_checkpoint(ckpt, "Relocate", episodes=2, seed=40, max_steps=25, progress=False, runtime="openvino")
+    # float32 on other kernels: the same episodes up to rounding, not bit for bit
+    assert ov_r.returns == pytest.approx(torch_r.returns, rel=1e-3) and ov_r.successes == torch_r.successes
+    assert list((ckpt_dir / "relocate.pt.runtime").glob("*.onnx")) or list((tmp_path / "cache").glob("*.onnx"))

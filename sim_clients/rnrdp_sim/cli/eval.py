@@ -23,6 +23,8 @@ def add_own_options(p: argparse.ArgumentParser, *, required: bool = True) -> Non
     p.add_argument("--init", choices=("ladder", "ladder-matched", "noise"), default=None,
                    help="RNR-DP: laddering with the release's labels (default), with labels matching the "
                         "slots' levels, or a pure-noise start")
+    p.add_argument("--runtime", choices=("torch", "openvino", "onnxruntime"), default="torch",
+                   help="what runs the forward, as rnrdp-serve --runtime (default: torch)")
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
                    help="also write the result to PATH (no PATH: print it as JSON instead of the line)")
 
@@ -48,7 +50,8 @@ def run(args) -> int:
     try:
         r = evaluate_checkpoint(path, args.env, episodes=args.episodes, seed=args.seed, sampler=sampler,
                                 init=args.init, max_steps=args.max_steps, progress=not args.no_progress,
-                                obs=None if args.obs == "state" else args.obs, camera=args.camera, size=args.size)
+                                obs=None if args.obs == "state" else args.obs, camera=args.camera, size=args.size,
+                                runtime=getattr(args, "runtime", "torch"))
     except (CheckpointError, ValueError, OSError) as e:
         err(str(e).splitlines()[0] if str(e) else type(e).__name__)
         return EXIT_USAGE
