@@ -278,6 +278,17 @@ def print_latency(m: dict, tag: str) -> None:
         o, (lo, hi) = m[side]["overhead_ms"], m[side]["overhead_ci95_ms"]
         verdict = "(a bound, not rnrdp)" if side.startswith(BOUND_PREFIX) else f"target <= {target}  {'OK' if o <= target else 'MISSED'}"
         print(f"    {side:14s} overhead = act - in-process step   : {o:7.3f} ms  [95% CI {lo:.3f}, {hi:.3f}]   {verdict}")
+    lane = m.get(f"{BOUND_PREFIX}zenoh")
+    if lane:  # --bound: the transport's own cost (act less the server's queue and compute) against the lane's
+        for key, label in (("overhead_ms", "overhead"), ("rtt_minus_server_ms", "act - server")):
+            base = lane[key]
+            for side in m["sides"]:
+                if not side.startswith(BOUND_PREFIX):
+                    r = m[side][key] / base
+                    m[side][f"{key.removesuffix('_ms')}_ratio_to_lane"] = r
+                    ratio_of = f"{label} / {BOUND_PREFIX}zenoh's"
+                    print(f"    {side:14s} {ratio_of:26s} ({base:.3f} ms): {r:6.2f}x   target <= 1.15  "
+                          f"{'OK' if r <= 1.15 else 'MISSED'}")
 
 
 def run_batching(http_url: str, zport: int, S: int, n1: int, nb: int, obs_pool, tag: str, pairs: int = 3) -> dict:

@@ -456,7 +456,7 @@ def test_engine_serves_one_nfe_acts_before_laddering_ones(policies):
 
 
 def test_multicast_scouting_default_follows_endpoints():
-    from rnrdp_server.cli import _multicast
+    from rnrdp_server.args import _multicast
 
     p = build_parser()
     assert _multicast(p.parse_args(["--ckpt", "x", "--zenoh"])) is True
