@@ -42,8 +42,10 @@ ADROIT = ("relocate-rnrdp", "relocate-dp", "door-rnrdp", "door-dp")
 @pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_metadata_size_and_provenance(name):
     path = ROOT / "checkpoints" / name
-    assert sorted(f.name for f in path.iterdir()) == ["config.json", "model.safetensors", "provenance.json"]
-    assert sum(f.stat().st_size for f in path.iterdir()) <= 25 * 1024 * 1024
+    # runtime/: rnrdp-serve --runtime's cached exports (git-ignored), made when one was run here
+    files = [f for f in path.iterdir() if not (f.name == "runtime" and f.is_dir())]
+    assert sorted(f.name for f in files) == ["config.json", "model.safetensors", "provenance.json"]
+    assert sum(f.stat().st_size for f in files) <= 25 * 1024 * 1024
     ck = load_checkpoint(path)
     env_id, mode, kind, obs_dim, act_dim = SHIPPED[name]
     c = ck.config
