@@ -138,7 +138,11 @@ def export_onnx(policy, path: Path, fixed_levels: Tensor | None = None) -> None:
         module, args = _FixedLevels(model, fixed_levels.cpu()), (x, o)
         names = ["sample", "obs_cond"]
         axes = {"sample": {0: "B"}, "obs_cond": {0: "B"}, "eps": {0: "B"}}
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RuntimeUnavailable(f"cannot write the runtime cache {path.parent} ({e.strerror or e}); "
+                                 "set RNRDP_RUNTIME_CACHE to a writable folder") from None
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with torch.no_grad(), warnings.catch_warnings():
@@ -146,6 +150,9 @@ def export_onnx(policy, path: Path, fixed_levels: Tensor | None = None) -> None:
             torch.onnx.export(module, args, str(tmp), input_names=names, output_names=["eps"], dynamic_axes=axes,
                               opset_version=OPSET, dynamo=False)
         os.replace(tmp, path)
+    except OSError as e:
+        raise RuntimeUnavailable(f"cannot write the runtime cache {path.parent} ({e.strerror or e}); "
+                                 "set RNRDP_RUNTIME_CACHE to a writable folder") from None
     finally:
         tmp.unlink(missing_ok=True)
         if policy.device.type != "cpu":

@@ -155,3 +155,12 @@ def test_cache_dir_is_next_to_the_checkpoint_else_the_user_cache(tmp_path, monke
     assert cache_dir_for(blocker / "x.pt") == tmp_path / "user"
     assert cache_dir_for(None) == tmp_path / "user"
 
+
+
+def test_an_unwritable_cache_is_one_clear_error(policy_factory, tmp_path):
+    p = policy_factory("dp", cfg=CFG["dp"], **KW["dp"])
+    blocker = tmp_path / "blocker"  # a file where the cache folder would be: unwritable even for root
+    blocker.write_bytes(b"")
+    with pytest.raises(RuntimeUnavailable, match="cannot write the runtime cache .*set RNRDP_RUNTIME_CACHE"):
+        apply_runtime(p, "openvino", cache_dir=blocker / "cache")
+    assert not isinstance(p.net, RuntimeNet)
