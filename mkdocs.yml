@@ -86,6 +86,7 @@ nav:
       - "2026-12-21 Chaos: SIGTERM and SIGKILL": results/2026-12-21-chaos.md
       - "2026-12-21 Execution under delay": results/2026-12-21-delay.md
       - "2026-12-22 Laddering labels, DDIM steps": results/2026-12-22-laddering.md
+      - "2026-12-24 Relocate in real time, quiet": results/2026-12-24-relocate-realtime.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

@@ -634,6 +634,7 @@ def main(argv=None) -> int:
                     help="also measure batching on a second server with this --max-wait-ms (0: skip)")
     ap.add_argument("--bound", action="store_true",
                     help="also measure bench/zenoh_minimal_lane.py (no rnrdp code on the act path) beside the Relocate-sized sides")
+    ap.add_argument("--runtime", default=None, help="the server's --runtime (default: the server's, torch)")
     ap.add_argument("--skip", default="", help="comma list of parts to skip: latency,batching,memory,scale")
     ap.add_argument("--scale-loads", default="1,32,128,256", help="part 4: concurrent sessions per load")
     ap.add_argument("--scale-precisions", default="fp32,bf16,auto", help="part 4: one server per --precision")
@@ -663,6 +664,7 @@ def main(argv=None) -> int:
     }
     zport = free_port()
     extra = ["--max-wait-ms", str(args.max_wait_ms)] if args.max_wait_ms is not None else []
+    extra += ["--runtime", args.runtime] if args.runtime else []
     srv = ServerProcess(
         ["--ckpt", f"relocate={ckpt}", "--ckpt", f"tiny={tiny}", "--http", "127.0.0.1:0",
          "--zenoh", "--zenoh-no-multicast", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",

@@ -116,9 +116,10 @@ def test_torch_is_a_no_op_and_bad_names_and_devices_are_refused(policy_factory, 
         runtime_net(p, "openvino", tmp_path)
 
 
-def test_threads_each_get_their_own_infer_request(policy_factory, tmp_path):
+@pytest.mark.parametrize("streams", [1, 2])  # 2: the server's two CPU shards forwarding at once
+def test_threads_each_get_their_own_infer_request(policy_factory, tmp_path, streams):
     p = policy_factory("dp", cfg=CFG["dp"], **KW["dp"])
-    net, _, _ = runtime_net(p, "openvino", tmp_path)
+    net, _, _ = runtime_net(p, "openvino", tmp_path, streams=streams)
     inputs = [example_inputs(p, 2 + i, seed=i) for i in range(4)]
     with torch.inference_mode():
         want = [p.model(*x) for x in inputs]
