@@ -163,20 +163,20 @@ def export_onnx(policy, path: Path, fixed_levels: Tensor | None = None) -> None:
 
 
 class _OpenvinoModel:
-    """One compiled ONNX file with ``streams`` streams of ``threads`` threads; one infer
-    request per calling thread (a request is not thread-safe).  Why streams: the engine's CPU
-    shards forward in parallel threads, and with one stream OpenVINO runs their requests one
-    after another.  Measured on the Relocate-sized network, two B = 16 shards in two threads:
-    one stream 32 ms (31 ms in turn), two streams 17 ms, torch's graph 31 ms; a B = 1 relay
-    step is 1.86 ms with one stream and 2.21 ms with two (5.1 ms on torch's graph).  Two
-    separately compiled copies with one stream each still ran one after another."""
+    """One compiled ONNX file; one infer request per calling thread (a request is not
+    thread-safe, and the engine's CPU shards forward in parallel).
 
-    def __init__(self, path: Path, threads: int, streams: int = 1):
+    One stream, so the shards' requests run one after another (two B = 16 shards of the
+    Relocate-sized network: 32 ms in two threads, about torch's graph's 31 ms).  Two
+    streams ran them at once (17 ms) but made RNR-DP's executed actions differ from torch's
+    by up to 0.7% of the range in some starts and 1e-7 in others, the same weights and
+    inputs: not deterministic, so not used."""
+
+    def __init__(self, path: Path, threads: int):
         import openvino as ov
 
         core = ov.Core()
-        streams = max(1, streams)
-        cfg = {"INFERENCE_NUM_THREADS": threads * streams, "NUM_STREAMS": streams, "INFERENCE_PRECISION_HINT": "f32"}
+        cfg = {"INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
         self.compiled = core.compile_model(core.read_model(str(path)), "CPU", cfg)
         self._local = threading.local()
 
@@ -189,7 +189,7 @@ class _OpenvinoModel:
 
 
 class _OrtModel:
-    def __init__(self, path: Path, threads: int, streams: int = 1):  # concurrent runs each take their caller's thread
+    def __init__(self, path: Path, threads: int):
         import onnxruntime as ort
 
         so = ort.SessionOptions()
@@ -226,25 +226,21 @@ class RuntimeNet:
         return torch.from_numpy(out)
 
 
-def _load_or_export(policy, backend: type, path: Path, fixed_levels: Tensor | None, threads: int,
-                    streams: int) -> tuple[Callable, bool]:
+def _load_or_export(policy, backend: type, path: Path, fixed_levels: Tensor | None, threads: int) -> tuple[Callable, bool]:
     """The backend on ``path``, exporting first when it is missing or unreadable; whether it exported."""
     if path.exists():
         try:
-            return backend(path, threads, streams), False
+            return backend(path, threads), False
         except Exception as e:  # noqa: BLE001 - any parse or compile failure of a cached file: export it again
             log.warning("runtime cache %s is unreadable (%s: %s); exporting it again", path, type(e).__name__,
                         str(e).splitlines()[0] if str(e) else "")
     export_onnx(policy, path, fixed_levels)
-    return backend(path, threads, streams), True
+    return backend(path, threads), True
 
 
-def runtime_net(policy, runtime: str, cache_dir: Path, threads: int | None = None,
-                streams: int = 1) -> tuple[RuntimeNet, list[str], bool]:
+def runtime_net(policy, runtime: str, cache_dir: Path, threads: int | None = None) -> tuple[RuntimeNet, list[str], bool]:
     """The policy's network on ``runtime`` (exported or read from ``cache_dir``), the files it
-    uses and whether any was exported now; RuntimeUnavailable where it cannot run here.
-    ``threads`` per forward (default: torch's); ``streams``: forwards that may run at once
-    (the server's CPU shards)."""
+    uses and whether any was exported now; RuntimeUnavailable where it cannot run here."""
     if runtime not in _BACKENDS:
         raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
     if policy.device.type != "cpu":
@@ -258,20 +254,20 @@ def runtime_net(policy, runtime: str, cache_dir: Path, threads: int | None = Non
     threads = threads or torch.get_num_threads()
     stem = f"{weights_digest(policy.model)[:20]}-L{policy.net_length}-v{EXPORT_VERSION}"
     general_path = cache_dir / f"{stem}.onnx"
-    general, wrote = _load_or_export(policy, backend, general_path, None, threads, streams)
+    general, wrote = _load_or_export(policy, backend, general_path, None, threads)
     files = [str(general_path)]
     fixed = fixed_levels = None
     if policy.kind == "rnrdp":
         fixed_levels = torch.arange(policy.net_length)[None]
         fixed_path = cache_dir / f"{stem}-relay-labels.onnx"
-        fixed, wrote_fixed = _load_or_export(policy, backend, fixed_path, fixed_levels, threads, streams)
+        fixed, wrote_fixed = _load_or_export(policy, backend, fixed_path, fixed_levels, threads)
         files.append(str(fixed_path))
         wrote = wrote or wrote_fixed
     return RuntimeNet(general, fixed, fixed_levels), files, wrote
 
 
 def apply_runtime(policy, requested: str, checkpoint: str | None = None, check: bool = True,
-                  tolerance: float = TOLERANCE, cache_dir: Path | None = None, streams: int = 1) -> RuntimeInfo:
+                  tolerance: float = TOLERANCE, cache_dir: Path | None = None) -> RuntimeInfo:
     """Set ``policy.net`` for ``requested`` (one of :data:`RUNTIMES`) when it passes the check,
     and return what was chosen.  ``torch`` leaves the policy as it is.  RuntimeUnavailable
     where the runtime cannot run here at all."""
@@ -282,8 +278,7 @@ def apply_runtime(policy, requested: str, checkpoint: str | None = None, check: 
     info = RuntimeInfo(requested=requested)
     if requested == "torch":
         return info
-    net, info.exports, info.exported = runtime_net(policy, requested, cache_dir or cache_dir_for(checkpoint),
-                                                   streams=streams)
+    net, info.exports, info.exported = runtime_net(policy, requested, cache_dir or cache_dir_for(checkpoint))
     if check:
         info.check = check_actions(policy, policy.net, net)
         info.check["tolerance_rel"] = tolerance

@@ -182,10 +182,9 @@ def build_served(
     return out
 
 
-def apply_runtimes(models, runtime: str, streams: int = 1) -> None:
+def apply_runtimes(models, runtime: str) -> None:
     """``--runtime`` on every distinct network once, with a log line per network saying what
-    runs its fp32 forward and why; SpecError where the runtime cannot run here at all.
-    ``streams``: the CPU shards, whose forwards the runtime must be able to run at once."""
+    runs its fp32 forward and why; SpecError where the runtime cannot run here at all."""
     if runtime == "torch":
         return
     from rnrdp.runtime import RuntimeUnavailable, apply_runtime
@@ -199,7 +198,7 @@ def apply_runtimes(models, runtime: str, streams: int = 1) -> None:
             m.runtime = first.runtime
             continue
         try:
-            m.runtime = info = apply_runtime(pol, runtime, checkpoint=m.checkpoint, streams=streams)
+            m.runtime = info = apply_runtime(pol, runtime, checkpoint=m.checkpoint)
         except RuntimeUnavailable as e:
             raise SpecError(str(e)) from None
         done[id(pol.model)] = m
@@ -250,7 +249,7 @@ def attach_cuda_graphs(models, device: str, max_batch: int) -> None:
 def load_models(
     specs: Sequence[CkptSpec], samplers_arg: str | Sequence[Sampler], device: str, init: str, compile: bool = True,
     action_horizons: Sequence[int] | None = None, precision: str = "fp32", max_batch: int = 32,
-    execution: ExecutionSettings | None = None, runtime: str = "torch", shards: int = 1,
+    execution: ExecutionSettings | None = None, runtime: str = "torch",
 ) -> list[ServedModel]:
     """Load every checkpoint once and build the served models.  ``samplers_arg``: the DP
     samplers for specs without one (``"ddpm,ddim8"`` or :class:`Sampler` s);
@@ -261,7 +260,7 @@ def load_models(
     samplers = parse_samplers(samplers_arg) if isinstance(samplers_arg, str) else list(samplers_arg)
     out = build_served(specs, samplers, device, init, compile=compile, action_horizons=action_horizons,
                        execution=execution)
-    apply_runtimes(out, runtime, streams=max(1, shards))
+    apply_runtimes(out, runtime)
     apply_precisions(out, precision, max_batch)
     attach_cuda_graphs(out, device, max_batch)
     try:
@@ -281,8 +280,7 @@ def load_served(cfg: ServerConfig, device: str | None = None) -> list[ServedMode
         return load_models(
             m.ckpts, m.dp_samplers, device or resolve_device(cfg.device), m.init, compile=m.compile,
             action_horizons=m.dp_action_horizons, precision=cfg.precision, max_batch=cfg.engine.max_batch,
-            runtime=cfg.runtime, shards=cfg.engine.shards,
-            execution=ExecutionSettings(m.rnrdp_modes, m.delay_steps, m.expected_latency_ms, m.rtc_overlap, m.rtc_beta,
+            runtime=cfg.runtime, execution=ExecutionSettings(m.rnrdp_modes, m.delay_steps, m.expected_latency_ms, m.rtc_overlap, m.rtc_beta,
                                         cfg.engine.forward_delay_ms),
         )
     except CheckpointError as e:

@@ -116,10 +116,9 @@ def test_torch_is_a_no_op_and_bad_names_and_devices_are_refused(policy_factory, 
         runtime_net(p, "openvino", tmp_path)
 
 
-@pytest.mark.parametrize("streams", [1, 2])  # 2: the server's two CPU shards forwarding at once
-def test_threads_each_get_their_own_infer_request(policy_factory, tmp_path, streams):
+def test_threads_each_get_their_own_infer_request(policy_factory, tmp_path):
     p = policy_factory("dp", cfg=CFG["dp"], **KW["dp"])
-    net, _, _ = runtime_net(p, "openvino", tmp_path, streams=streams)
+    net, _, _ = runtime_net(p, "openvino", tmp_path)
     inputs = [example_inputs(p, 2 + i, seed=i) for i in range(4)]
     with torch.inference_mode():
         want = [p.model(*x) for x in inputs]
@@ -165,3 +164,15 @@ def test_an_unwritable_cache_is_one_clear_error(policy_factory, tmp_path):
     with pytest.raises(RuntimeUnavailable, match="cannot write the runtime cache .*set RNRDP_RUNTIME_CACHE"):
         apply_runtime(p, "openvino", cache_dir=blocker / "cache")
     assert not isinstance(p.net, RuntimeNet)
+
+
+def test_every_load_passes_the_check_the_same_way(policy_factory, tmp_path):
+    """The export and its compile are deterministic: repeated loads of one network all pass,
+    with the same float32-rounding gap (two OpenVINO streams once failed some loads at 0.5%)."""
+    gaps = []
+    for _ in range(3):
+        p = policy_factory("rnrdp", cfg=CFG["rnrdp"], seed=4)
+        info = apply_runtime(p, "openvino", cache_dir=tmp_path)
+        assert info.runtime == "openvino", info.note
+        gaps.append(info.check["max_rel"])
+    assert max(gaps) < 1e-5 and len(set(gaps)) == 1, gaps
