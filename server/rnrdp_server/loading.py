@@ -182,6 +182,21 @@ def build_served(
     return out
 
 
+def _each_network(models, attr: str):
+    """The models whose network no earlier model has, in order; each later model of the same
+    network (another sampler or ``T_a``) shares the first's forward and its ``attr``, set
+    by the caller on the first before the generator moves on."""
+    done: dict[int, object] = {}
+    for m in models:
+        first = done.get(id(m.policy.model))
+        if first is not None:
+            m.policy.share_weights(first.policy)
+            setattr(m, attr, getattr(first, attr))
+            continue
+        done[id(m.policy.model)] = m
+        yield m
+
+
 def apply_runtimes(models, runtime: str) -> None:
     """``--runtime`` on every distinct network once, with a log line per network saying what
     runs its fp32 forward and why; SpecError where the runtime cannot run here at all."""
@@ -189,19 +204,11 @@ def apply_runtimes(models, runtime: str) -> None:
         return
     from rnrdp.runtime import RuntimeUnavailable, apply_runtime
 
-    done: dict[int, object] = {}
-    for m in models:
-        pol = m.policy
-        first = done.get(id(pol.model))
-        if first is not None:  # another sampler / T_a of the same network
-            pol.share_weights(first.policy)
-            m.runtime = first.runtime
-            continue
+    for m in _each_network(models, "runtime"):
         try:
-            m.runtime = info = apply_runtime(pol, runtime, checkpoint=m.checkpoint)
+            m.runtime = info = apply_runtime(m.policy, runtime, checkpoint=m.checkpoint)
         except RuntimeUnavailable as e:
             raise SpecError(str(e)) from None
-        done[id(pol.model)] = m
         gap = f"; actions vs torch: {info.check['max_rel']:.2e} of the range at most" if info.check else ""
         how = "exported to" if info.exported else "read from the cache"
         if info.runtime != runtime:
@@ -215,16 +222,8 @@ def apply_precisions(models, precision: str, max_batch: int) -> None:
     choice), with a log line per network saying what it serves in and why."""
     from rnrdp.precision import apply_precision
 
-    done: dict[int, object] = {}
-    for m in models:
-        pol = m.policy
-        first = done.get(id(pol.model))
-        if first is not None:  # another sampler / T_a of the same network
-            pol.share_weights(first.policy)
-            m.precision = first.precision
-            continue
-        m.precision = info = apply_precision(pol, precision, max_batch)
-        done[id(pol.model)] = m
+    for m in _each_network(models, "precision"):
+        m.precision = info = apply_precision(m.policy, precision, max_batch)
         if precision == "fp32":
             continue
         chk = info.check

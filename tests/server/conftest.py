@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from rnrdp_client import wire
+from rnrdp_client import PolicyClient, wire
 from rnrdp_server.testing import ServerProcess, free_port, make_checkpoint
 
 OBS_DIM, ACT_DIM, F = 5, 3, 8
@@ -190,6 +190,23 @@ def run_concurrent_sessions(n: int, session, timeout_s: float = 120.0) -> dict:
         t.join(timeout_s)
     assert not errors, errors
     return results
+
+
+def act_concurrently(url: str, model: str, seeds: list[int], obs_seq, acts: int) -> tuple[dict, list[int]]:
+    """Session ``i`` (seed ``seeds[i]``) acting on ``obs_seq(acts, seed=i)``, all at once:
+    ``({i: actions (acts, C_a)}, the batch size of every act)``."""
+    batches: list[int] = []
+
+    def session(i, start):
+        with PolicyClient(url, model=model, seed=seeds[i]) as pc:
+            start()
+            out = []
+            for o in obs_seq(acts, seed=i):
+                out.append(pc.act(o))
+                batches.append(pc.last_timing["batch"])
+            return np.stack(out)
+
+    return run_concurrent_sessions(len(seeds), session), batches
 
 
 @pytest.fixture(scope="session")

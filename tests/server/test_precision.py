@@ -13,7 +13,7 @@ from rnrdp.precision import TOLERANCE, apply_precision
 from rnrdp_client import PolicyClient
 from rnrdp_server.testing import ServerProcess, free_port
 
-from .conftest import SERVER_THREADS, run_concurrent_sessions
+from .conftest import SERVER_THREADS, act_concurrently
 
 
 
@@ -98,18 +98,7 @@ def test_bf16_sessions_batched_equal_each_alone_within_the_tolerance(bf16_server
     span = _span(pol)
     url = bf16_server.http if transport == "http" else bf16_server.zenoh
     n, acts = 6, 10
-    batches: list[int] = []
-
-    def session(i, start):
-        with PolicyClient(url, model="tiny-rnrdp", seed=40 + i) as pc:
-            start()
-            out = []
-            for o in obs_seq(acts, seed=i):
-                out.append(pc.act(o))
-                batches.append(pc.last_timing["batch"])
-            return np.stack(out)
-
-    got = run_concurrent_sessions(n, session)
+    got, batches = act_concurrently(url, "tiny-rnrdp", [40 + i for i in range(n)], obs_seq, acts)
     for i in range(n):
         want = _reference(pol, 40 + i, obs_seq(acts, seed=i))
         assert (np.abs(got[i] - want) / span).max() <= TOLERANCE, i

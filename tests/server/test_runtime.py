@@ -16,7 +16,7 @@ from rnrdp.runtime import apply_runtime
 from rnrdp_client import PolicyClient
 from rnrdp_server.testing import ServerProcess, free_port
 
-from .conftest import SERVER_THREADS, run_concurrent_sessions
+from .conftest import SERVER_THREADS, act_concurrently
 
 pytestmark = pytest.mark.integration
 
@@ -73,18 +73,7 @@ def test_batched_sessions_act_like_the_in_process_runtime_policy(ov_server, ckpt
     span = _span(ov)
     url = ov_server.http if transport == "http" else ov_server.zenoh
     n, acts = 5, 10
-    batches: list[int] = []
-
-    def session(i, start):
-        with PolicyClient(url, model="tiny-rnrdp", seed=70 + i) as pc:
-            start()
-            out = []
-            for o in obs_seq(acts, seed=i):
-                out.append(pc.act(o))
-                batches.append(pc.last_timing["batch"])
-            return np.stack(out)
-
-    got = run_concurrent_sessions(n, session)
+    got, batches = act_concurrently(url, "tiny-rnrdp", [70 + i for i in range(n)], obs_seq, acts)
     for i in range(n):
         obs = obs_seq(acts, seed=i)
         assert (np.abs(got[i] - _reference(ov, 70 + i, obs)) / span).max() <= 1e-5, i
