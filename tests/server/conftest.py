@@ -192,6 +192,18 @@ def run_concurrent_sessions(n: int, session, timeout_s: float = 120.0) -> dict:
     return results
 
 
+def in_process_actions(pol, seed: int, obs) -> np.ndarray:
+    """One session of ``pol`` in process, seed ``seed``, on the observations ``obs``: ``(T, C_a)``."""
+    st = pol.new_state(seed)
+    with torch.inference_mode():
+        return np.stack([pol.act(st, torch.from_numpy(o)[None])[0][0].numpy() for o in obs])
+
+
+def action_span(pol) -> np.ndarray:
+    """What [-1, 1] maps to in raw units, per action dimension ``(C_a,)``."""
+    return (2.0 / pol.action_normalizer.scale).numpy()
+
+
 def act_concurrently(url: str, model: str, seeds: list[int], obs_seq, acts: int) -> tuple[dict, list[int]]:
     """Session ``i`` (seed ``seeds[i]``) acting on ``obs_seq(acts, seed=i)``, all at once:
     ``({i: actions (acts, C_a)}, the batch size of every act)``."""

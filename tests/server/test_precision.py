@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from rnrdp.checkpoint import load_policy
 from rnrdp.precision import TOLERANCE, apply_precision
 from rnrdp_client import PolicyClient
 from rnrdp_server.testing import ServerProcess, free_port
 
-from .conftest import SERVER_THREADS, act_concurrently
+from .conftest import SERVER_THREADS, act_concurrently, action_span, in_process_actions
 
 
 
@@ -33,16 +32,6 @@ def _bf16_policy(path, **kw):
     p = load_policy(path, **kw)
     assert apply_precision(p, "bf16", 32).precision == "bf16"
     return p
-
-
-def _reference(pol, seed, obs):
-    st = pol.new_state(seed)
-    with torch.inference_mode():
-        return np.stack([pol.act(st, torch.from_numpy(o)[None])[0][0].numpy() for o in obs])
-
-
-def _span(pol) -> np.ndarray:
-    return (2.0 / pol.action_normalizer.scale).numpy()
 
 
 def test_models_report_bf16_and_its_check(bf16_server, raw_for):
@@ -95,12 +84,12 @@ def test_fp32_server_reports_fp32(server, raw):
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_bf16_sessions_batched_equal_each_alone_within_the_tolerance(bf16_server, ckpts, obs_seq, transport):
     pol = _bf16_policy(ckpts["rnrdp"])
-    span = _span(pol)
+    span = action_span(pol)
     url = bf16_server.http if transport == "http" else bf16_server.zenoh
     n, acts = 6, 10
     got, batches = act_concurrently(url, "tiny-rnrdp", [40 + i for i in range(n)], obs_seq, acts)
     for i in range(n):
-        want = _reference(pol, 40 + i, obs_seq(acts, seed=i))
+        want = in_process_actions(pol, 40 + i, obs_seq(acts, seed=i))
         assert (np.abs(got[i] - want) / span).max() <= TOLERANCE, i
     assert max(batches) > 1, "the sessions never shared a forward"
 
@@ -110,7 +99,7 @@ def test_bf16_dp_chunk_matches_the_in_process_bf16_policy(bf16_server, ckpts, ob
     obs = obs_seq(9, seed=3)
     with PolicyClient(bf16_server.http, model="dp", seed=8) as pc:
         got = np.stack([pc.act(o) for o in obs])
-    assert (np.abs(got - _reference(pol, 8, obs)) / _span(pol)).max() <= TOLERANCE
+    assert (np.abs(got - in_process_actions(pol, 8, obs)) / action_span(pol)).max() <= TOLERANCE
 
 
 def test_bad_precision_is_one_line(ckpts):

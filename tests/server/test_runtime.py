@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from rnrdp import runtime
 from rnrdp.checkpoint import load_policy
@@ -16,7 +15,7 @@ from rnrdp.runtime import apply_runtime
 from rnrdp_client import PolicyClient
 from rnrdp_server.testing import ServerProcess, free_port
 
-from .conftest import SERVER_THREADS, act_concurrently
+from .conftest import SERVER_THREADS, act_concurrently, action_span, in_process_actions
 
 pytestmark = pytest.mark.integration
 
@@ -41,16 +40,6 @@ def _policies(path, **kw):
     return ref, ov
 
 
-def _reference(pol, seed, obs):
-    st = pol.new_state(seed)
-    with torch.inference_mode():
-        return np.stack([pol.act(st, torch.from_numpy(o)[None])[0][0].numpy() for o in obs])
-
-
-def _span(pol) -> np.ndarray:
-    return (2.0 / pol.action_normalizer.scale).numpy()
-
-
 def test_models_report_the_runtime_and_its_check(ov_server, ckpts, raw_for):
     raw = raw_for(ov_server.http)
     try:
@@ -70,14 +59,14 @@ def test_models_report_the_runtime_and_its_check(ov_server, ckpts, raw_for):
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_batched_sessions_act_like_the_in_process_runtime_policy(ov_server, ckpts, obs_seq, transport):
     ref, ov = _policies(ckpts["rnrdp"])
-    span = _span(ov)
+    span = action_span(ov)
     url = ov_server.http if transport == "http" else ov_server.zenoh
     n, acts = 5, 10
     got, batches = act_concurrently(url, "tiny-rnrdp", [70 + i for i in range(n)], obs_seq, acts)
     for i in range(n):
         obs = obs_seq(acts, seed=i)
-        assert (np.abs(got[i] - _reference(ov, 70 + i, obs)) / span).max() <= 1e-5, i
-        assert (np.abs(got[i] - _reference(ref, 70 + i, obs)) / span).max() <= runtime.TOLERANCE, i
+        assert (np.abs(got[i] - in_process_actions(ov, 70 + i, obs)) / span).max() <= 1e-5, i
+        assert (np.abs(got[i] - in_process_actions(ref, 70 + i, obs)) / span).max() <= runtime.TOLERANCE, i
     assert max(batches) > 1, "the sessions never shared a forward"
 
 
@@ -86,8 +75,8 @@ def test_dp_chunks_match_torch_within_the_tolerance(ov_server, ckpts, obs_seq):
     obs = obs_seq(12, seed=3)
     with PolicyClient(ov_server.http, model="dp", seed=9) as pc:
         got = np.stack([pc.act(o) for o in obs])
-    assert (np.abs(got - _reference(ref, 9, obs)) / _span(ref)).max() <= runtime.TOLERANCE
-    assert (np.abs(got - _reference(ov, 9, obs)) / _span(ov)).max() <= 1e-5
+    assert (np.abs(got - in_process_actions(ref, 9, obs)) / action_span(ref)).max() <= runtime.TOLERANCE
+    assert (np.abs(got - in_process_actions(ov, 9, obs)) / action_span(ov)).max() <= 1e-5
 
 
 def test_a_restart_reads_the_exports_from_the_cache(ov_server, ckpts):
