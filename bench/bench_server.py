@@ -14,10 +14,13 @@ down dims 64-128-256, random weights)::
    side, in random order, so background load hits the pair alike; the first 4 of each
    block are left out, so what is measured is a control loop's steady state.  Sides: HTTP and Zenoh, each with the client's default
    ``wait="auto"`` (poll, then sleep) and with ``wait="block"`` (sleep at once).  Targets:
-   <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.  ``--bound`` adds two sides that run no
+   <= 1.0 ms over HTTP, <= 0.5 ms over Zenoh.  ``--bound`` adds sides that run no
    rnrdp code on the act path (``bench/zenoh_minimal_lane.py``: the real messages and
-   the relay step, with Zenoh's default and its low-latency transport), measured the same
-   way: the least a Python Zenoh act costs on this machine.
+   the relay step, with Zenoh's default and its low-latency transport, and the default
+   one waited for in ``recv``), measured the same way: the least a Python Zenoh act
+   costs on this machine.  Each rnrdp side's "act - server" is printed as a ratio to its
+   lane's (polling sides to the polling lane, ``-block`` sides to the ``recv`` lane;
+   target <= 1.15).
 2. **Batching**: aggregate actions/s of 32 concurrent closed-loop sessions vs one session
    alone, with the server's default settings, three alternating pairs per transport
    (median ratio); one load-generator process: HTTP as asyncio tasks on raw HTTP/1.1
@@ -95,12 +98,18 @@ class MinimalLanes:
             self.lanes[side] = (proc, port, bool(extra))
 
     def clients(self) -> dict:
+        """Side -> client factory: each lane polled for its reply, and the default
+        transport's lane waited for in ``recv`` too (``min-zenoh-block``, the bound of the
+        ``wait="block"`` sides)."""
         from zenoh_minimal_lane import MinimalClient
 
-        return {
+        out = {
             side: (lambda first, port=port, ll=ll: MinimalClient(port, "relocate", "bound", first, lowlatency=ll))
             for side, (_, port, ll) in self.lanes.items()
         }
+        _, port, _ = self.lanes[f"{BOUND_PREFIX}zenoh"]
+        out[f"{BOUND_PREFIX}zenoh-block"] = lambda first: MinimalClient(port, "relocate", "bound-block", first, wait="block")
+        return out
 
     def close(self) -> None:
         for proc, _, _ in self.lanes.values():
@@ -270,25 +279,47 @@ def print_latency(m: dict, tag: str) -> None:
     for side in m["sides"]:
         r = m[side]
         print(
-            f"    {side:14s} act round trip                      : {r['rtt_ms']:7.3f} ms  (p90 {r['p90_ms']:.3f}; "
+            f"    {side:15s} act round trip                      : {r['rtt_ms']:7.3f} ms  (p90 {r['p90_ms']:.3f}; "
             f"server queue {r['queue_ms']:.3f}, compute {r['compute_ms']:.3f}; act - both {r['rtt_minus_server_ms']:.3f})"
         )
     for side in m["sides"]:
         target = 1.0 if side.startswith("http") else 0.5
         o, (lo, hi) = m[side]["overhead_ms"], m[side]["overhead_ci95_ms"]
         verdict = "(a bound, not rnrdp)" if side.startswith(BOUND_PREFIX) else f"target <= {target}  {'OK' if o <= target else 'MISSED'}"
-        print(f"    {side:14s} overhead = act - in-process step   : {o:7.3f} ms  [95% CI {lo:.3f}, {hi:.3f}]   {verdict}")
-    lane = m.get(f"{BOUND_PREFIX}zenoh")
-    if lane:  # --bound: the transport's own cost (act less the server's queue and compute) against the lane's
-        for key, label in (("overhead_ms", "overhead"), ("rtt_minus_server_ms", "act - server")):
-            base = lane[key]
-            for side in m["sides"]:
-                if not side.startswith(BOUND_PREFIX):
-                    r = m[side][key] / base
-                    m[side][f"{key.removesuffix('_ms')}_ratio_to_lane"] = r
-                    ratio_of = f"{label} / {BOUND_PREFIX}zenoh's"
-                    print(f"    {side:14s} {ratio_of:26s} ({base:.3f} ms): {r:6.2f}x   target <= 1.15  "
-                          f"{'OK' if r <= 1.15 else 'MISSED'}")
+        print(f"    {side:15s} overhead = act - in-process step   : {o:7.3f} ms  [95% CI {lo:.3f}, {hi:.3f}]   {verdict}")
+    if m.get(f"{BOUND_PREFIX}zenoh"):
+        print_lane_ratios(m)
+
+
+def lane_of(side: str) -> str:
+    """The minimal lane a side is held to: the polling lane for the default ``wait="auto"``
+    (which polls), the lane waited for in ``recv`` for ``wait="block"``."""
+    return f"{BOUND_PREFIX}zenoh-block" if side.endswith("-block") else f"{BOUND_PREFIX}zenoh"
+
+
+def print_lane_ratios(m: dict) -> None:
+    """``--bound``: each rnrdp side's cost against its lane's, as ratios.
+
+    "act - server" (the round trip less the server's queue and compute) is the transport,
+    the parsing and the checks: both sides start their queue time once the request is
+    parsed.  "overhead" (act less the in-process step) also holds any difference between
+    the forwards of the server and the reference process; where it is not positive on
+    both sides it measures that difference, not the transport, and no ratio is printed."""
+    for key, label in (("overhead_ms", "overhead"), ("rtt_minus_server_ms", "act - server")):
+        for side in m["sides"]:
+            if side.startswith(BOUND_PREFIX):
+                continue
+            lane = lane_of(side)
+            mine, base = m[side][key], m[lane][key]
+            ratio_of = f"{label} / {lane}'s"
+            if mine <= 0 or base <= 0:
+                print(f"    {side:15s} {ratio_of:32s} ({base:.3f} ms):    n/a   (forward {m[side]['compute_ms']:.3f} ms "
+                      f"served, {m['inprocess_step_ms']:.3f} in process: their gap, not the transport)")
+                continue
+            r = mine / base
+            m[side][f"{key.removesuffix('_ms')}_ratio_to_lane"] = r
+            print(f"    {side:15s} {ratio_of:32s} ({base:.3f} ms): {r:6.2f}x   target <= 1.15  "
+                  f"{'OK' if r <= 1.15 else 'MISSED'}")
 
 
 def run_batching(http_url: str, zport: int, S: int, n1: int, nb: int, obs_pool, tag: str, pairs: int = 3) -> dict:

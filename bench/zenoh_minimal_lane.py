@@ -66,10 +66,12 @@ def serve(ckpt: str, port: int, model: str, prefix: str, lowlatency: bool) -> No
     sessions: dict[str, list] = {}  # id -> [state, step]
 
     def act(query) -> None:
-        t0 = time.perf_counter()
         sid = str(query.key_expr)[len(base) :].partition("/")[0]
         obs = np.frombuffer(msgpack.unpackb(query.payload.to_bytes())["obs"]["data"], np.float32).copy()  # as rnrdp copies
         o = torch.from_numpy(obs)[None]
+        # queue_ms starts where rnrdp-serve's does: with the request parsed and handed to the
+        # model, so "act - server" counts each side's parsing (and rnrdp's checks) alike
+        t0 = time.perf_counter()
         with torch.inference_mode():
             entry = sessions.get(sid)
             if entry is None:  # laddering, once
@@ -100,12 +102,19 @@ def serve(ckpt: str, port: int, model: str, prefix: str, lowlatency: bool) -> No
 
 
 class MinimalClient:
-    """The requester: ``act(obs)`` -> action, ``last_timing`` as :class:`PolicyClient`'s."""
+    """The requester: ``act(obs)`` -> action, ``last_timing`` as :class:`PolicyClient`'s.
+    ``wait``: ``"spin"`` polls for the reply (as ``PolicyClient``'s default ``"auto"``
+    does), ``"block"`` sleeps in Zenoh's ``recv`` (as ``wait="block"`` does)."""
 
-    def __init__(self, port: int, model: str, session_id: str, first_obs: np.ndarray, prefix: str = "rnrdp", lowlatency: bool = False):
+    def __init__(self, port: int, model: str, session_id: str, first_obs: np.ndarray, prefix: str = "rnrdp",
+                 lowlatency: bool = False, wait: str = "spin"):
         """Connects and sends the first act (``first_obs``: the session's laddering) once the
         routes are up."""
         import zenoh
+
+        if wait not in ("spin", "block"):
+            raise ValueError(f"wait must be spin or block, got {wait!r}")
+        self.block = wait == "block"
 
         self.session = zenoh.open(_config(f"tcp/127.0.0.1:{port}", False, lowlatency))
         key = f"{prefix}/{model}/session/{session_id}/act"
@@ -120,8 +129,11 @@ class MinimalClient:
     def act(self, obs: np.ndarray) -> np.ndarray:
         t = time.perf_counter()
         replies = self.querier.get(payload=payload_of(obs))
-        while (r := replies.try_recv()) is None:
-            os.sched_yield()
+        if self.block:
+            r = replies.recv()
+        else:
+            while (r := replies.try_recv()) is None:
+                os.sched_yield()
         reply = msgpack.unpackb(r.ok.payload.to_bytes())
         timing = reply["timing"]
         timing["rtt_ms"] = (time.perf_counter() - t) * 1e3

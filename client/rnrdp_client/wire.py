@@ -188,6 +188,16 @@ def pack_ndarray(a: np.ndarray) -> dict[str, Any]:
 
 def unpack_ndarray(m: dict[Any, Any], *, data_b64: bool = False) -> np.ndarray:
     """The ndarray of a wire map; raises :class:`WireError` on any rule broken."""
+    if len(m) == 4 and not data_b64:
+        # Why a fast path: every act carries one 1-D array (the observation, the action);
+        # checked here in a handful of operations, where the general checks below take
+        # several times longer with caches cold after a forward.
+        dtype, shape, data = m.get("dtype"), m.get("shape"), m.get("data")
+        if (m.get(NDARRAY_KEY) is True and type(dtype) is str and type(shape) is list and len(shape) == 1
+                and type(data) is bytes):
+            dt, n = _ALIASES.get(dtype), shape[0]
+            if dt is not None and type(n) is int and n >= 0 and n * dt.itemsize == len(data):
+                return np.frombuffer(data, dtype=dt)
     if m.get(NDARRAY_KEY) is not True:
         raise WireError(f"ndarray map needs {NDARRAY_KEY!r}: true")
     if m.keys() != _ND_KEYS:
@@ -240,10 +250,31 @@ def _default(obj: Any) -> Any:
     raise WireError(f"cannot encode an object of type {type(obj).__name__} (no pickle on the wire)")
 
 
-def _object_hook(m: dict[Any, Any]) -> Any:
-    if NDARRAY_KEY in m:
-        return unpack_ndarray(m)
-    return m
+def _arrays_in(obj: Any) -> Any:
+    """``obj`` (a freshly parsed message) with its ndarray maps turned into arrays, in
+    place, and its nesting checked (:class:`NestingError`): one iterative pass, where an
+    ``object_hook`` would call back into Python for every map and a depth check walk
+    the message again.  An ndarray map counts as a leaf, as :func:`check_depth` has it."""
+    if type(obj) is dict:
+        if NDARRAY_KEY in obj:
+            return unpack_ndarray(obj)
+    elif type(obj) is not list:
+        return obj
+    stack = [(obj, 1)]
+    while stack:
+        o, d = stack.pop()
+        if d > MAX_DEPTH:
+            raise _too_deep(d)
+        for k, c in (o.items() if type(o) is dict else enumerate(o)):
+            tc = type(c)
+            if tc is dict:
+                if NDARRAY_KEY in c:
+                    o[k] = unpack_ndarray(c)
+                else:
+                    stack.append((c, d + 1))
+            elif tc is list:
+                stack.append((c, d + 1))
+    return obj
 
 
 def _ext_hook(code: int, data: bytes) -> Any:
@@ -265,14 +296,7 @@ def decode(data: bytes | bytearray | memoryview) -> Any:
     if len(data) == 0:
         raise WireError("empty body: expected one msgpack message")
     try:
-        obj = msgpack.unpackb(
-            data,
-            raw=False,
-            use_list=True,
-            strict_map_key=False,
-            object_hook=_object_hook,
-            ext_hook=_ext_hook,
-        )
+        obj = msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=False, ext_hook=_ext_hook)
     except WireError:
         raise
     except msgpack.ExtraData:
@@ -283,9 +307,7 @@ def decode(data: bytes | bytearray | memoryview) -> Any:
         raise WireError(f"body is not a valid msgpack message ({type(e).__name__}: {e})") from None
     except Exception as e:  # noqa: BLE001 - any parser failure is a bad body
         raise WireError(f"body is not a valid msgpack message ({type(e).__name__})") from None
-    if isinstance(obj, (dict, list)):
-        check_depth(obj)
-    return obj
+    return _arrays_in(obj)
 
 
 # -- JSON ----------------------------------------------------------------------------------

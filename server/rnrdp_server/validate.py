@@ -88,7 +88,8 @@ def _sid(v: Any) -> str | None:
 
 
 def parse_act(msg: Any) -> ActRequest:
-    m = _as_map(msg, ACT_FIELDS, "act", empty_ok=False)
+    # a map whose keys are all known fields has only string keys: one set operation
+    m = msg if type(msg) is dict and msg.keys() <= ACT_FIELDS else _as_map(msg, ACT_FIELDS, "act", empty_ok=False)
     if "obs" not in m:
         raise ApiError("invalid_request", "act body needs 'obs' (the newest observation)")
     create = m.get("create", True)
