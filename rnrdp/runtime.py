@@ -163,29 +163,45 @@ def export_onnx(policy, path: Path, fixed_levels: Tensor | None = None) -> None:
 
 
 class _OpenvinoModel:
-    """One compiled ONNX file; one infer request per calling thread (a request is not
-    thread-safe, and the engine's CPU shards forward in parallel).
+    """One ONNX file, compiled once per forward running at the same time: a pool of
+    infer requests, each of its own compiled model, one taken per call (the engine's CPU
+    shards forward in parallel, and a request is not thread-safe).  Another model is
+    compiled only when every one is busy, so there are as many as forwards ever ran at
+    once (not one per thread: transports may start and retire threads).
 
-    One stream, so the shards' requests run one after another (two B = 16 shards of the
-    Relocate-sized network: 32 ms in two threads, about torch's graph's 31 ms).  Two
-    streams ran them at once (17 ms) but made RNR-DP's executed actions differ from torch's
-    by up to 0.7% of the range in some starts and 1e-7 in others, the same weights and
-    inputs: not deterministic, so not used."""
+    Each model has one stream and the same settings, so every one computes exactly what
+    the first, which the load-time check saw, computes.  Why not one model with a stream
+    per shard: two streams ran the shards at once too, but made RNR-DP's executed actions
+    differ from torch's by up to 0.7% of the range in some starts and 1e-7 in others, the
+    same weights and inputs: not deterministic."""
 
     def __init__(self, path: Path, threads: int):
         import openvino as ov
 
-        core = ov.Core()
-        cfg = {"INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
-        self.compiled = core.compile_model(core.read_model(str(path)), "CPU", cfg)
-        self._local = threading.local()
+        self._core = ov.Core()
+        self._model = self._core.read_model(str(path))
+        self._cfg = {"INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32", "ENABLE_CPU_PINNING": False}
+        self._lock = threading.Lock()
+        self._free = [self._new_request()]  # compiled here, so a broken file fails at load
+        self.compiled_models = 1
+
+    def _new_request(self) -> tuple:
+        compiled = self._core.compile_model(self._model, "CPU", self._cfg)
+        return compiled.create_infer_request(), compiled.output(0)
 
     def __call__(self, feed: dict[str, np.ndarray]) -> np.ndarray:
-        req = getattr(self._local, "req", None)
-        if req is None:
-            req = self._local.req = self.compiled.create_infer_request()
-        res = req.infer(feed, share_inputs=True, share_outputs=False)  # outputs are copies: the request reuses its buffers
-        return res[self.compiled.output(0)]
+        with self._lock:
+            got = self._free.pop() if self._free else None
+            if got is None:
+                self.compiled_models += 1
+        if got is None:
+            got = self._new_request()
+        try:
+            req, out = got
+            return req.infer(feed, share_inputs=True, share_outputs=False)[out]  # a copy: the request reuses its buffers
+        finally:
+            with self._lock:
+                self._free.append(got)
 
 
 class _OrtModel:

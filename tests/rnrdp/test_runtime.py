@@ -116,12 +116,13 @@ def test_torch_is_a_no_op_and_bad_names_and_devices_are_refused(policy_factory, 
         runtime_net(p, "openvino", tmp_path)
 
 
-def test_threads_each_get_their_own_infer_request(policy_factory, tmp_path):
+def test_concurrent_forwards_each_get_a_model_and_compute_what_the_first_does(policy_factory, tmp_path):
     p = policy_factory("dp", cfg=CFG["dp"], **KW["dp"])
     net, _, _ = runtime_net(p, "openvino", tmp_path)
     inputs = [example_inputs(p, 2 + i, seed=i) for i in range(4)]
     with torch.inference_mode():
         want = [p.model(*x) for x in inputs]
+    first = [net(*x) for x in inputs]  # this thread's model: the one compiled at load
     got, errors = [None] * 4, []
 
     def work(i):
@@ -137,8 +138,10 @@ def test_threads_each_get_their_own_infer_request(policy_factory, tmp_path):
     for t in ts:
         t.join()
     assert not errors
-    for g, w in zip(got, want):
+    for g, f, w in zip(got, first, want):
         torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-5)
+        assert torch.equal(g, f)  # bit for bit what the model compiled at load computes
+    assert 1 < net.general.compiled_models <= 4  # one per forward running at once, not per call
 
 
 def test_cache_dir_is_next_to_the_checkpoint_else_the_user_cache(tmp_path, monkeypatch):
