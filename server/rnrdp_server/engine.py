@@ -223,13 +223,20 @@ class Engine:
         return self._sessions.add(sid, runner, seed, owner)
 
     # -- API ------------------------------------------------------------------------------
-    def act(self, sid: str, msg: Any, done: Done, inline: bool = False, owner: str | None = None) -> None:
+    def act(self, sid: str, msg: Any, done: Done, inline: bool = False, owner: str | None = None,
+            model: str | None = None) -> None:
         """``inline``: the caller's thread may run the act itself (see :meth:`ModelRunner.submit`);
         only for transports whose threads may be held for one forward.  ``owner``, here and
         in every session operation: the API key name of the request (``None``: open server);
-        sessions of other owners are invisible to it."""
-        self._check_id(sid)
+        sessions of other owners are invisible to it.  ``model``: the model the transport's
+        address names (a Zenoh key), which the message may repeat but not contradict."""
+        if not valid_id(sid):
+            raise ApiError("invalid_id", id_refusal(sid))
         req = parse_act(msg)
+        if model is not None:
+            if req.model is not None and req.model != model:
+                raise ApiError("invalid_request", f"payload names model {req.model!r} but the key names {model!r}")
+            req.model = model
         with self._lock:
             key = table_key(sid, owner)
             s = self._sessions.get(key)

@@ -209,8 +209,8 @@ class ZenohFrontend:
                 def done(status: int, body: dict) -> None:
                     self._answer(query, op, status, body, t0)
 
-                if op == "act":  # the message carries the key's model: the engine refuses a session of another
-                    engine.act(sid, _with_model(msg, model), done, inline=True, owner=owner)
+                if op == "act":  # the engine refuses a session of another model than the key's
+                    engine.act(sid, {} if msg is None else msg, done, inline=True, owner=owner, model=model)
                     return
                 self._check_model(sid, model, owner)  # the session must belong to the key's model
                 if op == "reset":

@@ -326,3 +326,24 @@ def test_dot_only_session_keys_are_refused_over_zenoh(bounded, zs, watched, code
     ok, body = zget(zs, key_session("tiny-rnrdp", sid, "get"), None)
     assert not ok and body["error"]["status"] in (404, 422), body  # never a session
     watched()
+
+
+def test_the_obs_bound_is_exact_in_float32_on_the_fast_path():
+    from rnrdp_server.errors import ApiError
+    from rnrdp_server.validate import OBS_ABS_MAX, check_obs
+
+    edge = np.float32(OBS_ABS_MAX)
+    above = np.nextafter(edge, np.float32(np.inf))  # the next float32 past the bound: 1e9 + 64
+    at = np.zeros(39, np.float32)
+    at[3], at[7] = edge, -edge
+    out = check_obs(at, 39)
+    assert np.array_equal(out, at) and out.flags.writeable
+    wide = np.full(39, 9e8, np.float32)  # every value within the bound, the sum of squares far past it
+    assert np.array_equal(check_obs(wide, 39), wide)
+    for value, words in ((above, "beyond +-1e+09"), (-above, "beyond +-1e+09"), (np.nan, "NaN/Inf"), (np.inf, "NaN/Inf"),
+                         (-np.inf, "NaN/Inf")):
+        bad = np.zeros(39, np.float32)
+        bad[5] = value
+        with pytest.raises(ApiError, match=words.replace("+", r"\+")) as e:
+            check_obs(bad, 39)
+        assert "index [5]" in str(e.value.body()), e.value.body()
