@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import inspect
 import os
 import shutil
 import sys
@@ -45,6 +46,7 @@ TASKS = {
         experts={
             "observed": "rnrdp_sim.demos.adroit_relocate:RelocateObsExpert",
             "timed": "rnrdp_sim.demos.adroit_relocate:RelocateTimedExpert",
+            "multimodal": "rnrdp_sim.demos.adroit_relocate:RelocateMultimodalExpert",
         },
     ),
     "Door": dict(
@@ -59,7 +61,7 @@ TASKS = {
 # ``observed``: actions are a pure function of the current observation (learnable);
 # ``timed``: the first experts, phases on step counters and hidden command integrators
 # (kept as the hard-to-clone baseline of the learnability check).
-EXPERTS = ("observed", "timed")
+EXPERTS = ("observed", "timed", "multimodal")
 DEFAULT_EXPERT = "observed"
 for _name, _cfg in TASKS.items():
     _cfg["expert"] = _cfg["experts"][DEFAULT_EXPERT]
@@ -239,7 +241,9 @@ def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = F
     env = make_task_env(task) if env is None else env
     if expert_factory is None:
         cls = _load_expert_class(TASKS[task]["experts"][expert])
-        expert_factory = lambda env, s: cls(env)  # noqa: E731
+        # an expert that draws strategies (multimodal) draws them from the episode's seed
+        seeded = "seed" in inspect.signature(cls).parameters
+        expert_factory = (lambda env, s: cls(env, seed=s)) if seeded else (lambda env, s: cls(env))  # noqa: E731
     camera = camera_factory(env) if camera_factory is not None and not eval_only else None
     limit = n if eval_only else max_attempts
     kept, attempts, succ = [], 0, 0
@@ -285,7 +289,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="only measure the success rate over n seeds; write nothing")
     parser.add_argument("--expert", choices=EXPERTS, default=DEFAULT_EXPERT,
                         help="observed (default): actions a pure function of the observation, learnable; "
-                             "timed: the first expert (step-counter phases, hidden integrators), a hard-to-clone baseline")
+                             "timed: the first expert (step-counter phases, hidden integrators), a hard-to-clone baseline; "
+                             "multimodal (Relocate): observed, with the approach and the carry each bending left or right "
+                             "at random, two modes for the same observation")
     parser.add_argument("--dataset-id", default=None,
                         help="Minari dataset id (default rnrdp/<task>/<expert>-v0)")
     parser.add_argument("--overwrite", action="store_true",
@@ -313,6 +319,8 @@ def run(args) -> int:
     perturb = float(getattr(args, "perturb", 0.0))
     if not 0.0 <= perturb <= 1.0:
         raise SystemExit(f"--perturb must be in [0, 1] (a noise std in action units), got {perturb}")
+    if args.expert not in TASKS[task]["experts"]:
+        raise SystemExit(f"{task} has no {args.expert} expert (it has: {', '.join(TASKS[task]['experts'])})")
     if getattr(args, "obs", "state") != "state":
         from .adroit_visual import run_visual
 

@@ -298,3 +298,73 @@ class RelocateObsExpert:
         ctrl[8:] = (self.hand.k * q_hand + grav[8:30]) / self.hand.gain
         return ctrl_to_action(self.m, ctrl)
 
+
+
+# ----------------------------------------------------------------------------
+# A multimodal expert: the same observation, one of two strategies
+# ----------------------------------------------------------------------------
+MULTIMODAL_PARAMS = dict(
+    reach_arc=0.06,      # sideways offset of the approach at a horizontal distance of reach_span or more, m
+    reach_span=0.12,
+    carry_arc=0.5,       # sideways offset of the carry per metre of ball-target distance ...
+    carry_arc_max=0.08,  # ... at most this much, m
+)
+
+
+class RelocateMultimodalExpert(RelocateObsExpert):
+    """:class:`RelocateObsExpert` with a hidden strategy per segment: the approach to the
+    ball and the carry to the target each bend to the left or to the right of the straight
+    line, the side drawn at random when the segment starts (the episode's first reach, a
+    reach again after a dropped ball, each carry).  The bend shrinks to nothing at the
+    segment's end, so both strategies grasp and place the same way.
+
+    So the demos hold two modes for the same observation, as human demos do and the
+    observation-driven experts' do not: the paper's Table 1 setting, where a policy that
+    re-plans every action may bounce between modes (Diffusion Policy at T_a = 1) and one
+    that commits to a chunk does not.  ``seed`` fixes the draws (``rnrdp-demos`` passes the
+    episode's seed); ``sides`` records each segment's ``(phase, side)`` for inspection.
+    """
+
+    def __init__(self, env, params: dict | None = None, seed: int | None = None):
+        mm = {k: (params or {}).pop(k) for k in list(params or {}) if k in MULTIMODAL_PARAMS}
+        super().__init__(env, params)
+        self.mm = {**MULTIMODAL_PARAMS, **mm}
+        self.rng = np.random.default_rng(seed)
+        self.sides: list[tuple[str, int]] = []
+        self._bend = {REACH: np.zeros(3), CARRY: np.zeros(3)}  # side * axis of the current segments
+        self._segment: str | None = None
+
+    def reset(self, obs) -> None:
+        super().reset(obs)
+        self.sides = []
+        self._segment = None
+
+    def _draw(self, phase: str, way: np.ndarray) -> None:
+        """A segment starts: its side, and the horizontal axis it bends along, kept for the
+        segment (perpendicular to its way at the start: an axis that turned with the
+        palm would make it circle the goal)."""
+        side = 1 if self.rng.random() < 0.5 else -1
+        d = float(np.linalg.norm(way))
+        axis = np.array([-way[1], way[0], 0.0]) / d if d > 1e-6 else np.array([1.0, 0.0, 0.0])
+        self._bend[phase] = side * axis
+        self.sides.append((phase, side))
+
+    def plan(self, obs) -> tuple[str, np.ndarray, np.ndarray, float]:
+        phase, goal, hand_goal, step = super().plan(obs)
+        q_full = np.zeros(self.m.nq)
+        q_full[:30] = obs[:30]
+        palm, _ = self.ik.fk(q_full)
+        if phase == REACH:
+            way = (goal - palm)[:2]
+        elif phase == CARRY:
+            way = -np.asarray(obs[36:38], dtype=float)  # ball -> target, horizontal
+        if phase in (REACH, CARRY) and phase != self._segment:
+            self._draw(phase, way)  # a new segment (CLOSE in between keeps the reach's draw)
+        if phase != CLOSE:
+            self._segment = phase
+        m, d = self.mm, float(np.linalg.norm(way)) if phase != CLOSE else 0.0
+        if phase == REACH:
+            goal = goal + m["reach_arc"] * min(1.0, d / m["reach_span"]) * self._bend[REACH]
+        elif phase == CARRY and palm[2] - obs[32] >= self.p["lift_z"]:  # the ball is up: bend the way across
+            goal = goal + min(m["carry_arc"] * d, m["carry_arc_max"]) * self._bend[CARRY]
+        return phase, goal, hand_goal, step

@@ -174,3 +174,49 @@ def test_perturb_out_of_range_is_refused():
     adroit.add_arguments(p)
     with pytest.raises(SystemExit, match="--perturb must be in"):
         adroit.run(p.parse_args(["--env", "Relocate", "--n", "1", "--perturb", "2", "--eval-only"]))
+
+
+def _first_side(env, obs, seed: int) -> int:
+    from rnrdp_sim.demos.adroit_relocate import RelocateMultimodalExpert
+
+    e = RelocateMultimodalExpert(env, seed=seed)
+    e.reset(obs)
+    e.plan(obs)
+    return e.sides[0][1]
+
+
+def test_relocate_multimodal_expert_holds_two_modes_for_one_observation():
+    """The same start, two draws of the hidden side: the same first observation gets two
+    actions, the two episodes part by several cm and both succeed; the observed expert
+    gives that observation one action (a unimodal demo)."""
+    from rnrdp_sim.demos.adroit_relocate import RelocateMultimodalExpert
+
+    env = adroit.make_task_env("Relocate")
+    obs0, _ = env.reset(seed=7)
+    seeds: dict[int, int] = {}
+    for s in range(40):
+        seeds.setdefault(_first_side(env, obs0, s), s)
+    assert set(seeds) == {-1, 1}  # both sides are drawn
+    eps = {side: adroit.rollout(env, RelocateMultimodalExpert(env, seed=s), seed=7) for side, s in seeds.items()}
+    assert all(ep.success for ep in eps.values())
+    (o1, a1), (o2, a2) = ((np.stack(eps[k].observations), np.stack(eps[k].actions)) for k in (1, -1))
+    np.testing.assert_array_equal(o1[0], o2[0])
+    assert np.abs(a1[0] - a2[0]).max() > 0.01  # one observation, two actions
+    apart = np.abs(o1[:150, 30:33] - o2[:150, 30:33]).max()  # the palm-ball vectors part during the reach
+    assert apart > 0.05, apart
+    again = RelocateMultimodalExpert(env, seed=seeds[1])
+    assert np.array_equal(np.stack(adroit.rollout(env, again, seed=7).actions), a1)  # the seed fixes the draws
+    one = RelocateObsExpert(env)
+    np.testing.assert_array_equal(one.act(obs0), RelocateObsExpert(env).act(obs0))
+
+
+def test_multimodal_runs_from_the_cli_and_is_refused_for_a_task_without_one(capsys):
+    p = argparse.ArgumentParser()
+    adroit.add_arguments(p)
+    args = p.parse_args(["--env", "Relocate", "--expert", "multimodal", "--n", "1", "--seed", "5", "--eval-only",
+                         "--no-progress"])
+    assert adroit.run(args) == 0
+    assert "(multimodal expert): success rate 100.0% (1/1" in capsys.readouterr().out
+    args.env = "Door"
+    with pytest.raises(SystemExit, match="Door has no multimodal expert"):
+        adroit.run(args)
