@@ -87,6 +87,7 @@ nav:
       - "2026-12-21 Execution under delay": results/2026-12-21-delay.md
       - "2026-12-22 Laddering labels, DDIM steps": results/2026-12-22-laddering.md
       - "2026-12-24 Relocate in real time, quiet": results/2026-12-24-relocate-realtime.md
+      - "2026-12-24 DP action horizon, multimodal demos": results/2026-12-24-multimodal-action-horizon.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md
