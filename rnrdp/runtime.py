@@ -180,7 +180,10 @@ class _OpenvinoModel:
 
         self._core = ov.Core()
         self._model = self._core.read_model(str(path))
-        self._cfg = {"INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32", "ENABLE_CPU_PINNING": False}
+        # pinning off: pinned, every model's thread went to the same core, and two shards
+        # took as long in two threads as one after another (39.8 vs 38.9 ms)
+        self._cfg = {"INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32",
+                     "ENABLE_CPU_PINNING": False}
         self._lock = threading.Lock()
         self._free = [self._new_request()]  # compiled here, so a broken file fails at load
         self.compiled_models = 1
