@@ -230,8 +230,7 @@ class Engine:
         in every session operation: the API key name of the request (``None``: open server);
         sessions of other owners are invisible to it.  ``model``: the model the transport's
         address names (a Zenoh key), which the message may repeat but not contradict."""
-        if not valid_id(sid):
-            raise ApiError("invalid_id", id_refusal(sid))
+        self._check_id(sid)
         req = parse_act(msg)
         if model is not None:
             if req.model is not None and req.model != model:

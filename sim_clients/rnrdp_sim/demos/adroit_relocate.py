@@ -326,7 +326,8 @@ class RelocateMultimodalExpert(RelocateObsExpert):
     """
 
     def __init__(self, env, params: dict | None = None, seed: int | None = None):
-        mm = {k: (params or {}).pop(k) for k in list(params or {}) if k in MULTIMODAL_PARAMS}
+        params = dict(params or {})  # the caller's dict is left as it is
+        mm = {k: params.pop(k) for k in list(params) if k in MULTIMODAL_PARAMS}
         super().__init__(env, params)
         self.mm = {**MULTIMODAL_PARAMS, **mm}
         self.rng = np.random.default_rng(seed)
@@ -354,17 +355,16 @@ class RelocateMultimodalExpert(RelocateObsExpert):
         q_full = np.zeros(self.m.nq)
         q_full[:30] = obs[:30]
         palm, _ = self.ik.fk(q_full)
-        if phase == REACH:
-            way = (goal - palm)[:2]
-        elif phase == CARRY:
-            way = -np.asarray(obs[36:38], dtype=float)  # ball -> target, horizontal
-        if phase in (REACH, CARRY) and phase != self._segment:
-            self._draw(phase, way)  # a new segment (CLOSE in between keeps the reach's draw)
-        if phase != CLOSE:
-            self._segment = phase
-        m, d = self.mm, float(np.linalg.norm(way)) if phase != CLOSE else 0.0
+        if phase == CLOSE:  # keeps the reach's draw: a grasp that slips back to reach is the same segment
+            return phase, goal, hand_goal, step
+        # the horizontal way of the segment: palm -> approach point, or ball -> target
+        way = (goal - palm)[:2] if phase == REACH else -np.asarray(obs[36:38], dtype=float)
+        if phase != self._segment:
+            self._draw(phase, way)
+        self._segment = phase
+        m, d = self.mm, float(np.linalg.norm(way))
         if phase == REACH:
             goal = goal + m["reach_arc"] * min(1.0, d / m["reach_span"]) * self._bend[REACH]
-        elif phase == CARRY and palm[2] - obs[32] >= self.p["lift_z"]:  # the ball is up: bend the way across
+        elif palm[2] - obs[32] >= self.p["lift_z"]:  # carrying, the ball up: bend the way across
             goal = goal + min(m["carry_arc"] * d, m["carry_arc_max"]) * self._bend[CARRY]
         return phase, goal, hand_goal, step
