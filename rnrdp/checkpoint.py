@@ -317,11 +317,12 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
 
 
 def build_policy(ckpt: Checkpoint, device: str | torch.device = "cpu", compile: bool = True, **policy_kwargs: Any):
-    """A ready :class:`RelayPolicy` or :class:`DiffusionPolicy` from a loaded checkpoint.
+    """A ready :class:`RelayPolicy`, :class:`DiffusionPolicy` or :class:`StreamingPolicy` from a loaded checkpoint.
 
     ``compile``: run forwards through the network's frozen TorchScript graph
     (:meth:`rnrdp.policy.Policy.compile_for_inference`; same results, faster).
-    ``policy_kwargs``: ``init`` for RNR-DP; ``sampler`` and ``num_inference_steps`` for DP.
+    ``policy_kwargs``: ``init`` for RNR-DP; ``sampler`` and ``num_inference_steps`` for DP
+    (and for SDP, whose ``num_inference_steps`` are per plan).
     ``execution``: ``"sync"`` (default); ``"pipelined"`` for RNR-DP
     (:mod:`rnrdp.relay_pipelined`); ``"async"`` or ``"rtc"`` for DP (:mod:`rnrdp.dp_async`,
     with ``delay_steps``, ``overlap``, ``beta``).
@@ -363,7 +364,7 @@ def weights_misfit(want: dict[str, Tensor], have: dict[str, Tensor]) -> str | No
     return "; ".join(parts) or None
 
 
-EXECUTIONS = {"rnrdp": ("sync", "pipelined"), "dp": ("sync", "async", "rtc")}
+EXECUTIONS = {"rnrdp": ("sync", "pipelined"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",)}
 
 
 def policy_class(kind: str, execution: str = "sync") -> type:
@@ -377,6 +378,10 @@ def policy_class(kind: str, execution: str = "sync") -> type:
         from rnrdp.relay_pipelined import PipelinedRelayPolicy
 
         return PipelinedRelayPolicy if execution == "pipelined" else RelayPolicy
+    if kind == "sdp":
+        from rnrdp.sdp import StreamingPolicy
+
+        return StreamingPolicy
     from rnrdp.dp import DiffusionPolicy
     from rnrdp.dp_async import AsyncDiffusionPolicy
 

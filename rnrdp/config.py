@@ -22,7 +22,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-POLICY_KINDS = ("rnrdp", "dp")
+POLICY_KINDS = ("rnrdp", "dp", "sdp")  # RNR-DP, Diffusion Policy, Streaming Diffusion Policy (rnrdp.sdp)
 PRECISIONS = ("auto", "fp32", "bf16")  # training compute precision (rnrdp.train.device.resolve_precision)
 PAD_MODES = ("delta", "repeat")  # how action windows are padded past an episode's end
 IMAGE_ENCODERS = ("small", "resnet18")  # rnrdp.vision.build_backbone
@@ -90,7 +90,7 @@ def get_task(name: str) -> TaskPreset:
 class PolicyConfig:
     """Everything needed to rebuild a policy; stored verbatim in every checkpoint."""
 
-    kind: str  # "rnrdp" | "dp"
+    kind: str  # "rnrdp" | "dp" | "sdp"
     obs_dim: int
     action_dim: int
     task: str = "custom"
@@ -98,9 +98,9 @@ class PolicyConfig:
     control_mode: str | None = None
     obs_horizon: int = 2  # T_o
     buffer_size: int = 84  # f (rnrdp)
-    pred_horizon: int = 16  # T_p (dp)
-    action_horizon: int = 8  # T_a (dp)
-    num_train_steps_dp: int = 100  # DP's DDPM train timesteps
+    pred_horizon: int = 16  # T_p (dp); the buffer's length (sdp)
+    action_horizon: int = 8  # T_a (dp); the chunk, executed per plan (sdp)
+    num_train_steps_dp: int = 100  # DP's (and SDP's) DDPM train timesteps
     prediction_type: str = "epsilon"
     step_embed_dim: int = 64
     down_dims: tuple[int, ...] = (64, 128, 256)
@@ -140,6 +140,8 @@ class PolicyConfig:
                     f"obs_horizon - 1 + action_horizon = {self.obs_horizon - 1 + self.action_horizon} > "
                     f"pred_horizon={self.pred_horizon} (the executed actions must fit in the chunk)"
                 )
+        if self.kind == "sdp":
+            problems += self._sdp_problems()
         if self.prediction_type not in ("epsilon", "sample", "v_prediction"):
             problems.append(
                 f"prediction_type={self.prediction_type!r} (expected 'epsilon', 'sample' or 'v_prediction')"
@@ -155,6 +157,17 @@ class PolicyConfig:
         problems += self._image_problems()
         if problems:
             raise ConfigError("invalid PolicyConfig: " + "; ".join(problems))
+
+    def _sdp_problems(self) -> list[str]:
+        tp, ta, k = self.pred_horizon, self.action_horizon, self.num_train_steps_dp
+        if not all(isinstance(v, int) and v >= 1 for v in (tp, ta, k)):
+            return []  # reported with the other ints
+        if tp % ta or tp // ta < 2:
+            return [f"pred_horizon={tp}, action_horizon={ta} (SDP's buffer must hold at least 2 whole chunks of "
+                    "action_horizon actions)"]
+        if k % (tp // ta):
+            return [f"num_train_steps_dp={k} (must split evenly over the {tp // ta} chunks of the buffer)"]
+        return []
 
     def _image_problems(self) -> list[str]:
         keys, shapes, out = self.image_keys, self.image_shapes, []
@@ -211,8 +224,13 @@ class PolicyConfig:
         return self.buffer_size if self.kind == "rnrdp" else self.pred_horizon
 
     @property
+    def num_chunks(self) -> int:
+        """SDP: the chunks ``h = T_p / T_a`` of its buffer (1 for the other kinds)."""
+        return self.pred_horizon // self.action_horizon if self.kind == "sdp" else 1
+
+    @property
     def num_train_steps(self) -> int:
-        """DDPM train timesteps: ``f`` for RNR-DP, ``num_train_steps_dp`` for DP."""
+        """DDPM train timesteps: ``f`` for RNR-DP, ``num_train_steps_dp`` for DP and SDP."""
         return self.buffer_size if self.kind == "rnrdp" else self.num_train_steps_dp
 
     def replace(self, **changes: Any) -> "PolicyConfig":

@@ -61,6 +61,13 @@ class DiffusionPolicy(Policy[ChunkState]):
     def first_act_nfe(self) -> int:
         return self.num_inference_steps
 
+    def describe(self) -> str:
+        c, smp = self.cfg, "DDPM" if self.sampler == "ddpm" else f"DDIM-{self.num_inference_steps}"
+        how = {"sync": "plans when its queue runs out", "async": "plans the next chunk while executing this one",
+               "rtc": "plans the next chunk while executing this one, inpainting the overlap (RTC)"}[self.execution]
+        return (f"Diffusion Policy, {smp}: {self.num_inference_steps} NFE per chunk of T_p = {c.pred_horizon}, executes "
+                f"T_a = {c.action_horizon} of it ({self.nfe_per_action():.3g} NFE per action), {how}")
+
     def step_status(self, state: ChunkState) -> StepStatus:
         # no head is ever discarded; a chunk needs the denoising steps it has not done yet
         nf = self.needs_forward(state).tolist()

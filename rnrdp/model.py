@@ -9,6 +9,9 @@ is concatenated to every slot's embedding, and the resulting conditioning *seque
 ``(B, L, C_emb + T_o*C_o)`` modulates every residual block by per-timestep FiLM.  The
 sequence is resampled to each UNet level's length so FiLM stays aligned with the slots.
 A Diffusion Policy model is the same network fed one level repeated over the chunk.
+Streaming Diffusion Policy's (``fuse_levels = L``) fuses the ``L`` slots' level embeddings
+into one vector (a linear map of their concatenation), as its paper does, and gives every
+slot that vector: each slot sees all levels, none its own.
 
 Any ``L >= 1`` works: down-sampling rounds lengths up, and up-sampled features are
 cropped to the skip connection's length.
@@ -111,6 +114,7 @@ class NoiseAwareUnet1D(nn.Module):
         kernel_size: int = 5,
         n_groups: int = 8,
         full_res_skip: bool = False,
+        fuse_levels: int = 0,
     ):
         super().__init__()
         self.level_encoder = nn.Sequential(
@@ -119,6 +123,10 @@ class NoiseAwareUnet1D(nn.Module):
             nn.Mish(),
             nn.Linear(step_embed_dim * 4, step_embed_dim),
         )
+        # SDP: one embedding of all L levels; absent (no weights) for the per-slot kinds
+        self.fuse_levels = fuse_levels
+        if fuse_levels:
+            self.level_fuser = nn.Linear(fuse_levels * step_embed_dim, step_embed_dim)
         cond_dim = step_embed_dim + obs_cond_dim
         dims = [action_dim, *down_dims]
         pairs = list(zip(dims[:-1], dims[1:]))
@@ -149,16 +157,25 @@ class NoiseAwareUnet1D(nn.Module):
             Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), nn.Conv1d(down_dims[0], action_dim, 1)
         )
 
+    def level_embedding(self, levels: Tensor) -> Tensor:
+        """``levels (B|1, L)`` -> ``(B|1, L, C_emb)``: each slot's own, or (SDP) the fused one on every slot."""
+        emb = self.level_encoder(levels)
+        if not self.fuse_levels:
+            return emb
+        if levels.shape[1] != self.fuse_levels:
+            raise ValueError(f"this network fuses {self.fuse_levels} levels, got {levels.shape[1]}")
+        return self.level_fuser(emb.flatten(1))[:, None].expand(-1, levels.shape[1], -1)
+
     def conditioning(self, levels: Tensor, obs_cond: Tensor) -> Tensor:
         """``levels (B, L)``, ``obs_cond (B, T_o*C_o)`` -> conditioning sequence ``(B, L, C_emb + T_o*C_o)``."""
-        emb = self.level_encoder(levels)
+        emb = self.level_embedding(levels)
         obs = obs_cond[:, None, :].expand(-1, levels.shape[1], -1)
         return torch.cat([emb, obs], dim=-1)
 
     def forward(self, actions: Tensor, levels: Tensor, obs_cond: Tensor) -> Tensor:
         """``actions (B, L, C_a)``, ``levels (B, L)`` long (or ``(1, L)``, shared by the whole
         batch), ``obs_cond (B, T_o*C_o)`` -> ``(B, L, C_a)``."""
-        emb = self.level_encoder(levels)  # (B|1, L, C_emb): the per-slot half of the conditioning
+        emb = self.level_embedding(levels)  # (B|1, L, C_emb): the per-slot half of the conditioning
         x = actions.transpose(1, 2)
         skips = []
         for res1, res2, downsample in self.down:

@@ -69,6 +69,7 @@ def build_model(cfg: PolicyConfig) -> NoiseAwareUnet1D:
         kernel_size=cfg.kernel_size,
         n_groups=cfg.n_groups,
         full_res_skip=cfg.full_res_skip,
+        fuse_levels=cfg.pred_horizon if cfg.kind == "sdp" else 0,
     )
     if cfg.is_visual:
         model.obs_encoder = ImageEncoder(cfg)
@@ -170,7 +171,7 @@ class Policy(ABC, Generic[S]):
     @property
     def net_length(self) -> int:
         """``L``, the length of the sequences the network sees (``f`` or ``T_p``)."""
-        return self.cfg.buffer_size if self.cfg.kind == "rnrdp" else self.cfg.pred_horizon
+        return self.cfg.horizon
 
     def share_weights(self, twin: "Policy") -> None:
         """Run forwards through ``twin``'s network (and its compiled graph or precision
@@ -357,10 +358,15 @@ class Policy(ABC, Generic[S]):
             spec[k] = {"shape": list(shp), "dtype": "uint16" if k.endswith("_depth") else "uint8"}
         return spec
 
+    def describe(self) -> str:
+        """One line for ``/models``: what the model is and what its actions cost."""
+        return f"{self.kind} policy, {self.nfe_per_action():.3g} NFE per action"
+
     def metadata(self) -> dict:
         c = self.cfg
         return {
             "kind": c.kind,
+            "description": self.describe(),
             "task": c.task,
             "env_id": c.env_id,
             "control_mode": c.control_mode,
@@ -369,8 +375,8 @@ class Policy(ABC, Generic[S]):
             "obs_horizon": c.obs_horizon,
             "obs_spec": self.obs_spec(),
             "buffer_size": c.buffer_size if c.kind == "rnrdp" else None,
-            "pred_horizon": c.pred_horizon if c.kind == "dp" else None,
-            "action_horizon": c.action_horizon if c.kind == "dp" else 1,
+            "pred_horizon": c.pred_horizon if c.kind != "rnrdp" else None,
+            "action_horizon": c.action_horizon if c.kind != "rnrdp" else 1,
             "nfe_per_action": self.nfe_per_action(),
             "max_episode_steps": c.max_episode_steps,
             "control_hz": c.control_hz,

@@ -65,6 +65,10 @@ class RelayPolicy(Policy[RelayState]):
     def first_act_nfe(self) -> int:
         return 1 if self.init == "noise" else self.cfg.buffer_size
 
+    def describe(self) -> str:
+        return (f"RNR-DP: a noise-relaying buffer of f = {self.cfg.buffer_size} actions, one denoising step on the "
+                f"newest observation per action (1 NFE; init {self.init}, first act {self.first_act_nfe} NFE)")
+
     @property
     def uses_cuda_graphs(self) -> bool:
         return self.graphs is not None

@@ -80,3 +80,15 @@ class ChunkState(SessionState):
     k: Tensor  # (B,) long: denoising steps done on ``chunk`` (0 = not started)
     queue: Tensor  # (B, T_a, C_a) normalised actions of the last chunk
     queue_left: Tensor  # (B,) long: actions of ``queue`` not yet executed
+
+
+@dataclass
+class StreamState(SessionState):
+    """Streaming Diffusion Policy: a buffer of ``h`` chunks at increasing noise levels and the
+    queue of the last clean chunk's actions."""
+
+    buffer: Tensor  # (B, T_p, C_a) normalised noisy actions, chunk c at its own level
+    warmup: Tensor  # (B,) long: denoising steps left before the first plan (a fresh buffer is all noise)
+    k: Tensor  # (B,) long: denoising steps done in the current plan
+    queue: Tensor  # (B, T_a, C_a) normalised actions of the last clean chunk
+    queue_left: Tensor  # (B,) long: actions of ``queue`` not yet executed

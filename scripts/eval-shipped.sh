@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Measures the shipped checkpoints with rnrdp-client: for each task, RNR-DP, DP-DDPM and
-# DP-DDIM-8 (one DP checkpoint served with two samplers), EPISODES episodes with fixed seeds,
+# DP-DDIM-8 (one DP checkpoint served with two samplers), and SDP with the same samplers where
+# a task ships <task>-sdp, EPISODES episodes with fixed seeds,
 # in lock-step and in --realtime mode, then prints the table docs/results/2026-12-15-shipped-checkpoints.md shows.
 #   TASKS="stackcube relocate door" EPISODES=100 SESSIONS=4 MODES="sync realtime" bash scripts/eval-shipped.sh
 #   CKPTS=runs/door12k TASKS=door MODES=realtime OUT=runs/eval-door12k bash scripts/eval-shipped.sh   (a candidate pair)
@@ -34,7 +35,11 @@ for task in $TASKS; do
     *) echo "unknown task $task" >&2; exit 2 ;;
   esac
   PORT=$($PY -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-  .venv/bin/rnrdp-serve --ckpt "$CKPTS/$task-rnrdp" --ckpt "$CKPTS/$task-dp" \
+  SDP=(); SDP_MODELS=""
+  if [ -e "$CKPTS/$task-sdp" ]; then  # Streaming Diffusion Policy, where a task ships one: the same samplers
+    SDP=(--ckpt "$CKPTS/$task-sdp"); SDP_MODELS=$(printf " $task-sdp-%s" ${DP_SAMPLERS//,/ })
+  fi
+  .venv/bin/rnrdp-serve --ckpt "$CKPTS/$task-rnrdp" --ckpt "$CKPTS/$task-dp" "${SDP[@]}" \
     --dp-samplers "$DP_SAMPLERS" --http "127.0.0.1:$PORT" > "$OUT/$task-server.log" 2>&1 &
   SERVER=$!
   trap 'kill "$SERVER" 2>/dev/null || true' EXIT
@@ -43,7 +48,7 @@ for task in $TASKS; do
     kill -0 "$SERVER" 2>/dev/null || { cat "$OUT/$task-server.log" >&2; exit 1; }
     sleep 0.5
   done
-  for model in "$task-rnrdp" $(printf " $task-dp-%s" ${DP_SAMPLERS//,/ }); do
+  for model in "$task-rnrdp" $(printf " $task-dp-%s" ${DP_SAMPLERS//,/ }) $SDP_MODELS; do
     for mode in $MODES; do
       flag=(); [ "$mode" = realtime ] && flag=(--realtime)
       echo "[eval] $model $mode"

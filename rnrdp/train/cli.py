@@ -53,7 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--task", required=True, help="paper task short name (Relocate, StackCube, ...) or env id")
     p.add_argument("--env-id", help="for a task outside the paper's tables: its env id (the task name is then free)")
-    p.add_argument("--policy", choices=["rnrdp", "dp"], default="rnrdp", help="RNR-DP or Diffusion Policy")
+    p.add_argument("--policy", choices=["rnrdp", "dp", "sdp"], default="rnrdp",
+                   help="RNR-DP, Diffusion Policy, or Streaming Diffusion Policy (its buffer: --pred-horizon,\n"
+                   "default 16, in chunks of --action-horizon, the task's T_a)")
     p.add_argument("--out", required=True, help="the checkpoint to write: a folder (relocate: model.safetensors + JSON) or a .pt file (relocate.pt)")
     p.add_argument(
         "--size", choices=["auto", "cpu", "paper"], default="auto",
@@ -99,8 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="RNR-DP buffer capacity f (default: --size's, 56 cpu / the task preset paper)",
     )
     g.add_argument("--obs-horizon", type=int, help="T_o")
-    g.add_argument("--pred-horizon", type=int, help="DP T_p")
-    g.add_argument("--action-horizon", type=int, help="DP T_a")
+    g.add_argument("--pred-horizon", type=int, help="DP T_p; SDP's buffer length")
+    g.add_argument("--action-horizon", type=int, help="DP T_a; SDP's chunk")
     g.add_argument(
         "--down-dims", type=lambda s: tuple(int(x) for x in s.split(",")),
         help="UNet channel widths (default: --size's, 32,64,128 cpu / 64,128,256 paper)",
@@ -326,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
             **image_options(args, getattr(demos, "image_keys", {}) or {}),
         )
         if args.p_ladder and cfg.kind != "rnrdp":
-            raise ConfigError(f"--p-ladder {args.p_ladder:g} applies to RNR-DP's buffer levels; DP draws one level per chunk")
+            raise ConfigError(f"--p-ladder {args.p_ladder:g} applies to RNR-DP's buffer levels; DP and SDP draw one "
+                              "level per chunk")
         if args.slot_decay != 1.0 and cfg.kind != "rnrdp":
             raise ConfigError(f"--slot-decay {args.slot_decay:g} applies to RNR-DP's buffer slots; DP trains every "
                               "chunk position alike")

@@ -14,7 +14,8 @@ it is 0, so existing recipes keep their random streams.
 
 ``per="sample"`` draws the choice for every sample (the paper's Algorithm 2);
 ``per="batch"`` draws one level vector for the whole batch (the authors' release).
-Diffusion Policy uses one level per chunk, broadcast over its ``T_p`` slots.
+Diffusion Policy uses one level per chunk, broadcast over its ``T_p`` slots.  Streaming
+Diffusion Policy uses one level per chunk of ``T_a`` slots (:func:`sdp_levels`).
 """
 
 from __future__ import annotations
@@ -53,3 +54,22 @@ def dp_levels(batch: int, horizon: int, num_train_steps: int, generator: torch.G
     """``(batch, T_p)`` long: one level per chunk."""
     t = torch.randint(0, num_train_steps, (batch, 1), generator=generator)
     return t.expand(batch, horizon).clone()
+
+
+SDP_P_LADDER = 1 / 3  # SDP's paper: a third of the samples on the chunk ladder, two thirds independent
+
+
+def sdp_levels(batch: int, horizon: int, chunk: int, num_train_steps: int, generator: torch.Generator | None = None,
+               p_ladder: float = SDP_P_LADDER) -> Tensor:
+    """``(batch, T_p)`` long, constant over each chunk of ``chunk`` (``T_a``) slots.
+
+    With ``h = T_p / T_a`` chunks and ``s = K / h`` levels per chunk: a ``p_ladder`` share of
+    the rows get the ladder ``c s + u`` (``u`` uniform in ``[0, s)``, one per row), every
+    layout a plan of :class:`rnrdp.sdp.StreamingPolicy` passes through; the others draw each
+    chunk's level uniformly in ``[0, K)`` (which covers the warm-up's layouts too)."""
+    h = horizon // chunk
+    s = num_train_steps // h
+    ladder = torch.arange(h) * s + torch.randint(0, s, (batch, 1), generator=generator)
+    independent = torch.randint(0, num_train_steps, (batch, h), generator=generator)
+    pick = torch.rand(batch, 1, generator=generator) < p_ladder
+    return torch.where(pick, ladder, independent).repeat_interleave(chunk, dim=1)

@@ -33,7 +33,7 @@ from rnrdp.train.device import DistInfo, init_distributed, resolve_device, resol
 from rnrdp.train.diagnostics import last_episodes, run_diagnostic
 from rnrdp.train.ema import EMA
 from rnrdp.train.errors import TrainError
-from rnrdp.train.levels import dp_levels, rnrdp_levels
+from rnrdp.train.levels import dp_levels, rnrdp_levels, sdp_levels
 from rnrdp.train.resume import announce_resume, resume_path
 from rnrdp.train.windows import EpisodeLike, build_windows
 from rnrdp.vision import frame_conditioning
@@ -102,6 +102,8 @@ def diffusion_loss(
     b, L = actions.shape[:2]
     if cfg.kind == "rnrdp":
         levels = rnrdp_levels(b, L, tcfg.schedule, tcfg.p_linear, tcfg.levels_per, gen, tcfg.p_ladder)
+    elif cfg.kind == "sdp":
+        levels = sdp_levels(b, L, cfg.action_horizon, cfg.num_train_steps, gen)
     else:
         levels = dp_levels(b, L, cfg.num_train_steps, gen)
     levels = levels.to(actions.device)
@@ -161,13 +163,17 @@ def weights_digest(model: nn.Module) -> str:
 
 
 def _eval_policy(cfg: PolicyConfig, model: torch.nn.Module, obs_n, act_n, dev):
-    """The served policy around a trained network (DP with DDIM-8, the cheap sampler)."""
+    """The served policy around a trained network (DP and SDP with DDIM-8, the cheap sampler)."""
     from rnrdp.dp import DiffusionPolicy
     from rnrdp.relay import RelayPolicy
 
     model.eval()
     if cfg.kind == "rnrdp":
         return RelayPolicy(cfg, model, obs_n, act_n, device=dev)
+    if cfg.kind == "sdp":
+        from rnrdp.sdp import StreamingPolicy
+
+        return StreamingPolicy(cfg, model, obs_n, act_n, device=dev, sampler="ddim", num_inference_steps=8)
     return DiffusionPolicy(cfg, model, obs_n, act_n, device=dev, sampler="ddim", num_inference_steps=8)
 
 

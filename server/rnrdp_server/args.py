@@ -34,17 +34,18 @@ def build_parser() -> argparse.ArgumentParser:
         description="Serve RNR-DP / Diffusion Policy checkpoints: one session per control loop, one action per observation.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=(
-            "model specs: --ckpt [NAME=]PATH[:SAMPLER]; SAMPLER = ddpm | ddimN (DP only).\n"
+            "model specs: --ckpt [NAME=]PATH[:SAMPLER]; SAMPLER = ddpm | ddimN (DP and SDP).\n"
             "  --ckpt dp.pt                            serves <task>-dp-ddim8 (the default sampler)\n"
             "  --ckpt dp.pt --dp-samplers ddpm,ddim8   serves <task>-dp-ddpm and <task>-dp-ddim8 from one file\n"
             "  --ckpt fast=dp.pt:ddim8                 serves 'fast' with DDIM-8\n"
+            "  --ckpt sdp.pt                           serves <task>-sdp-ddim8 (Streaming Diffusion Policy, 8 NFEs a plan)\n"
             "errors are one line on stderr (exit 2); --debug shows the traceback instead"
         ),
     )
     p.add_argument("--ckpt", action="append", required=True, metavar="[NAME=]PATH[:SAMPLER]", help="checkpoint to serve (repeatable)")
     p.add_argument(
         "--dp-samplers", default="ddim8",
-        help="samplers for DP checkpoints given without one (default: ddim8, 8 NFEs per plan; "
+        help="samplers for DP and SDP checkpoints given without one (default: ddim8, 8 NFEs per plan; "
              "ddpm,ddim8 adds the 100-NFE DDPM sampler beside it)",
     )
     p.add_argument(

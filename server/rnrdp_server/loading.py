@@ -4,9 +4,9 @@ One pass per server start:
 
 1. each checkpoint file is read once (:class:`_Checkpoints`), however many models it serves;
 2. an RNR-DP checkpoint becomes one relay policy per mode (``relay``, ``pipelined``); a
-   Diffusion Policy checkpoint becomes one policy per (sampler and execution, ``T_a``), all
-   sharing the first one's network and compiled graph
-   (:meth:`rnrdp.policy.Policy.share_weights`);
+   Diffusion Policy checkpoint becomes one policy per (sampler and execution, ``T_a``), and a
+   Streaming Diffusion Policy one one per sampler, all sharing the first one's network and
+   compiled graph (:meth:`rnrdp.policy.Policy.share_weights`);
 3. ``--runtime`` and then ``--precision`` are applied once per distinct network
    (:func:`apply_runtimes`, :func:`apply_precisions`);
 4. on CUDA, relay steps get CUDA graphs per batch bucket (:func:`attach_cuda_graphs`);
@@ -129,6 +129,29 @@ class _Checkpoints:
         return pol
 
 
+    def sdp_policy(self, path: str, sampler: Sampler):
+        """An SDP policy with ``sampler``'s steps per plan; the file's first one builds (and
+        compiles) the network, later ones share it."""
+        from rnrdp.checkpoint import build_policy, policy_class
+
+        if sampler.execution != "sync":
+            raise SpecError(f"{path}: :{sampler.suffix}: async and rtc are Diffusion Policy executions; "
+                            "Streaming Diffusion Policy is served as it plans (ddpm or ddimN)")
+        ckpt = self.get(path)
+        kw = sampler.policy_kwargs()
+        first = self._first_dp.get(path)
+        try:
+            if first is None:
+                first = self._first_dp[path] = build_policy(ckpt, device=self.device, compile=self.compile, **kw)
+                return first
+            pol = policy_class("sdp")(ckpt.config, first.model, ckpt.obs_normalizer, ckpt.action_normalizer,
+                                      device=self.device, **kw)
+        except ValueError as e:
+            raise SpecError(f"{path}: :{sampler.suffix}: {e}") from None
+        pol.share_weights(first)
+        return pol
+
+
 def build_served(
     specs: Sequence[CkptSpec], samplers: Sequence[Sampler], device: str, init: str, compile: bool = True,
     action_horizons: Sequence[int] | None = None, execution: ExecutionSettings | None = None,
@@ -162,6 +185,14 @@ def build_served(
             raise SpecError(f"{spec.path}: :{spec.rnrdp_mode} is an RNR-DP execution; a DP checkpoint takes a sampler "
                             "such as ddim8, ddim8-async or ddim8-rtc")
         chosen = [spec.sampler] if spec.sampler is not None else list(samplers)
+        if cfg.kind == "sdp":  # its chunk is its T_a: --dp-action-horizon does not apply
+            if spec.name is not None and len(chosen) > 1:
+                raise SpecError(f"--ckpt {spec.name}={spec.path} names one model but --dp-samplers makes {len(chosen)}; "
+                                "write one --ckpt NAME=PATH:SAMPLER per sampler")
+            for smp in chosen:
+                name = spec.name or default_name(cfg.task, "sdp", smp, obs_mode=cfg.obs_mode)
+                out.append(ServedModel(name, files.sdp_policy(spec.path, smp), checkpoint=spec.path))
+            continue
         horizons = list(action_horizons or [cfg.action_horizon])
         if spec.name is not None and len(chosen) * len(horizons) > 1:
             raise SpecError(

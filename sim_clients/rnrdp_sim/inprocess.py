@@ -87,7 +87,7 @@ def evaluate_checkpoint(
 ) -> EvalResult:
     """Run ``episodes`` closed-loop episodes of the checkpoint's policy in its env.
 
-    ``sampler`` (DP only): ``ddpm`` / ``ddimN`` as for ``rnrdp-serve``; ``init`` (RNR-DP):
+    ``sampler`` (DP and SDP): ``ddpm`` / ``ddimN`` as for ``rnrdp-serve``; ``init`` (RNR-DP):
     ``ladder`` or ``noise``.  ``batch``: episodes per lock-step group (default: all).
     A visual checkpoint's env renders the cameras its obs spec names; ``obs`` / ``camera``
     / ``size`` (``rnrdp-client --obs --camera --size``) must then agree with it.
@@ -103,9 +103,12 @@ def evaluate_checkpoint(
     kwargs: dict[str, Any] = {}
     smp = None
     if sampler is not None:
-        if ck.config.kind != "dp":
-            raise ValueError(f"{ckpt} is an RNR-DP checkpoint: a sampler ({sampler!r}) applies to DP only")
+        if ck.config.kind == "rnrdp":
+            raise ValueError(f"{ckpt} is an RNR-DP checkpoint: a sampler ({sampler!r}) applies to DP and SDP only")
         smp = parse_sampler(sampler)
+        if ck.config.kind == "sdp" and smp.execution != "sync":
+            raise ValueError(f"{ckpt} is an SDP checkpoint: {sampler!r} is a Diffusion Policy execution; "
+                             "SDP takes ddpm or ddimN")
         kwargs.update(smp.policy_kwargs())
     if init is not None:
         if ck.config.kind != "rnrdp":
