@@ -322,7 +322,7 @@ def build_policy(ckpt: Checkpoint, device: str | torch.device = "cpu", compile: 
     ``compile``: run forwards through the network's frozen TorchScript graph
     (:meth:`rnrdp.policy.Policy.compile_for_inference`; same results, faster).
     ``policy_kwargs``: ``init`` for RNR-DP; ``sampler`` and ``num_inference_steps`` for DP
-    (and for SDP, whose ``num_inference_steps`` are per plan).
+    (and for SDP, whose ``num_inference_steps`` are per plan, and CP, whose sampler is ``cm``).
     ``execution``: ``"sync"`` (default); ``"pipelined"`` for RNR-DP
     (:mod:`rnrdp.relay_pipelined`); ``"async"`` or ``"rtc"`` for DP (:mod:`rnrdp.dp_async`,
     with ``delay_steps``, ``overlap``, ``beta``).
@@ -364,7 +364,7 @@ def weights_misfit(want: dict[str, Tensor], have: dict[str, Tensor]) -> str | No
     return "; ".join(parts) or None
 
 
-EXECUTIONS = {"rnrdp": ("sync", "pipelined"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",)}
+EXECUTIONS = {"rnrdp": ("sync", "pipelined"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",), "cp": ("sync",)}
 
 
 def policy_class(kind: str, execution: str = "sync") -> type:
@@ -382,6 +382,10 @@ def policy_class(kind: str, execution: str = "sync") -> type:
         from rnrdp.sdp import StreamingPolicy
 
         return StreamingPolicy
+    if kind == "cp":
+        from rnrdp.cp import ConsistencyPolicy
+
+        return ConsistencyPolicy
     from rnrdp.dp import DiffusionPolicy
     from rnrdp.dp_async import AsyncDiffusionPolicy
 

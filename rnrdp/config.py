@@ -22,7 +22,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-POLICY_KINDS = ("rnrdp", "dp", "sdp")  # RNR-DP, Diffusion Policy, Streaming Diffusion Policy (rnrdp.sdp)
+POLICY_KINDS = ("rnrdp", "dp", "sdp", "cp")  # RNR-DP, Diffusion Policy, Streaming Diffusion Policy (rnrdp.sdp), Consistency Policy (rnrdp.cp)
 PRECISIONS = ("auto", "fp32", "bf16")  # training compute precision (rnrdp.train.device.resolve_precision)
 PAD_MODES = ("delta", "repeat")  # how action windows are padded past an episode's end
 IMAGE_ENCODERS = ("small", "resnet18")  # rnrdp.vision.build_backbone
@@ -90,7 +90,7 @@ def get_task(name: str) -> TaskPreset:
 class PolicyConfig:
     """Everything needed to rebuild a policy; stored verbatim in every checkpoint."""
 
-    kind: str  # "rnrdp" | "dp" | "sdp"
+    kind: str  # "rnrdp" | "dp" | "sdp" | "cp"
     obs_dim: int
     action_dim: int
     task: str = "custom"
@@ -98,9 +98,9 @@ class PolicyConfig:
     control_mode: str | None = None
     obs_horizon: int = 2  # T_o
     buffer_size: int = 84  # f (rnrdp)
-    pred_horizon: int = 16  # T_p (dp); the buffer's length (sdp)
-    action_horizon: int = 8  # T_a (dp); the chunk, executed per plan (sdp)
-    num_train_steps_dp: int = 100  # DP's (and SDP's) DDPM train timesteps
+    pred_horizon: int = 16  # T_p (dp, cp); the buffer's length (sdp)
+    action_horizon: int = 8  # T_a (dp, cp); the chunk, executed per plan (sdp)
+    num_train_steps_dp: int = 100  # DP's (and SDP's, CP's) DDPM train timesteps
     prediction_type: str = "epsilon"
     step_embed_dim: int = 64
     down_dims: tuple[int, ...] = (64, 128, 256)
@@ -134,7 +134,7 @@ class PolicyConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 problems.append(f"{name}={v!r} (expected an int >= 1)")
-        if self.kind == "dp" and isinstance(self.action_horizon, int) and isinstance(self.pred_horizon, int):
+        if self.kind in ("dp", "cp") and isinstance(self.action_horizon, int) and isinstance(self.pred_horizon, int):
             if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
                 problems.append(
                     f"obs_horizon - 1 + action_horizon = {self.obs_horizon - 1 + self.action_horizon} > "
@@ -230,7 +230,7 @@ class PolicyConfig:
 
     @property
     def num_train_steps(self) -> int:
-        """DDPM train timesteps: ``f`` for RNR-DP, ``num_train_steps_dp`` for DP and SDP."""
+        """DDPM train timesteps: ``f`` for RNR-DP, ``num_train_steps_dp`` for the others."""
         return self.buffer_size if self.kind == "rnrdp" else self.num_train_steps_dp
 
     def replace(self, **changes: Any) -> "PolicyConfig":
@@ -378,6 +378,11 @@ class TrainConfig:
     # Episodes held out of training (the last ones) for the diagnostic; 0 = train on all and
     # measure on the last training episodes' windows.
     holdout_episodes: int = 0
+    # Consistency Policy distillation (rnrdp.train.distill): the teacher's DDIM jump in levels
+    # between the two points the student must agree on, and the weight of the plain
+    # denoising loss beside the consistency loss.
+    cp_skip: int = 10
+    cp_dsm_weight: float = 1.0
 
     def __post_init__(self) -> None:
         problems = []
@@ -414,5 +419,9 @@ class TrainConfig:
             problems.append(f"diag_windows={self.diag_windows} (expected >= 0)")
         if self.holdout_episodes < 0:
             problems.append(f"holdout_episodes={self.holdout_episodes} (expected >= 0)")
+        if not (isinstance(self.cp_skip, int) and self.cp_skip >= 1):
+            problems.append(f"cp_skip={self.cp_skip!r} (expected an int >= 1)")
+        if not (math.isfinite(self.cp_dsm_weight) and self.cp_dsm_weight >= 0):
+            problems.append(f"cp_dsm_weight={self.cp_dsm_weight} (expected >= 0)")
         if problems:
             raise ConfigError("invalid TrainConfig: " + "; ".join(problems))

@@ -24,7 +24,7 @@ class DiffusionPolicy(Policy[ChunkState]):
     def __init__(self, *args, sampler: str = "ddpm", num_inference_steps: int | None = None, **kwargs):
         super().__init__(*args, **kwargs)
         if self.cfg.kind != "dp":
-            raise ValueError(f"DiffusionPolicy needs a dp config, got kind={self.cfg.kind!r}")
+            raise ValueError(f"{type(self).__name__} needs a dp config, got kind={self.cfg.kind!r}")
         K = self.cfg.num_train_steps_dp
         if sampler == "ddpm":
             n = K if num_inference_steps is None else num_inference_steps

@@ -53,9 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--task", required=True, help="paper task short name (Relocate, StackCube, ...) or env id")
     p.add_argument("--env-id", help="for a task outside the paper's tables: its env id (the task name is then free)")
-    p.add_argument("--policy", choices=["rnrdp", "dp", "sdp"], default="rnrdp",
-                   help="RNR-DP, Diffusion Policy, or Streaming Diffusion Policy (its buffer: --pred-horizon,\n"
-                   "default 16, in chunks of --action-horizon, the task's T_a)")
+    p.add_argument("--policy", choices=["rnrdp", "dp", "sdp", "cp"], default="rnrdp",
+                   help="RNR-DP, Diffusion Policy, Streaming Diffusion Policy (its buffer: --pred-horizon,\n"
+                   "default 16, in chunks of --action-horizon, the task's T_a), or Consistency Policy\n"
+                   "(distilled from the DP checkpoint --teacher, whose network and windows it keeps)")
+    p.add_argument("--teacher", metavar="DP_CKPT", help="--policy cp: the trained Diffusion Policy to distil")
     p.add_argument("--out", required=True, help="the checkpoint to write: a folder (relocate: model.safetensors + JSON) or a .pt file (relocate.pt)")
     p.add_argument(
         "--size", choices=["auto", "cpu", "paper"], default="auto",
@@ -175,6 +177,11 @@ def build_parser() -> argparse.ArgumentParser:
         "learns to act from its camera too (see the end-of-run camera-use line)",
     )
     t.add_argument("--seed", type=int, default=0, help="seed of the init, the index stream and the noise")
+    t.add_argument("--cp-skip", type=int, default=10,
+                   help="--policy cp: the teacher's DDIM jump, in levels, between the two points the student\n"
+                   "must map to one clean chunk (default 10 of 100)")
+    t.add_argument("--cp-dsm-weight", type=float, default=1.0,
+                   help="--policy cp: weight of the plain denoising loss beside the consistency loss (default 1)")
     t.add_argument(
         "--ckpt-every", type=int, default=1000, metavar="N",
         help="write the checkpoint and OUT.resume every N iterations (0 = only at the end)",
@@ -282,10 +289,30 @@ def image_options(args: argparse.Namespace, streams: dict[str, tuple[tuple[int, 
     return dict(image_keys=keys, image_shapes=shapes, image_encoder=args.image_encoder, image_crop=crop)
 
 
+def teacher_config(args: argparse.Namespace, cfg: PolicyConfig):
+    """``--policy cp --teacher DP``: the student's config (the teacher's, kind ``cp``) and the
+    teacher's checkpoint; ConfigError / CheckpointError naming what does not fit."""
+    from rnrdp.checkpoint import load_checkpoint
+
+    if cfg.kind != "cp":
+        raise ConfigError(f"--teacher is for --policy cp (distilling a Consistency Policy), not --policy {cfg.kind}")
+    if not args.teacher:
+        raise ConfigError("--policy cp distils a trained Diffusion Policy: pass --teacher DP_CHECKPOINT")
+    teacher = load_checkpoint(args.teacher)
+    tc = teacher.config
+    if tc.kind != "dp":
+        raise ConfigError(f"--teacher {args.teacher} is a {tc.kind} checkpoint; a Consistency Policy needs a DP teacher")
+    if (tc.obs_dim, tc.action_dim, tc.env_id) != (cfg.obs_dim, cfg.action_dim, cfg.env_id):
+        raise ConfigError(f"--teacher {args.teacher} acts on {tc.env_id} (obs {tc.obs_dim}, action {tc.action_dim}); "
+                          f"the demos are {cfg.env_id} (obs {cfg.obs_dim}, action {cfg.action_dim})")
+    return tc.replace(kind="cp"), teacher
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     import torch
 
+    from rnrdp.checkpoint import CheckpointError
     from rnrdp.data import DatasetError, check_task, find_dataset, load_demos
     from rnrdp.train.loop import TrainError, train
 
@@ -327,6 +354,12 @@ def main(argv: list[str] | None = None) -> int:
             full_res_skip=args.full_res_skip,
             **image_options(args, getattr(demos, "image_keys", {}) or {}),
         )
+        teacher = None
+        if args.teacher or cfg.kind == "cp":
+            cfg, teacher = teacher_config(args, cfg)
+            if rank0:
+                print(f"rnrdp-train: Consistency Policy distilled from {args.teacher} (its network and windows: "
+                      f"T_p = {cfg.pred_horizon}, T_a = {cfg.action_horizon}, {cfg.num_train_steps} levels)", flush=True)
         if args.p_ladder and cfg.kind != "rnrdp":
             raise ConfigError(f"--p-ladder {args.p_ladder:g} applies to RNR-DP's buffer levels; DP and SDP draw one "
                               "level per chunk")
@@ -358,8 +391,10 @@ def main(argv: list[str] | None = None) -> int:
             precision=args.precision,
             diag_windows=args.diag_windows,
             holdout_episodes=args.holdout_episodes,
+            cp_skip=args.cp_skip,
+            cp_dsm_weight=args.cp_dsm_weight,
         )
-    except (ConfigError, DatasetError) as e:
+    except (ConfigError, DatasetError, CheckpointError) as e:
         return fail(e)
     # a format's own record (a LeRobot dataset's codebase version, fps and stats) goes with it
     data_info = {"data_file": str(data), "data_sha256": demos.sha256, "data_env_id": demos.env_id,
@@ -376,6 +411,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=not args.no_progress,
             log=lambda line: print(line, flush=True),
             log_every=args.log_every or None,
+            teacher=teacher,
         )
     except (TrainError, DatasetError) as e:  # DatasetError: a frame stream found damaged when read
         return fail(e)

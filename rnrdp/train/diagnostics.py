@@ -242,8 +242,9 @@ def run_diagnostic(
     ``windows`` in the line, e.g. "windows of 3 held-out episodes"): ``(provenance entry,
     report lines)``; a warning line follows when the network ignores its buffer."""
     if cfg.kind != "rnrdp":
-        note = ("Diffusion Policy has no relay buffer" if cfg.kind == "dp" else
-                "not measured: the diagnostic reads RNR-DP's relay buffer, not SDP's chunks")
+        note = ("not measured: the diagnostic reads RNR-DP's relay buffer, not SDP's chunks" if cfg.kind == "sdp"
+                else "Diffusion Policy has no relay buffer" if cfg.kind == "dp"
+                else "Consistency Policy has no relay buffer")
         return {"skipped": note}, [f"buffer use: skipped ({note})"]
     if cfg.is_visual:  # read frames for the measured windows only, not every window's
         o, a, imgs = visual_windows(episodes, cfg, obs_n, act_n, n, seed)

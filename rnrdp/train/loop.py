@@ -31,6 +31,7 @@ from rnrdp.schedule import add_noise, make_schedule, prediction_target
 from rnrdp.train.camera_use import run_camera_use
 from rnrdp.train.device import DistInfo, init_distributed, resolve_device, resolve_precision
 from rnrdp.train.diagnostics import last_episodes, run_diagnostic
+from rnrdp.train.distill import consistency_loss
 from rnrdp.train.ema import EMA
 from rnrdp.train.errors import TrainError
 from rnrdp.train.levels import dp_levels, rnrdp_levels, sdp_levels
@@ -216,13 +217,18 @@ def split_episodes(episodes: Sequence[EpisodeLike], holdout: int) -> EpisodeSpli
                         f"windows of the last {k} training episode{'s' if k != 1 else ''}, not held out", 0)
 
 
-def normalized_windows(train_eps: list, cfg: PolicyConfig, tcfg: TrainConfig):
+def normalized_windows(train_eps: list, cfg: PolicyConfig, tcfg: TrainConfig,
+                       normalizers: tuple[MinMaxNormalizer, MinMaxNormalizer] | None = None):
     """``(windows, obs_normalizer, action_normalizer)``: the normalisers fitted on the
-    training windows, and the windows' flat ``obs (N, C_o)`` / ``actions (N, C_a)``
-    normalised once, so that a batch is a pure gather."""
+    training windows (or the given ones: a distilled student keeps its teacher's), and the
+    windows' flat ``obs (N, C_o)`` / ``actions (N, C_a)`` normalised once, so that a batch is
+    a pure gather."""
     win = build_windows(train_eps, cfg)
-    obs_n = MinMaxNormalizer.fit(win.obs, min_range=tcfg.norm_min_range)
-    act_n = MinMaxNormalizer.fit(win.actions, min_range=tcfg.norm_min_range)
+    if normalizers is not None:
+        obs_n, act_n = normalizers
+    else:
+        obs_n = MinMaxNormalizer.fit(win.obs, min_range=tcfg.norm_min_range)
+        act_n = MinMaxNormalizer.fit(win.actions, min_range=tcfg.norm_min_range)
     win.obs, win.actions = obs_n.normalize(win.obs), act_n.normalize(win.actions)
     return win, obs_n, act_n
 
@@ -245,9 +251,11 @@ class TrainState:
 
     @classmethod
     def fresh(cls, cfg: PolicyConfig, tcfg: TrainConfig, n_windows: int, dev: torch.device, info: DistInfo,
-              warmup: int) -> "TrainState":
+              warmup: int, init_weights: dict[str, Tensor] | None = None) -> "TrainState":
         # The global RNG seeded by train() initialises the weights: nothing may draw from it before.
         model = build_model(cfg).to(dev)
+        if init_weights is not None:  # a distilled student starts as its teacher
+            model.load_state_dict(init_weights)
         opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, warmup, tcfg.iters))
         ema = EMA(model, tcfg.ema_power, tcfg.ema_max_decay) if info.is_main else None
@@ -308,6 +316,8 @@ class TrainRun:
     data_info: dict[str, Any] | None = None
     buffer_use: dict[str, Any] | None = None
     camera_use: dict[str, Any] | None = None
+    teacher: nn.Module | None = None  # Consistency Policy: the frozen DP it is distilled from
+    teacher_info: dict[str, Any] | None = None
 
     def iteration(self) -> float:
         """One optimiser step on this rank's shard of the next global batch; the batch's loss.
@@ -317,8 +327,12 @@ class TrainRun:
         idx = s.stream.take(tcfg.batch_size)[self.info.rank :: self.info.world]
         obs, actions = self.win.gather(idx[: self.local_batch])
         images = self.win.gather_images(idx[: self.local_batch])
-        loss = diffusion_loss(self.net, self.cfg, tcfg, self.schedule, obs.to(self.dev), actions.to(self.dev),
-                              s.gen, self.precision, images)
+        if self.teacher is not None:
+            loss = consistency_loss(self.net, self.teacher, self.cfg, tcfg, self.schedule, obs.to(self.dev),
+                                    actions.to(self.dev), s.gen, self.precision)
+        else:
+            loss = diffusion_loss(self.net, self.cfg, tcfg, self.schedule, obs.to(self.dev), actions.to(self.dev),
+                                  s.gen, self.precision, images)
         s.opt.zero_grad(set_to_none=True)
         loss.backward()
         s.opt.step()
@@ -348,6 +362,7 @@ class TrainRun:
             "holdout_episodes": self.split.holdout,
             **({"buffer_use": self.buffer_use} if self.buffer_use is not None else {}),
             **({"camera_use": self.camera_use} if self.camera_use is not None else {}),
+            **({"teacher": self.teacher_info} if self.teacher_info is not None else {}),
             "world_size": self.info.world,
             "train_seconds": round(self.state.seconds, 1),
             "torch": torch.__version__,
@@ -384,8 +399,30 @@ class TrainRun:
                 self.say(line)
 
 
+def _teacher(cfg: PolicyConfig, teacher: Checkpoint | None, dev: torch.device) -> nn.Module | None:
+    """The frozen teacher network a ``cp`` config is distilled from (None for other kinds);
+    TrainError where there is none, or it is not a DP of the student's architecture."""
+    if cfg.kind != "cp":
+        if teacher is not None:
+            raise TrainError(f"a teacher is for distilling a Consistency Policy (kind cp), not kind {cfg.kind}")
+        return None
+    if teacher is None:
+        raise TrainError("a Consistency Policy is distilled from a trained Diffusion Policy: pass its checkpoint (--teacher)")
+    if teacher.config.kind != "dp":
+        raise TrainError(f"the teacher must be a Diffusion Policy (kind dp), got kind {teacher.config.kind}")
+    if cfg != teacher.config.replace(kind="cp"):
+        raise TrainError("a Consistency Policy keeps its teacher's network and windows: build its config with "
+                         "teacher.config.replace(kind='cp')")
+    if cfg.is_visual:
+        raise TrainError("Consistency Policy distillation is for state policies (a camera teacher is not wired up)")
+    net = build_model(teacher.config).to(dev)
+    net.load_state_dict(teacher.weights)
+    return net.eval().requires_grad_(False)
+
+
 def _start(cfg: PolicyConfig, tcfg: TrainConfig, episodes: Sequence[EpisodeLike], out: Path, device: str,
-           resume: bool, log: Callable[[str], None] | None, data_info: dict[str, Any] | None) -> TrainRun:
+           resume: bool, log: Callable[[str], None] | None, data_info: dict[str, Any] | None,
+           teacher: Checkpoint | None = None) -> TrainRun:
     """Set-up: device and ranks, precision, warm-up, data, model and optimiser, and the saved
     state when resuming.  The order is part of the result (the global seed is set before the
     weights are drawn from it)."""
@@ -407,9 +444,12 @@ def _start(cfg: PolicyConfig, tcfg: TrainConfig, episodes: Sequence[EpisodeLike]
     warmup = effective_warmup(tcfg, say)
     st = announce_resume(out, cfg, tcfg, say) if resume else None
 
+    teacher_net = _teacher(cfg, teacher, dev)
     split = split_episodes(episodes, tcfg.holdout_episodes)
-    win, obs_n, act_n = normalized_windows(split.train, cfg, tcfg)
-    state = TrainState.fresh(cfg, tcfg, len(win), dev, info, warmup)
+    norms = (teacher.obs_normalizer, teacher.action_normalizer) if teacher_net is not None else None
+    win, obs_n, act_n = normalized_windows(split.train, cfg, tcfg, norms)
+    state = TrainState.fresh(cfg, tcfg, len(win), dev, info, warmup,
+                             teacher.weights if teacher_net is not None else None)
     schedule = make_schedule(cfg.num_train_steps).to(dev)
     if st is not None:
         state.restore(st)
@@ -419,8 +459,13 @@ def _start(cfg: PolicyConfig, tcfg: TrainConfig, episodes: Sequence[EpisodeLike]
         net = nn.parallel.DistributedDataParallel(state.model, device_ids=[dev.index] if dev.type == "cuda" else None)
     if tcfg.batch_size % info.world:
         raise TrainError(f"batch_size={tcfg.batch_size} must be divisible by the world size {info.world}")
-    return TrainRun(cfg, tcfg, out, info, dev, precision, warmup, split, win, obs_n, act_n, state, net, schedule,
-                    tcfg.batch_size // info.world, say, data_info)
+    run = TrainRun(cfg, tcfg, out, info, dev, precision, warmup, split, win, obs_n, act_n, state, net, schedule,
+                   tcfg.batch_size // info.world, say, data_info)
+    if teacher_net is not None:
+        run.teacher = teacher_net
+        run.teacher_info = {"checkpoint": teacher.path, "iterations": teacher.provenance.get("iterations"),
+                            "weights_sha256": weights_digest(teacher_net)}
+    return run
 
 
 class ProgressReport:
@@ -495,15 +540,20 @@ def train(
     progress: bool = True,
     log: Callable[[str], None] | None = print,
     log_every: int | None = None,
+    teacher: Checkpoint | None = None,
 ) -> dict[str, Any]:
     """Train and write the EMA checkpoint to ``out``; returns a summary dict.
 
     ``log`` receives the run's few report lines (precision at the start, buffer use at the
     end) on rank 0; None silences them.  Without the progress bar (``progress=False``) it
     also gets a plain line every ``log_every`` iterations (None or 0: every ~10% of the
-    run) and at the end: ``iter 500/8000 loss 0.2134 lr 4.9e-04 2.1 it/s``."""
+    run) and at the end: ``iter 500/8000 loss 0.2134 lr 4.9e-04 2.1 it/s``.
+
+    ``teacher``: for a ``cp`` config, the trained DP checkpoint it is distilled from
+    (:mod:`rnrdp.train.distill`); the student starts from its weights and keeps its
+    normalisers."""
     out = Path(out)
-    run = _start(cfg, tcfg, episodes, out, device, resume, log, data_info)
+    run = _start(cfg, tcfg, episodes, out, device, resume, log, data_info, teacher)
     losses = _iterate(run, ProgressReport(run, progress, log, log_every))
     run.diagnostics()
     run.save()

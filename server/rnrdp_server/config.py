@@ -10,8 +10,10 @@ Each ``--ckpt`` takes ``[NAME=]PATH[:SAMPLER]``:
   it the name comes from the checkpoint: ``<task>-rnrdp`` for RNR-DP and
   ``<task>-dp-<sampler>`` for Diffusion Policy, lowercased (``relocate-rnrdp``,
   ``relocate-dp-ddim8``).
-* ``SAMPLER`` -- Diffusion Policy checkpoints only: ``ddpm`` (all train steps) or
-  ``ddimN`` (DDIM with ``N`` steps, e.g. ``ddim8``).  Without it the checkpoint is served
+* ``SAMPLER`` -- Diffusion Policy (and Streaming Diffusion Policy) checkpoints: ``ddpm``
+  (all train steps) or ``ddimN`` (DDIM with ``N`` steps, e.g. ``ddim8``); Consistency
+  Policy checkpoints: ``cmN`` (an ``N``-step chain; without a sampler ``cm1`` and ``cm8``,
+  ``relocate-cp-cm1`` and ``relocate-cp-cm8``).  Without it a DP checkpoint is served
   once per sampler of ``--dp-samplers`` (default ``ddim8``), so one checkpoint can be
   served as several models side by side::
 
@@ -46,7 +48,8 @@ from dataclasses import dataclass, field
 from rnrdp_client.protocol import DEFAULT_PREFIX, valid_name
 from rnrdp_client.replicas import valid_replica_id
 
-_SAMPLER_RE = re.compile(r"^(ddpm|ddim(\d+))(?:-(sync|async|rtc))?$")
+_SAMPLER_RE = re.compile(r"^(ddpm|ddim(\d+)|cm(\d+))(?:-(sync|async|rtc))?$")
+CP_SAMPLERS = "cm1,cm8"  # a Consistency Policy given without a sampler: one step and the 8-step chain
 DP_EXECUTIONS = ("sync", "async", "rtc")  # rnrdp.dp_async
 RNRDP_EXECUTIONS = ("relay", "pipelined")  # rnrdp.relay_pipelined ("relay": the plain relay step)
 
@@ -57,17 +60,17 @@ class SpecError(ValueError):
 
 @dataclass(frozen=True)
 class Sampler:
-    kind: str  # "ddpm" | "ddim"
-    steps: int | None = None  # DDIM steps
+    kind: str  # "ddpm" | "ddim" | "cm" (a Consistency Policy's chain)
+    steps: int | None = None  # DDIM steps, or the chain's
     execution: str = "sync"  # "sync" | "async" | "rtc" (rnrdp.dp_async)
 
     @property
     def suffix(self) -> str:
-        base = "ddpm" if self.kind == "ddpm" else f"ddim{self.steps}"
+        base = "ddpm" if self.kind == "ddpm" else f"{self.kind}{self.steps}"
         return base if self.execution == "sync" else f"{base}-{self.execution}"
 
     def policy_kwargs(self) -> dict:
-        kw = {"sampler": "ddpm"} if self.kind == "ddpm" else {"sampler": "ddim", "num_inference_steps": self.steps}
+        kw = {"sampler": "ddpm"} if self.kind == "ddpm" else {"sampler": self.kind, "num_inference_steps": self.steps}
         if self.execution != "sync":
             kw["execution"] = self.execution
         return kw
@@ -75,18 +78,21 @@ class Sampler:
 
 def parse_sampler(s: str) -> Sampler:
     """``ddpm`` / ``ddimN``, optionally ``-async`` or ``-rtc`` (DP executed asynchronously,
-    with real-time chunking: :mod:`rnrdp.dp_async`)."""
+    with real-time chunking: :mod:`rnrdp.dp_async`); ``cmN``, a Consistency Policy's
+    ``N``-step chain (:mod:`rnrdp.cp`)."""
     m = _SAMPLER_RE.match(s.strip().lower())
     if not m:
         raise SpecError(f"unknown sampler {s!r}: expected 'ddpm' or 'ddimN' (e.g. ddim8), optionally with -async or -rtc "
-                        "(ddim8-rtc)")
-    execution = m.group(3) or "sync"
+                        "(ddim8-rtc), or a Consistency Policy's 'cmN' (cm1, cm8)")
+    execution = m.group(4) or "sync"
     if m.group(1) == "ddpm":
         return Sampler("ddpm", execution=execution)
-    n = int(m.group(2))
+    kind, n = ("ddim", int(m.group(2))) if m.group(2) is not None else ("cm", int(m.group(3)))
     if n < 1:
-        raise SpecError(f"sampler {s!r}: DDIM needs at least 1 step")
-    return Sampler("ddim", n, execution)
+        raise SpecError(f"sampler {s!r}: {'DDIM' if kind == 'ddim' else 'a consistency chain'} needs at least 1 step")
+    if kind == "cm" and execution != "sync":
+        raise SpecError(f"sampler {s!r}: a Consistency Policy is served synchronously (cmN)")
+    return Sampler(kind, n, execution)
 
 
 def parse_rnrdp_modes(s: str) -> list[str]:

@@ -5,8 +5,8 @@ One pass per server start:
 1. each checkpoint file is read once (:class:`_Checkpoints`), however many models it serves;
 2. an RNR-DP checkpoint becomes one relay policy per mode (``relay``, ``pipelined``); a
    Diffusion Policy checkpoint becomes one policy per (sampler and execution, ``T_a``), and a
-   Streaming Diffusion Policy one one per sampler, all sharing the first one's network and
-   compiled graph (:meth:`rnrdp.policy.Policy.share_weights`);
+   Streaming Diffusion Policy or Consistency Policy one one per sampler, all sharing the
+   first one's network and compiled graph (:meth:`rnrdp.policy.Policy.share_weights`);
 3. ``--runtime`` and then ``--precision`` are applied once per distinct network
    (:func:`apply_runtimes`, :func:`apply_precisions`);
 4. on CUDA, relay steps get CUDA graphs per batch bucket (:func:`attach_cuda_graphs`);
@@ -23,7 +23,7 @@ import logging
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-from rnrdp_server.config import CkptSpec, Sampler, SpecError, default_name, parse_samplers
+from rnrdp_server.config import CP_SAMPLERS, CkptSpec, Sampler, SpecError, default_name, parse_samplers
 from rnrdp_server.execution import ExecutionSettings, resolve_delays
 
 if TYPE_CHECKING:
@@ -129,23 +129,28 @@ class _Checkpoints:
         return pol
 
 
-    def sdp_policy(self, path: str, sampler: Sampler):
-        """An SDP policy with ``sampler``'s steps per plan; the file's first one builds (and
-        compiles) the network, later ones share it."""
+    def twin_policy(self, path: str, sampler: Sampler):
+        """An SDP or CP policy with ``sampler`` (SDP: its steps per plan; CP: its chain); the
+        file's first one builds (and compiles) the network, later ones share it."""
         from rnrdp.checkpoint import build_policy, policy_class
 
+        ckpt = self.get(path)
+        kind = ckpt.config.kind
         if sampler.execution != "sync":
             raise SpecError(f"{path}: :{sampler.suffix}: async and rtc are Diffusion Policy executions; "
-                            "Streaming Diffusion Policy is served as it plans (ddpm or ddimN)")
-        ckpt = self.get(path)
+                            + ("Streaming Diffusion Policy is served as it plans (ddpm or ddimN)" if kind == "sdp"
+                               else "a Consistency Policy is served as it plans (cmN)"))
+        if (sampler.kind == "cm") != (kind == "cp"):
+            want = "cmN (cm1, cm8)" if kind == "cp" else "ddpm or ddimN"
+            raise SpecError(f"{path}: :{sampler.suffix} does not apply to a {kind} checkpoint; it takes {want}")
         kw = sampler.policy_kwargs()
         first = self._first_dp.get(path)
         try:
             if first is None:
                 first = self._first_dp[path] = build_policy(ckpt, device=self.device, compile=self.compile, **kw)
                 return first
-            pol = policy_class("sdp")(ckpt.config, first.model, ckpt.obs_normalizer, ckpt.action_normalizer,
-                                      device=self.device, **kw)
+            pol = policy_class(kind)(ckpt.config, first.model, ckpt.obs_normalizer, ckpt.action_normalizer,
+                                     device=self.device, **kw)
         except ValueError as e:
             raise SpecError(f"{path}: :{sampler.suffix}: {e}") from None
         pol.share_weights(first)
@@ -185,14 +190,19 @@ def build_served(
             raise SpecError(f"{spec.path}: :{spec.rnrdp_mode} is an RNR-DP execution; a DP checkpoint takes a sampler "
                             "such as ddim8, ddim8-async or ddim8-rtc")
         chosen = [spec.sampler] if spec.sampler is not None else list(samplers)
-        if cfg.kind == "sdp":  # its chunk is its T_a: --dp-action-horizon does not apply
+        if cfg.kind in ("sdp", "cp"):  # SDP's chunk is its T_a, CP keeps its teacher's: no --dp-action-horizon
+            if cfg.kind == "cp" and spec.sampler is None:
+                chosen = parse_samplers(CP_SAMPLERS)
             if spec.name is not None and len(chosen) > 1:
-                raise SpecError(f"--ckpt {spec.name}={spec.path} names one model but --dp-samplers makes {len(chosen)}; "
-                                "write one --ckpt NAME=PATH:SAMPLER per sampler")
+                raise SpecError(f"--ckpt {spec.name}={spec.path} names one model but it would be served with "
+                                f"{len(chosen)} samplers; write one --ckpt NAME=PATH:SAMPLER per sampler")
             for smp in chosen:
-                name = spec.name or default_name(cfg.task, "sdp", smp, obs_mode=cfg.obs_mode)
-                out.append(ServedModel(name, files.sdp_policy(spec.path, smp), checkpoint=spec.path))
+                name = spec.name or default_name(cfg.task, cfg.kind, smp, obs_mode=cfg.obs_mode)
+                out.append(ServedModel(name, files.twin_policy(spec.path, smp), checkpoint=spec.path))
             continue
+        if any(smp.kind == "cm" for smp in chosen):
+            raise SpecError(f"{spec.path}: cmN is a Consistency Policy's chain; a DP checkpoint takes ddpm or ddimN "
+                            "(distil one with rnrdp-train --policy cp --teacher DP)")
         horizons = list(action_horizons or [cfg.action_horizon])
         if spec.name is not None and len(chosen) * len(horizons) > 1:
             raise SpecError(

@@ -321,7 +321,7 @@ class OpenpiFrontend:
             body = _raise_for(*_call(self.engine.act, sid, {"obs": obs, "create": False}, inline=True, owner=owner))
             actions = body["action"][None]
             pcfg = self.engine.runners[model].policy.cfg
-            if pcfg.kind in ("dp", "sdp"):  # the rest of the plan, executed by the client: the next infer re-plans
+            if pcfg.kind != "rnrdp":  # the rest of the plan, executed by the client: the next infer re-plans
                 actions = np.concatenate([actions, self.engine.take_queued(sid, owner)])
             timing = {"infer_ms": (time.perf_counter() - t0) * 1e3}
             if prev_total_ms is not None:

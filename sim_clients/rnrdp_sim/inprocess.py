@@ -87,7 +87,7 @@ def evaluate_checkpoint(
 ) -> EvalResult:
     """Run ``episodes`` closed-loop episodes of the checkpoint's policy in its env.
 
-    ``sampler`` (DP and SDP): ``ddpm`` / ``ddimN`` as for ``rnrdp-serve``; ``init`` (RNR-DP):
+    ``sampler`` (DP and SDP: ``ddpm`` / ``ddimN``; CP: ``cmN``) as for ``rnrdp-serve``; ``init`` (RNR-DP):
     ``ladder`` or ``noise``.  ``batch``: episodes per lock-step group (default: all).
     A visual checkpoint's env renders the cameras its obs spec names; ``obs`` / ``camera``
     / ``size`` (``rnrdp-client --obs --camera --size``) must then agree with it.
@@ -104,11 +104,14 @@ def evaluate_checkpoint(
     smp = None
     if sampler is not None:
         if ck.config.kind == "rnrdp":
-            raise ValueError(f"{ckpt} is an RNR-DP checkpoint: a sampler ({sampler!r}) applies to DP and SDP only")
+            raise ValueError(f"{ckpt} is an RNR-DP checkpoint: a sampler ({sampler!r}) applies to DP, SDP and CP only")
         smp = parse_sampler(sampler)
-        if ck.config.kind == "sdp" and smp.execution != "sync":
-            raise ValueError(f"{ckpt} is an SDP checkpoint: {sampler!r} is a Diffusion Policy execution; "
-                             "SDP takes ddpm or ddimN")
+        kind = ck.config.kind
+        if kind in ("sdp", "cp") and smp.execution != "sync":
+            raise ValueError(f"{ckpt} is an {kind.upper()} checkpoint: {sampler!r} is a Diffusion Policy execution")
+        if (smp.kind == "cm") != (kind == "cp"):
+            want = "cmN (cm1, cm8)" if kind == "cp" else "ddpm or ddimN"
+            raise ValueError(f"{ckpt} is a {kind} checkpoint: it takes {want}, not {sampler!r}")
         kwargs.update(smp.policy_kwargs())
     if init is not None:
         if ck.config.kind != "rnrdp":

@@ -1,6 +1,6 @@
-"""Streaming Diffusion Policy served beside the others: its samplers from one file, its
-description in ``/models``, its plan cadence and actions over real HTTP, and the specs it
-refuses."""
+"""Streaming Diffusion Policy and Consistency Policy served beside the others: their samplers
+from one file, their descriptions in ``/models``, their plan cadence and actions over real
+HTTP, and the specs they refuse."""
 
 from __future__ import annotations
 
@@ -23,6 +23,12 @@ TOL = dict(rtol=1e-4, atol=1e-5)
 def sdp_ckpt(tmp_path_factory):
     d = tmp_path_factory.mktemp("sdp")
     return make_checkpoint(d / "tinysdp.pt", "sdp", obs_dim=OBS_DIM, action_dim=ACT_DIM, seed=2, task="tinysdp")
+
+
+@pytest.fixture(scope="module")
+def cp_ckpt(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cp")
+    return make_checkpoint(d / "tinycp.pt", "cp", obs_dim=OBS_DIM, action_dim=ACT_DIM, seed=3, task="tinycp")
 
 
 def _cfg(*ckpts: str, **models) -> ServerConfig:
@@ -48,22 +54,43 @@ def test_what_sdp_cannot_be_served_as_is_one_spec_error(sdp_ckpt):
         load_served(_cfg(f"{sdp_ckpt}:pipelined"))
 
 
-def test_served_over_http_it_plans_once_a_chunk_like_the_checkpoint(sdp_ckpt, ckpts, obs_seq):
-    srv = ServerProcess(["--ckpt", sdp_ckpt, "--ckpt", ckpts["rnrdp"], "--dp-samplers", "ddim8",
+def test_a_consistency_policy_is_served_one_step_and_as_the_8_step_chain(cp_ckpt, ckpts):
+    ms = load_served(_cfg(cp_ckpt, ckpts["dp"], dp_samplers="ddim8"))
+    assert [m.name for m in ms] == ["tinycp-cp-cm1", "tinycp-cp-cm8", "tinydp-dp-ddim8"]  # --dp-samplers are DP's
+    assert ms[1].policy.net is ms[0].policy.net
+    assert [m.metadata()["nfe_per_action"] for m in ms[:2]] == [1 / 8, 1.0]
+    with pytest.raises(SpecError, match="does not apply to a cp checkpoint; it takes cmN"):
+        load_served(_cfg(f"{cp_ckpt}:ddim8"))
+    with pytest.raises(SpecError, match="cmN is a Consistency Policy's chain; a DP checkpoint takes ddpm or ddimN"):
+        load_served(_cfg(f"{ckpts['dp']}:cm8"))
+    with pytest.raises(SpecError, match="served synchronously"):
+        load_served(_cfg(f"{cp_ckpt}:cm8-rtc"))
+
+
+@pytest.mark.parametrize("kind,model,sampler,nfes", [
+    ("sdp", "tinysdp-sdp-ddim8", dict(sampler="ddim", num_inference_steps=8), [16] + [0] * 7 + [8] + [0] * 7 + [8]),
+    ("cp", "tinycp-cp-cm8", dict(sampler="cm", num_inference_steps=8), [8] + [0] * 7 + [8] + [0] * 7 + [8]),
+])
+def test_served_over_http_it_plans_once_a_chunk_like_the_checkpoint(kind, model, sampler, nfes, sdp_ckpt, cp_ckpt, ckpts,
+                                                                     obs_seq):
+    path = sdp_ckpt if kind == "sdp" else cp_ckpt
+    srv = ServerProcess(["--ckpt", path, "--ckpt", ckpts["rnrdp"], "--dp-samplers", "ddim8",
                          "--http", "127.0.0.1:0", *SERVER_THREADS]).start()
     try:
         by = {m["name"]: m for m in list_models(srv.http)}
-        assert set(by) == {"tinysdp-sdp-ddim8", "tiny-rnrdp"}
-        assert by["tinysdp-sdp-ddim8"]["description"].startswith("Streaming Diffusion Policy, DDIM-8")
+        assert model in by and "tiny-rnrdp" in by
+        assert by[model]["kind"] == kind
+        assert by[model]["description"].startswith(
+            "Streaming Diffusion Policy, DDIM-8" if kind == "sdp" else "Consistency Policy, a 8-step chain")
         assert by["tiny-rnrdp"]["description"].startswith("RNR-DP: a noise-relaying buffer of f = ")
         obs = obs_seq(17, seed=6)
-        with PolicyClient(srv.http, model="tinysdp-sdp-ddim8", seed=4) as pc:
-            got, nfes = [], []
+        with PolicyClient(srv.http, model=model, seed=4) as pc:
+            got, got_nfe = [], []
             for o in obs:
                 got.append(pc.act(o))
-                nfes.append(pc.last_timing["nfe"])
-        assert nfes == [16] + [0] * 7 + [8] + [0] * 7 + [8]
-        ref = load_policy(sdp_ckpt, sampler="ddim", num_inference_steps=8)
+                got_nfe.append(pc.last_timing["nfe"])
+        assert got_nfe == nfes
+        ref = load_policy(path, **sampler)
         st = ref.new_state(4)
         want = [ref.act(st, torch.as_tensor(o)[None])[0][0].numpy() for o in obs]
         np.testing.assert_allclose(np.stack(got), np.stack(want), **TOL)
