@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Measures the shipped checkpoints with rnrdp-client: for each task, RNR-DP, DP-DDPM and
-# DP-DDIM-8 (one DP checkpoint served with two samplers), and SDP with the same samplers where
-# a task ships <task>-sdp, EPISODES episodes with fixed seeds,
+# DP-DDIM-8 (one DP checkpoint served with two samplers), SDP with the same samplers and CP
+# one-step and 8-step where a task ships <task>-sdp / <task>-cp, EPISODES episodes with fixed seeds,
 # in lock-step and in --realtime mode, then prints the table docs/results/2026-12-15-shipped-checkpoints.md shows.
 #   TASKS="stackcube relocate door" EPISODES=100 SESSIONS=4 MODES="sync realtime" bash scripts/eval-shipped.sh
 #   CKPTS=runs/door12k TASKS=door MODES=realtime OUT=runs/eval-door12k bash scripts/eval-shipped.sh   (a candidate pair)
@@ -38,6 +38,9 @@ for task in $TASKS; do
   SDP=(); SDP_MODELS=""
   if [ -e "$CKPTS/$task-sdp" ]; then  # Streaming Diffusion Policy, where a task ships one: the same samplers
     SDP=(--ckpt "$CKPTS/$task-sdp"); SDP_MODELS=$(printf " $task-sdp-%s" ${DP_SAMPLERS//,/ })
+  fi
+  if [ -e "$CKPTS/$task-cp" ]; then  # Consistency Policy: one step and the 8-step chain
+    SDP+=(--ckpt "$CKPTS/$task-cp"); SDP_MODELS+=" $task-cp-cm1 $task-cp-cm8"
   fi
   .venv/bin/rnrdp-serve --ckpt "$CKPTS/$task-rnrdp" --ckpt "$CKPTS/$task-dp" "${SDP[@]}" \
     --dp-samplers "$DP_SAMPLERS" --http "127.0.0.1:$PORT" > "$OUT/$task-server.log" 2>&1 &

@@ -22,6 +22,10 @@ SHIPPED = {
     "rollball-dp": ("RollBall-v1", "pd_ee_delta_pos", "dp", 44, 4),
     "relocate-rnrdp": ("AdroitHandRelocate-v1", None, "rnrdp", 39, 30),
     "relocate-dp": ("AdroitHandRelocate-v1", None, "dp", 39, 30),
+    # the paper's other baselines, on Relocate: Streaming Diffusion Policy, and Consistency
+    # Policy distilled from relocate-dp
+    "relocate-sdp": ("AdroitHandRelocate-v1", None, "sdp", 39, 30),
+    "relocate-cp": ("AdroitHandRelocate-v1", None, "cp", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
     # the visual pair: 27 hand joint positions beside the camera frame
@@ -51,7 +55,7 @@ def test_metadata_size_and_provenance(name):
     c = ck.config
     assert (c.env_id, c.control_mode, c.kind, c.obs_dim, c.action_dim) == (env_id, mode, kind, obs_dim, act_dim)
     assert ck.provenance["iterations"] >= 1000 and len(ck.provenance["data_sha256"]) == 64
-    if kind == "dp":
+    if kind in ("dp", "sdp", "cp"):
         assert (c.obs_horizon, c.pred_horizon, c.action_horizon) == (2, 16, 4 if name.startswith("rollball") else 8)
 
 
@@ -106,6 +110,46 @@ def test_short_episode_through_the_server(tmp_path, task, env):
             assert r.returncode == 0, r.stderr[-3000:]
             rep = json.loads((out / "report.json").read_text())
             assert rep["model"]["name"] == model and rep["latency_ms"]["n"] == 12
+
+
+def test_relocate_baselines_recipe_and_teacher_are_recorded():
+    """SDP trains with the Adroit recipe at the same budget as the pair; CP is distilled from
+    the shipped relocate-dp (the digest of its weights is the teacher's) and keeps its
+    network, windows and normalisers."""
+    import torch
+
+    from rnrdp.policy import build_model
+    from rnrdp.train.loop import weights_digest
+
+    sdp, cp, dp = (load_checkpoint(ROOT / "checkpoints" / f"relocate-{k}") for k in ("sdp", "cp", "dp"))
+    c = sdp.config
+    assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
+    assert sdp.provenance["iterations"] == 12000 and c.num_chunks == 2
+    assert cp.config == dp.config.replace(kind="cp") and cp.provenance["iterations"] == 4000
+    teacher = build_model(dp.config)
+    teacher.load_state_dict(dp.weights)
+    assert cp.provenance["teacher"] == {"checkpoint": "checkpoints/relocate-dp", "iterations": 12000,
+                                        "weights_sha256": weights_digest(teacher)}
+    for a, b in ((cp.obs_normalizer, dp.obs_normalizer), (cp.action_normalizer, dp.action_normalizer)):
+        assert torch.equal(a.scale, b.scale) and torch.equal(a.offset, b.offset)
+
+
+def test_relocate_baselines_short_episode_through_the_server(tmp_path):
+    envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    args = ["--ckpt", str(ROOT / "checkpoints" / "relocate-sdp"), "--ckpt", f"{ROOT / 'checkpoints' / 'relocate-cp'}:cm8",
+            "--dp-samplers", "ddim8", "--http", "127.0.0.1:0"]
+    with ServerProcess(args, env=envvars) as srv:
+        for model in ("relocate-sdp-ddim8", "relocate-cp-cm8"):
+            out = tmp_path / model
+            r = subprocess.run(
+                [str(BIN / "rnrdp-client"), "--env", "Relocate", "--server", srv.http, "--model", model,
+                 "--episodes", "1", "--max-steps", "12", "--out", str(out), "--no-progress", "--no-plots"],
+                capture_output=True, text=True, timeout=300, env=envvars,
+            )
+            assert r.returncode == 0, r.stderr[-3000:]
+            rep = json.loads((out / "report.json").read_text())
+            assert rep["model"]["name"] == model and rep["model"]["kind"] == model.split("-")[1]
+            assert rep["latency_ms"]["n"] == 12
 
 
 VISUAL = ("door-rgb-rnrdp", "door-rgb-dp")
