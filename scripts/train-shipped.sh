@@ -30,6 +30,7 @@ VISUAL_ITERS=${VISUAL_ITERS:-4000}
 RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
+HAMMER=${HAMMER:-data/adroit/rnrdp/hammer/observed-v0}
 ROLLBALL=${ROLLBALL:-data/rollball/trajectory.h5}  # rnrdp-demos ms3 --env RollBall --n 500 --out data/rollball
 COMMON=(--iters "$ITERS" --batch-size 64 --lr 5e-4 --down-dims 32,64,128 --full-res-skip
         --prediction-type sample --precision auto --device cpu --ckpt-every 500 --no-progress "$@")
@@ -50,6 +51,11 @@ fi
 if [ "$LANE" = all ] || [ "$LANE" = door ]; then
   ( train door-rnrdp "$DOOR" Door rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train door-dp "$DOOR" Door dp ) &
+  wait
+fi
+if [ "$LANE" = hammer ]; then  # not part of "all": the Adroit Hammer pair (rnrdp-demos adroit --env Hammer --n 100)
+  ( train hammer-rnrdp "$HAMMER" Hammer rnrdp --buffer-size 24 --loss-weight min-snr ) &
+  ( train hammer-dp "$HAMMER" Hammer dp ) &
   wait
 fi
 if [ "$LANE" = rollball ]; then  # not part of "all": the ManiSkill3 RollBall pair (DP: the preset's T_a = 4)

@@ -57,6 +57,11 @@ TASKS = {
             "timed": "rnrdp_sim.demos.adroit_door:DoorTimedExpert",
         },
     ),
+    "Hammer": dict(
+        env_id="AdroitHandHammer-v1",
+        max_steps=400,
+        experts={"observed": "rnrdp_sim.demos.adroit_hammer:HammerObsExpert"},
+    ),
 }
 # ``observed``: actions are a pure function of the current observation (learnable);
 # ``timed``: the first experts, phases on step counters and hidden command integrators
