@@ -129,9 +129,10 @@ class _Checkpoints:
         return pol
 
 
-    def twin_policy(self, path: str, sampler: Sampler):
-        """An SDP or CP policy with ``sampler`` (SDP: its steps per plan; CP: its chain); the
-        file's first one builds (and compiles) the network, later ones share it."""
+    def twin_policy(self, path: str, sampler: Sampler, action_horizon: int | None = None):
+        """An SDP or CP policy with ``sampler`` (SDP: its steps per plan; CP: its chain) and,
+        for CP, ``action_horizon`` actions executed per plan (None: its own); the file's
+        first one builds (and compiles) the network, later ones share it."""
         from rnrdp.checkpoint import build_policy, policy_class
 
         ckpt = self.get(path)
@@ -146,13 +147,19 @@ class _Checkpoints:
         kw = sampler.policy_kwargs()
         first = self._first_dp.get(path)
         try:
-            if first is None:
+            cfg = ckpt.config if action_horizon is None else dataclasses.replace(ckpt.config, action_horizon=action_horizon)
+            if first is None and cfg == ckpt.config:
                 first = self._first_dp[path] = build_policy(ckpt, device=self.device, compile=self.compile, **kw)
                 return first
-            pol = policy_class(kind)(ckpt.config, first.model, ckpt.obs_normalizer, ckpt.action_normalizer,
+            if first is None:
+                first = self._first_dp[path] = build_policy(dataclasses.replace(ckpt, config=cfg), device=self.device,
+                                                            compile=self.compile, **kw)
+                return first
+            pol = policy_class(kind)(cfg, first.model, ckpt.obs_normalizer, ckpt.action_normalizer,
                                      device=self.device, **kw)
         except ValueError as e:
-            raise SpecError(f"{path}: :{sampler.suffix}: {e}") from None
+            what = sampler.suffix if action_horizon is None else f"{sampler.suffix} at T_a = {action_horizon}"
+            raise SpecError(f"{path}: :{what}: {e}") from None
         pol.share_weights(first)
         return pol
 
@@ -190,15 +197,19 @@ def build_served(
             raise SpecError(f"{spec.path}: :{spec.rnrdp_mode} is an RNR-DP execution; a DP checkpoint takes a sampler "
                             "such as ddim8, ddim8-async or ddim8-rtc")
         chosen = [spec.sampler] if spec.sampler is not None else list(samplers)
-        if cfg.kind in ("sdp", "cp"):  # SDP's chunk is its T_a, CP keeps its teacher's: no --dp-action-horizon
+        if cfg.kind in ("sdp", "cp"):
             if cfg.kind == "cp" and spec.sampler is None:
                 chosen = parse_samplers(CP_SAMPLERS)
-            if spec.name is not None and len(chosen) > 1:
-                raise SpecError(f"--ckpt {spec.name}={spec.path} names one model but it would be served with "
-                                f"{len(chosen)} samplers; write one --ckpt NAME=PATH:SAMPLER per sampler")
-            for smp in chosen:
-                name = spec.name or default_name(cfg.task, cfg.kind, smp, obs_mode=cfg.obs_mode)
-                out.append(ServedModel(name, files.twin_policy(spec.path, smp), checkpoint=spec.path))
+            # SDP's chunk is its T_a; CP executes any T_a of its plan, as DP (--dp-action-horizon)
+            horizons = [None] if cfg.kind == "sdp" else [None if ta == cfg.action_horizon else ta
+                                                        for ta in (action_horizons or [cfg.action_horizon])]
+            if spec.name is not None and len(chosen) * len(horizons) > 1:
+                raise SpecError(f"--ckpt {spec.name}={spec.path} names one model but it would be served as "
+                                f"{len(chosen) * len(horizons)}; write one --ckpt NAME=PATH:SAMPLER per sampler and T_a")
+            for ta in horizons:
+                for smp in chosen:
+                    name = spec.name or default_name(cfg.task, cfg.kind, smp, ta, obs_mode=cfg.obs_mode)
+                    out.append(ServedModel(name, files.twin_policy(spec.path, smp, ta), checkpoint=spec.path))
             continue
         if any(smp.kind == "cm" for smp in chosen):
             raise SpecError(f"{spec.path}: cmN is a Consistency Policy's chain; a DP checkpoint takes ddpm or ddimN "

@@ -59,6 +59,12 @@ def test_a_consistency_policy_is_served_one_step_and_as_the_8_step_chain(cp_ckpt
     assert [m.name for m in ms] == ["tinycp-cp-cm1", "tinycp-cp-cm8", "tinydp-dp-ddim8"]  # --dp-samplers are DP's
     assert ms[1].policy.net is ms[0].policy.net
     assert [m.metadata()["nfe_per_action"] for m in ms[:2]] == [1 / 8, 1.0]
+    # like DP, any T_a of its plan: one step per action at T_a = 1
+    ms = load_served(_cfg(cp_ckpt, dp_action_horizons="8,1"))
+    assert [m.name for m in ms] == ["tinycp-cp-cm1", "tinycp-cp-cm8", "tinycp-cp-cm1-ta1", "tinycp-cp-cm8-ta1"]
+    assert all(m.policy.net is ms[0].policy.net for m in ms)
+    assert [(m.metadata()["action_horizon"], m.metadata()["nfe_per_action"]) for m in ms] == [
+        (8, 1 / 8), (8, 1.0), (1, 1.0), (1, 8.0)]
     with pytest.raises(SpecError, match="does not apply to a cp checkpoint; it takes cmN"):
         load_served(_cfg(f"{cp_ckpt}:ddim8"))
     with pytest.raises(SpecError, match="cmN is a Consistency Policy's chain; a DP checkpoint takes ddpm or ddimN"):
