@@ -88,6 +88,8 @@ nav:
       - "2026-12-22 Laddering labels, DDIM steps": results/2026-12-22-laddering.md
       - "2026-12-24 Relocate in real time, quiet": results/2026-12-24-relocate-realtime.md
       - "2026-12-24 DP action horizon, multimodal demos": results/2026-12-24-multimodal-action-horizon.md
+      - "2026-12-24 SDP and CP on Relocate": results/2026-12-24-baselines.md
+      - "2026-12-24 Adroit Hammer": results/2026-12-24-hammer.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

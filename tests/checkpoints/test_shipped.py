@@ -28,6 +28,8 @@ SHIPPED = {
     "relocate-cp": ("AdroitHandRelocate-v1", None, "cp", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
+    "hammer-rnrdp": ("AdroitHandHammer-v1", None, "rnrdp", 46, 26),
+    "hammer-dp": ("AdroitHandHammer-v1", None, "dp", 46, 26),
     # the visual pair: 27 hand joint positions beside the camera frame
     "door-rgb-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 27, 28),
     "door-rgb-dp": ("AdroitHandDoor-v1", None, "dp", 27, 28),
@@ -40,7 +42,7 @@ SHIPPED = {
     "pushchair-dp": ("PushChair-v1", "base_pd_joint_vel_arm_pd_joint_vel", "dp", 131, 20),
 }
 MS2_CLIENT = ROOT / ".venv-ms2" / "bin" / "rnrdp-client"
-ADROIT = ("relocate-rnrdp", "relocate-dp", "door-rnrdp", "door-dp")
+ADROIT = ("relocate-rnrdp", "relocate-dp", "door-rnrdp", "door-dp", "hammer-rnrdp", "hammer-dp")
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
@@ -81,7 +83,8 @@ def test_adroit_recipe_is_recorded(name):
         assert bu["obs_change"] > 5 * bu["buffer_change"] > 0
 
 
-@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("stackcube", "StackCube"),
+@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("hammer", "Hammer"),
+                                      ("stackcube", "StackCube"),
                                       ("rollball", "RollBall"),
                                       ("stackcube-v0", "StackCube-v0"), ("turnfaucet", "TurnFaucet"),
                                       ("pushchair", "PushChair")])
