@@ -55,11 +55,7 @@ class ConsistencyPolicy(DiffusionPolicy):
         """One NFE on every row's chunk: the student's clean estimate at the row's level,
         noised to the chain's next level unless this was the last.  ``(B,)`` bool: finished."""
         c = self.cfg
-        shape = (c.pred_horizon, c.action_dim)
-        starting = state.k == 0
-        if bool(starting.any()):
-            fresh = self._noise(state, shape, rows=starting)
-            state.chunk = torch.where(starting[:, None, None], fresh, state.chunk)
+        shape = self._start_chunks(state)
         t = self.timesteps[state.k]  # (B,)
         out = self._net_output(state, t[:, None].expand(-1, c.pred_horizon), t)
         x0 = predict_x0(self.schedule, out, state.chunk, t[:, None], c.prediction_type)

@@ -18,7 +18,27 @@ from rnrdp.state import ChunkState
 SAMPLERS = ("ddpm", "ddim")
 
 
-class DiffusionPolicy(Policy[ChunkState]):
+class ActionQueue:
+    """A plan's ``T_a`` actions executed one per act from ``state.queue`` (``(B, T_a, C_a)``,
+    ``state.queue_left`` still to go), and a plan of ``num_inference_steps`` NFEs when it
+    runs out: Diffusion Policy's execution, which SDP and CP share."""
+
+    num_inference_steps: int
+
+    def needs_forward(self, state) -> Tensor:
+        return state.queue_left == 0
+
+    def nfe_per_action(self) -> float:
+        return self.num_inference_steps / self.cfg.action_horizon
+
+    def _take_action(self, state) -> Tensor:
+        idx = self.cfg.action_horizon - state.queue_left  # (B,)
+        a = state.queue[torch.arange(state.batch_size, device=state.queue.device), idx]
+        state.queue_left = state.queue_left - 1
+        return a
+
+
+class DiffusionPolicy(ActionQueue, Policy[ChunkState]):
     state_cls = ChunkState
 
     def __init__(self, *args, sampler: str = "ddpm", num_inference_steps: int | None = None, **kwargs):
@@ -50,12 +70,6 @@ class DiffusionPolicy(Policy[ChunkState]):
             queue=torch.zeros(batch, c.action_horizon, c.action_dim, device=self.device),
             queue_left=torch.zeros(batch, dtype=torch.long, device=self.device),
         )
-
-    def needs_forward(self, state: ChunkState) -> Tensor:
-        return state.queue_left == 0
-
-    def nfe_per_action(self) -> float:
-        return self.num_inference_steps / self.cfg.action_horizon
 
     @property
     def first_act_nfe(self) -> int:
@@ -97,12 +111,7 @@ class DiffusionPolicy(Policy[ChunkState]):
         """One NFE on every row's chunk: fresh noise for the rows starting one, the network,
         the sampler's step.  ``(B,)`` bool: the chunks now finished (their ``k`` not reset)."""
         c = self.cfg
-        shape = (c.pred_horizon, c.action_dim)
-        starting = state.k == 0
-        if bool(starting.any()):
-            # Only the starters draw: a session's stream must not depend on its batch mates.
-            fresh = self._noise(state, shape, rows=starting)
-            state.chunk = torch.where(starting[:, None, None], fresh, state.chunk)
+        shape = self._start_chunks(state)
         t = self.timesteps[state.k]  # (B,)
         out = self._net_output(state, t[:, None].expand(-1, c.pred_horizon), t)
         if self.sampler == "ddpm":
@@ -114,15 +123,20 @@ class DiffusionPolicy(Policy[ChunkState]):
         state.k = state.k + 1
         return state.k == self.num_inference_steps
 
+    def _start_chunks(self, state: ChunkState) -> tuple[int, int]:
+        """Fresh noise into the chunks of the rows starting a plan (``k == 0``); the chunk's
+        shape ``(T_p, C_a)``."""
+        shape = (self.cfg.pred_horizon, self.cfg.action_dim)
+        starting = state.k == 0
+        if bool(starting.any()):
+            # Only the starters draw: a session's stream must not depend on its batch mates.
+            fresh = self._noise(state, shape, rows=starting)
+            state.chunk = torch.where(starting[:, None, None], fresh, state.chunk)
+        return shape
+
     def _net_output(self, state: ChunkState, levels: Tensor, t: Tensor) -> Tensor:
         """The network's output for every row's chunk at ``levels`` ``(B, T_p)``."""
         return self.net(state.chunk, levels, self._obs_cond(state))
-
-    def _take_action(self, state: ChunkState) -> Tensor:
-        idx = self.cfg.action_horizon - state.queue_left  # (B,)
-        a = state.queue[torch.arange(state.batch_size, device=state.queue.device), idx]
-        state.queue_left = state.queue_left - 1
-        return a
 
     def metadata(self) -> dict:
         m = super().metadata()

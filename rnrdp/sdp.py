@@ -30,6 +30,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rnrdp.dp import ActionQueue
 from rnrdp.policy import Policy, StepStatus
 from rnrdp.schedule import ddim_step, ddpm_step
 from rnrdp.state import StreamState
@@ -46,7 +47,7 @@ def plan_strides(levels: int, steps: int) -> list[int]:
     return [b - a for a, b in zip(cuts, cuts[1:])]
 
 
-class StreamingPolicy(Policy[StreamState]):
+class StreamingPolicy(ActionQueue, Policy[StreamState]):
     state_cls = StreamState
 
     def __init__(self, *args, sampler: str = "ddpm", num_inference_steps: int | None = None, **kwargs):
@@ -86,12 +87,6 @@ class StreamingPolicy(Policy[StreamState]):
             queue=torch.zeros(batch, c.action_horizon, c.action_dim, device=self.device),
             queue_left=torch.zeros(batch, **zeros),
         )
-
-    def needs_forward(self, state: StreamState) -> Tensor:
-        return state.queue_left == 0
-
-    def nfe_per_action(self) -> float:
-        return self.num_inference_steps / self.cfg.action_horizon
 
     @property
     def first_act_nfe(self) -> int:
@@ -157,12 +152,6 @@ class StreamingPolicy(Policy[StreamState]):
             state.queue_left = torch.where(done, torch.full_like(state.queue_left, ta), state.queue_left)
             k = torch.where(done, torch.zeros_like(k), k)
         state.buffer, state.k = buffer, k
-
-    def _take_action(self, state: StreamState) -> Tensor:
-        idx = self.cfg.action_horizon - state.queue_left  # (B,)
-        a = state.queue[torch.arange(state.batch_size, device=state.queue.device), idx]
-        state.queue_left = state.queue_left - 1
-        return a
 
     def metadata(self) -> dict:
         m = super().metadata()
