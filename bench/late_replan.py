@@ -32,8 +32,9 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return c - h, c + h
 
 
-def run(policy, spec, make, seeds: list[int], hold: int, late_nfe: int) -> int:
-    """Successes over ``seeds`` (one lock-step group) with every plan ``hold`` steps late."""
+def run(policy, spec, make, seeds: list[int], hold: int, late_nfe: int) -> tuple[int, int]:
+    """``(successes, acts)`` over ``seeds`` (one lock-step group) with every plan ``hold``
+    steps late; ``acts`` counts the observations the policy answered (a held step has none)."""
     envs = [make(spec) for _ in seeds]
     try:
         obs = [e.reset(s) for e, s in zip(envs, seeds)]
@@ -41,9 +42,11 @@ def run(policy, spec, make, seeds: list[int], hold: int, late_nfe: int) -> int:
         n = len(seeds)
         done, ok = np.zeros(n, bool), np.zeros(n, bool)
         last = [None] * n
+        acts = 0
         while not done.all():
             actions, nfe = policy.act(state, batch_obs(obs, torch))
             actions = actions.numpy()
+            acts += int((~done).sum())
             for i, env in enumerate(envs):
                 late = hold if (last[i] is not None and int(nfe[i]) >= late_nfe) else 0
                 for a in [last[i]] * late + [actions[i]]:
@@ -54,7 +57,7 @@ def run(policy, spec, make, seeds: list[int], hold: int, late_nfe: int) -> int:
                     ok[i] |= bool(out.success)
                     done[i] = out.terminated or out.truncated
                 last[i] = actions[i]
-        return int(ok.sum())
+        return int(ok.sum()), acts
     finally:
         for e in envs:
             e.close()
@@ -85,7 +88,7 @@ def main(argv=None) -> int:
         make = _env_factory(policy, spec, None, None, None)
         cells = []
         for h in holds:
-            k = run(policy, spec, make, seeds, h, args.late_nfe)
+            k, _ = run(policy, spec, make, seeds, h, args.late_nfe)
             lo, hi = wilson(k, len(seeds))
             cells.append(f"{100 * k / len(seeds):.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]")
         print(f"{name:12s} " + " ".join(f"{c:>20s}" for c in cells), flush=True)
