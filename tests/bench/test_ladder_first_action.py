@@ -4,27 +4,17 @@ to the other's than the pure-noise start's."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 
 from rnrdp_server.testing import make_checkpoint
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
-def _bench():
-    spec = importlib.util.spec_from_file_location("ladder_first_action", ROOT / "bench" / "ladder_first_action.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_first_actions_per_init(tmp_path):
+def test_first_actions_per_init(tmp_path, bench_script):
     ckpt = make_checkpoint(tmp_path / "tiny.pt", "rnrdp", obs_dim=5, action_dim=3, buffer_size=8)
     obs = np.random.default_rng(0).standard_normal((6, 5)).astype(np.float32)
-    got = _bench().first_actions(ckpt, obs)
+    got = bench_script("ladder_first_action").first_actions(ckpt, obs)
     assert set(got) == {"ladder", "ladder-matched", "noise"}
     (a0, b0), (am, bm), (an, bn) = got["ladder"], got["ladder-matched"], got["noise"]
     assert a0.shape == am.shape == an.shape == (6, 3) and b0.shape == (6, 8, 3)

@@ -4,28 +4,18 @@ policy whose acts cost one NFE is never held."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import torch
 
 from rnrdp.checkpoint import load_policy
 from rnrdp_server.testing import make_checkpoint
 
-ROOT = Path(__file__).resolve().parents[2]
 
 
-def _bench():
-    spec = importlib.util.spec_from_file_location("late_replan", ROOT / "bench" / "late_replan.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_late_plans_hold_the_last_action(tmp_path):
+def test_late_plans_hold_the_last_action(tmp_path, bench_script):
     from rnrdp_sim.envs import resolve_env
 
-    bench = _bench()
+    bench = bench_script("late_replan")
     spec = resolve_env("Relocate", max_episode_steps=40)
     dp = load_policy(make_checkpoint(tmp_path / "dp.pt", "dp", obs_dim=39, action_dim=30), sampler="ddim",
                      num_inference_steps=2)

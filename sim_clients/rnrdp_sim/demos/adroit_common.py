@@ -28,6 +28,17 @@ def make_env(env_id: str, max_episode_steps: int, **kwargs):
     return gym.make(env_id, max_episode_steps=max_episode_steps, **kwargs)
 
 
+def ramp(x: float, lo: float, hi: float) -> float:
+    """0 below ``lo``, 1 above ``hi``, linear between: the experts' soft phase blends."""
+    return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0))
+
+
+def cap(v: np.ndarray, n_max: float) -> np.ndarray:
+    """``v`` scaled down to norm ``n_max`` if it is longer: the experts' capped steps."""
+    n = float(np.linalg.norm(v))
+    return v * (n_max / n) if n > n_max else v
+
+
 def rot_err(R: np.ndarray, R_des: np.ndarray) -> np.ndarray:
     """Small-angle rotation vector taking R to R_des (world frame)."""
     return 0.5 * (

@@ -51,7 +51,7 @@ import copy
 import mujoco
 import numpy as np
 
-from .adroit_common import KinematicIK, ServoMap, ctrl_to_action, hand_shape, rot_y, rot_z, smooth_toward
+from .adroit_common import KinematicIK, ServoMap, cap, ctrl_to_action, hand_shape, ramp, rot_y, rot_z, smooth_toward
 
 ENV_ID = "AdroitHandDoor-v1"
 MAX_STEPS = 300
@@ -279,15 +279,6 @@ OBS_PARAMS = dict(
 )
 
 
-def _ramp(x, lo, hi):
-    return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0))
-
-
-def _cap(v, n_max):
-    n = float(np.linalg.norm(v))
-    return v * (n_max / n) if n > n_max else v
-
-
 class DoorObsExpert:
     """Door expert whose action is a function of the current 39-dim observation only.
 
@@ -388,7 +379,7 @@ class DoorObsExpert:
         dist = float(np.linalg.norm(dd))
         grip = float(np.sum(q[self._grip_idx])) / self._grip_full  # finger closure, 0..~1
         holding = grip >= p["g_turn"][0] and dist < p["tol_hold"]
-        s_rel = _ramp(door, *p["release_at"])        # 0 -> 1: let go of the lever
+        s_rel = ramp(door, *p["release_at"])        # 0 -> 1: let go of the lever
 
         w_rot, R_des, hand_goal, step = p["w_rot_turn"], self.R0, self.pre, p["step_far"]
         f_step = self.f_step
@@ -397,10 +388,10 @@ class DoorObsExpert:
             # turn the lever, then pull along the hinge arc; the roll and the pull
             # ramp in with the closure and the latch angle.  Near release_at the
             # hand opens (fast) while it keeps pulling, so the door swings on.
-            s_turn = _ramp(grip, *p["g_turn"])
+            s_turn = ramp(grip, *p["g_turn"])
             # pull once the latch is turned far enough, or the door has moved
             # (then the bolt is clear of the frame whatever the latch angle)
-            s_pull = max(_ramp(latch, *p["latch_ramp"]), _ramp(door, *p["door_ramp"]))
+            s_pull = max(ramp(latch, *p["latch_ramp"]), ramp(door, *p["door_ramp"]))
             lead_phi = (1 - s_pull) * p["turn_lead"] + s_pull * p["pull_turn_lead"]
             phi = min(latch + s_turn * lead_phi, p["phi_max"])
             theta = min(door + s_pull * p["lead"], 1.57)
@@ -411,7 +402,7 @@ class DoorObsExpert:
             if s_rel > 0:  # ... and back away from the lever as it opens
                 away = R_L @ np.asarray(p["backoff_dir"], dtype=float)
                 v_back = p["backoff_step"] * away / np.linalg.norm(away)
-                goal = palm + (1 - s_rel) * _cap(goal - palm, p["step_turn"]) + s_rel * v_back
+                goal = palm + (1 - s_rel) * cap(goal - palm, p["step_turn"]) + s_rel * v_back
             f_step = self.f_step + s_rel * (self.f_step_release - self.f_step)
             step = p["step_turn"]
             phase = "release" if s_rel > 0 else ("pull" if s_pull > 0 else "turn")
@@ -421,15 +412,15 @@ class DoorObsExpert:
             # onto the lever once over it.  The fingers close as the palm arrives
             # (the closure widens the tolerance, so a closing hand keeps closing).
             R_des, w_rot = rot_z(p["yaw_gain"] * door) @ rot_y(latch) @ self.R0, p["w_rot_reach"]
-            hx = _ramp(2 * p["tx"] - abs(dd[0]), 0.0, p["tx"])
-            fwd = hx * _ramp(dd[2] - (p["above"] - 2 * p["tz"]), 0.0, p["tz"])
-            over = hx * _ramp(dd[1] + 2 * p["ty"], 0.0, p["ty"])
+            hx = ramp(2 * p["tx"] - abs(dd[0]), 0.0, p["tx"])
+            fwd = hx * ramp(dd[2] - (p["above"] - 2 * p["tz"]), 0.0, p["tz"])
+            over = hx * ramp(dd[1] + 2 * p["ty"], 0.0, p["ty"])
             y_g = -p["back"] * (1.0 - max(fwd, over))
             goal = (self._grip_point(frame, latch, door)
                     + R_L @ np.array([0.0, y_g, p["above"] * (1.0 - over)]))
             step = p["step_far"] + max(fwd, over) * (p["step_near"] - p["step_far"])
             tol = p["tol_grip"] + grip * (p["tol_grip_closed"] - p["tol_grip"]) / p["g_turn"][1]
-            s_close = over * _ramp(tol - dist, 0.0, p["grip_ramp"])
+            s_close = over * ramp(tol - dist, 0.0, p["grip_ramp"])
             hand_goal = self.pre + s_close * (self.closed - self.pre)
             if s_close > 0:
                 phase = "grip"
@@ -443,12 +434,12 @@ class DoorObsExpert:
             R_D = d.xmat[self.door_bid].reshape(3, 3)
             hand = d.xpos[self.ik.body].copy()  # palm body centre: the hand's bulk
             x, y, _ = R_D.T @ (hand - (frame + d.xpos[self.door_bid]))  # ... in the door frame
-            s_past = _ramp(p["edge_out"] + p["edge_tol"] - x, 0.0, p["route_ramp"])
-            s_in = _ramp(y, p["behind_y"], p["behind_y"] + 0.04) * _ramp(-x, 0.0, p["route_ramp"])
+            s_past = ramp(p["edge_out"] + p["edge_tol"] - x, 0.0, p["route_ramp"])
+            s_in = ramp(y, p["behind_y"], p["behind_y"] + 0.04) * ramp(-x, 0.0, p["route_ramp"])
             y_t = p["front_off"] + s_past * (p["back_off"] - p["front_off"])
             px = p["edge_out"] + s_in * (p["push_x"] - p["edge_out"])
             # press (aim ahead of the door angle) only once over the door leaf
-            lead = p["push_lead"] * _ramp(x, *p["press_x"])
+            lead = p["push_lead"] * ramp(x, *p["press_x"])
             goal = ((1 - s_in) * self._door_point(frame, p["edge_out"], y_t, door)
                     + s_in * self._door_point(frame, px, p["push_y"], min(door + lead, 1.57)))
             step = p["step_around"] + s_in * (p["step_push"] - p["step_around"])
@@ -456,14 +447,14 @@ class DoorObsExpert:
             phase = "push" if s_in >= 0.5 else ("behind" if s_past >= 0.5 else "around")
             # near the lever, first back away from it (in its frame), blending
             # into the route as the distance grows
-            w_b = _ramp(p["backoff"] - dist, 0.0, p["backoff_ramp"]) if y < 0 else 0.0
+            w_b = ramp(p["backoff"] - dist, 0.0, p["backoff_ramp"]) if y < 0 else 0.0
             if w_b > 0:
                 away = R_L @ np.asarray(p["backoff_dir"], dtype=float)
                 v = (w_b * p["backoff_step"] * away / np.linalg.norm(away)
-                     + (1 - w_b) * _cap(goal - palm, step))
+                     + (1 - w_b) * cap(goal - palm, step))
                 goal, step, phase = palm + v, np.inf, "backoff"
 
-        p_des = palm + _cap(goal - palm, step)
+        p_des = palm + cap(goal - palm, step)
         old_w = self.ik.w_rot
         self.ik.w_rot = w_rot
         q_ik = self.ik.solve(q, p_des, R_des, iters=int(p["ik_iters"]))

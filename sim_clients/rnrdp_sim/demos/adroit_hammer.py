@@ -55,7 +55,7 @@ import mujoco
 import numpy as np
 from gymnasium_robotics.utils.rotations import euler2mat
 
-from .adroit_common import ServoMap, ctrl_to_action, hand_shape, rot_err
+from .adroit_common import ServoMap, cap, ctrl_to_action, hand_shape, ramp, rot_err
 
 ENV_ID = "AdroitHandHammer-v1"
 MAX_STEPS = 400
@@ -93,15 +93,6 @@ PARAMS = dict(
     kp_arm=(300.0, 300.0, 5.0, 5.0),
     ik_iters=6,
 )
-
-
-def _ramp(x, lo, hi):
-    return float(np.clip((x - lo) / (hi - lo), 0.0, 1.0))
-
-
-def _cap(v, n_max):
-    n = float(np.linalg.norm(v))
-    return v * (n_max / n) if n > n_max else v
 
 
 def _horizontal_unit(v):
@@ -180,7 +171,7 @@ class HammerObsExpert:
         pt_local = Rp.T @ (point - d.xpos[self.palm_bid])
         yd_local = Rp.T @ yaw_dir
         w_null = np.asarray(p["w_null"], dtype=float)
-        cap = p["yaw_cap"]
+        yaw_cap = p["yaw_cap"]
         qd = q.copy()
         for it in range(int(p["ik_iters"])):
             if it:
@@ -196,8 +187,8 @@ class HammerObsExpert:
             qa = qd[ARM]
             J = np.vstack([self._jp[:, ARM], w_yaw * self._jr[2:3, ARM],
                            w_level * self._jr[0:1, ARM], np.diag(w_null)])
-            e = np.concatenate([goal - pw, [w_yaw * np.clip(e_yaw, -cap, cap)],
-                                [w_level * np.clip(e_level, -cap, cap)], -w_null * qa])
+            e = np.concatenate([goal - pw, [w_yaw * np.clip(e_yaw, -yaw_cap, yaw_cap)],
+                                [w_level * np.clip(e_level, -yaw_cap, yaw_cap)], -w_null * qa])
             # a joint at its limit and pushed outward drops out, so the others take
             # over (the wrist's WRJ1 runs into its limit during the press)
             free = np.ones(len(ARM), dtype=bool)
@@ -230,23 +221,23 @@ class HammerObsExpert:
         c = self.closure(q[HAND])
         # closing fingers move at a capped rate; once they are round the handle the
         # target jumps to the squeezed shape, whose force is what holds the hammer
-        w = _ramp(c, 0.4, 0.7)
+        w = ramp(c, 0.4, 0.7)
         grip = (1.0 - w) * np.minimum(p["close_rate"], self._hand_step_cap) + w * p["grip_rate"]
         # a nail that is in stops the press (pushing on it would only lever the hammer out)
-        done = _ramp(float(obs[26]), *p["nail_in"])
+        done = ramp(float(obs[26]), *p["nail_in"])
         if c > p["g_hold"] and d_handle < p["hold_r"]:
             rel = face - nail
             lat = rel - float(rel @ u) * u
-            s = _ramp(p["tol_lat"] - float(np.linalg.norm(lat)), 0.0, p["ramp_lat"])
+            s = ramp(p["tol_lat"] - float(np.linalg.norm(lat)), 0.0, p["ramp_lat"])
             goal = nail + u * ((1 - s) * -p["standoff"] + s * p["depth"])
             goal = (1 - done) * goal + done * (nail - p["backoff"] * u)
-            lift = _ramp(face[2] - TABLE_FACE_Z, 0.0, p["lift_dz"])
+            lift = ramp(face[2] - TABLE_FACE_Z, 0.0, p["lift_dz"])
             if lift < 1.0:  # up first: the head would drag on the table
-                goal = face + lift * _cap(goal - face, 1.0) + np.array([0.0, 0.0, 0.03])
+                goal = face + lift * cap(goal - face, 1.0) + np.array([0.0, 0.0, 0.03])
             step = p["step_carry"] + s * (p["step_press"] - p["step_carry"])
             # once the nail is in the hand stays turned as it pressed: turning back loosens the grip
             relax = 1.0 - max(s, done) * p["press_relax"]
-            q_ik = self._ik(q, face, face + _cap(goal - face, step), _horizontal_unit(n_face), u,
+            q_ik = self._ik(q, face, face + cap(goal - face, step), _horizontal_unit(n_face), u,
                             w_yaw=p["w_yaw"] * relax, w_level=p["w_level"] * relax)
             hand_goal, hstep = self.squeezed, grip
             if done >= 0.5:
@@ -267,7 +258,7 @@ class HammerObsExpert:
                 hand_goal, hstep, phase = self.pre, self._open_step, "reach"
             # the palm's -x axis (across the fingers) turns toward the handle axis
             px = -self.d.xmat[self.palm_bid].reshape(3, 3)[:, 0]
-            q_ik = self._ik(q, palm, palm + _cap(goal - palm, p["step_reach"]), _horizontal_unit(px),
+            q_ik = self._ik(q, palm, palm + cap(goal - palm, p["step_reach"]), _horizontal_unit(px),
                             _horizontal_unit(axis), w_yaw=p["w_yaw"])
         q_des = q[ARM] + np.clip(q_ik[ARM] - q[ARM], -p["dq_max"], p["dq_max"])
         hand_des = q[HAND] + np.clip(hand_goal - q[HAND], -hstep, hstep)

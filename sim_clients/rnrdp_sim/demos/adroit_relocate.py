@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .adroit_common import KinematicIK, ServoMap, ctrl_to_action, hand_shape, rot_x, smooth_toward
+from .adroit_common import KinematicIK, ServoMap, cap, ctrl_to_action, hand_shape, rot_x, smooth_toward
 
 ENV_ID = "AdroitHandRelocate-v1"
 MAX_STEPS = 400
@@ -196,11 +196,6 @@ OBS_PARAMS = dict(
 REACH, CLOSE, CARRY = "reach", "close", "carry"
 
 
-def _cap(v: np.ndarray, n_max: float) -> np.ndarray:
-    n = float(np.linalg.norm(v))
-    return v * (n_max / n) if n > n_max else v
-
-
 class RelocateObsExpert:
     """Relocate expert whose action is a pure function of the current observation.
 
@@ -289,7 +284,7 @@ class RelocateObsExpert:
         q_full[:30] = q
         palm, _ = self.ik.fk(q_full)
         # IK from the observed joints (no warm start) toward a point a little way along
-        q_ik = self.ik.solve(q_full, palm + _cap(goal - palm, p["lead"]), self.R0, iters=p["ik_iters"])
+        q_ik = self.ik.solve(q_full, palm + cap(goal - palm, p["lead"]), self.R0, iters=p["ik_iters"])
         q_arm = q[:8] + np.clip(q_ik[:8] - q[:8], -p["dq_max"], p["dq_max"])
         grav = self._gravity(q)
         ctrl = np.zeros(30)
