@@ -345,8 +345,9 @@ class TrainConfig:
     warmup_steps: int = 500
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
-    schedule: str = "mixture"  # mixture | linear | random (RNR-DP per-slot levels)
+    schedule: str = "mixture"  # mixture | linear | random | chunkwise (RNR-DP per-slot levels)
     p_linear: float = 0.4
+    schedule_chunk: int = 8  # chunkwise: slots per chunk (SDP's T_a); must divide f
     levels_per: str = "sample"  # sample (paper Algorithm 2) | batch (authors' release)
     # RNR-DP: share of samples trained on a laddering pattern max(j, w) (rnrdp.train.levels);
     # 0 = the paper's schedules only
@@ -392,8 +393,10 @@ class TrainConfig:
             problems.append(f"batch_size={self.batch_size}")
         if self.lr <= 0:
             problems.append(f"lr={self.lr}")
-        if self.schedule not in ("mixture", "linear", "random"):
-            problems.append(f"schedule={self.schedule!r} (expected mixture|linear|random)")
+        if self.schedule not in ("mixture", "linear", "random", "chunkwise"):
+            problems.append(f"schedule={self.schedule!r} (expected mixture|linear|random|chunkwise)")
+        if self.schedule_chunk < 1:
+            problems.append(f"schedule_chunk={self.schedule_chunk} (expected >= 1)")
         if not 0.0 <= self.p_linear <= 1.0:
             problems.append(f"p_linear={self.p_linear}")
         if not 0.0 <= self.p_ladder <= 1.0:

@@ -146,10 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
         "scaled down to --iters // 10, at least 1, with a warning)",
     )
     t.add_argument(
-        "--schedule", choices=["mixture", "linear", "random"], default="mixture",
-        help="RNR-DP per-slot noise levels: the paper's mixture of linear and random, or one of them",
+        "--schedule", choices=["mixture", "linear", "random", "chunkwise"], default="mixture",
+        help="RNR-DP per-slot noise levels: the paper's mixture of linear and random, one of them, or\n"
+        "Streaming Diffusion Policy's chunk-wise levels (one per --schedule-chunk slots; the paper's appendix ablation)",
     )
-    t.add_argument("--p-linear", type=float, default=0.4, help="mixture: probability of the linear levels")
+    t.add_argument("--p-linear", type=float, default=0.4,
+                   help="mixture: probability of the linear levels; chunkwise: of the chunk ladder")
+    t.add_argument("--schedule-chunk", type=int, default=8, metavar="N",
+                   help="chunkwise: slots per chunk, dividing f (default 8, SDP's T_a)")
     t.add_argument(
         "--p-ladder", type=float, default=0.0, metavar="P",
         help="RNR-DP: train this share of samples on the laddering's level patterns max(j, w), the labels\n"
@@ -363,6 +367,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.p_ladder and cfg.kind != "rnrdp":
             raise ConfigError(f"--p-ladder {args.p_ladder:g} applies to RNR-DP's buffer levels; DP and SDP draw one "
                               "level per chunk")
+        relay_levels = [f"--{k.replace('_', '-')} {getattr(args, k)}" for k, d in
+                        (("schedule", "mixture"), ("p_linear", 0.4), ("schedule_chunk", 8)) if getattr(args, k) != d]
+        if relay_levels and cfg.kind != "rnrdp":
+            raise ConfigError(f"{', '.join(relay_levels)} set RNR-DP's per-slot levels; {cfg.kind.upper()} draws its "
+                              "own (one level per chunk)")
+        if args.schedule == "chunkwise" and cfg.buffer_size % args.schedule_chunk:
+            raise ConfigError(f"--schedule-chunk {args.schedule_chunk} must divide f = {cfg.buffer_size}")
         if args.slot_decay != 1.0 and cfg.kind != "rnrdp":
             raise ConfigError(f"--slot-decay {args.slot_decay:g} applies to RNR-DP's buffer slots; DP trains every "
                               "chunk position alike")
@@ -379,6 +390,7 @@ def main(argv: list[str] | None = None) -> int:
             warmup_steps=args.warmup_steps,
             schedule=args.schedule,
             p_linear=args.p_linear,
+            schedule_chunk=args.schedule_chunk,
             p_ladder=args.p_ladder,
             levels_per=args.levels_per,
             loss_weight=args.loss_weight,

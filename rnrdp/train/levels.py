@@ -4,7 +4,12 @@ RNR-DP levels are per slot, ``(B, f)``:
 
 * ``linear``  -- ``[0, 1, ..., f-1]``, the relay buffer's inference layout;
 * ``random``  -- every slot uniform in ``[0, f)``;
-* ``mixture`` -- linear with probability ``p_linear`` (0.4), random otherwise.
+* ``mixture`` -- linear with probability ``p_linear`` (0.4), random otherwise;
+* ``chunkwise`` -- Streaming Diffusion Policy's scheme on the relay's ``f`` levels (the
+  paper's appendix ablation): slots in chunks of ``chunk``, one level per chunk, a
+  ``p_linear`` share of the rows on the chunk ladder and the rest independent per chunk
+  (:func:`sdp_levels`).  With ``chunk = 1`` it is the mixture again, which is the paper's
+  point: the mixture is the chunk-wise scheme at chunk size 1.
 
 ``p_ladder`` (0 by default, not in the paper) replaces that share of the rows with a
 laddering pattern ``max(j, w)``, ``w`` uniform in ``[1, f)``: the labels a
@@ -26,9 +31,9 @@ from torch import Tensor
 
 def rnrdp_levels(
     batch: int, f: int, schedule: str, p_linear: float, per: str, generator: torch.Generator | None = None,
-    p_ladder: float = 0.0,
+    p_ladder: float = 0.0, chunk: int = 8,
 ) -> Tensor:
-    """``(batch, f)`` long levels."""
+    """``(batch, f)`` long levels; ``chunk`` is read by ``chunkwise`` only."""
     rows = batch if per == "sample" else 1
     linear = torch.arange(f).expand(rows, f)
     random = torch.randint(0, f, (rows, f), generator=generator)
@@ -39,8 +44,12 @@ def rnrdp_levels(
     elif schedule == "mixture":
         pick_linear = torch.rand(rows, 1, generator=generator) < p_linear
         levels = torch.where(pick_linear, linear, random)
+    elif schedule == "chunkwise":
+        if chunk < 1 or f % chunk:
+            raise ValueError(f"chunkwise: the chunk ({chunk}) must divide f ({f})")
+        levels = sdp_levels(rows, f, chunk, f, generator, p_ladder=p_linear)
     else:
-        raise ValueError(f"schedule must be mixture|linear|random, got {schedule!r}")
+        raise ValueError(f"schedule must be mixture|linear|random|chunkwise, got {schedule!r}")
     if per not in ("sample", "batch"):
         raise ValueError(f"per must be sample|batch, got {per!r}")
     if p_ladder > 0 and f > 1:

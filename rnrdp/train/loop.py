@@ -102,7 +102,8 @@ def diffusion_loss(
     """
     b, L = actions.shape[:2]
     if cfg.kind == "rnrdp":
-        levels = rnrdp_levels(b, L, tcfg.schedule, tcfg.p_linear, tcfg.levels_per, gen, tcfg.p_ladder)
+        levels = rnrdp_levels(b, L, tcfg.schedule, tcfg.p_linear, tcfg.levels_per, gen, tcfg.p_ladder,
+                              tcfg.schedule_chunk)
     elif cfg.kind == "sdp":
         levels = sdp_levels(b, L, cfg.action_horizon, cfg.num_train_steps, gen)
     else:

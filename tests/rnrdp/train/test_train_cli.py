@@ -282,3 +282,16 @@ def test_state_dropout_without_a_camera_is_a_one_line_error(tmp_path, data, caps
 def test_slot_decay_on_dp_is_a_one_line_error(tmp_path, data, capsys):
     assert cli.main(base(data, tmp_path / "s.pt", "--iters", "2", "--policy", "dp", "--slot-decay", "0.9")) == 2
     assert "--slot-decay 0.9 applies to RNR-DP's buffer slots" in one_line_error(capsys)
+
+
+def test_relay_level_options_on_dp_and_a_chunk_that_does_not_divide_f_are_one_line_errors(tmp_path, data, capsys):
+    argv = base(data, tmp_path / "s.pt", "--iters", "2", "--policy", "dp", "--schedule", "linear", "--p-linear", "0.3")
+    assert cli.main(argv) == 2
+    assert "--schedule linear, --p-linear 0.3 set RNR-DP's per-slot levels; DP draws its own" in one_line_error(capsys)
+    assert cli.main(base(data, tmp_path / "c.pt", "--iters", "2", "--schedule", "chunkwise",
+                         "--schedule-chunk", "4")) == 2
+    assert "--schedule-chunk 4 must divide f = 6" in one_line_error(capsys)
+    out = tmp_path / "ok.pt"
+    assert cli.main(base(data, out, "--iters", "2", "--schedule", "chunkwise", "--schedule-chunk", "3")) == 0
+    tc = load_checkpoint(out).provenance["train_config"]
+    assert (tc["schedule"], tc["schedule_chunk"]) == ("chunkwise", 3)

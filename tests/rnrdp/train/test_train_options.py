@@ -383,3 +383,25 @@ def test_p_ladder_trains_on_the_laddering_patterns_and_leaves_the_stream_alone_a
     assert (lad[is_pattern, -1] == 7).all()
     with pytest.raises(ConfigError, match="p_ladder"):
         TrainConfig(p_ladder=1.5)
+
+
+def test_chunkwise_levels_are_one_per_chunk_ladder_or_independent_and_chunk_1_is_a_mixture():
+    from rnrdp.train.levels import rnrdp_levels
+
+    lv = rnrdp_levels(4000, 24, "chunkwise", 0.4, "sample", torch.Generator().manual_seed(0), chunk=8)
+    chunks = lv.view(4000, 3, 8)
+    assert (chunks == chunks[..., :1]).all()  # one level per chunk of 8 slots
+    c = chunks[..., 0]
+    ladder = (c[:, 1] - c[:, 0] == 8) & (c[:, 2] - c[:, 1] == 8) & (c[:, 0] < 8)
+    assert 0.38 < ladder.float().mean().item() < 0.45, ladder.float().mean()  # 0.4, plus rare look-alikes
+    assert set(c[~ladder].flatten().tolist()) == set(range(24))  # the rest: any level per chunk
+    # chunk 1: the ladder is 0..f-1 itself, so the scheme is the linear / random mixture
+    one = rnrdp_levels(4000, 24, "chunkwise", 0.4, "sample", torch.Generator().manual_seed(0), chunk=1)
+    is_linear = (one == torch.arange(24)).all(1).float().mean().item()
+    assert 0.37 < is_linear < 0.43 and not (one.view(4000, 3, 8) == one.view(4000, 3, 8)[..., :1]).all()
+    with pytest.raises(ValueError, match=r"chunk \(5\) must divide f \(24\)"):
+        rnrdp_levels(4, 24, "chunkwise", 0.4, "sample", chunk=5)
+    with pytest.raises(ConfigError, match="schedule_chunk=0"):
+        TrainConfig(schedule="chunkwise", schedule_chunk=0)
+    with pytest.raises(ConfigError, match="schedule='chunk'"):
+        TrainConfig(schedule="chunk")
