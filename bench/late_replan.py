@@ -15,7 +15,6 @@ all episodes batched per model.
 from __future__ import annotations
 
 import argparse
-import math
 
 import numpy as np
 import torch
@@ -23,13 +22,8 @@ import torch
 from rnrdp.checkpoint import build_policy, load_checkpoint
 from rnrdp_sim.inprocess import _env_factory, batch_obs, parse_ckpt_arg
 from rnrdp_sim.envs import resolve_env
+from rnrdp_sim.metrics import wilson_interval
 from rnrdp_server.config import parse_sampler
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    p, d = k / n, 1 + z * z / n
-    c, h = (p + z * z / (2 * n)) / d, z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return c - h, c + h
 
 
 def run(policy, spec, make, seeds: list[int], hold: int, late_nfe: int) -> tuple[int, int]:
@@ -89,7 +83,7 @@ def main(argv=None) -> int:
         cells = []
         for h in holds:
             k, _ = run(policy, spec, make, seeds, h, args.late_nfe)
-            lo, hi = wilson(k, len(seeds))
+            lo, hi = wilson_interval(k, len(seeds))
             cells.append(f"{100 * k / len(seeds):.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]")
         print(f"{name:12s} " + " ".join(f"{c:>20s}" for c in cells), flush=True)
     return 0
