@@ -83,7 +83,7 @@ WHY_EMPTY = {  # why a whole column has no measurement
 }
 ABLATE_ROWS = [  # (row, what it changes, paper's name)
     ("base", "the recipe: 60/40 mixture, f = 24, sample prediction, min-SNR, laddering", "Mixture / Laddering"),
-    ("base-seed1", "the same, training seed 1", None),
+    ("base-seed1", "the base at training seed 1 (a column of the base row)", None),
     ("linear", "schedule: 100% linear", "100% Linear"), ("random", "schedule: 100% random", "100% Random"),
     ("p33", "schedule: 67% random, 33% linear (SDP's split)", "67/33"),
     ("chunkwise", "schedule: chunk-wise, 8 slots per level (SDP's)", "Chunk-Wise"),
@@ -160,15 +160,30 @@ def method_table(cells: dict, group: str) -> list[str]:
     return out
 
 
+def pooled(cs: list[dict]) -> dict | None:
+    return {"successes": sum(c["successes"] for c in cs), "episodes": sum(c["episodes"] for c in cs)} if cs else None
+
+
 def ablation_table(cells: dict, task: str, study: str) -> list[str]:
-    out = ["| row | what changes | ours | paper |", "|---|---|---|---|"]
+    """One row per ablation: each training seed's cell (``ROW`` is seed 0, ``ROW-seedN``
+    seed N), the seeds pooled, and the paper's number."""
+    seeds = sorted({int(k.rsplit("-seed", 1)[1]) for k in cells
+                    if k.startswith(f"ablate-{study}/") and k.rsplit("-seed", 1)[-1].isdigit()})
+    cols = [0, *seeds]
+    out = ["| row | what changes | " + " | ".join(f"seed {s}" for s in cols) + " | seeds pooled | paper |",
+           "|---|---|" + "---|" * (len(cols) + 2)]
     pap = PAPER_ABLATE.get(task, {})
     for row, what, pname in ABLATE_ROWS:
-        c = cells.get(f"ablate-{study}/{row}")
-        if c is None:
+        if row == "base-seed1":
             continue
+        cs = [cells.get(f"ablate-{study}/{row}" + (f"-seed{s}" if s else "")) for s in cols]
+        if not any(cs):
+            continue
+        got = [c for c in cs if c]
         pv = pap.get(row)
-        out.append(f"| {row} | {what} | {fmt(c)} | {paper(pv)}{f' ({pname})' if pname and pv is not None else ''} |")
+        out.append(f"| {row} | {what} | " + " | ".join(fmt(c) for c in cs)
+                   + f" | {fmt(pooled(got)) if len(got) > 1 else '–'} | "
+                   + f"{paper(pv)}{f' ({pname})' if pname and pv is not None else ''} |")
     return out
 
 

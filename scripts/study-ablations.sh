@@ -7,7 +7,8 @@
 #   schedule: linear, random, the SDP paper's 67/33 split (--p-linear 0.33), chunk-wise (8)
 #   f: 16, 32, 48            prediction: epsilon, v            loss: uniform (the paper's)
 #   init (no retraining, on the base): pure noise, matched-label laddering
-# plus the base at a second training seed, which sizes the seed-to-seed spread.
+# plus the base at a second training seed, which sizes the seed-to-seed spread (any row
+# takes -seedN: ROWS="linear-seed1 random-seed1" trains those at seed N).
 #   TASK=Relocate ITERS=4000 bash scripts/study-ablations.sh     # ~1 h on 2 cores
 #   TASK=Door DATA=data/adroit/rnrdp/door/observed-v0 ROWS="base linear random" bash scripts/study-ablations.sh
 # Two lanes in parallel, one thread each; re-running skips what is done and resumes a run
@@ -28,11 +29,11 @@ mkdir -p "$OUT"
 export OMP_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl}
 COMMON="--data $DATA --task $TASK --policy rnrdp --iters $ITERS --batch-size 64 --lr 5e-4 --down-dims 32,64,128
         --full-res-skip --device cpu --ckpt-every 500 --no-progress --precision auto"
-overrides() {  # the row's change to the shipped recipe
+overrides() {  # the row's change to the shipped recipe; ROW-seedN: the same at training seed N
   local base="-f 24 --loss-weight min-snr --prediction-type sample"
   case $1 in
+    *-seed[0-9]*) echo "$(overrides "${1%-seed*}") --seed ${1##*-seed}" ;;
     base) echo "$base" ;;
-    base-seed1) echo "$base --seed 1" ;;
     linear|random) echo "$base --schedule $1" ;;
     p33) echo "$base --p-linear 0.33" ;;
     chunkwise) echo "$base --schedule chunkwise --schedule-chunk 8" ;;

@@ -33,6 +33,7 @@ def test_collect_then_render_fills_each_table_from_every_source(tmp_path):
     _inprocess(runs / "door-rgb" / "rnrdp@1050.json", 16, 50)
     _inprocess(runs / "ablate" / "relocate-4000" / "linear.json", 3, 100)
     _inprocess(runs / "ablate" / "relocate-4000" / "base.json", 70, 100)
+    _inprocess(runs / "ablate" / "relocate-4000" / "base-seed1.json", 60, 100)
     served = runs / "served" / "stackcube-v0-dp-ddim4-sync"  # the keys eval-shipped's report.json holds
     served.mkdir(parents=True)
     (served / "report.json").write_text(json.dumps({"success_rate": 0.5, "settings": {"episodes": 50}}))
@@ -41,7 +42,8 @@ def test_collect_then_render_fills_each_table_from_every_source(tmp_path):
     assert r.returncode == 0, r.stderr
     cells = json.loads(measured.read_text())
     assert set(cells) == {"relocate/rnrdp", "relocate/dp-ddpm", "stackcube-v0/dp-ddim4", "door-rgb/rnrdp",
-                          "ablate-relocate-4000/linear", "ablate-relocate-4000/base"}
+                          "ablate-relocate-4000/linear", "ablate-relocate-4000/base",
+                          "ablate-relocate-4000/base-seed1"}
     assert (cells["stackcube-v0/dp-ddim4"]["successes"], cells["stackcube-v0/dp-ddim4"]["episodes"]) == (25, 50)
     assert (cells["door-rgb/rnrdp"]["successes"], cells["door-rgb/rnrdp"]["episodes"]) == (25, 100)
     assert cells["relocate/rnrdp"]["how"] == "in process" and cells["stackcube-v0/dp-ddim4"]["how"] == "served"
@@ -73,7 +75,8 @@ def test_collect_then_render_fills_each_table_from_every_source(tmp_path):
     assert "**100%** [96, 100] (100)<br>paper 13.9%" in row(regular, "RNR-DP")  # Hammer
     assert "**25%** [18, 34] (100)<br>paper 12.2%" in row(sections["Camera observations (the paper's Table 2)"], "RNR-DP")
     abl = next(v for k, v in sections.items() if k.startswith("Ablations: Relocate, 4000"))
-    assert "| linear | schedule: 100% linear | **3%** [1, 8] (100) | 32.3% (100% Linear) |" in abl
+    assert "| linear | schedule: 100% linear | **3%** [1, 8] (100) | – | – | 32.3% (100% Linear) |" in abl
+    assert "| **70%** [60, 78] (100) | **60%** [50, 69] (100) | **65%** [58, 71] (200) | 58.5%" in abl  # the base
     assert "our base (sample) against the paper's \"Action\" row (15.4%)" in abl
     assert png.stat().st_size > 5000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
