@@ -32,15 +32,18 @@ DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
 HAMMER=${HAMMER:-data/adroit/rnrdp/hammer/observed-v0}
 ROLLBALL=${ROLLBALL:-data/rollball/trajectory.h5}  # rnrdp-demos ms3 --env RollBall --n 500 --out data/rollball
+# rnrdp-demos maniskill --env StackCube --n 300 --out data/stackcube (the motion planner)
+STACKCUBE=${STACKCUBE:-data/stackcube/trajectory.state.pd_ee_delta_pos.physx_cpu.h5}
+OUTDIR=${OUTDIR:-checkpoints}  # a candidate pair elsewhere (OUTDIR=runs/cand) before it replaces a shipped one
 COMMON=(--iters "$ITERS" --batch-size 64 --lr 5e-4 --down-dims 32,64,128 --full-res-skip
         --prediction-type sample --precision auto --device cpu --ckpt-every 500 --no-progress "$@")
 export OMP_NUM_THREADS=1
-mkdir -p checkpoints/logs
+mkdir -p "$OUTDIR/logs"
 train() {  # name data task policy [extra...]
   local name=$1 data=$2 task=$3 policy=$4; shift 4
-  .venv/bin/rnrdp-train --data "$data" --task "$task" --policy "$policy" --out "checkpoints/$name" \
-    "${COMMON[@]}" "$@" > "checkpoints/logs/$name.log" 2>&1
-  echo "[train-shipped] $name done: $(tail -n 1 "checkpoints/logs/$name.log")"
+  .venv/bin/rnrdp-train --data "$data" --task "$task" --policy "$policy" --out "$OUTDIR/$name" \
+    "${COMMON[@]}" "$@" > "$OUTDIR/logs/$name.log" 2>&1
+  echo "[train-shipped] $name done: $(tail -n 1 "$OUTDIR/logs/$name.log")"
 }
 LANE=${LANE:-all}
 if [ "$LANE" = all ] || [ "$LANE" = relocate ]; then
@@ -61,6 +64,11 @@ fi
 if [ "$LANE" = rollball ]; then  # not part of "all": the ManiSkill3 RollBall pair (DP: the preset's T_a = 4)
   ( train rollball-rnrdp "$ROLLBALL" RollBall rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train rollball-dp "$ROLLBALL" RollBall dp ) &
+  wait
+fi
+if [ "$LANE" = stackcube ]; then  # not part of "all": ManiSkill3 StackCube-v1 at this recipe (issue 27)
+  ( train stackcube-rnrdp "$STACKCUBE" StackCube rnrdp --buffer-size 24 --loss-weight min-snr ) &
+  ( train stackcube-dp "$STACKCUBE" StackCube dp ) &
   wait
 fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
