@@ -322,7 +322,8 @@ def build_policy(ckpt: Checkpoint, device: str | torch.device = "cpu", compile: 
     ``compile``: run forwards through the network's frozen TorchScript graph
     (:meth:`rnrdp.policy.Policy.compile_for_inference`; same results, faster).
     ``policy_kwargs``: ``init`` for RNR-DP; ``sampler`` and ``num_inference_steps`` for DP
-    (and for SDP, whose ``num_inference_steps`` are per plan, and CP, whose sampler is ``cm``).
+    (and for SDP, whose ``num_inference_steps`` are per plan, CP, whose sampler is ``cm``, and
+    DP-EDM, whose sampler is ``heun`` with ``num_inference_steps`` Heun steps).
     ``execution``: ``"sync"`` (default); ``"pipelined"`` for RNR-DP
     (:mod:`rnrdp.relay_pipelined`); ``"async"`` or ``"rtc"`` for DP (:mod:`rnrdp.dp_async`,
     with ``delay_steps``, ``overlap``, ``beta``).
@@ -364,7 +365,8 @@ def weights_misfit(want: dict[str, Tensor], have: dict[str, Tensor]) -> str | No
     return "; ".join(parts) or None
 
 
-EXECUTIONS = {"rnrdp": ("sync", "pipelined"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",), "cp": ("sync",)}
+EXECUTIONS = {"rnrdp": ("sync", "pipelined"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",), "cp": ("sync",),
+              "edm": ("sync",)}
 
 
 def policy_class(kind: str, execution: str = "sync") -> type:
@@ -386,6 +388,10 @@ def policy_class(kind: str, execution: str = "sync") -> type:
         from rnrdp.cp import ConsistencyPolicy
 
         return ConsistencyPolicy
+    if kind == "edm":
+        from rnrdp.edm import EDMPolicy
+
+        return EDMPolicy
     from rnrdp.dp import DiffusionPolicy
     from rnrdp.dp_async import AsyncDiffusionPolicy
 

@@ -22,7 +22,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-POLICY_KINDS = ("rnrdp", "dp", "sdp", "cp")  # RNR-DP, Diffusion Policy, Streaming Diffusion Policy (rnrdp.sdp), Consistency Policy (rnrdp.cp)
+# RNR-DP, Diffusion Policy, Streaming Diffusion Policy (rnrdp.sdp), Consistency Policy (rnrdp.cp), DP-EDM (rnrdp.edm)
+POLICY_KINDS = ("rnrdp", "dp", "sdp", "cp", "edm")
 PRECISIONS = ("auto", "fp32", "bf16")  # training compute precision (rnrdp.train.device.resolve_precision)
 PAD_MODES = ("delta", "repeat")  # how action windows are padded past an episode's end
 IMAGE_ENCODERS = ("small", "resnet18")  # rnrdp.vision.build_backbone
@@ -90,7 +91,7 @@ def get_task(name: str) -> TaskPreset:
 class PolicyConfig:
     """Everything needed to rebuild a policy; stored verbatim in every checkpoint."""
 
-    kind: str  # "rnrdp" | "dp" | "sdp" | "cp"
+    kind: str  # "rnrdp" | "dp" | "sdp" | "cp" | "edm"
     obs_dim: int
     action_dim: int
     task: str = "custom"
@@ -98,10 +99,10 @@ class PolicyConfig:
     control_mode: str | None = None
     obs_horizon: int = 2  # T_o
     buffer_size: int = 84  # f (rnrdp)
-    pred_horizon: int = 16  # T_p (dp, cp); the buffer's length (sdp)
-    action_horizon: int = 8  # T_a (dp, cp); the chunk, executed per plan (sdp)
-    num_train_steps_dp: int = 100  # DP's (and SDP's, CP's) DDPM train timesteps
-    prediction_type: str = "epsilon"
+    pred_horizon: int = 16  # T_p (dp, cp, edm); the buffer's length (sdp)
+    action_horizon: int = 8  # T_a (dp, cp, edm); the chunk, executed per plan (sdp)
+    num_train_steps_dp: int = 100  # DP's (and SDP's, CP's) DDPM train timesteps; unused by edm (continuous sigma)
+    prediction_type: str = "epsilon"  # edm: unused, kept at the default (EDM's preconditioning fixes the target)
     step_embed_dim: int = 64
     down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
@@ -134,7 +135,7 @@ class PolicyConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 problems.append(f"{name}={v!r} (expected an int >= 1)")
-        if self.kind in ("dp", "cp") and isinstance(self.action_horizon, int) and isinstance(self.pred_horizon, int):
+        if self.kind in ("dp", "cp", "edm") and isinstance(self.action_horizon, int) and isinstance(self.pred_horizon, int):
             if self.obs_horizon - 1 + self.action_horizon > self.pred_horizon:
                 problems.append(
                     f"obs_horizon - 1 + action_horizon = {self.obs_horizon - 1 + self.action_horizon} > "
@@ -146,6 +147,9 @@ class PolicyConfig:
             problems.append(
                 f"prediction_type={self.prediction_type!r} (expected 'epsilon', 'sample' or 'v_prediction')"
             )
+        elif self.kind == "edm" and self.prediction_type != "epsilon":
+            problems.append(f"prediction_type={self.prediction_type!r} (an edm network's target is fixed by EDM's "
+                            "preconditioning: leave prediction_type at its default)")
         if self.pad_mode not in PAD_MODES:
             problems.append(f"pad_mode={self.pad_mode!r} (expected one of {PAD_MODES})")
         if not self.down_dims or any(d < 1 or d % self.n_groups for d in self.down_dims):
@@ -316,8 +320,8 @@ class TrainSize:
         else:
             horizon = "T_p / T_a from the task preset"
         lr = f"{self.lr:.0e}".replace("e-0", "e-")
-        return (f"{unet}, {horizon}, batch {self.batch_size}, {self.iters} iterations, lr {lr}, "
-                f"{self.prediction_type} prediction")
+        target = "EDM preconditioning" if kind == "edm" else f"{self.prediction_type} prediction"
+        return f"{unet}, {horizon}, batch {self.batch_size}, {self.iters} iterations, lr {lr}, {target}"
 
 
 # ``cpu``: the recipe of the shipped Adroit checkpoints (scripts/train-shipped.sh; RNR-DP

@@ -297,6 +297,9 @@ def apply_runtime(policy, requested: str, checkpoint: str | None = None, check: 
     info = RuntimeInfo(requested=requested)
     if requested == "torch":
         return info
+    if policy.kind == "edm":  # the exports take int64 levels; DP-EDM's are 25 ln(sigma), continuous
+        info.note = f"--runtime {requested}: DP-EDM's noise levels are continuous, the export's are integers; serving torch"
+        return info
     net, info.exports, info.exported = runtime_net(policy, requested, cache_dir or cache_dir_for(checkpoint))
     if check:
         info.check = check_actions(policy, policy.net, net)

@@ -53,10 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--task", required=True, help="paper task short name (Relocate, StackCube, ...) or env id")
     p.add_argument("--env-id", help="for a task outside the paper's tables: its env id (the task name is then free)")
-    p.add_argument("--policy", choices=["rnrdp", "dp", "sdp", "cp"], default="rnrdp",
+    p.add_argument("--policy", choices=["rnrdp", "dp", "sdp", "cp", "edm"], default="rnrdp",
                    help="RNR-DP, Diffusion Policy, Streaming Diffusion Policy (its buffer: --pred-horizon,\n"
-                   "default 16, in chunks of --action-horizon, the task's T_a), or Consistency Policy\n"
-                   "(distilled from the DP checkpoint --teacher, whose network and windows it keeps)")
+                   "default 16, in chunks of --action-horizon, the task's T_a), Consistency Policy\n"
+                   "(distilled from the DP checkpoint --teacher, whose network and windows it keeps), or\n"
+                   "DP-EDM (Diffusion Policy's chunks trained and sampled as in Karras et al. 2022, EDM:\n"
+                   "served with Heun's sampler heunN, default heun80; --prediction-type is ignored)")
     p.add_argument("--teacher", metavar="DP_CKPT", help="--policy cp: the trained Diffusion Policy to distil")
     p.add_argument("--out", required=True, help="the checkpoint to write: a folder (relocate: model.safetensors + JSON) or a .pt file (relocate.pt)")
     p.add_argument(
@@ -114,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--prediction-type", choices=["epsilon", "sample", "v_prediction"],
         help="what the network predicts: the noise, the clean actions, or the velocity\n"
         "v = sqrt(abar) eps - sqrt(1 - abar) x0 (the noise at low levels, the actions at high ones)\n"
-        "(default: --size's, sample cpu / epsilon paper)",
+        "(default: --size's, sample cpu / epsilon paper). Ignored for --policy edm, whose network's\n"
+        "target is fixed by EDM's preconditioning (a note says so when the flag is given)",
     )
     g.add_argument(
         "--full-res-skip", action=argparse.BooleanOptionalAction, default=None,
@@ -167,7 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--loss-weight", choices=["uniform", "min-snr"],
         help="per-slot loss weight by noise level: uniform MSE (the paper's) or min-SNR-gamma, which keeps\n"
         "the nearly-pure-noise slots from dominating and weights the slots about to run\n"
-        "(default: --size's for RNR-DP, min-snr cpu / uniform paper; uniform for DP)",
+        "(default: --size's for RNR-DP, min-snr cpu / uniform paper; uniform for DP; --policy edm\n"
+        "takes only uniform: its weight is EDM's lambda(sigma))",
     )
     t.add_argument("--snr-gamma", type=float, default=5.0, help="min-snr: the SNR cap gamma")
     t.add_argument(
@@ -336,6 +340,14 @@ def main(argv: list[str] | None = None) -> int:
         given = apply_size(args, size)
         if rank0:
             print(size_line(effective_size(args, size), size_why, args.policy, task.buffer_size, given), flush=True)
+        if args.policy == "edm":
+            if "--prediction-type" in given and rank0:
+                print(f"rnrdp-train: --prediction-type {args.prediction_type} is ignored for --policy edm (EDM's "
+                      "preconditioning fixes what the network learns)", flush=True)
+            args.prediction_type = None  # the config keeps its default, unused by an edm network
+            if args.loss_weight != "uniform":
+                raise ConfigError(f"--loss-weight {args.loss_weight} does not apply to --policy edm: its loss weight is "
+                                  "EDM's lambda(sigma) (use uniform)")
         data, why = find_dataset(args.data, env_id=task.env_id)
         if why and rank0:
             print(f"rnrdp-train: data: {data} ({why})", flush=True)

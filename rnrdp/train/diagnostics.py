@@ -244,6 +244,7 @@ def run_diagnostic(
     if cfg.kind != "rnrdp":
         note = ("not measured: the diagnostic reads RNR-DP's relay buffer, not SDP's chunks" if cfg.kind == "sdp"
                 else "Diffusion Policy has no relay buffer" if cfg.kind == "dp"
+                else "DP-EDM has no relay buffer" if cfg.kind == "edm"
                 else "Consistency Policy has no relay buffer")
         return {"skipped": note}, [f"buffer use: skipped ({note})"]
     if cfg.is_visual:  # read frames for the measured windows only, not every window's

@@ -99,8 +99,12 @@ def diffusion_loss(
     ``precision="bf16"`` runs the network's forward under bf16 autocast (its matmuls and
     convolutions in bf16 from the fp32 weights; the backward follows the same casts, so the
     gradients land on the fp32 weights).  Levels, noising and the loss stay fp32.
+
+    A DP-EDM config (kind ``edm``) takes :func:`edm_loss` instead (``schedule`` unused).
     """
     b, L = actions.shape[:2]
+    if cfg.kind == "edm":
+        return edm_loss(model, cfg, tcfg, obs, actions, gen, precision, images)
     if cfg.kind == "rnrdp":
         levels = rnrdp_levels(b, L, tcfg.schedule, tcfg.p_linear, tcfg.levels_per, gen, tcfg.p_ladder,
                               tcfg.schedule_chunk)
@@ -128,6 +132,43 @@ def diffusion_loss(
     if decay != 1.0:
         w = w * slot_weights(L, decay).to(w.device)
     return ((pred.float() - target) ** 2 * w.unsqueeze(-1)).mean()
+
+
+def edm_loss(
+    model: nn.Module,
+    cfg: PolicyConfig,
+    tcfg: TrainConfig,
+    obs: Tensor,
+    actions: Tensor,
+    gen: torch.Generator,
+    precision: str = "fp32",
+    images: dict[str, Tensor] | None = None,
+) -> Tensor:
+    """DP-EDM's loss (:mod:`rnrdp.edm`), arguments as :func:`diffusion_loss`'s: one
+    ``ln(sigma) ~ N(-1.2, 1.2^2)`` per chunk, ``x = a + sigma n``, and the mean over the
+    batch's elements of ``lambda(sigma) (D(x; sigma) - a)^2``, computed as the equal
+    ``(F(c_in x; c_noise) - (a - c_skip x) / c_out)^2`` (unit weight on the network's output,
+    better conditioned at small sigma).  Scalar fp32."""
+    from rnrdp.edm import f_target, network_levels, precondition, train_sigmas
+
+    if tcfg.loss_weight != "uniform":
+        raise TrainError(f"loss_weight={tcfg.loss_weight!r} does not apply to DP-EDM: its loss weight is EDM's "
+                         "lambda(sigma); use 'uniform'")
+    b, L = actions.shape[:2]
+    dev = actions.device
+    sigma = train_sigmas(b, gen).to(dev)  # (B,)
+    noise = torch.randn(actions.shape, generator=gen).to(dev)
+    noisy = actions + sigma[:, None, None] * noise
+    _, _, c_in, c_noise = precondition(sigma)
+    levels = network_levels(c_noise)[:, None].expand(b, L)  # (B, L) float
+    if cfg.is_visual and tcfg.state_dropout > 0:
+        blank = torch.rand(b, generator=gen) < tcfg.state_dropout  # (B,): these samples act from the camera
+        obs = torch.where(blank.to(obs.device)[:, None, None], torch.zeros_like(obs), obs)
+    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+        if cfg.is_visual:
+            obs = frame_conditioning(model.obs_encoder, obs, {k: v.to(dev) for k, v in images.items()}, gen)
+        pred = model(c_in[:, None, None] * noisy, levels, obs.flatten(1))
+    return F.mse_loss(pred.float(), f_target(actions, noisy, sigma))
 
 
 def slot_weights(length: int, decay: float) -> Tensor:
@@ -165,7 +206,8 @@ def weights_digest(model: nn.Module) -> str:
 
 
 def _eval_policy(cfg: PolicyConfig, model: torch.nn.Module, obs_n, act_n, dev):
-    """The served policy around a trained network (DP and SDP with DDIM-8, the cheap sampler)."""
+    """The served policy around a trained network (DP and SDP with DDIM-8, the cheap sampler;
+    DP-EDM with Heun-8)."""
     from rnrdp.dp import DiffusionPolicy
     from rnrdp.relay import RelayPolicy
 
@@ -176,6 +218,10 @@ def _eval_policy(cfg: PolicyConfig, model: torch.nn.Module, obs_n, act_n, dev):
         from rnrdp.sdp import StreamingPolicy
 
         return StreamingPolicy(cfg, model, obs_n, act_n, device=dev, sampler="ddim", num_inference_steps=8)
+    if cfg.kind == "edm":
+        from rnrdp.edm import EDMPolicy
+
+        return EDMPolicy(cfg, model, obs_n, act_n, device=dev, num_inference_steps=8)  # Heun-8: 15 NFEs a chunk
     return DiffusionPolicy(cfg, model, obs_n, act_n, device=dev, sampler="ddim", num_inference_steps=8)
 
 

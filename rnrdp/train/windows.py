@@ -113,7 +113,7 @@ def _episode_images(ep: EpisodeLike, cfg: PolicyConfig, i: int) -> Mapping:
 
 def build_windows(episodes: Sequence[EpisodeLike], cfg: PolicyConfig) -> WindowIndex:
     T_o, L = cfg.obs_horizon, cfg.horizon
-    lead = T_o - 1 if cfg.kind in ("dp", "cp") else 0  # DP (and CP) chunks start T_o - 1 steps before t
+    lead = T_o - 1 if cfg.kind in ("dp", "cp", "edm") else 0  # DP (and CP, EDM) chunks start T_o - 1 steps before t
     obs_rows, act_rows, obs_start, act_start = [], [], [], []
     streams: dict[str, list] = {k: [] for k in cfg.image_keys}
     frame_ep, frame_row = [], []

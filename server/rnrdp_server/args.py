@@ -34,11 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Serve RNR-DP / Diffusion Policy checkpoints: one session per control loop, one action per observation.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=(
-            "model specs: --ckpt [NAME=]PATH[:SAMPLER]; SAMPLER = ddpm | ddimN (DP and SDP).\n"
+            "model specs: --ckpt [NAME=]PATH[:SAMPLER]; SAMPLER = ddpm | ddimN (DP and SDP), cmN (CP), heunN (DP-EDM).\n"
             "  --ckpt dp.pt                            serves <task>-dp-ddim8 (the default sampler)\n"
             "  --ckpt dp.pt --dp-samplers ddpm,ddim8   serves <task>-dp-ddpm and <task>-dp-ddim8 from one file\n"
             "  --ckpt fast=dp.pt:ddim8                 serves 'fast' with DDIM-8\n"
             "  --ckpt sdp.pt                           serves <task>-sdp-ddim8 (Streaming Diffusion Policy, 8 NFEs a plan)\n"
+            "  --ckpt edm.pt                           serves <task>-edm-heun80 (DP-EDM, 80 Heun steps: 159 NFEs a chunk)\n"
             "errors are one line on stderr (exit 2); --debug shows the traceback instead"
         ),
     )

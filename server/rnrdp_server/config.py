@@ -13,7 +13,9 @@ Each ``--ckpt`` takes ``[NAME=]PATH[:SAMPLER]``:
 * ``SAMPLER`` -- Diffusion Policy (and Streaming Diffusion Policy) checkpoints: ``ddpm``
   (all train steps) or ``ddimN`` (DDIM with ``N`` steps, e.g. ``ddim8``); Consistency
   Policy checkpoints: ``cmN`` (an ``N``-step chain; without a sampler ``cm1`` and ``cm8``,
-  ``relocate-cp-cm1`` and ``relocate-cp-cm8``).  Without it a DP checkpoint is served
+  ``relocate-cp-cm1`` and ``relocate-cp-cm8``); DP-EDM checkpoints: ``heunN`` (``N`` Heun
+  steps, ``2N - 1`` NFEs a chunk; without a sampler ``heun80``, ``relocate-edm-heun80``).
+  Each kind refuses the others' samplers.  Without it a DP checkpoint is served
   once per sampler of ``--dp-samplers`` (default ``ddim8``), so one checkpoint can be
   served as several models side by side::
 
@@ -48,8 +50,14 @@ from dataclasses import dataclass, field
 from rnrdp_client.protocol import DEFAULT_PREFIX, valid_name
 from rnrdp_client.replicas import valid_replica_id
 
-_SAMPLER_RE = re.compile(r"^(ddpm|ddim(\d+)|cm(\d+))(?:-(sync|async|rtc))?$")
+_SAMPLER_RE = re.compile(r"^(?P<base>ddpm|(?P<kind>ddim|cm|heun)(?P<steps>\d+))(?:-(?P<execution>sync|async|rtc))?$")
 CP_SAMPLERS = "cm1,cm8"  # a Consistency Policy given without a sampler: one step and the 8-step chain
+EDM_SAMPLERS = "heun80"  # a DP-EDM checkpoint given without a sampler: the RNR-DP paper's 80 Heun steps
+# the sampler families each checkpoint kind takes, and how an error names them
+KIND_SAMPLERS = {"dp": ("ddpm", "ddim"), "sdp": ("ddpm", "ddim"), "cp": ("cm",), "edm": ("heun",)}
+KIND_SAMPLERS_TEXT = {"dp": "ddpm or ddimN", "sdp": "ddpm or ddimN", "cp": "cmN (cm1, cm8)",
+                      "edm": "heunN (heun80, heun8)"}
+_SAMPLER_WORDS = {"ddim": "DDIM", "cm": "a consistency chain", "heun": "a Heun chain"}
 DP_EXECUTIONS = ("sync", "async", "rtc")  # rnrdp.dp_async
 RNRDP_EXECUTIONS = ("relay", "pipelined")  # rnrdp.relay_pipelined ("relay": the plain relay step)
 
@@ -60,8 +68,8 @@ class SpecError(ValueError):
 
 @dataclass(frozen=True)
 class Sampler:
-    kind: str  # "ddpm" | "ddim" | "cm" (a Consistency Policy's chain)
-    steps: int | None = None  # DDIM steps, or the chain's
+    kind: str  # "ddpm" | "ddim" | "cm" (a Consistency Policy's chain) | "heun" (DP-EDM's Heun steps)
+    steps: int | None = None  # DDIM steps, or the chain's, or Heun steps
     execution: str = "sync"  # "sync" | "async" | "rtc" (rnrdp.dp_async)
 
     @property
@@ -79,20 +87,30 @@ class Sampler:
 def parse_sampler(s: str) -> Sampler:
     """``ddpm`` / ``ddimN``, optionally ``-async`` or ``-rtc`` (DP executed asynchronously,
     with real-time chunking: :mod:`rnrdp.dp_async`); ``cmN``, a Consistency Policy's
-    ``N``-step chain (:mod:`rnrdp.cp`)."""
+    ``N``-step chain (:mod:`rnrdp.cp`); ``heunN``, DP-EDM's ``N`` Heun steps (:mod:`rnrdp.edm`)."""
     m = _SAMPLER_RE.match(s.strip().lower())
     if not m:
         raise SpecError(f"unknown sampler {s!r}: expected 'ddpm' or 'ddimN' (e.g. ddim8), optionally with -async or -rtc "
-                        "(ddim8-rtc), or a Consistency Policy's 'cmN' (cm1, cm8)")
-    execution = m.group(4) or "sync"
-    if m.group(1) == "ddpm":
+                        "(ddim8-rtc), a Consistency Policy's 'cmN' (cm1, cm8) or DP-EDM's 'heunN' (heun80)")
+    execution = m.group("execution") or "sync"
+    if m.group("base") == "ddpm":
         return Sampler("ddpm", execution=execution)
-    kind, n = ("ddim", int(m.group(2))) if m.group(2) is not None else ("cm", int(m.group(3)))
+    kind, n = m.group("kind"), int(m.group("steps"))
     if n < 1:
-        raise SpecError(f"sampler {s!r}: {'DDIM' if kind == 'ddim' else 'a consistency chain'} needs at least 1 step")
+        raise SpecError(f"sampler {s!r}: {_SAMPLER_WORDS[kind]} needs at least 1 step")
     if kind == "cm" and execution != "sync":
         raise SpecError(f"sampler {s!r}: a Consistency Policy is served synchronously (cmN)")
+    if kind == "heun" and execution != "sync":
+        raise SpecError(f"sampler {s!r}: DP-EDM is served synchronously (heunN)")
     return Sampler(kind, n, execution)
+
+
+def sampler_misfit(kind: str, sampler: Sampler) -> str | None:
+    """What a checkpoint of ``kind`` (dp, sdp, cp, edm) takes, when ``sampler`` is not one of
+    its samplers (``"heunN (heun80, heun8)"``); None when it is."""
+    if sampler.kind in KIND_SAMPLERS.get(kind, ()):
+        return None
+    return KIND_SAMPLERS_TEXT.get(kind, "no sampler")
 
 
 def parse_rnrdp_modes(s: str) -> list[str]:

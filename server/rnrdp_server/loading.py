@@ -5,8 +5,9 @@ One pass per server start:
 1. each checkpoint file is read once (:class:`_Checkpoints`), however many models it serves;
 2. an RNR-DP checkpoint becomes one relay policy per mode (``relay``, ``pipelined``); a
    Diffusion Policy checkpoint becomes one policy per (sampler and execution, ``T_a``), and a
-   Streaming Diffusion Policy or Consistency Policy one one per sampler, all sharing the
-   first one's network and compiled graph (:meth:`rnrdp.policy.Policy.share_weights`);
+   Streaming Diffusion Policy, Consistency Policy or DP-EDM one per sampler (and, CP and
+   DP-EDM, ``T_a``), all sharing the first one's network and compiled graph
+   (:meth:`rnrdp.policy.Policy.share_weights`);
 3. ``--runtime`` and then ``--precision`` are applied once per distinct network
    (:func:`apply_runtimes`, :func:`apply_precisions`);
 4. on CUDA, relay steps get CUDA graphs per batch bucket (:func:`attach_cuda_graphs`);
@@ -23,7 +24,16 @@ import logging
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-from rnrdp_server.config import CP_SAMPLERS, CkptSpec, Sampler, SpecError, default_name, parse_samplers
+from rnrdp_server.config import (
+    CP_SAMPLERS,
+    EDM_SAMPLERS,
+    CkptSpec,
+    Sampler,
+    SpecError,
+    default_name,
+    parse_samplers,
+    sampler_misfit,
+)
 from rnrdp_server.execution import ExecutionSettings, resolve_delays
 
 if TYPE_CHECKING:
@@ -130,20 +140,23 @@ class _Checkpoints:
 
 
     def twin_policy(self, path: str, sampler: Sampler, action_horizon: int | None = None):
-        """An SDP or CP policy with ``sampler`` (SDP: its steps per plan; CP: its chain) and,
-        for CP, ``action_horizon`` actions executed per plan (None: its own); the file's
-        first one builds (and compiles) the network, later ones share it."""
+        """An SDP, CP or DP-EDM policy with ``sampler`` (SDP: its steps per plan; CP: its chain;
+        DP-EDM: its Heun steps) and, for CP and DP-EDM, ``action_horizon`` actions executed per
+        plan (None: its own); the file's first one builds (and compiles) the network, later
+        ones share it."""
         from rnrdp.checkpoint import build_policy, policy_class
 
         ckpt = self.get(path)
         kind = ckpt.config.kind
         if sampler.execution != "sync":
             raise SpecError(f"{path}: :{sampler.suffix}: async and rtc are Diffusion Policy executions; "
-                            + ("Streaming Diffusion Policy is served as it plans (ddpm or ddimN)" if kind == "sdp"
-                               else "a Consistency Policy is served as it plans (cmN)"))
-        if (sampler.kind == "cm") != (kind == "cp"):
-            want = "cmN (cm1, cm8)" if kind == "cp" else "ddpm or ddimN"
-            raise SpecError(f"{path}: :{sampler.suffix} does not apply to a {kind} checkpoint; it takes {want}")
+                            + {"sdp": "Streaming Diffusion Policy is served as it plans (ddpm or ddimN)",
+                               "edm": "DP-EDM is served as it plans (heunN)"}.get(
+                                   kind, "a Consistency Policy is served as it plans (cmN)"))
+        want = sampler_misfit(kind, sampler)
+        if want is not None:
+            article = "an" if kind == "edm" else "a"
+            raise SpecError(f"{path}: :{sampler.suffix} does not apply to {article} {kind} checkpoint; it takes {want}")
         kw = sampler.policy_kwargs()
         first = self._first_dp.get(path)
         try:
@@ -197,10 +210,10 @@ def build_served(
             raise SpecError(f"{spec.path}: :{spec.rnrdp_mode} is an RNR-DP execution; a DP checkpoint takes a sampler "
                             "such as ddim8, ddim8-async or ddim8-rtc")
         chosen = [spec.sampler] if spec.sampler is not None else list(samplers)
-        if cfg.kind in ("sdp", "cp"):
-            if cfg.kind == "cp" and spec.sampler is None:
-                chosen = parse_samplers(CP_SAMPLERS)
-            # SDP's chunk is its T_a; CP executes any T_a of its plan, as DP (--dp-action-horizon)
+        if cfg.kind in ("sdp", "cp", "edm"):
+            if cfg.kind in ("cp", "edm") and spec.sampler is None:  # --dp-samplers are DP's and SDP's
+                chosen = parse_samplers(CP_SAMPLERS if cfg.kind == "cp" else EDM_SAMPLERS)
+            # SDP's chunk is its T_a; CP and DP-EDM execute any T_a of their plan, as DP (--dp-action-horizon)
             horizons = [None] if cfg.kind == "sdp" else [None if ta == cfg.action_horizon else ta
                                                         for ta in (action_horizons or [cfg.action_horizon])]
             if spec.name is not None and len(chosen) * len(horizons) > 1:
@@ -214,6 +227,10 @@ def build_served(
         if any(smp.kind == "cm" for smp in chosen):
             raise SpecError(f"{spec.path}: cmN is a Consistency Policy's chain; a DP checkpoint takes ddpm or ddimN "
                             "(distil one with rnrdp-train --policy cp --teacher DP)")
+        heun = next((smp for smp in chosen if smp.kind == "heun"), None)
+        if heun is not None:
+            raise SpecError(f"{spec.path}: :{heun.suffix} is DP-EDM's Heun sampler; a DP checkpoint takes ddpm or ddimN "
+                            "(train one with rnrdp-train --policy edm)")
         horizons = list(action_horizons or [cfg.action_horizon])
         if spec.name is not None and len(chosen) * len(horizons) > 1:
             raise SpecError(

@@ -143,7 +143,7 @@ class ObsKeySpec(BaseModel):
 class ModelInfo(BaseModel):
     model_config = ConfigDict(extra="allow")
     name: str = Field(pattern=NAME_PATTERN)
-    kind: Literal["rnrdp", "dp", "sdp", "cp"]
+    kind: Literal["rnrdp", "dp", "sdp", "cp", "edm"]
     description: str = Field("", description="What the model is and what an action costs, in one line")
     task: Optional[str] = None
     env_id: Optional[str] = None
@@ -152,8 +152,8 @@ class ModelInfo(BaseModel):
     action_dim: int
     obs_horizon: int
     buffer_size: Optional[int] = Field(None, description="f (RNR-DP)")
-    pred_horizon: Optional[int] = Field(None, description="T_p (DP, CP; SDP's buffer)")
-    action_horizon: int = Field(description="T_a (DP, CP; SDP's chunk; 1 for RNR-DP)")
+    pred_horizon: Optional[int] = Field(None, description="T_p (DP, CP, DP-EDM; SDP's buffer)")
+    action_horizon: int = Field(description="T_a (DP, CP, DP-EDM; SDP's chunk; 1 for RNR-DP)")
     nfe_per_action: float
     execution: Optional[str] = Field(
         None, description="relay | pipelined (RNR-DP), sync | async | rtc (DP): how actions are executed (docs: realtime)"

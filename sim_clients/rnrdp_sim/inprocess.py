@@ -87,7 +87,8 @@ def evaluate_checkpoint(
 ) -> EvalResult:
     """Run ``episodes`` closed-loop episodes of the checkpoint's policy in its env.
 
-    ``sampler`` (DP and SDP: ``ddpm`` / ``ddimN``; CP: ``cmN``) as for ``rnrdp-serve``; ``init`` (RNR-DP):
+    ``sampler`` (DP and SDP: ``ddpm`` / ``ddimN``; CP: ``cmN``; DP-EDM: ``heunN``, default
+    ``heun80``) as for ``rnrdp-serve``; ``init`` (RNR-DP):
     ``ladder`` or ``noise``.  ``batch``: episodes per lock-step group (default: all).
     A visual checkpoint's env renders the cameras its obs spec names; ``obs`` / ``camera``
     / ``size`` (``rnrdp-client --obs --camera --size``) must then agree with it.
@@ -96,22 +97,25 @@ def evaluate_checkpoint(
     import torch
 
     from rnrdp.checkpoint import build_policy, load_checkpoint
-    from rnrdp_server.config import default_name, parse_sampler  # the server's own sampler names and model names
+    from rnrdp_server.config import EDM_SAMPLERS, default_name, parse_sampler, sampler_misfit  # the server's own names
     from rnrdp_sim.envs import resolve_env
 
     ck = load_checkpoint(ckpt)
     kwargs: dict[str, Any] = {}
     smp = None
+    if sampler is None and ck.config.kind == "edm":
+        sampler = EDM_SAMPLERS  # as rnrdp-serve serves it: heun80, named <task>-edm-heun80
     if sampler is not None:
         if ck.config.kind == "rnrdp":
             raise ValueError(f"{ckpt} is an RNR-DP checkpoint: a sampler ({sampler!r}) applies to DP, SDP and CP only")
         smp = parse_sampler(sampler)
         kind = ck.config.kind
-        if kind in ("sdp", "cp") and smp.execution != "sync":
+        if kind in ("sdp", "cp", "edm") and smp.execution != "sync":
             raise ValueError(f"{ckpt} is an {kind.upper()} checkpoint: {sampler!r} is a Diffusion Policy execution")
-        if (smp.kind == "cm") != (kind == "cp"):
-            want = "cmN (cm1, cm8)" if kind == "cp" else "ddpm or ddimN"
-            raise ValueError(f"{ckpt} is a {kind} checkpoint: it takes {want}, not {sampler!r}")
+        want = sampler_misfit(kind, smp)
+        if want is not None:
+            raise ValueError(f"{ckpt} is {'an' if kind == 'edm' else 'a'} {kind} checkpoint: it takes {want}, "
+                             f"not {sampler!r}")
         kwargs.update(smp.policy_kwargs())
     if init is not None:
         if ck.config.kind != "rnrdp":
