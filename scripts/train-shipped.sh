@@ -71,6 +71,14 @@ if [ "$LANE" = stackcube ]; then  # not part of "all": ManiSkill3 StackCube-v1 a
   ( train stackcube-dp "$STACKCUBE" StackCube dp ) &
   wait
 fi
+if [ "$LANE" = relocate-baselines ]; then  # not part of "all": the paper's other baselines on Relocate
+  # Streaming Diffusion Policy and DP-EDM at the recipe; Consistency Policy distilled from
+  # the shipped relocate-dp for 4000 iterations at lr 1e-4 (docs/results/2026-12-24-baselines.md)
+  ( train relocate-sdp "$RELOCATE" Relocate sdp ) &
+  ( train relocate-edm "$RELOCATE" Relocate edm ) &
+  wait
+  train relocate-cp "$RELOCATE" Relocate cp --teacher "$OUTDIR/relocate-dp" --iters 4000 --lr 1e-4
+fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
   # --p-ladder 0.3: 30% of samples on the laddering's level patterns, so a fresh session's
   # plan comes from the observation: 25% with --init ladder-matched, 8% without
