@@ -1,5 +1,6 @@
-"""The ManiSkill3 scripted experts (:mod:`rnrdp_sim.ms3_experts`) in the real RollBall env,
-and ``rnrdp-demos ms3`` writing demos that ``load_demos`` reads.  About 20 s on one core."""
+"""The ManiSkill3 scripted experts (:mod:`rnrdp_sim.ms3_experts`) in the real RollBall and
+PushT envs, and ``rnrdp-demos ms3`` writing demos that ``load_demos`` reads.  About 25 s on
+one core (the PushT episodes some 4 s of it)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ pytest.importorskip("h5py")
 from rnrdp.data import check_task, load_demos  # noqa: E402
 from rnrdp_sim.demos import cli  # noqa: E402
 from rnrdp_sim.envs import EnvUnavailable, make_env, resolve_env  # noqa: E402
-from rnrdp_sim.ms3_experts import RollBallExpert, expert_for, run_episode  # noqa: E402
+from rnrdp_sim.ms3_experts import PushTExpert, RollBallExpert, expert_for, run_episode  # noqa: E402
 
 SEEDS = range(6)
 
@@ -85,3 +86,42 @@ def test_perturbed_episode_records_clean_expert_actions(rollball):
     np.testing.assert_allclose(again, actions, atol=1e-6)
     clean, _, _ = run_episode(rollball, RollBallExpert(), 0, max_steps=12)
     assert not np.allclose(clean, obs)  # the noise did reach the env
+
+
+PUSHT_SEEDS = range(6)
+
+
+@pytest.fixture(scope="module")
+def pusht():
+    try:
+        env = make_env(resolve_env("PushT"))
+    except EnvUnavailable as e:
+        pytest.skip(str(e).splitlines()[0])
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def pusht_episodes(pusht):
+    expert = expert_for("PushT-v1", pusht)
+    return [run_episode(pusht, expert, s) for s in PUSHT_SEEDS]
+
+
+def test_pusht_expert_succeeds_in_the_real_env(pusht, pusht_episodes):
+    # panda_stick has no gripper: pd_ee_delta_pose is 6-dim (xyz, rotation vector)
+    assert (pusht.obs_dim, pusht.action_dim, pusht.max_episode_steps) == (31, 6, 100)
+    ok = [success for _, _, success in pusht_episodes]
+    # 95% on seeds 0-99 (all of 0-5); a seed lost here means the expert or the env changed
+    assert sum(ok) >= len(PUSHT_SEEDS) - 1, ok
+    for obs, actions, success in pusht_episodes:
+        assert obs.shape == (len(actions) + 1, 31) and actions.shape[1] == 6
+        assert np.all(np.abs(actions) <= 1.0)
+        if success:  # the T ends on the goal (T position obs[24:26], goal obs[21:23])
+            assert np.linalg.norm(obs[-1, 24:26] - obs[-1, 21:23]) < 0.02
+
+
+def test_pusht_actions_are_a_function_of_the_observation_alone(pusht_episodes):
+    fresh = PushTExpert()
+    for obs, actions, _ in pusht_episodes[:2]:
+        again = np.stack([np.clip(fresh.act(o), -1.0, 1.0) for o in obs[:-1]])
+        np.testing.assert_allclose(again, actions, atol=1e-6)

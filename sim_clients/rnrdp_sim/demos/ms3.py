@@ -93,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
 TASKS = {
     "RollBall": dict(env_id="RollBall-v1", control_mode="pd_ee_delta_pos",
                      expert="rnrdp_sim.ms3_experts:RollBallExpert"),
+    "PushT": dict(env_id="PushT-v1", control_mode="pd_ee_delta_pose",
+                  expert="rnrdp_sim.ms3_experts:PushTExpert"),
 }
 
 
