@@ -108,6 +108,22 @@ def _cell(successes: int, episodes: int, src: Path, how: str, commit: str) -> di
             "date": time.strftime("%Y-%m-%d", time.gmtime(src.stat().st_mtime)), "file": str(src)}
 
 
+def _trained(folder: Path, row: str) -> dict:
+    """What an ablation row's checkpoint records: its final loss and the buffer-use ratio
+    (how far the executed action moves when the relay buffer is swapped between sessions,
+    against swapping the observations; ``rnrdp.train.diagnostics``).  An init row without a
+    checkpoint of its own (``base-noise-init``) reads its network's (``base.pt``)."""
+    name = row
+    while name and not (folder / f"{name}.pt").is_file():
+        name = name.rpartition("-")[0]
+    if not name:
+        return {}
+    from rnrdp.checkpoint import load_checkpoint
+
+    prov = load_checkpoint(folder / f"{name}.pt").provenance
+    return {"final_loss": prov.get("final_loss"), "buffer_ratio": (prov.get("buffer_use") or {}).get("ratio")}
+
+
 def collect(root: Path, into: Path) -> dict:
     """Merges every evaluation under ``root`` into ``into`` (created if missing)."""
     cells = json.loads(into.read_text()) if into.is_file() else {}
@@ -133,7 +149,9 @@ def collect(root: Path, into: Path) -> dict:
     for js in sorted(root.glob("ablate/*/*.json")):
         r = json.loads(js.read_text())
         if "successes" in r:
-            cells[f"ablate-{js.parent.name}/{js.stem}"] = _cell(r["successes"], r["episodes"], js, "in process", commit)
+            c = _cell(r["successes"], r["episodes"], js, "in process", commit)
+            c.update(_trained(js.parent, js.stem))
+            cells[f"ablate-{js.parent.name}/{js.stem}"] = c
     into.parent.mkdir(parents=True, exist_ok=True)
     into.write_text(json.dumps(dict(sorted(cells.items())), indent=1) + "\n")
     return cells
@@ -164,14 +182,19 @@ def pooled(cs: list[dict]) -> dict | None:
     return {"successes": sum(c["successes"] for c in cs), "episodes": sum(c["episodes"] for c in cs)} if cs else None
 
 
+def ratios(cs: list[dict]) -> str:
+    rs = [f"{c['buffer_ratio']:.2f}" for c in cs if c.get("buffer_ratio") is not None]
+    return " / ".join(rs) if rs else "–"
+
+
 def ablation_table(cells: dict, task: str, study: str) -> list[str]:
     """One row per ablation: each training seed's cell (``ROW`` is seed 0, ``ROW-seedN``
     seed N), the seeds pooled, and the paper's number."""
     seeds = sorted({int(k.rsplit("-seed", 1)[1]) for k in cells
                     if k.startswith(f"ablate-{study}/") and k.rsplit("-seed", 1)[-1].isdigit()})
     cols = [0, *seeds]
-    out = ["| row | what changes | " + " | ".join(f"seed {s}" for s in cols) + " | seeds pooled | paper |",
-           "|---|---|" + "---|" * (len(cols) + 2)]
+    out = ["| row | what changes | " + " | ".join(f"seed {s}" for s in cols) + " | seeds pooled | buffer use | paper |",
+           "|---|---|" + "---|" * (len(cols) + 3)]
     pap = PAPER_ABLATE.get(task, {})
     for row, what, pname in ABLATE_ROWS:
         if row == "base-seed1":
@@ -182,7 +205,7 @@ def ablation_table(cells: dict, task: str, study: str) -> list[str]:
         got = [c for c in cs if c]
         pv = pap.get(row)
         out.append(f"| {row} | {what} | " + " | ".join(fmt(c) for c in cs)
-                   + f" | {fmt(pooled(got)) if len(got) > 1 else '–'} | "
+                   + f" | {fmt(pooled(got)) if len(got) > 1 else '–'} | {ratios(got)} | "
                    + f"{paper(pv)}{f' ({pname})' if pname and pv is not None else ''} |")
     return out
 

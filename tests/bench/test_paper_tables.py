@@ -20,6 +20,25 @@ def _inprocess(path: Path, k: int, n: int) -> None:
     path.write_text(json.dumps(r.to_dict()))
 
 
+def _tiny_checkpoint(out: Path) -> dict:
+    """A real (tiny) RNR-DP checkpoint with its buffer-use diagnostic; returns its provenance."""
+    import numpy as np
+
+    from rnrdp.checkpoint import load_checkpoint
+    from rnrdp.config import PolicyConfig, TrainConfig
+    from rnrdp.data import Episode
+    from rnrdp.train.loop import train
+
+    rng = np.random.default_rng(0)
+    eps = [Episode(obs=rng.normal(size=(30, 3)).astype(np.float32),
+                   actions=rng.uniform(-1, 1, size=(30, 2)).astype(np.float32)) for _ in range(4)]
+    cfg = PolicyConfig(kind="rnrdp", obs_dim=3, action_dim=2, buffer_size=6, down_dims=(16, 32, 64),
+                       step_embed_dim=16, task="toy")
+    train(cfg, TrainConfig(iters=3, batch_size=8, warmup_steps=1, ckpt_every=0, diag_windows=16), eps, out,
+          device="cpu", progress=False)
+    return load_checkpoint(out).provenance
+
+
 def _run(*args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / "bench" / "paper_tables.py"), *map(str, args)],
                           capture_output=True, text=True, timeout=120)
@@ -34,6 +53,8 @@ def test_collect_then_render_fills_each_table_from_every_source(tmp_path):
     _inprocess(runs / "ablate" / "relocate-4000" / "linear.json", 3, 100)
     _inprocess(runs / "ablate" / "relocate-4000" / "base.json", 70, 100)
     _inprocess(runs / "ablate" / "relocate-4000" / "base-seed1.json", 60, 100)
+    _inprocess(runs / "ablate" / "relocate-4000" / "base-noise-init.json", 50, 100)  # reads base.pt
+    prov = _tiny_checkpoint(runs / "ablate" / "relocate-4000" / "base.pt")
     served = runs / "served" / "stackcube-v0-dp-ddim4-sync"  # the keys eval-shipped's report.json holds
     served.mkdir(parents=True)
     (served / "report.json").write_text(json.dumps({"success_rate": 0.5, "settings": {"episodes": 50}}))
@@ -43,8 +64,13 @@ def test_collect_then_render_fills_each_table_from_every_source(tmp_path):
     cells = json.loads(measured.read_text())
     assert set(cells) == {"relocate/rnrdp", "relocate/dp-ddpm", "stackcube-v0/dp-ddim4", "door-rgb/rnrdp",
                           "ablate-relocate-4000/linear", "ablate-relocate-4000/base",
-                          "ablate-relocate-4000/base-seed1"}
+                          "ablate-relocate-4000/base-seed1", "ablate-relocate-4000/base-noise-init"}
     assert (cells["stackcube-v0/dp-ddim4"]["successes"], cells["stackcube-v0/dp-ddim4"]["episodes"]) == (25, 50)
+    ratio = prov["buffer_use"]["ratio"]
+    assert cells["ablate-relocate-4000/base"]["buffer_ratio"] == ratio
+    assert cells["ablate-relocate-4000/base-noise-init"]["buffer_ratio"] == ratio  # the base's network
+    assert cells["ablate-relocate-4000/base"]["final_loss"] == prov["final_loss"]
+    assert "buffer_ratio" not in cells["ablate-relocate-4000/linear"]  # no checkpoint beside it
     assert (cells["door-rgb/rnrdp"]["successes"], cells["door-rgb/rnrdp"]["episodes"]) == (25, 100)
     assert cells["relocate/rnrdp"]["how"] == "in process" and cells["stackcube-v0/dp-ddim4"]["how"] == "served"
 
@@ -75,8 +101,9 @@ def test_collect_then_render_fills_each_table_from_every_source(tmp_path):
     assert "**100%** [96, 100] (100)<br>paper 13.9%" in row(regular, "RNR-DP")  # Hammer
     assert "**25%** [18, 34] (100)<br>paper 12.2%" in row(sections["Camera observations (the paper's Table 2)"], "RNR-DP")
     abl = next(v for k, v in sections.items() if k.startswith("Ablations: Relocate, 4000"))
-    assert "| linear | schedule: 100% linear | **3%** [1, 8] (100) | – | – | 32.3% (100% Linear) |" in abl
-    assert "| **70%** [60, 78] (100) | **60%** [50, 69] (100) | **65%** [58, 71] (200) | 58.5%" in abl  # the base
+    assert "| linear | schedule: 100% linear | **3%** [1, 8] (100) | – | – | – | 32.3% (100% Linear) |" in abl
+    assert "| **70%** [60, 78] (100) | **60%** [50, 69] (100) | **65%** [58, 71] (200) | "
+    f"{ratio:.2f} | 58.5%" in abl  # the base
     assert "our base (sample) against the paper's \"Action\" row (15.4%)" in abl
     assert png.stat().st_size > 5000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
