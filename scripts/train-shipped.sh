@@ -32,6 +32,7 @@ DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
 HAMMER=${HAMMER:-data/adroit/rnrdp/hammer/observed-v0}
 ROLLBALL=${ROLLBALL:-data/rollball/trajectory.h5}  # rnrdp-demos ms3 --env RollBall --n 500 --out data/rollball
+PUSHT=${PUSHT:-data/pusht/trajectory.h5}  # rnrdp-demos ms3 --env PushT --n 500 --out data/pusht
 # rnrdp-demos maniskill --env StackCube --n 300 --out data/stackcube (the motion planner)
 STACKCUBE=${STACKCUBE:-data/stackcube/trajectory.state.pd_ee_delta_pos.physx_cpu.h5}
 OUTDIR=${OUTDIR:-checkpoints}  # a candidate pair elsewhere (OUTDIR=runs/cand) before it replaces a shipped one
@@ -64,6 +65,11 @@ fi
 if [ "$LANE" = rollball ]; then  # not part of "all": the ManiSkill3 RollBall pair (DP: the preset's T_a = 4)
   ( train rollball-rnrdp "$ROLLBALL" RollBall rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train rollball-dp "$ROLLBALL" RollBall dp ) &
+  wait
+fi
+if [ "$LANE" = pusht ]; then  # not part of "all": the ManiSkill3 PushT pair (DP: the paper's T_a = 1)
+  ( train pusht-rnrdp "$PUSHT" PushT rnrdp --buffer-size 24 --loss-weight min-snr ) &
+  ( train pusht-dp "$PUSHT" PushT dp ) &
   wait
 fi
 if [ "$LANE" = stackcube ]; then  # not part of "all": ManiSkill3 StackCube-v1 at this recipe (issue 27)
