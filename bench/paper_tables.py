@@ -129,8 +129,9 @@ def collect(root: Path, into: Path) -> dict:
     cells = json.loads(into.read_text()) if into.is_file() else {}
     commit = _commit()
     blocks: dict[str, list[tuple[dict, Path]]] = {}
+    known = {k for k, _, _ in TASKS}
     for js in sorted(root.glob("*/*.json")):
-        if js.parent.name in ("served", "ablate"):
+        if js.parent.name not in known:  # served/, ablate/ and any other run's folder
             continue
         r = json.loads(js.read_text())
         if "successes" in r:  # METHOD@SEED.json: a block of seeds, summed with the method's others

@@ -59,6 +59,7 @@ def test_collect_then_render_fills_each_table_from_every_source(tmp_path):
     served.mkdir(parents=True)
     (served / "report.json").write_text(json.dumps({"success_rate": 0.5, "settings": {"episodes": 50}}))
     (runs / "served" / "stackcube-v0-dp-ddim4-realtime").mkdir()  # real time: not a paper cell
+    _inprocess(runs / "sc12k" / "rnrdp.json", 1, 2)  # another run's folder, not a task: ignored
     r = _run("collect", runs, "--into", measured)
     assert r.returncode == 0, r.stderr
     cells = json.loads(measured.read_text())
