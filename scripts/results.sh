@@ -19,7 +19,8 @@ MS2_TASKS=${MS2_TASKS-"stackcube-v0 turnfaucet pushchair"}       # served, clien
 ABLATIONS=${ABLATIONS-"Relocate"}                                # scripts/study-ablations.sh, TASK=each
 ABLATION_ITERS=${ABLATION_ITERS:-4000}
 MEASURED=${MEASURED:-docs/paper-tables.json}
-SAMPLERS="ddpm ddim1 ddim2 ddim4 ddim8"
+PAGE=${PAGE:-docs/paper-tables.md}  # and its PNG beside it
+SAMPLERS=${SAMPLERS:-"ddpm ddim1 ddim2 ddim4 ddim8"}  # DP's (and SDP's ddpm / ddim8 where named here)
 
 cell() {  # task method spec [eval options...]: one in-process lock-step evaluation
   local task=$1 method=$2 spec=$3; shift 3
@@ -50,7 +51,12 @@ if [ -z "${RENDER_ONLY:-}" ]; then
       case $task in *-rgb) [ "$s" = ddim8 ] || [ "$s" = ddpm ] || continue ;; esac
       cell "$task" "dp-$s" "$CKPTS/$task-dp:$s"
     done
-    if [ -e "$CKPTS/$task-sdp" ]; then cell "$task" sdp-ddpm "$CKPTS/$task-sdp:ddpm"; cell "$task" sdp-ddim8 "$CKPTS/$task-sdp:ddim8"; fi
+    if [ -e "$CKPTS/$task-sdp" ]; then
+      for s in ddpm ddim8; do
+        if [[ " $SAMPLERS " == *" $s "* ]]; then cell "$task" "sdp-$s" "$CKPTS/$task-sdp:$s"; fi
+      done
+    fi
+    if [ -e "$CKPTS/$task-edm" ]; then cell "$task" edm "$CKPTS/$task-edm:heun80"; fi
     if [ -e "$CKPTS/$task-cp" ]; then cell "$task" cp-cm1 "$CKPTS/$task-cp:cm1"; cell "$task" cp-cm8 "$CKPTS/$task-cp:cm8"; fi
   done
   if [ -n "$MS2_TASKS" ]; then
@@ -67,5 +73,4 @@ if [ -z "${RENDER_ONLY:-}" ]; then
   done
   .venv/bin/python bench/paper_tables.py collect "$OUT" --into "$MEASURED"
 fi
-.venv/bin/python bench/paper_tables.py render "$MEASURED" --out docs/paper-tables.md \
-  --png docs/paper-tables.png
+.venv/bin/python bench/paper_tables.py render "$MEASURED" --out "$PAGE" --png "${PAGE%.md}.png"
