@@ -20,6 +20,10 @@ SHIPPED = {
     # RollBall-v1 (the scripted expert of rnrdp_sim.ms3_experts); DP executes the preset's T_a = 4
     "rollball-rnrdp": ("RollBall-v1", "pd_ee_delta_pos", "rnrdp", 44, 4),
     "rollball-dp": ("RollBall-v1", "pd_ee_delta_pos", "dp", 44, 4),
+    # PushT-v1 (rnrdp_sim.ms3_experts.PushTExpert): panda_stick has no gripper, so 6 actions;
+    # DP executes the paper's T_a = 1
+    "pusht-rnrdp": ("PushT-v1", "pd_ee_delta_pose", "rnrdp", 31, 6),
+    "pusht-dp": ("PushT-v1", "pd_ee_delta_pose", "dp", 31, 6),
     "relocate-rnrdp": ("AdroitHandRelocate-v1", None, "rnrdp", 39, 30),
     "relocate-dp": ("AdroitHandRelocate-v1", None, "dp", 39, 30),
     # the paper's other baselines, on Relocate: Streaming Diffusion Policy, and Consistency
@@ -58,7 +62,8 @@ def test_metadata_size_and_provenance(name):
     assert (c.env_id, c.control_mode, c.kind, c.obs_dim, c.action_dim) == (env_id, mode, kind, obs_dim, act_dim)
     assert ck.provenance["iterations"] >= 1000 and len(ck.provenance["data_sha256"]) == 64
     if kind in ("dp", "sdp", "cp"):
-        assert (c.obs_horizon, c.pred_horizon, c.action_horizon) == (2, 16, 4 if name.startswith("rollball") else 8)
+        t_a = {"rollball": 4, "pusht": 1}.get(name.split("-")[0], 8)
+        assert (c.obs_horizon, c.pred_horizon, c.action_horizon) == (2, 16, t_a)
 
 
 @pytest.mark.parametrize("name", ADROIT)
@@ -85,7 +90,7 @@ def test_adroit_recipe_is_recorded(name):
 
 @pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("hammer", "Hammer"),
                                       ("stackcube", "StackCube"),
-                                      ("rollball", "RollBall"),
+                                      ("rollball", "RollBall"), ("pusht", "PushT"),
                                       ("stackcube-v0", "StackCube-v0"), ("turnfaucet", "TurnFaucet"),
                                       ("pushchair", "PushChair")])
 def test_short_episode_through_the_server(tmp_path, task, env):
