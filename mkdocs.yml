@@ -73,6 +73,7 @@ nav:
   - Benchmarks: benchmarks.md
   - Results:
       - results/index.md
+      - "The paper's tables (regenerated)": paper-tables.md
       - "2026-12-14 Demos a policy can learn": results/2026-12-14-learnable-demos.md
       - "2026-12-14 Relocate ablations": results/2026-12-14-relocate-ablations.md
       - "2026-12-15 The Relocate study": results/2026-12-15-relocate-study.md
@@ -90,6 +91,7 @@ nav:
       - "2026-12-24 DP action horizon, multimodal demos": results/2026-12-24-multimodal-action-horizon.md
       - "2026-12-24 SDP and CP on Relocate": results/2026-12-24-baselines.md
       - "2026-12-24 Adroit Hammer": results/2026-12-24-hammer.md
+      - "2026-12-24 ManiSkill3 PushT": results/2026-12-24-pusht.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

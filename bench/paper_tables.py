@@ -261,7 +261,8 @@ def render(cells: dict, out: Path, png: Path, command: str) -> str:
         "1000 episodes. The budgets differ: the paper trains f = 84 networks of 64-128-256 for up to 1M "
         "iterations on GPUs; ours are 32-64-128 at 12000 iterations on one CPU core "
         "(`scripts/train-shipped.sh`), on demos from this project's own observation-driven experts, "
-        "so compare the orderings, not the levels.",
+        "so compare the orderings, not the levels. NFEs/a is at the paper's T_a = 8; RollBall's DP "
+        "executes 4 actions a chunk and PushT's 1 (the paper's Table 12), so there DDIM-8 costs 2 and 8.",
         "",
         f"![RNR-DP and DP, ours and the paper's]({png.name if png.parent == out.parent else png})",
         "",
