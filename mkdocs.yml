@@ -92,6 +92,7 @@ nav:
       - "2026-12-24 SDP and CP on Relocate": results/2026-12-24-baselines.md
       - "2026-12-24 Adroit Hammer": results/2026-12-24-hammer.md
       - "2026-12-24 ManiSkill3 PushT": results/2026-12-24-pusht.md
+      - "2026-12-24 Ablations at 4000 iterations": results/2026-12-24-ablations.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md
