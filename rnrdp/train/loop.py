@@ -32,12 +32,13 @@ from rnrdp.train.camera_use import run_camera_use
 from rnrdp.train.device import DistInfo, init_distributed, resolve_device, resolve_precision
 from rnrdp.train.diagnostics import last_episodes, run_diagnostic
 from rnrdp.train.distill import consistency_loss
+from rnrdp.train.edm_loss import edm_loss
 from rnrdp.train.ema import EMA
 from rnrdp.train.errors import TrainError
+from rnrdp.train.forward import conditioned_forward
 from rnrdp.train.levels import dp_levels, rnrdp_levels, sdp_levels
 from rnrdp.train.resume import announce_resume, resume_path
 from rnrdp.train.windows import EpisodeLike, build_windows
-from rnrdp.vision import frame_conditioning
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:
@@ -115,13 +116,7 @@ def diffusion_loss(
     levels = levels.to(actions.device)
     noise = torch.randn(actions.shape, generator=gen).to(actions.device)
     noisy = add_noise(schedule, actions, noise, levels)
-    if cfg.is_visual and tcfg.state_dropout > 0:
-        blank = torch.rand(b, generator=gen) < tcfg.state_dropout  # (B,): these samples act from the camera
-        obs = torch.where(blank.to(obs.device)[:, None, None], torch.zeros_like(obs), obs)
-    with torch.autocast(actions.device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-        if cfg.is_visual:
-            obs = frame_conditioning(model.obs_encoder, obs, {k: v.to(actions.device) for k, v in images.items()}, gen)
-        pred = model(noisy, levels, obs.flatten(1))
+    pred = conditioned_forward(model, cfg, tcfg, noisy, levels, obs, gen, precision, images)
     target = prediction_target(schedule, actions, noise, levels, cfg.prediction_type)
     decay = tcfg.slot_decay if cfg.kind == "rnrdp" else 1.0
     if tcfg.loss_weight == "uniform" and decay == 1.0:
@@ -132,43 +127,6 @@ def diffusion_loss(
     if decay != 1.0:
         w = w * slot_weights(L, decay).to(w.device)
     return ((pred.float() - target) ** 2 * w.unsqueeze(-1)).mean()
-
-
-def edm_loss(
-    model: nn.Module,
-    cfg: PolicyConfig,
-    tcfg: TrainConfig,
-    obs: Tensor,
-    actions: Tensor,
-    gen: torch.Generator,
-    precision: str = "fp32",
-    images: dict[str, Tensor] | None = None,
-) -> Tensor:
-    """DP-EDM's loss (:mod:`rnrdp.edm`), arguments as :func:`diffusion_loss`'s: one
-    ``ln(sigma) ~ N(-1.2, 1.2^2)`` per chunk, ``x = a + sigma n``, and the mean over the
-    batch's elements of ``lambda(sigma) (D(x; sigma) - a)^2``, computed as the equal
-    ``(F(c_in x; c_noise) - (a - c_skip x) / c_out)^2`` (unit weight on the network's output,
-    better conditioned at small sigma).  Scalar fp32."""
-    from rnrdp.edm import f_target, network_levels, precondition, train_sigmas
-
-    if tcfg.loss_weight != "uniform":
-        raise TrainError(f"loss_weight={tcfg.loss_weight!r} does not apply to DP-EDM: its loss weight is EDM's "
-                         "lambda(sigma); use 'uniform'")
-    b, L = actions.shape[:2]
-    dev = actions.device
-    sigma = train_sigmas(b, gen).to(dev)  # (B,)
-    noise = torch.randn(actions.shape, generator=gen).to(dev)
-    noisy = actions + sigma[:, None, None] * noise
-    _, _, c_in, c_noise = precondition(sigma)
-    levels = network_levels(c_noise)[:, None].expand(b, L)  # (B, L) float
-    if cfg.is_visual and tcfg.state_dropout > 0:
-        blank = torch.rand(b, generator=gen) < tcfg.state_dropout  # (B,): these samples act from the camera
-        obs = torch.where(blank.to(obs.device)[:, None, None], torch.zeros_like(obs), obs)
-    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-        if cfg.is_visual:
-            obs = frame_conditioning(model.obs_encoder, obs, {k: v.to(dev) for k, v in images.items()}, gen)
-        pred = model(c_in[:, None, None] * noisy, levels, obs.flatten(1))
-    return F.mse_loss(pred.float(), f_target(actions, noisy, sigma))
 
 
 def slot_weights(length: int, decay: float) -> Tensor:
