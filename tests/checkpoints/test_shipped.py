@@ -30,6 +30,8 @@ SHIPPED = {
     # Policy distilled from relocate-dp
     "relocate-sdp": ("AdroitHandRelocate-v1", None, "sdp", 39, 30),
     "relocate-cp": ("AdroitHandRelocate-v1", None, "cp", 39, 30),
+    # DP-EDM (rnrdp.edm) at the recipe's 12000 iterations: the paper's last baseline
+    "relocate-edm": ("AdroitHandRelocate-v1", None, "edm", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
     "hammer-rnrdp": ("AdroitHandHammer-v1", None, "rnrdp", 46, 26),
@@ -61,7 +63,7 @@ def test_metadata_size_and_provenance(name):
     c = ck.config
     assert (c.env_id, c.control_mode, c.kind, c.obs_dim, c.action_dim) == (env_id, mode, kind, obs_dim, act_dim)
     assert ck.provenance["iterations"] >= 1000 and len(ck.provenance["data_sha256"]) == 64
-    if kind in ("dp", "sdp", "cp"):
+    if kind in ("dp", "sdp", "cp", "edm"):
         t_a = {"rollball": 4, "pusht": 1}.get(name.split("-")[0], 8)
         assert (c.obs_horizon, c.pred_horizon, c.action_horizon) == (2, 16, t_a)
 
@@ -121,7 +123,7 @@ def test_short_episode_through_the_server(tmp_path, task, env):
 
 
 def test_relocate_baselines_recipe_and_teacher_are_recorded():
-    """SDP trains with the Adroit recipe at the same budget as the pair; CP is distilled from
+    """SDP and DP-EDM train with the Adroit recipe at the same budget as the pair; CP is distilled from
     the shipped relocate-dp (the digest of its weights is the teacher's) and keeps its
     network, windows and normalisers."""
     import torch
@@ -129,10 +131,13 @@ def test_relocate_baselines_recipe_and_teacher_are_recorded():
     from rnrdp.policy import build_model
     from rnrdp.train.loop import weights_digest
 
-    sdp, cp, dp = (load_checkpoint(ROOT / "checkpoints" / f"relocate-{k}") for k in ("sdp", "cp", "dp"))
+    sdp, cp, dp, edm = (load_checkpoint(ROOT / "checkpoints" / f"relocate-{k}") for k in ("sdp", "cp", "dp", "edm"))
     c = sdp.config
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
     assert sdp.provenance["iterations"] == 12000 and c.num_chunks == 2
+    # DP-EDM: DP's network and windows at the same budget (EDM's target: prediction_type unused)
+    assert edm.config == dp.config.replace(kind="edm", prediction_type="epsilon")
+    assert edm.provenance["iterations"] == 12000
     assert cp.config == dp.config.replace(kind="cp") and cp.provenance["iterations"] == 4000
     teacher = build_model(dp.config)
     teacher.load_state_dict(dp.weights)
@@ -145,9 +150,9 @@ def test_relocate_baselines_recipe_and_teacher_are_recorded():
 def test_relocate_baselines_short_episode_through_the_server(tmp_path):
     envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
     args = ["--ckpt", str(ROOT / "checkpoints" / "relocate-sdp"), "--ckpt", f"{ROOT / 'checkpoints' / 'relocate-cp'}:cm8",
-            "--dp-samplers", "ddim8", "--http", "127.0.0.1:0"]
+            "--ckpt", f"{ROOT / 'checkpoints' / 'relocate-edm'}:heun8", "--dp-samplers", "ddim8", "--http", "127.0.0.1:0"]
     with ServerProcess(args, env=envvars) as srv:
-        for model in ("relocate-sdp-ddim8", "relocate-cp-cm8"):
+        for model in ("relocate-sdp-ddim8", "relocate-cp-cm8", "relocate-edm-heun8"):
             out = tmp_path / model
             r = subprocess.run(
                 [str(BIN / "rnrdp-client"), "--env", "Relocate", "--server", srv.http, "--model", model,
