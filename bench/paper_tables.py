@@ -76,10 +76,10 @@ METHODS = [  # (key, name, NFEs per action at the paper's T_a = 8)
 ]
 WHY_EMPTY = {  # why a whole column has no measurement
     "pen": "no Pen expert passes the bar (28% at best: no joint turns the hand about the forearm)",
-    "pusht": "no PushT expert yet",
     "rollball-rgb": "no camera RollBall pair",
-    "pusht-rgb": "no PushT expert yet",
-    "edm": "EDM is not built (its 80-step Heun sampler is the DDPM row's cost class)",
+    "pusht-rgb": "no camera PushT pair",
+    "edm": "DP-EDM ships for Relocate only (`checkpoints/relocate-edm`)",
+    "ddpm": "the DP-DDPM cells (100 NFEs a chunk) were not all run at this date",
 }
 ABLATE_ROWS = [  # (row, what it changes, paper's name)
     ("base", "the recipe: 60/40 mixture, f = 24, sample prediction, min-SNR, laddering", "Mixture / Laddering"),
