@@ -20,14 +20,30 @@ from rnrdp_sim.ms3_experts import PushTExpert, RollBallExpert, expert_for, run_e
 SEEDS = range(6)
 
 
-@pytest.fixture(scope="module")
-def rollball():
+def _real_env(task: str):
+    """The task's real ManiSkill3 env for a module fixture (skipped without Vulkan)."""
     try:
-        env = make_env(resolve_env("RollBall"))
+        env = make_env(resolve_env(task))
     except EnvUnavailable as e:
         pytest.skip(str(e).splitlines()[0])
     yield env
     env.close()
+
+
+def _assert_expert_episodes(env, episodes, dims: tuple[int, int, int]) -> None:
+    """The env's (obs, action, max steps) sizes, at most one seed lost (a lost seed means
+    the expert or the env changed), and every episode's shapes and action bounds."""
+    assert (env.obs_dim, env.action_dim, env.max_episode_steps) == dims
+    ok = [success for _, _, success in episodes]
+    assert sum(ok) >= len(episodes) - 1, ok
+    for obs, actions, _ in episodes:
+        assert obs.shape == (len(actions) + 1, dims[0]) and actions.shape[1] == dims[1]
+        assert np.all(np.abs(actions) <= 1.0)
+
+
+@pytest.fixture(scope="module")
+def rollball():
+    yield from _real_env("RollBall")
 
 
 @pytest.fixture(scope="module")
@@ -37,13 +53,8 @@ def episodes(rollball):
 
 
 def test_rollball_expert_succeeds_in_the_real_env(rollball, episodes):
-    assert (rollball.obs_dim, rollball.action_dim, rollball.max_episode_steps) == (44, 4, 80)
-    ok = [success for _, _, success in episodes]
-    # 94% on seeds 0-199; a seed lost here means the expert or the env changed
-    assert sum(ok) >= len(SEEDS) - 1, ok
-    for obs, actions, success in episodes:
-        assert obs.shape == (len(actions) + 1, 44) and actions.shape[1] == 4
-        assert np.all(np.abs(actions) <= 1.0)
+    _assert_expert_episodes(rollball, episodes, (44, 4, 80))  # 94% on seeds 0-199
+    for _, actions, success in episodes:
         if success:
             assert len(actions) < 80
 
@@ -93,12 +104,7 @@ PUSHT_SEEDS = range(6)
 
 @pytest.fixture(scope="module")
 def pusht():
-    try:
-        env = make_env(resolve_env("PushT"))
-    except EnvUnavailable as e:
-        pytest.skip(str(e).splitlines()[0])
-    yield env
-    env.close()
+    yield from _real_env("PushT")
 
 
 @pytest.fixture(scope="module")
@@ -109,13 +115,8 @@ def pusht_episodes(pusht):
 
 def test_pusht_expert_succeeds_in_the_real_env(pusht, pusht_episodes):
     # panda_stick has no gripper: pd_ee_delta_pose is 6-dim (xyz, rotation vector)
-    assert (pusht.obs_dim, pusht.action_dim, pusht.max_episode_steps) == (31, 6, 100)
-    ok = [success for _, _, success in pusht_episodes]
-    # 95% on seeds 0-99 (all of 0-5); a seed lost here means the expert or the env changed
-    assert sum(ok) >= len(PUSHT_SEEDS) - 1, ok
-    for obs, actions, success in pusht_episodes:
-        assert obs.shape == (len(actions) + 1, 31) and actions.shape[1] == 6
-        assert np.all(np.abs(actions) <= 1.0)
+    _assert_expert_episodes(pusht, pusht_episodes, (31, 6, 100))  # 95% on seeds 0-99, all of 0-5
+    for obs, _, success in pusht_episodes:
         if success:  # the T ends on the goal (T position obs[24:26], goal obs[21:23])
             assert np.linalg.norm(obs[-1, 24:26] - obs[-1, 21:23]) < 0.02
 
