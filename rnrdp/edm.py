@@ -22,12 +22,26 @@ computed as the equal ``||F - (a - c_skip x) / c_out||^2`` (:func:`f_target`).
 Sampling (``heunN``, default ``heun80``): ``N`` deterministic Heun steps (the paper's
 Algorithm 1 with ``S_churn = 0``) on the probability-flow ODE ``dx/dsigma = (x - D(x; sigma)) /
 sigma`` over :func:`heun_sigmas` (``sigma_max = 80`` to ``sigma_min = 0.002`` with ``rho = 7``,
-then 0).  A chunk starts as ``sigma_max`` times fresh noise from the session's own stream,
-drawn exactly where Diffusion Policy draws its (so a session is a pure function of its seed
-and observations, alone or batched); each step is an Euler NFE then, except into
+then 0).  A chunk starts as fresh unit noise from the session's own stream, drawn exactly
+where Diffusion Policy draws its (so a session is a pure function of its seed and
+observations, alone or batched), and every denoiser output is clipped to ``[-1, 1]``: the
+sampling of the EDM teacher of Consistency Policy (Prasad et al. 2024), which is the RNR-DP
+paper's DP-EDM (see "Start and clip" below); each step is an Euler NFE then, except into
 ``sigma_N = 0``, a correction NFE: ``2N - 1`` NFEs per chunk, one per :meth:`forward`.
 Between the two NFEs of a step the session keeps the Euler slope in
 :attr:`EDMState.deriv`, so rows of one batch may be at any NFE of their chunks.
+
+Start and clip.  EDM's Algorithm 1 starts at ``sigma_max z`` and never clips.  Consistency
+Policy's teacher, the model the RNR-DP paper evaluates as DP-EDM, starts the same chain from
+``z`` (its code: "reducing initial variance by not multiplying by time_max") and clamps each
+denoiser output to the action range.  On the shipped Relocate network
+(``python bench/edm_start.py``) Algorithm 1 as written gives chunks 26 times further from the
+demos' (mean squared error 0.036 against 0.0014) and 40% success against the reference's
+(see ``docs/results/2026-12-24-edm.md``): this network's denoiser is least accurate at
+``sigma`` 0.3-1 (error 0.01-0.014, against 0.004-0.009 at ``sigma`` >= 2), and a chain that
+carries real noise through those levels keeps their error, where a chain started small
+reaches them with ``x`` already close to ``D(x)``.  :attr:`EDMPolicy.start_scale` and
+:attr:`EDMPolicy.clip_denoiser` select Algorithm 1 as written (``80.0``, ``False``).
 
 Deviations from the EDM paper:
 
@@ -130,6 +144,8 @@ class EDMPolicy(DiffusionPolicy):
     ``N`` of Heun steps (``2N - 1`` NFEs a chunk, :attr:`nfe_per_chunk`)."""
 
     state_cls = EDMState
+    start_scale: float = 1.0  # a chunk starts as start_scale * z at sigma_max (Algorithm 1: SIGMA_MAX)
+    clip_denoiser: bool = True  # clip every D(x; sigma) to [-1, 1] (Algorithm 1: no clipping)
 
     def __init__(self, *args, sampler: str = "heun", num_inference_steps: int | None = None, **kwargs):
         Policy.__init__(self, *args, **kwargs)  # DiffusionPolicy's own samplers do not apply
@@ -174,7 +190,8 @@ class EDMPolicy(DiffusionPolicy):
         c_skip, c_out, c_in, c_noise = (v[:, None, None] for v in precondition(sigma))
         levels = network_levels(c_noise[:, 0, 0])[:, None].expand(-1, self.cfg.pred_horizon)
         out = self.net(c_in * x, levels, self._obs_cond(state)).float()
-        return c_skip * x + c_out * out
+        den = c_skip * x + c_out * out
+        return den.clamp(-1.0, 1.0) if self.clip_denoiser else den
 
     def _denoise_step(self, state: EDMState) -> Tensor:
         """One NFE on every row's chunk.  NFE ``k`` of a chunk is Heun step ``i = k // 2``'s
@@ -183,7 +200,7 @@ class EDMPolicy(DiffusionPolicy):
         now finished (clipped to ``[-1, 1]``; their ``k`` not reset)."""
         starting = state.k == 0
         self._start_chunks(state)  # unit noise for the starters, drawn as DP draws it
-        x = torch.where(starting[:, None, None], state.chunk * self.sigmas[0], state.chunk)
+        x = torch.where(starting[:, None, None], state.chunk * self.start_scale, state.chunk)
         k = state.k
         euler = (k % 2 == 0)[:, None, None]
         step = k // 2

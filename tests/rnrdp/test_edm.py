@@ -110,9 +110,16 @@ def heun_algorithm_1(denoiser, x, sigmas):
     return x, nfe
 
 
-def test_one_nfe_at_a_time_is_algorithm_1_from_the_sessions_first_draw():
+@pytest.mark.parametrize("start_scale, clip", [(1.0, True), (80.0, False)], ids=["reference", "algorithm-1"])
+def test_one_nfe_at_a_time_is_algorithm_1_from_the_sessions_first_draw(start_scale, clip):
+    """The default chain is Consistency Policy's teacher's (start at z, every D clipped);
+    with start_scale = sigma_max and no clipping it is Algorithm 1 as written."""
     steps = 6
     p = make_edm(num_inference_steps=steps)
+    p.start_scale, p.clip_denoiser = start_scale, clip
+    with torch.no_grad():  # outputs large enough that some D leaves [-1, 1], so the clip acts
+        for prm in list(p.model.parameters())[-2:]:
+            prm.mul_(30)
     st = p.new_state(7)
     obs = torch.randn(1, 5)
     p.observe(st, obs)
@@ -122,10 +129,19 @@ def test_one_nfe_at_a_time_is_algorithm_1_from_the_sessions_first_draw():
     z = noise.draw(torch.tensor([7]), torch.tensor([0]), (16, 3))  # the session's first draw, as DP's
     ref_st = p.new_state(7)
     p.observe(ref_st, obs)
+    clips = []
+
+    def denoiser(x, s):
+        c_skip, c_out, c_in, c_noise = (v[:, None, None] for v in precondition(torch.tensor([s])))
+        levels = network_levels(c_noise[:, 0, 0])[:, None].expand(-1, 16)
+        d = c_skip * x + c_out * p.model(c_in * x, levels, ref_st.obs.flatten(1))
+        clips.append(bool((d.abs() > 1).any()))
+        return d.clamp(-1, 1) if clip else d
+
     with torch.no_grad():
-        want, nfe = heun_algorithm_1(lambda x, s: p.denoise(ref_st, x, torch.tensor([s])), 80.0 * z,
-                                     p.sigmas.tolist())
+        want, nfe = heun_algorithm_1(denoiser, start_scale * z, p.sigmas.tolist())
     assert nfe == 2 * steps - 1
+    assert any(clips)  # the clip is exercised: some D falls outside [-1, 1]
     want = want.clamp(-1, 1)
     torch.testing.assert_close(executed, p.action_normalizer.unnormalize(want[0, 1:9]), rtol=1e-4, atol=1e-4)
 
@@ -170,9 +186,10 @@ def test_same_seed_and_observations_act_identically_alone_and_batched():
     assert torch.equal(runs[0], runs[1])
     st = p.new_state([5, 9, 5])
     batched = torch.stack([p.act(st, torch.cat([o[None], torch.randn(1, 5), o[None]]))[0] for o in obs])
-    torch.testing.assert_close(batched[:, 0], runs[0])
-    torch.testing.assert_close(batched[:, 2], runs[0])
-    assert not torch.allclose(batched[:, 1], runs[0])
+    # batched convolutions round differently from B = 1 in the last float32 bits
+    torch.testing.assert_close(batched[:, 0], runs[0], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(batched[:, 2], runs[0], rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(batched[:, 1], runs[0], atol=1e-2)
 
 
 def test_a_snapshot_restored_mid_step_acts_on_identically():
