@@ -92,6 +92,7 @@ ABLATE_ROWS = [  # (row, what it changes, paper's name)
     ("f16", "f = 16", None), ("f32", "f = 32", None), ("f48", "f = 48", None),
     ("epsilon", "prediction: the noise (the paper's)", "Noise"), ("v", "prediction: v", None),
     ("uniform-loss", "loss: uniform MSE (the paper's)", None),
+    ("slotdecay", "loss: slot j weighted 0.9^j (not the paper's; issue 27)", None),
 ]
 
 

@@ -6,6 +6,7 @@
 # 60/40 mixture; 70% on Relocate at 4000), and each row changes one setting:
 #   schedule: linear, random, the SDP paper's 67/33 split (--p-linear 0.33), chunk-wise (8)
 #   f: 16, 32, 48            prediction: epsilon, v            loss: uniform (the paper's)
+#   slotdecay: slot j's loss weighted 0.9^j (not in the paper; only slot 0 is executed)
 #   init (no retraining, on the base): pure noise, matched-label laddering
 # plus the base at a second training seed, which sizes the seed-to-seed spread (any row
 # takes -seedN: ROWS="linear-seed1 random-seed1" trains those at seed N).
@@ -41,6 +42,7 @@ overrides() {  # the row's change to the shipped recipe; ROW-seedN: the same at 
     epsilon) echo "${base/sample/epsilon}" ;;
     v) echo "${base/sample/v_prediction}" ;;
     uniform-loss) echo "${base/min-snr/uniform}" ;;
+    slotdecay) echo "$base --slot-decay 0.9" ;;  # not the paper's: slot j's loss weighted 0.9^j
     *) echo "study-ablations: unknown row $1" >&2; return 2 ;;
   esac
 }
