@@ -33,15 +33,16 @@ Between the two NFEs of a step the session keeps the Euler slope in
 
 Start and clip.  EDM's Algorithm 1 starts at ``sigma_max z`` and never clips.  Consistency
 Policy's teacher, the model the RNR-DP paper evaluates as DP-EDM, starts the same chain from
-``z`` (its code: "reducing initial variance by not multiplying by time_max") and clamps each
-denoiser output to the action range.  On the shipped Relocate network
-(``python bench/edm_start.py``) Algorithm 1 as written gives chunks 26 times further from the
-demos' (mean squared error 0.036 against 0.0014) and 40% success against the reference's
-(see ``docs/results/2026-12-24-edm.md``): this network's denoiser is least accurate at
-``sigma`` 0.3-1 (error 0.01-0.014, against 0.004-0.009 at ``sigma`` >= 2), and a chain that
-carries real noise through those levels keeps their error, where a chain started small
-reaches them with ``x`` already close to ``D(x)``.  :attr:`EDMPolicy.start_scale` and
-:attr:`EDMPolicy.clip_denoiser` select Algorithm 1 as written (``80.0``, ``False``).
+``z`` itself (a smaller initial variance, by its code) and clamps each denoiser output to
+the action range.  On a Relocate network at UNet 32-64-128 (``python bench/edm_start.py``)
+Algorithm 1 as written gives chunks 23 times further from the demos' (mean squared error
+0.038 against 0.0016): 40% success against the reference's 76%
+(``docs/results/2026-12-24-edm.md``).  That network's denoiser is least accurate at
+``sigma`` 0.3-1, and a chain that carries real noise through those levels keeps their
+error, where a chain started small reaches them with ``x`` already close to ``D(x)``.  The
+shipped network (UNet 64-128-256) is accurate there, and the two chains differ by 2 times.
+:attr:`EDMPolicy.start_scale` and :attr:`EDMPolicy.clip_denoiser` select Algorithm 1 as
+written (``80.0``, ``False``).
 
 Deviations from the EDM paper:
 

@@ -78,10 +78,11 @@ if [ "$LANE" = stackcube ]; then  # not part of "all": ManiSkill3 StackCube-v1 a
   wait
 fi
 if [ "$LANE" = relocate-baselines ]; then  # not part of "all": the paper's other baselines on Relocate
-  # Streaming Diffusion Policy and DP-EDM at the recipe; Consistency Policy distilled from
-  # the shipped relocate-dp for 4000 iterations at lr 1e-4 (docs/results/2026-12-24-baselines.md)
+  # Streaming Diffusion Policy at the recipe; DP-EDM at UNet 64-128-256, since at 32-64-128
+  # it cannot fit EDM's target (docs/results/2026-12-24-edm.md); Consistency Policy distilled
+  # from the shipped relocate-dp for 4000 iterations at lr 1e-4 (docs/results/2026-12-24-baselines.md)
   ( train relocate-sdp "$RELOCATE" Relocate sdp ) &
-  ( train relocate-edm "$RELOCATE" Relocate edm ) &
+  ( train relocate-edm "$RELOCATE" Relocate edm --down-dims 64,128,256 ) &
   wait
   train relocate-cp "$RELOCATE" Relocate cp --teacher "$OUTDIR/relocate-dp" --iters 4000 --lr 1e-4
 fi

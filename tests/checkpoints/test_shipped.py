@@ -30,7 +30,8 @@ SHIPPED = {
     # Policy distilled from relocate-dp
     "relocate-sdp": ("AdroitHandRelocate-v1", None, "sdp", 39, 30),
     "relocate-cp": ("AdroitHandRelocate-v1", None, "cp", 39, 30),
-    # DP-EDM (rnrdp.edm) at the recipe's 12000 iterations: the paper's last baseline
+    # DP-EDM (rnrdp.edm), 12000 iterations at UNet 64-128-256 (at 32-64-128 it cannot fit its
+    # target: docs/results/2026-12-24-edm.md): the paper's last baseline
     "relocate-edm": ("AdroitHandRelocate-v1", None, "edm", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
@@ -135,8 +136,9 @@ def test_relocate_baselines_recipe_and_teacher_are_recorded():
     c = sdp.config
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
     assert sdp.provenance["iterations"] == 12000 and c.num_chunks == 2
-    # DP-EDM: DP's network and windows at the same budget (EDM's target: prediction_type unused)
-    assert edm.config == dp.config.replace(kind="edm", prediction_type="epsilon")
+    # DP-EDM: DP's windows at the same budget, on the wider UNet 64-128-256 that fits EDM's
+    # target (EDM's preconditioning fixes the target: prediction_type unused)
+    assert edm.config == dp.config.replace(kind="edm", prediction_type="epsilon", down_dims=(64, 128, 256))
     assert edm.provenance["iterations"] == 12000
     assert cp.config == dp.config.replace(kind="cp") and cp.provenance["iterations"] == 4000
     teacher = build_model(dp.config)
