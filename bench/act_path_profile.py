@@ -11,17 +11,30 @@ compute), and the server's CPU time per act in each stage in microseconds.  A sa
 stage is decided by its innermost frame in one of :data:`STAGES`' files (functions), so a
 stage counts its own code and what it calls outside the project (msgpack, torch, Zenoh's
 bindings); idle waits are not sampled (``--idle`` is off).
+
+``--cprofile`` instead serves in this process and runs :mod:`cProfile` on the server's
+threads only (the Zenoh callback per query; HTTP's event loop and the model worker), timed
+by each thread's CPU clock, so a busy machine's preemptions are not counted.  Per stage it
+prints the function calls per act (exact: what a trimmed path is judged by) and the CPU
+microseconds per act (inflated by the profiler, about evenly per call), and for Zenoh the
+unprofiled callback CPU per act beside the in-process step's.  Needs nothing but the
+project:
+
+    .venv/bin/python bench/act_path_profile.py --cprofile [--acts 3000] [--model tiny|relocate]
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import cProfile
+import pstats
 import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -95,6 +108,229 @@ def drive(client, obs, seconds: float) -> tuple[int, float, float]:
     return n, statistics.median(rtt), statistics.median(wire)
 
 
+# -- --cprofile: exact call counts on the server's own threads --------------------------------
+# (stage, path fragment, function names or None for any), first match wins; a C function
+# (msgpack, numpy, Zenoh's bindings) counts in its caller's stage.
+CP_STAGES = [
+    ("forward (observe, step, pop)", "rnrdp/", None),
+    ("forward (observe, step, pop)", "torch/", None),
+    ("forward (observe, step, pop)", "rnrdp_server/executor.py", None),
+    ("auth", "rnrdp_server/auth.py", None),
+    ("validate", "rnrdp_server/validate.py", None),
+    ("validate", "rnrdp_server/engine.py", {"runner_obs"}),
+    ("decode", "rnrdp_client/wire.py", {"decode", "_arrays_in", "unpack_ndarray", "check_depth", "decode_json"}),
+    ("decode", "rnrdp_server/http_app.py", {"decode"}),
+    ("encode", "rnrdp_client/wire.py", None),
+    ("encode", "rnrdp_server/http_app.py", {"encode"}),
+    ("metrics", "prometheus_client/", None),
+    ("metrics", "rnrdp_server/metrics.py", None),
+    ("reply body", "rnrdp_server/replies.py", None),
+    ("reply body", "rnrdp_server/worker.py", {"_complete", "_act_body", "_reply"}),
+    ("reply out", "rnrdp_server/zenoh_transport.py", {"_answer", "_answer_now"}),
+    ("reply out", "rnrdp_server/http_app.py", {"set_result", "_resolve", "handle", "_send_reply"}),
+    ("session table", "rnrdp_server/engine.py", None),
+    ("session table", "rnrdp_server/sessions.py", None),
+    ("session table", "rnrdp_client/protocol.py", None),
+    ("hand-off / inline run", "rnrdp_server/worker.py", None),
+    ("hand-off / inline run", "rnrdp_server/scheduler.py", None),
+    ("transport in", "rnrdp_server/", None),  # zenoh_transport, http_app, http_body, http_conn
+    ("transport in", "uvicorn/", None),
+    ("transport in", "h11/", None),
+    ("transport in", "httptools/", None),
+    ("asyncio loop", "asyncio/", None),
+]
+
+
+def cp_stage(fn: tuple) -> str | None:
+    """The stage of a pstats function key ``(file, line, name)``; ``None`` for a C function."""
+    path, _, name = fn
+    if path == "~":
+        return None
+    path = "/" + path.replace("\\", "/")
+    for stage, frag, funcs in CP_STAGES:
+        if "/" + frag in path and (funcs is None or name in funcs):
+            return stage
+    return "other"
+
+
+def cp_stages(stats: pstats.Stats, acts: int) -> dict[str, tuple[float, float]]:
+    """Stage -> (CPU microseconds per act, function calls per act)."""
+    us, calls = collections.Counter(), collections.Counter()
+    memo: dict = {}
+
+    def of(fn):
+        if fn not in memo:
+            memo[fn] = cp_stage(fn)
+        return memo[fn]
+
+    for fn, (_, nc, tt, _, callers) in stats.stats.items():
+        st = of(fn)
+        if st is not None:
+            us[st] += tt
+            calls[st] += nc
+            continue
+        for caller, (_, c_nc, c_tt, _) in callers.items():
+            st = of(caller) or "other"
+            us[st] += c_tt
+            calls[st] += c_nc
+    return {k: (us[k] * 1e6 / acts, calls[k] / acts) for k, _ in us.most_common()}
+
+
+def _thread_profiler():
+    return cProfile.Profile(time.thread_time_ns, 1e-9)
+
+
+class _Armed:
+    """Profilers of the server's threads, started once ``on`` is set (after the warm-up)."""
+
+    def __init__(self):
+        self.on = False
+        self.profiles: list[cProfile.Profile] = []
+        self.cpu_ns: list[int] = []  # unprofiled: the Zenoh callback's CPU per query
+        self.profiled = False
+        self._local = threading.local()
+
+    def wrap(self, cb):
+        """A Zenoh callback profiled (``profiled``) or CPU-timed per query once armed."""
+        def run(query) -> None:
+            if not self.on:
+                return cb(query)
+            if not self.profiled:
+                t = time.thread_time_ns()
+                cb(query)
+                self.cpu_ns.append(time.thread_time_ns() - t)
+                return
+            p = getattr(self._local, "p", None)
+            if p is None:
+                p = self._local.p = _thread_profiler()
+                self.profiles.append(p)
+            p.enable()
+            try:
+                cb(query)
+            finally:
+                p.disable()
+        return run
+
+    def hook(self, frame, event, arg):
+        """``threading.setprofile``: a thread started after it hands over to cProfile at
+        its first event once armed (HTTP's loop, the model worker)."""
+        if self.on and threading.current_thread().name.startswith(("rnrdp-worker", "cprofile-http")):
+            sys.setprofile(None)
+            p = _thread_profiler()
+            self.profiles.append(p)
+            p.enable()
+
+    def stats(self) -> pstats.Stats:
+        return pstats.Stats(*self.profiles)
+
+
+def _step_cpu_us(policy, obs, n: int) -> float:
+    """Median CPU microseconds of one in-process relay step (observe, forward, pop)."""
+    import torch
+
+    st, out = policy.new_state(0), []
+    with torch.inference_mode():
+        policy.act(st, torch.from_numpy(obs[0])[None])  # laddering
+        for i in range(n):
+            t = time.thread_time_ns()
+            policy.observe(st, torch.from_numpy(obs[i % len(obs)])[None])
+            policy.forward(st)
+            policy.pop_action(st)
+            out.append(time.thread_time_ns() - t)
+    return statistics.median(out) / 1e3
+
+
+def cprofile_side(transport: str, ckpt: str, obs: list, acts: int) -> dict:
+    """One transport served in this process, ``acts`` acts driven by a client thread of it."""
+    import torch
+
+    from rnrdp.checkpoint import load_policy
+    from rnrdp_client import PolicyClient
+    from rnrdp_server.config import ServeConfig
+    from rnrdp_server.engine import Engine, ServedModel
+    from rnrdp_server.testing import free_port
+    from rnrdp_server.zenoh_transport import ZenohFrontend, make_config
+
+    torch.set_num_threads(1)
+    policy = load_policy(ckpt)
+    armed = _Armed()
+    threading.setprofile(armed.hook)
+    engine = Engine([ServedModel("m", policy)], ServeConfig())
+    engine.start()
+    stop = lambda: None  # noqa: E731
+    if transport == "zenoh":
+        class Front(ZenohFrontend):
+            def _session_cb(self, model, base=None):
+                return armed.wrap(super()._session_cb(model, base))
+
+        port = free_port()
+        front = Front(engine, make_config(listen=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False))
+        front.start()
+        url, stop = f"zenoh:tcp/127.0.0.1:{port}", front.stop
+    else:
+        import uvicorn
+
+        from rnrdp_server.http_app import build_app
+        from rnrdp_server.http_conn import head_timeout_protocol
+
+        port = free_port()
+        cfg = engine.cfg
+        server = uvicorn.Server(uvicorn.Config(build_app(engine), host="127.0.0.1", port=port, lifespan="off",
+                                               log_level="warning", http=head_timeout_protocol(cfg.body_timeout_s, cfg.max_body_bytes)))
+        server.install_signal_handlers = lambda: None
+        th = threading.Thread(target=server.run, name="cprofile-http", daemon=True)
+        th.start()
+        while not server.started:
+            time.sleep(0.01)
+        url = f"http://127.0.0.1:{port}"
+
+        def stop():
+            server.should_exit = True
+            th.join(10)
+    try:
+        c = PolicyClient(url, model="m", seed=1)
+        try:
+            for i in range(200):  # laddering, warm-up
+                c.act(obs[i % len(obs)])
+            armed.on = transport == "zenoh"  # unprofiled first (Zenoh): the callback's CPU per act
+            for i in range(acts if armed.on else 0):
+                c.act(obs[i % len(obs)])
+            armed.profiled = armed.on = True
+            for i in range(acts):
+                c.act(obs[i % len(obs)])
+        finally:
+            c.close()
+    finally:
+        armed.on = False
+        threading.setprofile(None)
+        stop()
+        engine.stop()
+    out = {"stages": cp_stages(armed.stats(), acts)}
+    if armed.cpu_ns:
+        out["callback_cpu_us"] = statistics.median(armed.cpu_ns) / 1e3
+        out["step_cpu_us"] = _step_cpu_us(policy, obs, acts)
+    return out
+
+
+def cprofile_main(args, ckpt: str, obs: list) -> int:
+    rows = {t: cprofile_side(t, ckpt, obs, args.acts) for t in ("zenoh", "http")}
+    print(f"act path by stage under cProfile, {args.model} model, {args.acts} acts per transport "
+          "(server threads' CPU clocks; us inflated by the profiler, calls exact)")
+    names = list(dict.fromkeys(k for r in rows.values() for k in r["stages"]))
+    print(f"  {'stage':32s}" + "".join(f"{t + ' us':>12s}{t + ' calls':>13s}" for t in rows))
+    for k in names:
+        print(f"  {k:32s}" + "".join(f"{r['stages'].get(k, (0, 0))[0]:12.1f}{r['stages'].get(k, (0, 0))[1]:13.1f}"
+                                     for r in rows.values()))
+    for label, skip in (("total", ()), ("total beyond the forward", ("forward (observe, step, pop)",))):
+        print(f"  {label:32s}" + "".join(
+            f"{sum(v[0] for k, v in r['stages'].items() if k not in skip):12.1f}"
+            f"{sum(v[1] for k, v in r['stages'].items() if k not in skip):13.1f}" for r in rows.values()))
+    z = rows["zenoh"]
+    print(f"  unprofiled Zenoh callback CPU per act, median: {z['callback_cpu_us']:.1f} us; in-process step "
+          f"{z['step_cpu_us']:.1f} us; the difference {z['callback_cpu_us'] - z['step_cpu_us']:.1f} us")
+    return 0
+
+
 def main(argv=None) -> int:
     from rnrdp_client import PolicyClient
     from rnrdp_server.testing import RELOCATE_SIZED, ServerProcess, end_child, free_port, make_checkpoint
@@ -105,6 +341,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=int, default=2000, help="py-spy samples per second")
     ap.add_argument("--model", choices=("tiny", "relocate"), default="tiny",
                     help="tiny (the forward is small, so the rest shows) or Relocate-sized")
+    ap.add_argument("--cprofile", action="store_true", help="cProfile in this process instead of py-spy (module docstring)")
+    ap.add_argument("--acts", type=int, default=3000, help="--cprofile: acts per transport")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="rnrdp-act-profile-"))
     if args.model == "tiny":
@@ -112,6 +350,8 @@ def main(argv=None) -> int:
     else:
         ckpt, dim = make_checkpoint(tmp / "m.pt", "rnrdp", **RELOCATE_SIZED), 39
     obs = list(np.random.default_rng(0).uniform(-1, 1, (64, dim)).astype(np.float32))
+    if args.cprofile:
+        return cprofile_main(args, ckpt, obs)
     zport, mport = free_port(), free_port()
     srv = ServerProcess(["--ckpt", f"m={ckpt}", "--http", "127.0.0.1:0", "--zenoh", "--zenoh-no-multicast",
                          "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--precision", "fp32", "--torch-threads", "1",

@@ -16,9 +16,9 @@ waking an idle vCPU is slow) at the price of a busy core while the call lasts.
 from __future__ import annotations
 
 import os
+import queue
 import select
 import socket
-import threading
 import time
 
 __all__ = ["WAITS", "AUTO_SPIN_S", "Poll", "check_wait", "usable_cores", "poll_readable", "polled_replies"]
@@ -42,8 +42,20 @@ def usable_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-# Process-wide: "auto" calls poll only while a core is left for everything else (none on one core).
-_SPIN_SLOTS = threading.BoundedSemaphore(usable_cores() - 1) if usable_cores() > 1 else None
+def _spin_slots() -> "queue.SimpleQueue | None":
+    """Process-wide: "auto" calls poll only while a core is left for everything else (none
+    on one core).  A queue of tokens rather than a Semaphore: taking one and giving it back
+    are one C call each, where a Semaphore runs a Condition's Python on every act."""
+    n = usable_cores() - 1
+    if n < 1:
+        return None
+    slots: queue.SimpleQueue = queue.SimpleQueue()
+    for _ in range(n):
+        slots.put(True)
+    return slots
+
+
+_SPIN_SLOTS = _spin_slots()
 
 
 class Poll:
@@ -56,9 +68,14 @@ class Poll:
         self._slot = False
         if wait == "spin":
             self.seconds = timeout_s
-        elif wait == "auto" and _SPIN_SLOTS is not None and _SPIN_SLOTS.acquire(blocking=False):
-            self._slot = True
-            self.seconds = min(AUTO_SPIN_S, timeout_s)
+        elif wait == "auto" and _SPIN_SLOTS is not None:
+            try:
+                _SPIN_SLOTS.get_nowait()
+            except queue.Empty:  # every spare core polls for another call already
+                self.seconds = 0.0
+            else:
+                self._slot = True
+                self.seconds = min(AUTO_SPIN_S, timeout_s)
         else:
             self.seconds = 0.0
 
@@ -68,7 +85,7 @@ class Poll:
     def __exit__(self, *exc) -> None:
         if self._slot:
             self._slot = False
-            _SPIN_SLOTS.release()
+            _SPIN_SLOTS.put(True)
 
 
 def poll_readable(sock: socket.socket, seconds: float) -> bool:

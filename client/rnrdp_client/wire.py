@@ -72,6 +72,7 @@ import base64
 import binascii
 import json
 import math
+import threading
 from typing import Any
 
 import msgpack
@@ -281,10 +282,19 @@ def _ext_hook(code: int, data: bytes) -> Any:
     raise WireError(f"msgpack ext type {code} is not allowed")
 
 
+# One Packer per thread: msgpack.packb builds a new one (and its buffer) for every message.
+# A Packer resets itself after each message, and after a failed one.
+_packers = threading.local()
+
+
 def encode(obj: Any) -> bytes:
     """One msgpack message; ndarrays become wire maps."""
     try:
-        return msgpack.packb(obj, default=_default, use_bin_type=True)
+        packer = _packers.packer
+    except AttributeError:
+        packer = _packers.packer = msgpack.Packer(default=_default, use_bin_type=True)
+    try:
+        return packer.pack(obj)
     except WireError:
         raise
     except (TypeError, ValueError, OverflowError) as e:

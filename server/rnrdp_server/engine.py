@@ -37,7 +37,7 @@ from rnrdp_server.replica import default_replica_id
 from rnrdp_server.replies import Done, deleted_reply, no_work_reply, with_status
 from rnrdp_server.scheduler import STARVE_S, Job, Scheduler
 from rnrdp_server.sessions import TRIM_EVERY_S, Session, SessionTable, malloc_trim, table_key
-from rnrdp_server.validate import check_obs, check_visual_obs, parse_act, parse_create, parse_reset
+from rnrdp_server.validate import ACT_FIELDS, parse_act, parse_create, parse_reset
 from rnrdp_server.worker import ModelRunner
 
 __all__ = [
@@ -131,6 +131,7 @@ class Engine:
         self.instance = uuid.uuid4().hex[:12]
         self.started_at = time.time()
         self._sessions = SessionTable(self.cfg, self.metrics, list(self.runners))
+        self._by_key = self._sessions.by_key
         self._lock = self._sessions.lock
         for r in self.runners.values():
             r.session_lock = self._lock  # background results are written back under it
@@ -230,6 +231,38 @@ class Engine:
         in every session operation: the API key name of the request (``None``: open server);
         sessions of other owners are invisible to it.  ``model``: the model the transport's
         address names (a Zenoh key), which the message may repeat but not contradict."""
+        # The steady state in a few operations (:meth:`_steady_act`); anything else takes the
+        # full path, which decides and words every refusal.
+        if type(msg) is dict and "obs" in msg and msg.keys() <= ACT_FIELDS:
+            with self._lock:
+                s = self._by_key.get(sid if owner is None else f"{owner}/{sid}")
+                job = self._steady_act(s, msg, model, done) if s is not None else None
+            if job is not None:
+                self._submit(s, job, inline)
+                return
+        self._act_checked(sid, msg, done, inline, owner, model)
+
+    def _steady_act(self, s: Session, msg: dict, model: str | None, done: Done) -> Job | None:
+        """Caller holds the lock.  The act job of an idle session held here, addressed with
+        its own model and seed (where named) while nothing drains, ``None`` otherwise.  The
+        full path's checks then all pass (the table holds valid ids only: every way in
+        checks them) but the observation's, which runs here as there."""
+        name, seed = s.runner.name, msg.get("seed")
+        steady = (
+            not s.busy and not self.migrator.draining
+            and (model is None or model == name) and msg.get("model", name) == name
+            and (seed is None or (type(seed) is int and seed == s.seed))  # (a bool is no seed)
+            and type(msg.get("create", True)) is bool
+        )
+        if not steady:
+            return None
+        obs = s.runner.check_obs(msg["obs"])  # ApiError: as the full path raises it
+        s.busy = True
+        s.last_used = time.monotonic()
+        return Job("act", s, obs, done)
+
+    def _act_checked(self, sid: str, msg: Any, done: Done, inline: bool, owner: str | None, model: str | None) -> None:
+        """:meth:`act` with every check spelt out, in the order the refusals take."""
         self._check_id(sid)
         req = parse_act(msg)
         if model is not None:
@@ -392,6 +425,4 @@ class Engine:
 
 
 def runner_obs(runner: ModelRunner, obs: Any) -> "np.ndarray | dict[str, np.ndarray]":
-    if runner.images:
-        return check_visual_obs(obs, runner.obs_dim, runner.images)
-    return check_obs(obs, runner.obs_dim)
+    return runner.check_obs(obs)

@@ -246,7 +246,7 @@ class ActFastPath:
         async def run():
             drains = scope.get(DRAIN_SCOPE_KEY, False)
             body = await read_limited(_asgi_chunks(receive), clen, api.limit, api.body_timeout_s, drains)
-            fmt = request_format(ctype)
+            fmt = fmt_in if fmt_in is not None else request_format(ctype)  # (that raises the 415)
             if not valid_id(sid):
                 raise ApiError("invalid_id", id_refusal(sid))
             return await api.act_body(sid, body, fmt, _owner(scope))

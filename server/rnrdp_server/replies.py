@@ -29,14 +29,15 @@ def act_reply(
     s: "Session", step: int, action: "np.ndarray", nfe: int, queue_s: float, compute_s: float, batch: int
 ) -> dict:
     """``ActReply``: ``action`` is the session's ``(C_a,)`` row, sent as it is (uncopied)."""
+    r = s.runner
     return {
         "session_id": s.id,
-        "model": s.runner.name,
-        "replica_id": s.runner.cfg.replica_id,
+        "model": r.name,
+        "replica_id": r.cfg.replica_id,
         "action": action,
         "step": step,
         "nfe": nfe,
-        "timing": timing(queue_s, compute_s, batch),
+        "timing": {"queue_ms": queue_s * 1e3, "compute_ms": compute_s * 1e3, "batch": batch},  # timing(), unrolled: per act
     }
 
 

@@ -38,7 +38,7 @@ STARVE_S = 0.5
 Done = Callable[[int, dict], None]  # (HTTP status, reply body), called exactly once
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)  # slots: one is made per act
 class Job:
     """One request on a session: an ``act``, or a ``prime`` (create / reset with an obs); or
     the worker's own ``bg`` job, a session's background forwards (:mod:`rnrdp_server.worker`)."""
@@ -98,7 +98,9 @@ class Scheduler:
     def claim_inline(self, now: float) -> bool:
         """Whether an idle model's job may run inline now (no one else is expected back
         within the wait); claims the inline slot if so."""
-        if not self.idle() or self.coming_soon(now, now + self.wait_s()):
+        if self.busy or self.inline or self.pending:  # not idle()
+            return False
+        if self.recent and self.coming_soon(now, now + self.wait_s()):  # (a lone session is not in recent)
             return False
         self.inline = True
         return True

@@ -89,6 +89,7 @@ class SessionTable:
         self.cfg = cfg
         self.lock = threading.Lock()
         self._sessions: dict[str, Session] = {}  # by table_key(id, owner)
+        self.by_key = self._sessions  # the same dict, read under the lock by the engine's per-act path
         self._tombstones: collections.OrderedDict[str, tuple[str, float]] = collections.OrderedDict()
         self._owned: collections.Counter[str | None] = collections.Counter()  # sessions per owner
         self._g_sessions = {n: metrics.child(metrics.sessions, n) for n in model_names}

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from rnrdp_client import wire
+from rnrdp_client.protocol import valid_id, valid_name
 
 log = logging.getLogger("rnrdp_server.state")
 
@@ -121,6 +122,12 @@ def parse_record(data: bytes) -> dict:
             raise StateError(f"state record field {k!r} must be a string, got {type(msg.get(k)).__name__}")
     if msg.get("owner") is not None and not isinstance(msg["owner"], str):
         raise StateError("state record field 'owner' must be a string or null")
+    # as a create would refuse them: the session table holds valid ids and key names only
+    # (the engine's per-act path relies on it, and a '/' would reach into another owner's ids)
+    if not valid_id(msg["session_id"]):
+        raise StateError(f"state record field 'session_id' {msg['session_id'][:140]!r} is not a valid session id")
+    if msg.get("owner") is not None and not valid_name(msg["owner"]):
+        raise StateError(f"state record field 'owner' {msg['owner'][:70]!r} is not a valid API key name")
     for k in _INTS:
         if not isinstance(msg.get(k), int) or isinstance(msg.get(k), bool):
             raise StateError(f"state record field {k!r} must be an integer, got {type(msg.get(k)).__name__}")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -174,6 +174,28 @@ def check_obs(obs: Any, obs_dim: int) -> np.ndarray:
 
 
 ImageSpec = dict[str, tuple[tuple[int, ...], np.dtype]]  # key -> ((H, W, C), dtype)
+ObsCheck = Callable[[Any], "np.ndarray | dict[str, np.ndarray]"]
+
+
+def obs_checker(obs_dim: int, images: ImageSpec) -> ObsCheck:
+    """One served model's observation check, its shape bound once at load: the checked
+    observation, or ApiError exactly as :func:`check_obs` / :func:`check_visual_obs`.
+
+    A state policy's steady-state observation (a float32 ndarray of the model's shape)
+    passes in the few C calls of :func:`check_obs`'s fast path with nothing looked up;
+    every other one, and every refusal, goes through :func:`check_obs`."""
+    if images:
+        return lambda obs: check_visual_obs(obs, obs_dim, images)
+    shape, lo, hi, isfinite = (obs_dim,), -OBS_ABS_MAX, OBS_ABS_MAX, math.isfinite
+
+    def check(obs: Any) -> np.ndarray:
+        if type(obs) is np.ndarray and obs.dtype == _F32 and obs.shape == shape:
+            v = obs.tolist()  # the test of check_obs's fast path (its comment says why)
+            if isfinite(sum(v)) and lo <= min(v) and max(v) <= hi:
+                return obs.copy()
+        return check_obs(obs, obs_dim)
+
+    return check
 
 
 def _describe(spec: ImageSpec) -> str:

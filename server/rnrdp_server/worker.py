@@ -47,7 +47,7 @@ from rnrdp_server.executor import executor_for
 from rnrdp_server.metrics import Metrics
 from rnrdp_server.replies import act_reply, primed_reply
 from rnrdp_server.scheduler import Job, Scheduler
-from rnrdp_server.validate import ImageSpec
+from rnrdp_server.validate import ImageSpec, obs_checker
 
 log = logging.getLogger("rnrdp_server")
 
@@ -72,9 +72,13 @@ class ModelRunner:
             k: (tuple(shp), np.dtype(np.uint16 if k.endswith("_depth") else np.uint8))
             for k, shp in zip(pc.image_keys, pc.image_shapes)
         }
+        self.check_obs = obs_checker(self.obs_dim, self.images)  # obs -> checked obs, or ApiError
         self._meta = model.metadata()
         self._meta["replica_id"] = cfg.replica_id
-        self._cond = threading.Condition(threading.Lock())
+        # Per-act critical sections take the lock itself (a C call), not the Condition
+        # (whose __enter__ / __exit__ are Python); wait and notify need the Condition.
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
         self.scheduler = Scheduler(cfg.max_batch, cfg.max_wait_ms / 1000.0, cfg.max_wait_frac)
         delay_s = cfg.forward_delay_ms / 1000.0
         self.executor = executor_for(model.policy, cfg.shards, cfg.min_shard, delay_s, self.name)
@@ -121,16 +125,16 @@ class ModelRunner:
     def submit(self, job: Job, inline: bool = False) -> None:
         """Queue ``job`` for the worker, or with ``inline`` run it on this thread when the
         model is idle and nobody else is expected (see the module docstring)."""
-        job.t_submit = time.perf_counter()
+        job.t_submit = now = time.perf_counter()
         sch = self.scheduler
-        with self._cond:
+        with self._lock:
             if self._stopping:
                 raise ApiError("shutting_down", "the server is stopping")
             sch.arrive(job)
             here: int | None = None
             if inline and self.cfg.inline and sch.idle():
                 here = self._inline_forwards(job)
-                if here is not None and not sch.claim_inline(time.perf_counter()):
+                if here is not None and not sch.claim_inline(now):
                     here = None
             if here is None:
                 sch.enqueue(job)
@@ -177,7 +181,7 @@ class ModelRunner:
                     self._count_forward(1, fwd_s)
         finally:
             self._m_inline.inc()
-            with self._cond:
+            with self._lock:
                 self.scheduler.inline_done()
                 if self.scheduler.pending:
                     self._cond.notify()
@@ -451,7 +455,7 @@ class ModelRunner:
         s.last_used = now_mono
         s.next_forwards = None  # unknown until the inline path works it out
         t_done = time.perf_counter()
-        with self._cond:  # an inline run and the worker both get here
+        with self._lock:  # an inline run and the worker both get here
             self.scheduler.answered(j, t_done)
         s.busy = False  # before replying: the client may send its next act at once
 
@@ -466,7 +470,7 @@ class ModelRunner:
             self._refuse(j, ApiError("internal_error", f"{what}: {type(e).__name__}: {e}"))
 
     def _refuse(self, j: Job, err: ApiError) -> None:
-        with self._cond:
+        with self._lock:
             self.scheduler.answered(j, None)
         s = j.session
         s.last_used = time.monotonic()

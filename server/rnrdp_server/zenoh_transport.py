@@ -15,6 +15,7 @@ against ``--max-body-bytes`` before any of it is copied or decoded.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -37,6 +38,7 @@ log = logging.getLogger("rnrdp_server.zenoh")
 
 BATCH_REPLY_INLINE = 2  # replies of forwards with more sessions go through the replier thread
 SESSION_OPS = ("act", "reset", "get", "delete")  # <p>/<model>/session/<id>/<op>
+ROUTES_MAX = 4096  # key expressions a session tree remembers the parse of (Routes)
 
 
 def make_config(
@@ -113,14 +115,16 @@ class ZenohFrontend:
                 return
             self._answer_now(*item)
 
-    def _answer(self, query, op: str, status: int, body: dict, t0: float) -> None:
+    def _answer(self, query, op: str, t0: float, status: int, body: dict) -> None:
+        """Reply ``body`` to ``query`` (``t0``: when it came); ``functools.partial(self._answer,
+        query, op, t0)`` is the engine's ``done``."""
         timing = body.get("timing")
         if isinstance(timing, dict) and timing.get("batch", 0) > BATCH_REPLY_INLINE:
-            self._replies.put((query, op, status, body, t0))
+            self._replies.put((query, op, t0, status, body))
         else:
-            self._answer_now(query, op, status, body, t0)
+            self._answer_now(query, op, t0, status, body)
 
-    def _answer_now(self, query, op: str, status: int, body: dict, t0: float) -> None:
+    def _answer_now(self, query, op: str, t0: float, status: int, body: dict) -> None:
         t1 = time.perf_counter()
         timing = body.get("timing") if status < 400 else None
         if isinstance(timing, dict):
@@ -175,53 +179,46 @@ class ZenohFrontend:
             except Exception as e:  # noqa: BLE001
                 log.exception("zenoh %s failed", op)
                 status, body = 500, error_body("internal_error", f"{type(e).__name__}: {e}")
-            self._answer(query, op, status, body, t0)
+            self._answer(query, op, t0, status, body)
 
         return cb
 
     def _session_cb(self, model: str, base: str | None = None):
         """The callback of a session key tree: ``base`` + ``create`` or ``<id>/<op>``
         (default: the unaddressed ``<p>/<model>/session/``)."""
-        base = base or f"{self.prefix}/{model}/session/"
-        engine = self.engine
+        routes = Routes(base or f"{self.prefix}/{model}/session/")
+        engine, auth, answer = self.engine, self.keys.enabled, self._answer
 
         def cb(query) -> None:
             t0 = time.perf_counter()
             op = "session"
             try:
-                owner = self._owner(query)  # before the payload is looked at
-                key = str(query.key_expr)
-                rest = key[len(base) :] if key.startswith(base) else ""
-                parts = rest.split("/")
+                owner = self._owner(query) if auth else None  # before the payload is looked at
+                route = routes.of(str(query.key_expr))
                 data = self._payload(query)
-                msg = _decode(data) if data else None
-                if parts == ["create"]:
-                    op = "create"
-                    msg = _with_model(msg, model)
-                    engine.create(msg, lambda st, b: self._answer(query, "create", st, b, t0), owner=owner)
-                    return
-                if len(parts) != 2:
-                    raise ApiError("not_found", f"no operation at key {key!r}; expected {base}<id>/(act|reset|get|delete)")
-                sid, op = parts
-                if op not in SESSION_OPS:
-                    raise ApiError("not_found", f"unknown operation {op!r}; expected act, reset, get or delete")
-
-                def done(status: int, body: dict) -> None:
-                    self._answer(query, op, status, body, t0)
-
+                try:
+                    msg = wire.decode(data) if data else None
+                except wire.WireError as e:
+                    raise body_error(e) from None
+                if type(route) is not tuple:  # after the payload: a bad body is refused first, as it always was
+                    raise route
+                op, sid = route
+                done = functools.partial(answer, query, op, t0)
                 if op == "act":  # the engine refuses a session of another model than the key's
                     engine.act(sid, {} if msg is None else msg, done, inline=True, owner=owner, model=model)
-                    return
-                self._check_model(sid, model, owner)  # the session must belong to the key's model
-                if op == "reset":
-                    engine.reset(sid, msg, done, owner=owner)
+                elif op == "create":
+                    engine.create(_with_model(msg, model), done, owner=owner)
                 else:
-                    done(200, (engine.get if op == "get" else engine.delete)(sid, owner))
+                    self._check_model(sid, model, owner)  # the session must belong to the key's model
+                    if op == "reset":
+                        engine.reset(sid, msg, done, owner=owner)
+                    else:
+                        done(200, (engine.get if op == "get" else engine.delete)(sid, owner))
             except ApiError as e:
-                self._answer(query, op, e.status, e.body(), t0)
+                answer(query, op, t0, e.status, e.body())
             except Exception as e:  # noqa: BLE001
                 log.exception("zenoh %s failed", op)
-                self._answer(query, op, 500, error_body("internal_error", f"{type(e).__name__}: {e}"), t0)
+                answer(query, op, t0, 500, error_body("internal_error", f"{type(e).__name__}: {e}"))
 
         return cb
 
@@ -244,7 +241,7 @@ class ZenohFrontend:
             except Exception as e:  # noqa: BLE001
                 log.exception("zenoh adopt failed")
                 status, body = 500, error_body("internal_error", f"{type(e).__name__}: {e}")
-            self._answer(query, "adopt", status, body, t0)
+            self._answer(query, "adopt", t0, status, body)
 
         return cb
 
@@ -259,7 +256,7 @@ class ZenohFrontend:
                 sid = str(query.key_expr)[len(base):]
                 owner = self._owner(query)
                 if self.engine.holds(sid, owner):
-                    self._answer(query, "locate", 200, {"session_id": sid, "replica_id": self.engine.replica_id}, t0)
+                    self._answer(query, "locate", t0, 200, {"session_id": sid, "replica_id": self.engine.replica_id})
                     return
             except ApiError:
                 pass  # not for this asker: no answer at all
@@ -333,11 +330,44 @@ class ZenohFrontend:
             raise ApiError("session_conflict", f"session {sid!r} belongs to model {info['model']!r}, not {model!r}")
 
 
-def _decode(data: bytes) -> Any:
-    try:
-        return wire.decode(data)
-    except wire.WireError as e:
-        raise body_error(e) from None
+class Routes:
+    """The operations of one session key tree, each key expression parsed once: a session
+    sends all its acts on one key, so an act costs a dict lookup.  At most ``limit`` keys
+    are remembered (then it starts over); keys that name no operation are not.
+
+    :meth:`of` gives ``(op, session id)`` (``("create", "")`` for ``<base>create``), or the
+    ApiError 404 that refuses the key, for the caller to raise once the payload is checked."""
+
+    def __init__(self, base: str, limit: int = ROUTES_MAX):
+        self.base = base
+        self.limit = limit
+        self._known: dict[str, tuple[str, str]] = {}
+
+    def __len__(self) -> int:
+        return len(self._known)
+
+    def of(self, key: str) -> "tuple[str, str] | ApiError":
+        route = self._known.get(key)
+        if route is not None:
+            return route
+        route = self.parse(key)
+        if type(route) is tuple:
+            if len(self._known) >= self.limit:
+                self._known.clear()  # (one C call, safe beside other threads' lookups)
+            self._known[key] = route
+        return route
+
+    def parse(self, key: str) -> "tuple[str, str] | ApiError":
+        base = self.base
+        parts = (key[len(base):] if key.startswith(base) else "").split("/")
+        if parts == ["create"]:
+            return "create", ""
+        if len(parts) != 2:
+            return ApiError("not_found", f"no operation at key {key!r}; expected {base}<id>/(act|reset|get|delete)")
+        sid, op = parts
+        if op not in SESSION_OPS:
+            return ApiError("not_found", f"unknown operation {op!r}; expected act, reset, get or delete")
+        return op, sid
 
 
 def _with_model(msg: Any, model: str) -> Any:

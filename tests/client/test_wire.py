@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import threading
 
 import msgpack
 import numpy as np
@@ -146,3 +147,31 @@ def test_nesting_limit_counts_levels_and_never_recurses():
         wire.decode_json(b"[" * 100_000 + b"]" * 100_000)
     wire.check_depth([[0] * 1000] * 100)  # wide is fine
     assert issubclass(wire.NestingError, wire.WireError)
+
+
+def test_a_failed_encode_leaves_nothing_behind_for_the_next():
+    """The encoder keeps one msgpack Packer per thread: a message refused halfway must not
+    leave its first bytes in front of the next message."""
+    ok = {"a": np.arange(3, dtype=np.float32), "b": "x"}
+    for bad in ({"a": [1, 2, object()]}, {"a": np.zeros(2, np.float32), "b": 2**70}, {"a": np.array(["s"])}):
+        with pytest.raises(WireError):
+            wire.encode(bad)
+        assert wire.encode(ok) == msgpack.packb({"a": wire.pack_ndarray(ok["a"]), "b": "x"}, use_bin_type=True)
+
+
+def test_threads_encode_at_once_without_mixing_messages():
+    def work(i, out):
+        for k in range(500):
+            msg = {"i": i, "k": k, "a": np.full(17, i, np.float32)}
+            back = wire.decode(wire.encode(msg))
+            if back["i"] != i or back["k"] != k or not (back["a"] == i).all():
+                out.append((i, k))
+                return
+
+    bad: list = []
+    ts = [threading.Thread(target=work, args=(i, bad)) for i in range(6)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert not bad

@@ -328,9 +328,14 @@ def test_dot_only_session_keys_are_refused_over_zenoh(bounded, zs, watched, code
     watched()
 
 
-def test_the_obs_bound_is_exact_in_float32_on_the_fast_path():
+@pytest.mark.parametrize("checker", ["check_obs", "obs_checker"])
+def test_the_obs_bound_is_exact_in_float32_on_the_fast_path(checker):
+    """Both fast paths: check_obs's and the per-model checker the engine calls per act."""
     from rnrdp_server.errors import ApiError
-    from rnrdp_server.validate import OBS_ABS_MAX, check_obs
+    from rnrdp_server import validate
+    from rnrdp_server.validate import OBS_ABS_MAX
+
+    check_obs = validate.check_obs if checker == "check_obs" else (lambda obs, dim: validate.obs_checker(dim, {})(obs))
 
     edge = np.float32(OBS_ABS_MAX)
     above = np.nextafter(edge, np.float32(np.inf))  # the next float32 past the bound: 1e9 + 64

@@ -129,6 +129,21 @@ def test_record_checks_name_what_does_not_fit(policy):
         check_record(parse_record(_record(policy, state=st)), "tiny-rnrdp", fp, _template(policy))
 
 
+@pytest.mark.parametrize("over,why", [
+    (dict(session_id="a/b"), "'session_id' 'a/b' is not a valid session id"),  # would reach into owner a's ids
+    (dict(session_id=".."), "not a valid session id"),
+    (dict(session_id=""), "not a valid session id"),
+    (dict(owner="al ice"), "'owner' 'al ice' is not a valid API key name"),
+    (dict(owner="a/b"), "not a valid API key name"),
+])
+def test_a_record_holds_a_valid_id_and_owner(policy, over, why):
+    """Every way into the session table checks ids as a create does (the engine's per-act
+    path takes a session found there as validly named)."""
+    with pytest.raises(StateError, match=why):
+        parse_record(_record(policy, **over))
+    assert parse_record(_record(policy, session_id="r1.abc", owner="alice"))["owner"] == "alice"
+
+
 @pytest.mark.parametrize("data,why", [
     (b"", "not a state record"),
     (b"\xc1", "not a state record"),
