@@ -247,6 +247,24 @@ class ActingClient:
             time.sleep(self.period_s)
 
 
+class Waiter:
+    """An engine ``done`` callback that records ``(status, body)``; :meth:`get` waits for it."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.ev = threading.Event()
+        self.value = None
+
+    def __call__(self, status: int, body: dict) -> None:
+        self.value = (status, body)
+        self.ev.set()
+
+    def get(self, timeout: float = 30):
+        assert self.ev.wait(timeout), "no reply"
+        return self.value
+
+
 def metric(http_base: str, name: str, **labels: str) -> float:
     """One sample of a server's ``/metrics``, e.g. ``metric(url, "rnrdp_batch_size_sum",
     model="relocate")``; 0 when the series does not exist (yet)."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import cProfile
 import pstats
-import threading
 
 import numpy as np
 import pytest
@@ -14,23 +13,10 @@ from rnrdp_client import list_models, wire
 from rnrdp_client.protocol import key_session
 from rnrdp_server.config import ServeConfig
 from rnrdp_server.engine import ApiError, Engine, ServedModel
+from rnrdp_server.testing import Waiter
 from rnrdp_server.zenoh_transport import Routes
 
 TOL = dict(rtol=1e-5, atol=1e-5)
-
-
-class Reply:
-    def __init__(self):
-        self.ev = threading.Event()
-        self.value = None
-
-    def __call__(self, status, body):
-        self.value = (status, body)
-        self.ev.set()
-
-    def get(self, timeout=30):
-        assert self.ev.wait(timeout), "no reply"
-        return self.value
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +29,7 @@ def eng(policies):
 
 
 def _act(e, sid, msg, **kw):
-    r = Reply()
+    r = Waiter()
     e.act(sid, msg, r, **kw)
     st, body = r.get()
     assert st == 200, body
@@ -99,12 +85,12 @@ BAD_MESSAGES = [
 def test_every_refusal_on_a_live_session_is_the_full_paths_and_changes_nothing(eng, msg):
     _act(eng, "live", {"obs": GOOD, "model": "r", "seed": 5})
     before = _snapshot(eng, "live")
-    got = _refusal(lambda: eng.act("live", msg, Reply()))
-    assert got == _refusal(lambda: eng._act_checked("live", msg, Reply(), False, None, None))
+    got = _refusal(lambda: eng.act("live", msg, Waiter()))
+    assert got == _refusal(lambda: eng._act_checked("live", msg, Waiter(), False, None, None))
     assert _same(before, _snapshot(eng, "live"))
     # under a key that names another model (Zenoh's address), too
-    got = _refusal(lambda: eng.act("live", {"obs": GOOD}, Reply(), model="d"))
-    assert got[1] == "session_conflict" and got == _refusal(lambda: eng._act_checked("live", {"obs": GOOD}, Reply(), False, None, "d"))
+    got = _refusal(lambda: eng.act("live", {"obs": GOOD}, Waiter(), model="d"))
+    assert got[1] == "session_conflict" and got == _refusal(lambda: eng._act_checked("live", {"obs": GOOD}, Waiter(), False, None, "d"))
     assert _same(before, _snapshot(eng, "live"))
 
 
@@ -115,15 +101,15 @@ def test_a_busy_or_draining_session_is_refused_as_before(eng):
     try:
         before = _snapshot(eng, "held")
         for msg in ({"obs": GOOD}, {"obs": np.zeros(3, np.float32)}):  # a bad obs is named before the busy session
-            got = _refusal(lambda: eng.act("held", msg, Reply()))
-            assert got == _refusal(lambda: eng._act_checked("held", msg, Reply(), False, None, None))
-        assert got[1] == "invalid_obs" and _refusal(lambda: eng.act("held", {"obs": GOOD}, Reply()))[1] == "session_busy"
+            got = _refusal(lambda: eng.act("held", msg, Waiter()))
+            assert got == _refusal(lambda: eng._act_checked("held", msg, Waiter(), False, None, None))
+        assert got[1] == "invalid_obs" and _refusal(lambda: eng.act("held", {"obs": GOOD}, Waiter()))[1] == "session_busy"
         assert _same(before, _snapshot(eng, "held"))
     finally:
         s.busy = False
     eng.migrator.draining = True
     try:
-        assert _refusal(lambda: eng.act("held", {"obs": GOOD}, Reply()))[1] == "session_moving"
+        assert _refusal(lambda: eng.act("held", {"obs": GOOD}, Waiter()))[1] == "session_moving"
     finally:
         eng.migrator.draining = False
     assert _act(eng, "held", {"obs": GOOD})["step"] == 1
@@ -135,7 +121,7 @@ def test_steady_acts_skip_the_full_path_and_match_the_reference(eng, obs_seq, re
 
     def calls(msg):
         prof = cProfile.Profile()
-        r = Reply()
+        r = Waiter()
         prof.enable()
         eng.act("steady", msg, r)
         prof.disable()

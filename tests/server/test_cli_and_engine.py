@@ -20,6 +20,7 @@ from rnrdp_server.config import (
     parse_samplers,
 )
 from rnrdp_server.engine import ApiError, Engine, ServedModel
+from rnrdp_server.testing import Waiter
 
 TOL = dict(rtol=1e-5, atol=1e-5)
 
@@ -195,20 +196,6 @@ def test_debug_shows_the_traceback(tmp_path, capsys):
 
 
 # -- engine --------------------------------------------------------------------------------
-class Waiter:
-    def __init__(self):
-        self.ev = threading.Event()
-        self.value = None
-
-    def __call__(self, status, body):
-        self.value = (status, body)
-        self.ev.set()
-
-    def get(self, timeout=30):
-        assert self.ev.wait(timeout), "no reply"
-        return self.value
-
-
 @pytest.fixture(scope="module", params=[1, 2], ids=["one-forward", "two-shards"])
 def engine(policies, request):
     """With ``shards=2`` a forward of 4 sessions runs as two parallel 2-session shards."""
