@@ -24,6 +24,7 @@ from typing import Any
 
 # RNR-DP, Diffusion Policy, Streaming Diffusion Policy (rnrdp.sdp), Consistency Policy (rnrdp.cp), DP-EDM (rnrdp.edm)
 POLICY_KINDS = ("rnrdp", "dp", "sdp", "cp", "edm")
+CP_TEACHERS = ("dp", "edm")  # the kinds a Consistency Policy is distilled from
 PRECISIONS = ("auto", "fp32", "bf16")  # training compute precision (rnrdp.train.device.resolve_precision)
 PAD_MODES = ("delta", "repeat")  # how action windows are padded past an episode's end
 IMAGE_ENCODERS = ("small", "resnet18")  # rnrdp.vision.build_backbone
@@ -120,6 +121,9 @@ class PolicyConfig:
     image_crop: tuple[int, int] | None = None
     image_feature_dim: int = 64  # per camera: 2 x spatial-softmax keypoints
     depth_max_mm: float = 2000.0  # depth frames are clipped to [0, this] before scaling to [-1, 1]
+    # kind cp: the teacher's formulation, which the student's chain follows: "dp" (DDPM's 100
+    # discrete levels, rnrdp.cp) or "edm" (EDM's continuous sigma, as Consistency Policy's paper)
+    cp_teacher: str = "dp"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "down_dims", tuple(int(d) for d in self.down_dims))
@@ -147,9 +151,13 @@ class PolicyConfig:
             problems.append(
                 f"prediction_type={self.prediction_type!r} (expected 'epsilon', 'sample' or 'v_prediction')"
             )
-        elif self.kind == "edm" and self.prediction_type != "epsilon":
+        elif (self.kind == "edm" or self.cp_teacher == "edm") and self.prediction_type != "epsilon":
             problems.append(f"prediction_type={self.prediction_type!r} (an edm network's target is fixed by EDM's "
                             "preconditioning: leave prediction_type at its default)")
+        if self.cp_teacher not in CP_TEACHERS:
+            problems.append(f"cp_teacher={self.cp_teacher!r} (expected one of {CP_TEACHERS})")
+        elif self.cp_teacher != "dp" and self.kind != "cp":
+            problems.append(f"cp_teacher={self.cp_teacher!r} is for kind cp, not kind {self.kind!r}")
         if self.pad_mode not in PAD_MODES:
             problems.append(f"pad_mode={self.pad_mode!r} (expected one of {PAD_MODES})")
         if not self.down_dims or any(d < 1 or d % self.n_groups for d in self.down_dims):
@@ -247,6 +255,8 @@ class PolicyConfig:
             # a state policy's dict (and checkpoint) stays exactly what it was before cameras
             for name in _IMAGE_FIELDS:
                 del d[name]
+        if self.cp_teacher == "dp":
+            del d["cp_teacher"]  # likewise every config from before EDM teachers
         return d
 
     def to_json(self) -> str:
@@ -388,6 +398,9 @@ class TrainConfig:
     # denoising loss beside the consistency loss.
     cp_skip: int = 10
     cp_dsm_weight: float = 1.0
+    # From a DP-EDM teacher: the Karras grid's levels, neighbours joined by one teacher Heun
+    # step (Song et al. 2023 distil with N = 18 at this sigma range)
+    cp_edm_steps: int = 18
 
     def __post_init__(self) -> None:
         problems = []
@@ -428,6 +441,8 @@ class TrainConfig:
             problems.append(f"holdout_episodes={self.holdout_episodes} (expected >= 0)")
         if not (isinstance(self.cp_skip, int) and self.cp_skip >= 1):
             problems.append(f"cp_skip={self.cp_skip!r} (expected an int >= 1)")
+        if not (isinstance(self.cp_edm_steps, int) and self.cp_edm_steps >= 2):
+            problems.append(f"cp_edm_steps={self.cp_edm_steps!r} (expected an int >= 2)")
         if not (math.isfinite(self.cp_dsm_weight) and self.cp_dsm_weight >= 0):
             problems.append(f"cp_dsm_weight={self.cp_dsm_weight} (expected >= 0)")
         if problems:

@@ -96,6 +96,42 @@ def precondition(sigma: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     return c_skip, c_out, c_in, c_noise
 
 
+def consistency_precondition(sigma: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """A consistency model's ``(c_skip, c_out, c_in, c_noise)`` (Song et al. 2023, App. C):
+    EDM's, with ``sigma - SIGMA_MIN`` in ``c_skip`` and ``c_out`` so that at ``SIGMA_MIN``
+    ``c_skip = 1`` and ``c_out = 0``: the student's ``f(x; SIGMA_MIN) = x``, the boundary that
+    ties its chain to the data.  Each shaped like ``sigma`` (any shape, ``>= SIGMA_MIN``)."""
+    sd2 = SIGMA_DATA**2
+    shifted = sigma - SIGMA_MIN
+    c_skip = sd2 / (shifted**2 + sd2)
+    c_out = shifted * SIGMA_DATA / (sigma**2 + sd2).sqrt()
+    c_in = 1 / (sigma**2 + sd2).sqrt()
+    return c_skip, c_out, c_in, sigma.log() / 4
+
+
+def denoiser(net, x: Tensor, sigma: Tensor, cond: Tensor, clip: bool = True, consistency: bool = False) -> Tensor:
+    """``D(x; sigma)`` of a network ``net(x, levels, cond)``: ``x (B, L, C_a)``, ``sigma (B,)``
+    ``> 0``, ``cond (B, C_cond)`` -> ``(B, L, C_a)`` fp32, clipped to ``[-1, 1]`` if ``clip``.
+    ``consistency``: a consistency student's ``f(x; sigma)`` (:func:`consistency_precondition`)
+    instead of EDM's denoiser."""
+    pre = consistency_precondition if consistency else precondition
+    c_skip, c_out, c_in, c_noise = (v[:, None, None] for v in pre(sigma))
+    levels = network_levels(c_noise[:, 0, 0])[:, None].expand(-1, x.shape[1])
+    den = c_skip * x + c_out * net(c_in * x, levels, cond).float()
+    return den.clamp(-1.0, 1.0) if clip else den
+
+
+def heun_step(denoise, x: Tensor, sigma: Tensor, sigma_next: Tensor) -> Tensor:
+    """One Heun step of the probability-flow ODE from ``sigma`` to ``sigma_next`` (both
+    ``(B,)``, ``sigma_next > 0``): ``x (B, L, C_a)`` -> ``(B, L, C_a)``, two calls of
+    ``denoise(x, sigma)``; the same arithmetic as :meth:`EDMPolicy._denoise_step`'s two NFEs."""
+    s, s_next = sigma[:, None, None], sigma_next[:, None, None]
+    d = (x - denoise(x, sigma)) / s
+    x_euler = x + (s_next - s) * d
+    d_next = (x_euler - denoise(x_euler, sigma_next)) / s_next
+    return x + (s_next - s) * (d + d_next) / 2
+
+
 def loss_weight(sigma: Tensor) -> Tensor:
     """EDM's ``lambda(sigma) = (sigma^2 + sd^2) / (sigma sd)^2``, shaped like ``sigma``
     (``= 1 / c_out^2``: the weight that gives ``F`` a unit-weighted loss)."""
@@ -188,11 +224,7 @@ class EDMPolicy(DiffusionPolicy):
     def denoise(self, state: EDMState, x: Tensor, sigma: Tensor) -> Tensor:
         """``D(x; sigma)`` for every row: ``x (B, T_p, C_a)``, ``sigma (B,)`` > 0 -> ``(B, T_p, C_a)``,
         conditioned on the rows' observation windows."""
-        c_skip, c_out, c_in, c_noise = (v[:, None, None] for v in precondition(sigma))
-        levels = network_levels(c_noise[:, 0, 0])[:, None].expand(-1, self.cfg.pred_horizon)
-        out = self.net(c_in * x, levels, self._obs_cond(state)).float()
-        den = c_skip * x + c_out * out
-        return den.clamp(-1.0, 1.0) if self.clip_denoiser else den
+        return denoiser(self.net, x, sigma, self._obs_cond(state), clip=self.clip_denoiser)
 
     def _denoise_step(self, state: EDMState) -> Tensor:
         """One NFE on every row's chunk.  NFE ``k`` of a chunk is Heun step ``i = k // 2``'s

@@ -297,8 +297,10 @@ def apply_runtime(policy, requested: str, checkpoint: str | None = None, check: 
     info = RuntimeInfo(requested=requested)
     if requested == "torch":
         return info
-    if policy.kind == "edm":  # the exports take int64 levels; DP-EDM's are 25 ln(sigma), continuous
-        info.note = f"--runtime {requested}: DP-EDM's noise levels are continuous, the export's are integers; serving torch"
+    if policy.kind == "edm" or policy.cfg.cp_teacher == "edm":
+        # the exports take int64 levels; EDM's (DP-EDM's and its students') are 25 ln(sigma), continuous
+        who = "DP-EDM's" if policy.kind == "edm" else "an EDM-distilled Consistency Policy's"
+        info.note = f"--runtime {requested}: {who} noise levels are continuous, the export's are integers; serving torch"
         return info
     net, info.exports, info.exported = runtime_net(policy, requested, cache_dir or cache_dir_for(checkpoint))
     if check:

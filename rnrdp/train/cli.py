@@ -29,7 +29,7 @@ import json
 import os
 import sys
 
-from rnrdp.config import TRAIN_SIZES, ConfigError, PolicyConfig, TrainConfig, TrainSize, custom_task, get_task
+from rnrdp.config import CP_TEACHERS, TRAIN_SIZES, ConfigError, PolicyConfig, TrainConfig, TrainSize, custom_task, get_task
 
 
 class HelpFormatter(argparse.RawTextHelpFormatter):
@@ -56,10 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", choices=["rnrdp", "dp", "sdp", "cp", "edm"], default="rnrdp",
                    help="RNR-DP, Diffusion Policy, Streaming Diffusion Policy (its buffer: --pred-horizon,\n"
                    "default 16, in chunks of --action-horizon, the task's T_a), Consistency Policy\n"
-                   "(distilled from the DP checkpoint --teacher, whose network and windows it keeps), or\n"
+                   "(distilled from the DP or DP-EDM checkpoint --teacher, whose network and windows it keeps), or\n"
                    "DP-EDM (Diffusion Policy's chunks trained and sampled as in Karras et al. 2022, EDM:\n"
                    "served with Heun's sampler heunN, default heun80; --prediction-type is ignored)")
-    p.add_argument("--teacher", metavar="DP_CKPT", help="--policy cp: the trained Diffusion Policy to distil")
+    p.add_argument("--teacher", metavar="DP_CKPT", help="--policy cp: the trained Diffusion Policy (dp or edm) to distil")
     p.add_argument("--out", required=True, help="the checkpoint to write: a folder (relocate: model.safetensors + JSON) or a .pt file (relocate.pt)")
     p.add_argument(
         "--size", choices=["auto", "cpu", "paper"], default="auto",
@@ -188,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--cp-skip", type=int, default=10,
                    help="--policy cp: the teacher's DDIM jump, in levels, between the two points the student\n"
                    "must map to one clean chunk (default 10 of 100)")
+    t.add_argument("--cp-edm-steps", type=int, default=18,
+                   help="--policy cp from a DP-EDM teacher: levels of the Karras grid whose neighbours the\n"
+                   "student must map to one clean chunk, joined by one teacher Heun step (default 18)")
     t.add_argument("--cp-dsm-weight", type=float, default=1.0,
                    help="--policy cp: weight of the plain denoising loss beside the consistency loss (default 1)")
     t.add_argument(
@@ -301,6 +304,7 @@ def teacher_config(args: argparse.Namespace, cfg: PolicyConfig):
     """``--policy cp --teacher DP``: the student's config (the teacher's, kind ``cp``) and the
     teacher's checkpoint; ConfigError / CheckpointError naming what does not fit."""
     from rnrdp.checkpoint import load_checkpoint
+    from rnrdp.train.loop import student_config
 
     if cfg.kind != "cp":
         raise ConfigError(f"--teacher is for --policy cp (distilling a Consistency Policy), not --policy {cfg.kind}")
@@ -308,12 +312,13 @@ def teacher_config(args: argparse.Namespace, cfg: PolicyConfig):
         raise ConfigError("--policy cp distils a trained Diffusion Policy: pass --teacher DP_CHECKPOINT")
     teacher = load_checkpoint(args.teacher)
     tc = teacher.config
-    if tc.kind != "dp":
-        raise ConfigError(f"--teacher {args.teacher} is a {tc.kind} checkpoint; a Consistency Policy needs a DP teacher")
+    if tc.kind not in CP_TEACHERS:
+        raise ConfigError(f"--teacher {args.teacher} is a {tc.kind} checkpoint; a Consistency Policy needs a DP or "
+                          "DP-EDM teacher")
     if (tc.obs_dim, tc.action_dim, tc.env_id) != (cfg.obs_dim, cfg.action_dim, cfg.env_id):
         raise ConfigError(f"--teacher {args.teacher} acts on {tc.env_id} (obs {tc.obs_dim}, action {tc.action_dim}); "
                           f"the demos are {cfg.env_id} (obs {cfg.obs_dim}, action {cfg.action_dim})")
-    return tc.replace(kind="cp"), teacher
+    return student_config(tc), teacher
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -375,7 +380,9 @@ def main(argv: list[str] | None = None) -> int:
             cfg, teacher = teacher_config(args, cfg)
             if rank0:
                 print(f"rnrdp-train: Consistency Policy distilled from {args.teacher} (its network and windows: "
-                      f"T_p = {cfg.pred_horizon}, T_a = {cfg.action_horizon}, {cfg.num_train_steps} levels)", flush=True)
+                      f"T_p = {cfg.pred_horizon}, T_a = {cfg.action_horizon}, "
+                      + (f"EDM's sigma, {args.cp_edm_steps} Karras levels)" if cfg.cp_teacher == "edm"
+                         else f"{cfg.num_train_steps} levels)"), flush=True)
         if args.p_ladder and cfg.kind != "rnrdp":
             raise ConfigError(f"--p-ladder {args.p_ladder:g} applies to RNR-DP's buffer levels; DP and SDP draw one "
                               "level per chunk")
@@ -417,6 +424,7 @@ def main(argv: list[str] | None = None) -> int:
             holdout_episodes=args.holdout_episodes,
             cp_skip=args.cp_skip,
             cp_dsm_weight=args.cp_dsm_weight,
+            cp_edm_steps=args.cp_edm_steps,
         )
     except (ConfigError, DatasetError, CheckpointError) as e:
         return fail(e)

@@ -24,14 +24,14 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from rnrdp.checkpoint import Checkpoint, atomic_torch_save, save_checkpoint
-from rnrdp.config import PolicyConfig, TrainConfig
+from rnrdp.config import CP_TEACHERS, PolicyConfig, TrainConfig
 from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.policy import build_model
 from rnrdp.schedule import add_noise, make_schedule, prediction_target
 from rnrdp.train.camera_use import run_camera_use
 from rnrdp.train.device import DistInfo, init_distributed, resolve_device, resolve_precision
 from rnrdp.train.diagnostics import last_episodes, run_diagnostic
-from rnrdp.train.distill import consistency_loss
+from rnrdp.train.distill import consistency_loss, edm_consistency_loss
 from rnrdp.train.edm_loss import edm_loss
 from rnrdp.train.ema import EMA
 from rnrdp.train.errors import TrainError
@@ -180,6 +180,10 @@ def _eval_policy(cfg: PolicyConfig, model: torch.nn.Module, obs_n, act_n, dev):
         from rnrdp.edm import EDMPolicy
 
         return EDMPolicy(cfg, model, obs_n, act_n, device=dev, num_inference_steps=8)  # Heun-8: 15 NFEs a chunk
+    if cfg.kind == "cp":
+        from rnrdp.cp import ConsistencyPolicy
+
+        return ConsistencyPolicy(cfg, model, obs_n, act_n, device=dev, num_inference_steps=1)
     return DiffusionPolicy(cfg, model, obs_n, act_n, device=dev, sampler="ddim", num_inference_steps=8)
 
 
@@ -332,7 +336,10 @@ class TrainRun:
         idx = s.stream.take(tcfg.batch_size)[self.info.rank :: self.info.world]
         obs, actions = self.win.gather(idx[: self.local_batch])
         images = self.win.gather_images(idx[: self.local_batch])
-        if self.teacher is not None:
+        if self.teacher is not None and self.cfg.cp_teacher == "edm":
+            loss = edm_consistency_loss(self.net, self.teacher, self.cfg, tcfg, obs.to(self.dev), actions.to(self.dev),
+                                        s.gen, self.precision)
+        elif self.teacher is not None:
             loss = consistency_loss(self.net, self.teacher, self.cfg, tcfg, self.schedule, obs.to(self.dev),
                                     actions.to(self.dev), s.gen, self.precision)
         else:
@@ -404,6 +411,12 @@ class TrainRun:
                 self.say(line)
 
 
+def student_config(teacher: PolicyConfig) -> PolicyConfig:
+    """A Consistency Policy's config from its teacher's (kind ``dp`` or ``edm``): the same
+    network and windows, kind ``cp``, the teacher's formulation in ``cp_teacher``."""
+    return teacher.replace(kind="cp", cp_teacher=teacher.kind)
+
+
 def _teacher(cfg: PolicyConfig, teacher: Checkpoint | None, dev: torch.device) -> nn.Module | None:
     """The frozen teacher network a ``cp`` config is distilled from (None for other kinds);
     TrainError where there is none, or it is not a DP of the student's architecture."""
@@ -413,11 +426,12 @@ def _teacher(cfg: PolicyConfig, teacher: Checkpoint | None, dev: torch.device) -
         return None
     if teacher is None:
         raise TrainError("a Consistency Policy is distilled from a trained Diffusion Policy: pass its checkpoint (--teacher)")
-    if teacher.config.kind != "dp":
-        raise TrainError(f"the teacher must be a Diffusion Policy (kind dp), got kind {teacher.config.kind}")
-    if cfg != teacher.config.replace(kind="cp"):
+    tk = teacher.config.kind
+    if tk not in CP_TEACHERS:
+        raise TrainError(f"the teacher must be a Diffusion Policy (kind dp or edm), got kind {tk}")
+    if cfg != student_config(teacher.config):
         raise TrainError("a Consistency Policy keeps its teacher's network and windows: build its config with "
-                         "teacher.config.replace(kind='cp')")
+                         f"rnrdp.train.loop.student_config(teacher.config) (kind cp, cp_teacher {tk!r})")
     if cfg.is_visual:
         raise TrainError("Consistency Policy distillation is for state policies (a camera teacher is not wired up)")
     net = build_model(teacher.config).to(dev)
