@@ -271,6 +271,8 @@ def size_line(size: TrainSize, why: str, kind: str, preset_f: int, given: list[s
     line = f"rnrdp-train: size {size.name} ({why}): {size.describe(kind, preset_f)}; override any of them with its flag"
     if given:
         line += f" (given here: {', '.join(given)})"
+    if kind == "cp":  # the network and windows are the teacher's: the recipe's optimiser settings alone apply
+        line += "; --policy cp keeps its teacher's network, windows and target (the next line)"
     return line
 
 

@@ -203,7 +203,8 @@ def test_rnrdp_train_distils_an_edm_checkpoint_and_it_serves_without_an_export(t
                    "--teacher", str(tpath), "--iters", "3", "--batch-size", "8", "--precision", "fp32",
                    "--diag-windows", "0", "--device", "cpu", "--no-progress", "--cp-edm-steps", "5"])
     assert rc == 0
-    assert "EDM's sigma, 5 Karras levels" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert "EDM's sigma, 5 Karras levels" in said and "--policy cp keeps its teacher's network" in said
     ck = load_checkpoint(out)
     assert ck.config.cp_teacher == "edm" and ck.config.down_dims == (16, 32, 64)
     pol = load_policy(out, sampler="cm", num_inference_steps=1)
