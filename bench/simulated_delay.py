@@ -1,0 +1,174 @@
+"""Inference delay in lock-step: success against a delay of ``d`` control steps, without a clock.
+
+    .venv/bin/python bench/simulated_delay.py --env Relocate --episodes 100 --seed 1000 --delays 0,1,2,3,4 \\
+        --models relay=checkpoints/relocate-rnrdp,sync=checkpoints/relocate-dp:ddim8,\\
+async=checkpoints/relocate-dp:ddim8-async,rtc=checkpoints/relocate-dp:ddim8-rtc --png delay.png --json delay.json
+
+The RTC paper's simulated benchmark, here for every served execution: an action computed from
+the observation of step ``t`` reaches the robot at step ``t + d``. Replayed deterministically,
+so the curve is the algorithms' and not this machine's (the real-time sweeps,
+``bench/delay_sweep.py``, add what a forward costs). Per model, by what it is served as:
+
+* **RNR-DP** (no sampler): every act sees the observation of ``d`` steps before
+  (``o_max(0, t - d)``): one action per step, each ``d`` steps stale.
+* **A chunked policy served synchronously** (``:ddim8``, ``:cm1``, ``:heun8``, ...): every
+  plan after the first holds the last action for ``d`` steps, then its chunk runs from its
+  first action (``bench/late_replan.py``'s replay with ``h = d``).
+* **DP ``-async`` and ``-rtc``**: served with ``delay_steps = d``: the next chunk starts,
+  on the observation of its start, when ``d`` queued actions are left, and takes over ``d``
+  steps later from its ``d``-th action; RTC also guides it towards those ``d`` actions
+  (:mod:`rnrdp.dp_async`). ``d = 0`` is the synchronous policy.
+
+The first act of an episode is on time for every model (a robot starts once its first plan
+is there). Prints success per model and delay with 95% Wilson intervals, all episodes of a
+cell batched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from late_replan import run as run_held  # noqa: E402
+
+from rnrdp.checkpoint import build_policy, load_checkpoint  # noqa: E402
+from rnrdp_server.config import parse_sampler  # noqa: E402
+from rnrdp_sim.envs import resolve_env  # noqa: E402
+from rnrdp_sim.inprocess import _env_factory, batch_obs, parse_ckpt_arg  # noqa: E402
+from rnrdp_sim.metrics import wilson_interval  # noqa: E402
+
+
+def run_stale(policy, spec, make, seeds: list[int], d: int) -> int:
+    """Successes over ``seeds`` (one lock-step group) when every act after the first sees the
+    observation of ``d`` steps before."""
+    envs = [make(spec) for _ in seeds]
+    try:
+        seen = [[e.reset(s)] for e, s in zip(envs, seeds)]  # every observation of each episode so far
+        state = policy.new_state(seeds)
+        n = len(seeds)
+        done, ok = np.zeros(n, bool), np.zeros(n, bool)
+        while not done.all():
+            view = [h[max(0, len(h) - 1 - d)] for h in seen]
+            actions = policy.act(state, batch_obs(view, torch))[0].numpy()
+            for i, env in enumerate(envs):
+                if done[i]:
+                    continue
+                out = env.step(actions[i])
+                seen[i].append(out.obs)
+                ok[i] |= bool(out.success)
+                done[i] = out.terminated or out.truncated
+        return int(ok.sum())
+    finally:
+        for e in envs:
+            e.close()
+
+
+def how_served(kind: str, sampler: str | None) -> str:
+    """``"stale"`` (RNR-DP), ``"held"`` (a chunked policy served synchronously) or the DP
+    execution ``"async"`` / ``"rtc"``."""
+    if kind == "rnrdp":
+        if sampler:
+            raise SystemExit(f"an RNR-DP checkpoint takes no sampler here (got {sampler!r})")
+        return "stale"
+    execution = parse_sampler(sampler).execution if sampler else "sync"
+    return "held" if execution == "sync" else execution
+
+
+def cell_policy(ck, sampler: str | None, how: str, d: int):
+    """The policy of one (model, delay) cell: ``d`` is a setting of the async policies."""
+    kw = parse_sampler(sampler).policy_kwargs() if sampler else {}
+    if how in ("async", "rtc"):
+        if d == 0:
+            kw.pop("execution")  # no delay: the synchronous policy
+        else:
+            kw["delay_steps"] = d
+    return build_policy(ck, device="cpu", compile=True, **kw)
+
+
+def cell(ck, sampler: str | None, how: str, spec, seeds: list[int], d: int) -> int:
+    """Successes of one (model, delay) cell."""
+    policy = cell_policy(ck, sampler, how, d)
+    make = _env_factory(policy, spec, None, None, None)
+    if how == "stale":
+        return run_stale(policy, spec, make, seeds, d)
+    return run_held(policy, spec, make, seeds, d if how == "held" else 0, late_nfe=2)[0]
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    """Success (95% Wilson CI as error bars) against ``d``, one curve per model."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    names = list(dict.fromkeys(r["model"] for r in rows))
+    for i, name in enumerate(names):
+        pts = sorted((r["delay_steps"], r) for r in rows if r["model"] == name)
+        x = [d + (i - (len(names) - 1) / 2) * 0.06 for d, _ in pts]
+        s = [100 * r["success_rate"] for _, r in pts]
+        err = [[v - 100 * r["ci95"][0] for v, (_, r) in zip(s, pts)], [100 * r["ci95"][1] - v for v, (_, r) in zip(s, pts)]]
+        ax.errorbar(x, s, yerr=err, marker="o", capsize=4, label=name)
+    ax.set_xticks(sorted({r["delay_steps"] for r in rows}))
+    ax.set_xlabel("inference delay d (control steps)")
+    ax.set_ylabel("success (%), 95% Wilson CI")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", default=None, help="task (default: each checkpoint's)")
+    ap.add_argument("--models", required=True, help="NAME=CKPT[:SAMPLER],... (module docstring)")
+    ap.add_argument("--delays", default="0,1,2,3,4", help="delays d in control steps, comma-separated")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--max-steps", type=int, default=None, help="override the episode length (quick runs)")
+    ap.add_argument("--json", default=None, help="write the cells here")
+    ap.add_argument("--png", default=None, help="plot success against d here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    delays = [int(x) for x in args.delays.split(",")]
+    if any(d < 0 for d in delays):
+        raise SystemExit(f"--delays must be >= 0, got {args.delays!r}")
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    print(f"inference delay in lock-step: {args.episodes} episodes from seed {args.seed}; an action computed "
+          "from step t's observation acts at t + d")
+    print(f"{'model':12s} {'served as':9s} " + " ".join(f"{'d = ' + str(d):>14s}" for d in delays))
+    rows = []
+    for item in args.models.split(","):
+        name, spec_s = item.split("=", 1)
+        path, sampler = parse_ckpt_arg(spec_s)
+        ck = load_checkpoint(path)
+        how = how_served(ck.config.kind, sampler)
+        spec = resolve_env(args.env or ck.config.env_id, max_episode_steps=args.max_steps or ck.config.max_episode_steps)
+        cells = []
+        for d in delays:
+            k = cell(ck, sampler, how, spec, seeds, d)
+            lo, hi = wilson_interval(k, len(seeds))
+            rows.append({"model": name, "checkpoint": spec_s, "served_as": how, "delay_steps": d, "successes": k,
+                         "episodes": len(seeds), "success_rate": k / len(seeds), "ci95": [lo, hi]})
+            cells.append(f"{100 * k / len(seeds):.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]")
+        print(f"{name:12s} {how:9s} " + " ".join(f"{c:>14s}" for c in cells), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"episodes": args.episodes, "seed": args.seed, "rows": rows}, indent=1))
+    if args.png:
+        plot(rows, Path(args.png), f"inference delay in lock-step, {args.episodes} episodes a cell")
+        print(f"plot: {args.png}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
