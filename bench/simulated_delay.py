@@ -17,7 +17,8 @@ so the curve is the algorithms' and not this machine's (the real-time sweeps,
 * **DP ``-async`` and ``-rtc``**: served with ``delay_steps = d``: the next chunk starts,
   on the observation of its start, when ``d`` queued actions are left, and takes over ``d``
   steps later from its ``d``-th action; RTC also guides it towards those ``d`` actions
-  (:mod:`rnrdp.dp_async`). ``d = 0`` is the synchronous policy.
+  (:mod:`rnrdp.dp_async`). ``d = 0`` is the synchronous policy; a ``d`` past
+  :func:`rnrdp.dp_async.max_delay` (``T_a`` at most) has no cell.
 
 The first act of an episode is on time for every model (a robot starts once its first plan
 is there). Prints success per model and delay with 95% Wilson intervals, all episodes of a
@@ -39,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from late_replan import run as run_held  # noqa: E402
 
 from rnrdp.checkpoint import build_policy, load_checkpoint  # noqa: E402
+from rnrdp.dp_async import max_delay  # noqa: E402
 from rnrdp_server.config import parse_sampler  # noqa: E402
 from rnrdp_sim.envs import resolve_env  # noqa: E402
 from rnrdp_sim.inprocess import _env_factory, batch_obs, parse_ckpt_arg  # noqa: E402
@@ -156,6 +158,10 @@ def main(argv=None) -> int:
         spec = resolve_env(args.env or ck.config.env_id, max_episode_steps=args.max_steps or ck.config.max_episode_steps)
         cells = []
         for d in delays:
+            if how in ("async", "rtc") and d > max_delay(ck.config.pred_horizon, ck.config.obs_horizon,
+                                                         ck.config.action_horizon):
+                cells.append("d > its max")  # the skipped actions and the next T_a no longer fit a chunk
+                continue
             k = cell(ck, sampler, how, spec, seeds, d)
             lo, hi = wilson_interval(k, len(seeds))
             rows.append({"model": name, "checkpoint": spec_s, "served_as": how, "delay_steps": d, "successes": k,

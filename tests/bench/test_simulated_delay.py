@@ -72,3 +72,12 @@ def test_the_command_prints_every_cell_and_writes_json_and_a_plot(tmp_path, benc
     assert [(r["model"], r["delay_steps"]) for r in rows] == [(m, d) for m in ("relay", "sync", "async") for d in (0, 2)]
     assert all(r["episodes"] == 2 and 0 <= r["successes"] <= 2 for r in rows)
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_delay_past_the_chunks_room_has_no_async_cell(tmp_path, bench_script, capsys):
+    bench = bench_script("simulated_delay")
+    dp = make_checkpoint(tmp_path / "dp.pt", "dp", obs_dim=39, action_dim=30, task="Relocate", action_horizon=2)
+    assert bench.main(["--env", "Relocate", "--episodes", "1", "--max-steps", "6", "--delays", "2,3",
+                       "--models", f"async={dp}:ddim2-async"]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("async"))
+    assert line.count("%") == 1 and line.endswith("d > its max"), line  # T_a = 2: d = 2 runs, d = 3 does not
