@@ -11,6 +11,8 @@ so the curve is the algorithms' and not this machine's (the real-time sweeps,
 
 * **RNR-DP** (no sampler): every act sees the observation of ``d`` steps before
   (``o_max(0, t - d)``): one action per step, each ``d`` steps stale.
+* **RNR-DP ``:lookahead``**: the same stale observations, and each act executes the buffer's
+  plan for the step it acts on, slot ``d``'s clean estimate (:mod:`rnrdp.relay_lookahead`).
 * **A chunked policy served synchronously** (``:ddim8``, ``:cm1``, ``:heun8``, ...): every
   plan after the first holds the last action for ``d`` steps, then its chunk runs from its
   first action (``bench/late_replan.py``'s replay with ``h = d``).
@@ -73,18 +75,20 @@ def run_stale(policy, spec, make, seeds: list[int], d: int) -> int:
 
 
 def how_served(kind: str, sampler: str | None) -> str:
-    """``"stale"`` (RNR-DP), ``"held"`` (a chunked policy served synchronously) or the DP
-    execution ``"async"`` / ``"rtc"``."""
+    """``"stale"`` (RNR-DP), ``"ahead"`` (RNR-DP ``:lookahead``), ``"held"`` (a chunked policy
+    served synchronously) or the DP execution ``"async"`` / ``"rtc"``."""
     if kind == "rnrdp":
-        if sampler:
-            raise SystemExit(f"an RNR-DP checkpoint takes no sampler here (got {sampler!r})")
-        return "stale"
+        if sampler not in (None, "lookahead"):
+            raise SystemExit(f"an RNR-DP checkpoint takes no sampler here, or :lookahead (got {sampler!r})")
+        return "ahead" if sampler else "stale"
     execution = parse_sampler(sampler).execution if sampler else "sync"
     return "held" if execution == "sync" else execution
 
 
 def cell_policy(ck, sampler: str | None, how: str, d: int):
     """The policy of one (model, delay) cell: ``d`` is a setting of the async policies."""
+    if how == "ahead":
+        return build_policy(ck, device="cpu", compile=True, execution="lookahead", lookahead=d)
     kw = parse_sampler(sampler).policy_kwargs() if sampler else {}
     if how in ("async", "rtc"):
         if d == 0:
@@ -98,7 +102,7 @@ def cell(ck, sampler: str | None, how: str, spec, seeds: list[int], d: int) -> i
     """Successes of one (model, delay) cell."""
     policy = cell_policy(ck, sampler, how, d)
     make = _env_factory(policy, spec, None, None, None)
-    if how == "stale":
+    if how in ("stale", "ahead"):
         return run_stale(policy, spec, make, seeds, d)
     return run_held(policy, spec, make, seeds, d if how == "held" else 0, late_nfe=2)[0]
 

@@ -324,8 +324,8 @@ def build_policy(ckpt: Checkpoint, device: str | torch.device = "cpu", compile: 
     ``policy_kwargs``: ``init`` for RNR-DP; ``sampler`` and ``num_inference_steps`` for DP
     (and for SDP, whose ``num_inference_steps`` are per plan, CP, whose sampler is ``cm``, and
     DP-EDM, whose sampler is ``heun`` with ``num_inference_steps`` Heun steps).
-    ``execution``: ``"sync"`` (default); ``"pipelined"`` for RNR-DP
-    (:mod:`rnrdp.relay_pipelined`); ``"async"`` or ``"rtc"`` for DP (:mod:`rnrdp.dp_async`,
+    ``execution``: ``"sync"`` (default); ``"pipelined"`` (:mod:`rnrdp.relay_pipelined`) or
+    ``"lookahead"`` (:mod:`rnrdp.relay_lookahead`, with ``lookahead``) for RNR-DP; ``"async"`` or ``"rtc"`` for DP (:mod:`rnrdp.dp_async`,
     with ``delay_steps``, ``overlap``, ``beta``).
     """
     from rnrdp.policy import build_model
@@ -365,7 +365,7 @@ def weights_misfit(want: dict[str, Tensor], have: dict[str, Tensor]) -> str | No
     return "; ".join(parts) or None
 
 
-EXECUTIONS = {"rnrdp": ("sync", "pipelined"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",), "cp": ("sync",),
+EXECUTIONS = {"rnrdp": ("sync", "pipelined", "lookahead"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",), "cp": ("sync",),
               "edm": ("sync",)}
 
 
@@ -377,9 +377,10 @@ def policy_class(kind: str, execution: str = "sync") -> type:
                          f"{', '.join(EXECUTIONS.get(kind, ()))}")
     if kind == "rnrdp":
         from rnrdp.relay import RelayPolicy
+        from rnrdp.relay_lookahead import LookaheadRelayPolicy
         from rnrdp.relay_pipelined import PipelinedRelayPolicy
 
-        return PipelinedRelayPolicy if execution == "pipelined" else RelayPolicy
+        return {"pipelined": PipelinedRelayPolicy, "lookahead": LookaheadRelayPolicy}.get(execution, RelayPolicy)
     if kind == "sdp":
         from rnrdp.sdp import StreamingPolicy
 

@@ -149,7 +149,7 @@ class Policy(ABC, Generic[S]):
         return [{} for _ in range(state.batch_size)]
 
     background = False  # True: forwards may run between acts (rnrdp.dp_async, rnrdp.relay_pipelined)
-    execution = "sync"  # how actions are executed: "sync", DP's "async" / "rtc", RNR-DP's "pipelined"
+    execution = "sync"  # how actions are executed: "sync", DP's "async" / "rtc", RNR-DP's "pipelined" / "lookahead"
 
     def wants_background(self, state: S) -> Tensor:
         """``(B,)`` bool: the session has a forward to run that no act waits for yet (a

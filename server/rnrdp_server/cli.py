@@ -4,7 +4,7 @@
 
     rnrdp-serve --ckpt relocate.pt [--ckpt door.pt ...] [--ckpt NAME=PATH[:SAMPLER] ...]
                 [--dp-samplers ddim8 | ddpm,ddim8 | ddim8,ddim8-async,ddim8-rtc] [--dp-action-horizon 1,8]
-                [--rnrdp-modes relay,pipelined] [--dp-delay-steps auto|N] [--expected-latency-ms 0]
+                [--rnrdp-modes relay,pipelined,lookahead] [--delay-steps auto|N] [--expected-latency-ms 0]
                 [--rtc-overlap N] [--rtc-beta 5]
                 [--http HOST:PORT | --no-http] [--zenoh] [--zenoh-mode peer|client]
                 [--zenoh-connect ENDPOINT ...] [--zenoh-listen ENDPOINT ...]

@@ -59,7 +59,7 @@ KIND_SAMPLERS_TEXT = {"dp": "ddpm or ddimN", "sdp": "ddpm or ddimN", "cp": "cmN 
                       "edm": "heunN (heun80, heun8)"}
 _SAMPLER_WORDS = {"ddim": "DDIM", "cm": "a consistency chain", "heun": "a Heun chain"}
 DP_EXECUTIONS = ("sync", "async", "rtc")  # rnrdp.dp_async
-RNRDP_EXECUTIONS = ("relay", "pipelined")  # rnrdp.relay_pipelined ("relay": the plain relay step)
+RNRDP_EXECUTIONS = ("relay", "pipelined", "lookahead")  # rnrdp.relay_pipelined, rnrdp.relay_lookahead ("relay": plain)
 
 
 class SpecError(ValueError):
@@ -114,11 +114,11 @@ def sampler_misfit(kind: str, sampler: Sampler) -> str | None:
 
 
 def parse_rnrdp_modes(s: str) -> list[str]:
-    """``--rnrdp-modes``: ``relay`` and/or ``pipelined``, comma-separated."""
+    """``--rnrdp-modes``: ``relay``, ``pipelined`` and / or ``lookahead``, comma-separated."""
     out = [x.strip().lower() for x in s.split(",") if x.strip()]
     bad = [x for x in out if x not in RNRDP_EXECUTIONS]
     if not out or bad:
-        raise SpecError(f"--rnrdp-modes expects relay and/or pipelined separated by commas, got {s!r}")
+        raise SpecError(f"--rnrdp-modes expects relay, pipelined and/or lookahead separated by commas, got {s!r}")
     if len(set(out)) != len(out):
         raise SpecError(f"--rnrdp-modes {s!r} lists a mode twice")
     return out
@@ -152,7 +152,7 @@ class CkptSpec:
     path: str
     name: str | None = None
     sampler: Sampler | None = None
-    rnrdp_mode: str | None = None  # RNR-DP checkpoints: "relay" | "pipelined" (None: --rnrdp-modes)
+    rnrdp_mode: str | None = None  # RNR-DP checkpoints: "relay" | "pipelined" | "lookahead" (None: --rnrdp-modes)
 
 
 def parse_ckpt_spec(spec: str) -> CkptSpec:
@@ -377,7 +377,7 @@ class ModelsConfig:
     init: str = "ladder"  # RNR-DP buffer initialisation: ladder | ladder-matched | noise
     compile: bool = True  # forwards through frozen TorchScript graphs
     rnrdp_modes: tuple[str, ...] = ("relay",)  # how RNR-DP checkpoints given without a mode are served
-    delay_steps: int | None = None  # DP async / rtc: d; None = from the measured chunk time (rnrdp_server.execution)
+    delay_steps: int | None = None  # DP async / rtc, RNR-DP lookahead: d; None = auto (rnrdp_server.execution)
     expected_latency_ms: float = 0.0  # DP async / rtc: the client's own latency, counted into the automatic d
     rtc_overlap: int | None = None  # RTC: guided actions from the current step (None: T_p - T_o + 1 - T_a)
     rtc_beta: float = 5.0  # RTC: guidance-weight clip
@@ -409,9 +409,9 @@ class ModelsConfig:
         if isinstance(self.rnrdp_modes, str):
             object.__setattr__(self, "rnrdp_modes", tuple(parse_rnrdp_modes(self.rnrdp_modes)))
         if not self.rnrdp_modes or any(m not in RNRDP_EXECUTIONS for m in self.rnrdp_modes):
-            problems.append(f"--rnrdp-modes expects relay and/or pipelined, got {self.rnrdp_modes!r}")
+            problems.append(f"--rnrdp-modes expects relay, pipelined and/or lookahead, got {self.rnrdp_modes!r}")
         if self.delay_steps is not None and (not isinstance(self.delay_steps, int) or self.delay_steps < 1):
-            problems.append(f"--dp-delay-steps expects an int >= 1 or auto, got {self.delay_steps!r}")
+            problems.append(f"--delay-steps expects an int >= 1 or auto, got {self.delay_steps!r}")
         if not (self.expected_latency_ms >= 0 and self.expected_latency_ms < 1e6):
             problems.append(f"--expected-latency-ms expects a number of ms >= 0, got {self.expected_latency_ms!r}")
         if self.rtc_overlap is not None and (not isinstance(self.rtc_overlap, int) or self.rtc_overlap < 1):

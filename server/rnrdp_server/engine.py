@@ -70,7 +70,7 @@ class ServedModel:
     init: str | None = None
     precision: Any = None  # rnrdp.precision.PrecisionInfo (None: fp32, never checked)
     runtime: Any = None  # rnrdp.runtime.RuntimeInfo (None: torch)
-    delay_source: str | None = None  # DP async / rtc: how d was chosen (rnrdp_server.execution)
+    delay_source: str | None = None  # DP async / rtc, RNR-DP lookahead: how d was chosen (rnrdp_server.execution)
 
     def metadata(self) -> dict:
         m = dict(self.policy.metadata())
@@ -89,7 +89,7 @@ class ServedModel:
         m["runtime_detail"] = self.runtime.as_dict() if self.runtime is not None else None
         m["cuda_graphs"] = p.uses_cuda_graphs
         m["checkpoint"] = self.checkpoint
-        if p.background:
+        if p.background or p.execution == "lookahead":
             m["delay_source"] = self.delay_source
         return m
 

@@ -1,13 +1,16 @@
-"""How served models execute: DP ``async`` / ``rtc`` delay settings and RNR-DP ``pipelined``.
+"""How served models execute: DP ``async`` / ``rtc`` and RNR-DP ``lookahead`` delay settings,
+and RNR-DP ``pipelined``.
 
-The policies (:mod:`rnrdp.dp_async`, :mod:`rnrdp.relay_pipelined`) count the delay ``d`` in
-acts.  Here it is set once per served model at start:
+The policies (:mod:`rnrdp.dp_async`, :mod:`rnrdp.relay_lookahead`, :mod:`rnrdp.relay_pipelined`)
+count the delay ``d`` in acts.  Here it is set once per served model at start:
 
-* ``--dp-delay-steps N``: as given;
+* ``--delay-steps N`` (or its old name ``--dp-delay-steps``): as given;
 * otherwise (``auto``) from a chunk's measured time at batch 1, the ``--forward-delay-ms``
   knob for each of its NFEs, and the client's ``--expected-latency-ms``, over the task's
   control period: ``d = ceil((chunk + NFE * forward_delay + latency) / period)``, clamped to
-  the chunk's bounds (the RTC paper counts ``d`` the same way).
+  the chunk's bounds (the RTC paper counts ``d`` the same way); for RNR-DP ``lookahead``,
+  from one relay step's measured time instead, ``d = floor((step + forward_delay + latency) /
+  period)`` (a reply inside the period is on time), at most the buffer's last slot ``f - 1``.
 
 ``/models`` reports each model's ``execution``, ``delay_steps`` with how it was chosen
 (``delay_source``), and RTC's ``overlap`` and ``rtc_beta``.
@@ -41,17 +44,20 @@ def add_arguments(parser) -> None:
     x = parser.add_argument_group("execution under delay (docs: realtime)")
     x.add_argument(
         "--rnrdp-modes", default="relay", metavar="MODE[,MODE]",
-        help="RNR-DP checkpoints given without a mode: relay (a relay step before each reply) and/or pipelined (the head "
-             "at once, the next step after the reply: <task>-rnrdp-pipelined) (default relay)",
+        help="RNR-DP checkpoints given without a mode: relay (a relay step before each reply), pipelined (the head "
+             "at once, the next step after the reply: <task>-rnrdp-pipelined) and/or lookahead (the buffer's plan for "
+             "the step the action arrives at, d steps ahead: <task>-rnrdp-lookahead) (default relay)",
     )
     x.add_argument(
-        "--dp-delay-steps", default="auto", metavar="N|auto",
-        help="DP -async / -rtc samplers (ddim8-rtc): control steps d between a chunk's start and its switch (default auto: "
-             "from the measured chunk time, --forward-delay-ms and --expected-latency-ms over the control period)",
+        "--delay-steps", "--dp-delay-steps", dest="dp_delay_steps", default="auto", metavar="N|auto",
+        help="DP -async / -rtc samplers (ddim8-rtc): control steps d between a chunk's start and its switch; RNR-DP "
+             "lookahead: the slot executed (default auto: from the measured chunk or relay-step time, "
+             "--forward-delay-ms and --expected-latency-ms over the control period)",
     )
     x.add_argument(
         "--expected-latency-ms", type=float, default=0.0, metavar="MS",
-        help="DP -async / -rtc: the client's round-trip latency, counted into the automatic d (default 0)",
+        help="DP -async / -rtc, RNR-DP lookahead: the client's round-trip latency, counted into the automatic d "
+             "(default 0)",
     )
     x.add_argument(
         "--rtc-overlap", type=int, default=None, metavar="N",
@@ -61,14 +67,14 @@ def add_arguments(parser) -> None:
 
 
 def parse_delay_steps(value: str) -> int | None:
-    """``--dp-delay-steps``: ``auto`` -> ``None``, else an int >= 1 (SpecError otherwise)."""
+    """``--delay-steps``: ``auto`` -> ``None``, else an int >= 1 (SpecError otherwise)."""
     from rnrdp_server.config import SpecError
 
     v = value.strip().lower()
     if v == "auto":
         return None
     if not v.isdigit() or int(v) < 1:
-        raise SpecError(f"--dp-delay-steps expects auto or an int >= 1, got {value!r}")
+        raise SpecError(f"--delay-steps expects auto or an int >= 1, got {value!r}")
     return int(v)
 
 
@@ -80,7 +86,7 @@ def models_fields(args) -> dict:
 
 def argv_of(m) -> list[str]:
     """The execution flags of a :class:`~rnrdp_server.config.ModelsConfig` ``m``."""
-    out = ["--rnrdp-modes", ",".join(m.rnrdp_modes), "--dp-delay-steps", str(m.delay_steps or "auto"),
+    out = ["--rnrdp-modes", ",".join(m.rnrdp_modes), "--delay-steps", str(m.delay_steps or "auto"),
            "--expected-latency-ms", repr(m.expected_latency_ms), "--rtc-beta", repr(m.rtc_beta)]
     return out + (["--rtc-overlap", str(m.rtc_overlap)] if m.rtc_overlap is not None else [])
 
@@ -122,20 +128,56 @@ def chunk_ms(policy, reps: int = 4) -> float:
     return statistics.median(times[1:])  # the first chunk warms up (and has no plan to guide towards)
 
 
+def lookahead_delay(step_ms: float, forward_delay_ms: float, latency_ms: float, control_hz: float,
+                    dmax: int) -> tuple[int, str]:
+    """``(d, why)`` for RNR-DP ``lookahead``: the whole control periods between an
+    observation and its action's arrival (a reply within the period is on time: ``d = 0``)."""
+    period_ms = 1000.0 / control_hz
+    total = step_ms + forward_delay_ms + latency_ms
+    want = int(math.floor(total / period_ms + 1e-9))
+    d = min(want, dmax)
+    why = (f"auto: relay step {step_ms:.1f} ms + {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency = "
+           f"{total:.1f} ms over a {period_ms:.1f} ms period")
+    if want > dmax:
+        why += f" wants {want}, capped at the buffer's last slot {dmax}"
+    return d, why
+
+
+def relay_step_ms(policy, reps: int = 8) -> float:
+    """Median wall time of one relay step (act) of a laddered ``B = 1`` session."""
+    import torch
+
+    times = []
+    with torch.inference_mode():
+        st = policy.new_state(0)
+        obs = policy.zero_obs(1)
+        policy.act(st, obs)  # laddering
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            policy.act(st, obs)
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
 def resolve_delays(models, settings: ExecutionSettings) -> None:
-    """Set ``d`` on every served DP ``async`` / ``rtc`` model (module docstring); ValueError
-    (one line) for a given ``d`` or overlap that does not fit a chunk."""
+    """Set ``d`` on every served DP ``async`` / ``rtc`` and RNR-DP ``lookahead`` model (module
+    docstring); ValueError (one line) for a given ``d`` or overlap that does not fit a chunk
+    (or the buffer)."""
     from rnrdp.dp_async import AsyncDiffusionPolicy, max_delay
+    from rnrdp.relay_lookahead import LookaheadRelayPolicy
 
     for m in models:
         pol = m.policy
+        if isinstance(pol, LookaheadRelayPolicy):
+            _resolve_lookahead(m, settings)
+            continue
         if not isinstance(pol, AsyncDiffusionPolicy):
             continue
         pol.prepare()
         c = pol.cfg
         dmax = max_delay(c.pred_horizon, c.obs_horizon, c.action_horizon)
         if settings.delay_steps is not None:
-            d, why = settings.delay_steps, "given (--dp-delay-steps)"
+            d, why = settings.delay_steps, "given (--delay-steps)"
         else:
             d, why = auto_delay(chunk_ms(pol), pol.num_inference_steps, settings.forward_delay_ms,
                                 settings.expected_latency_ms, float(c.control_hz or 20.0), dmax)
@@ -146,3 +188,19 @@ def resolve_delays(models, settings: ExecutionSettings) -> None:
         m.delay_source = why
         log.info("model %s: %s execution, d = %d control steps (%s)%s", m.name, pol.execution, d, why,
                  f", RTC overlap {pol.overlap}, beta {pol.beta:g}" if pol.execution == "rtc" else "")
+
+
+def _resolve_lookahead(m, settings: ExecutionSettings) -> None:
+    pol = m.policy
+    c = pol.cfg
+    if settings.delay_steps is not None:
+        d, why = settings.delay_steps, "given (--delay-steps)"
+    else:
+        d, why = lookahead_delay(relay_step_ms(pol), settings.forward_delay_ms, settings.expected_latency_ms,
+                                 float(c.control_hz or 20.0), c.buffer_size - 1)
+    try:
+        pol.set_lookahead(d)
+    except ValueError as e:
+        raise ValueError(f"model {m.name}: {e}") from None
+    m.delay_source = why
+    log.info("model %s: lookahead execution, d = %d control steps (%s)", m.name, d, why)

@@ -3,7 +3,7 @@
 One pass per server start:
 
 1. each checkpoint file is read once (:class:`_Checkpoints`), however many models it serves;
-2. an RNR-DP checkpoint becomes one relay policy per mode (``relay``, ``pipelined``); a
+2. an RNR-DP checkpoint becomes one relay policy per mode (``relay``, ``pipelined``, ``lookahead``); a
    Diffusion Policy checkpoint becomes one policy per (sampler and execution, ``T_a``), and a
    Streaming Diffusion Policy, Consistency Policy or DP-EDM one per sampler (and, CP and
    DP-EDM, ``T_a``), all sharing the first one's network and compiled graph
@@ -92,8 +92,10 @@ class _Checkpoints:
         return ckpt
 
     def relay_policy(self, path: str, init: str, mode: str = "relay"):
-        """``mode`` ``pipelined`` shares the ``relay`` policy's network (built first)."""
+        """``mode`` ``pipelined`` or ``lookahead`` shares the ``relay`` policy's network (built
+        first); a look-ahead's ``d`` is provisional until :func:`resolve_delays`."""
         from rnrdp.checkpoint import build_policy
+        from rnrdp.relay_lookahead import LookaheadRelayPolicy
         from rnrdp.relay_pipelined import PipelinedRelayPolicy
 
         key = (path, init)
@@ -103,8 +105,9 @@ class _Checkpoints:
         if mode == "relay":
             return first
         ckpt = self.get(path)
-        pol = PipelinedRelayPolicy(ckpt.config, first.model, ckpt.obs_normalizer, ckpt.action_normalizer,
-                                   device=self.device, init=init)
+        cls, kw = (LookaheadRelayPolicy, {"lookahead": 0}) if mode == "lookahead" else (PipelinedRelayPolicy, {})
+        pol = cls(ckpt.config, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=self.device, init=init,
+                  **kw)
         pol.share_weights(first)
         return pol
 
@@ -193,7 +196,7 @@ def build_served(
         cfg = files.get(spec.path).config
         if cfg.kind == "rnrdp":
             if spec.sampler is not None:
-                why = ("async and rtc are Diffusion Policy executions; RNR-DP is served relay or pipelined"
+                why = ("async and rtc are Diffusion Policy executions; RNR-DP is served relay, pipelined or lookahead"
                        if spec.sampler.execution != "sync" else "an RNR-DP checkpoint takes no sampler")
                 raise SpecError(f"{spec.path}: {why} (got :{spec.sampler.suffix})")
             modes = [spec.rnrdp_mode] if spec.rnrdp_mode is not None else list(ex.rnrdp_modes)

@@ -25,16 +25,27 @@ def test_auto_delay_past_the_chunk_is_capped_and_says_so():
     assert d == 7 and "wants 17, capped at 7" in why
 
 
+def test_auto_lookahead_counts_whole_periods_up_to_the_buffers_last_slot():
+    from rnrdp_server.execution import lookahead_delay
+
+    assert lookahead_delay(4.0, 0, 0, 100, dmax=23)[0] == 0  # a reply inside the 10 ms period is on time
+    d, why = lookahead_delay(4.0, 2.0, 25.0, 100, dmax=23)  # 31 ms: three whole periods late
+    assert d == 3 and why.startswith("auto: relay step 4.0 ms + 2 ms knob + 25 ms latency = 31.0 ms") and "capped" not in why
+    d, why = lookahead_delay(4.0, 0, 2000.0, 20, dmax=23)  # 2004 ms over 50 ms periods
+    assert d == 23 and "wants 40, capped at the buffer's last slot 23" in why
+
+
 def test_specs_name_executions():
     assert parse_sampler("ddim8-rtc").suffix == "ddim8-rtc" and parse_sampler("DDPM-async").execution == "async"
     assert parse_sampler("ddim8").execution == "sync"
     spec = parse_ckpt_spec("fast=relocate.pt:pipelined")
     assert (spec.path, spec.name, spec.rnrdp_mode, spec.sampler) == ("relocate.pt", "fast", "pipelined", None)
+    assert parse_ckpt_spec("relocate.pt:lookahead").rnrdp_mode == "lookahead"
     with pytest.raises(SpecError, match="unknown sampler 'ddim8-later'"):
         parse_sampler("ddim8-later")
-    with pytest.raises(SpecError, match="--dp-delay-steps expects an int >= 1 or auto, got 0"):
+    with pytest.raises(SpecError, match="--delay-steps expects an int >= 1 or auto, got 0"):
         ModelsConfig(["x.pt"], delay_steps=0)
-    with pytest.raises(SpecError, match="--rnrdp-modes expects relay and/or pipelined"):
+    with pytest.raises(SpecError, match="--rnrdp-modes expects relay, pipelined and/or lookahead"):
         ModelsConfig(["x.pt"], rnrdp_modes="relay,rtc")
     with pytest.raises(SpecError, match="--rtc-beta expects a number > 0"):
         ModelsConfig(["x.pt"], rtc_beta=float("nan"))
