@@ -134,10 +134,46 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def row_line(name: str, how: str, by_delay: dict, delays: list[int]) -> str:
+    """One model's line: a cell per delay (``by_delay``: d -> row), or why it has none."""
+    cells = []
+    for d in delays:
+        r = by_delay.get(d)
+        if r is None:
+            cells.append("d > its max")  # the skipped actions and the next T_a no longer fit a chunk
+        else:
+            lo, hi = r["ci95"]
+            cells.append(f"{100 * r['success_rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]")
+    return f"{name:12s} {how:9s} " + " ".join(f"{c:>14s}" for c in cells)
+
+
+def header(episodes: int, seed: int, delays: list[int]) -> str:
+    return (f"inference delay in lock-step: {episodes} episodes from seed {seed}; an action computed from step t's "
+            f"observation acts at t + d\n{'model':12s} {'served as':9s} " + " ".join(f"{'d = ' + str(d):>14s}" for d in delays))
+
+
+def render(paths: list[str], png: str | None) -> int:
+    """``--render``: the table (and plot) of earlier runs' JSON files, their rows in order."""
+    runs = [json.loads(Path(p).read_text()) for p in paths]
+    rows = [r for run in runs for r in run["rows"]]
+    if len({(run["episodes"], run["seed"]) for run in runs}) != 1:
+        raise SystemExit("--render: the files were run on different episodes or seeds; their cells do not compare")
+    delays = sorted({r["delay_steps"] for r in rows})
+    print(header(runs[0]["episodes"], runs[0]["seed"], delays))
+    for name in dict.fromkeys(r["model"] for r in rows):
+        mine = [r for r in rows if r["model"] == name]
+        print(row_line(name, mine[0]["served_as"], {r["delay_steps"]: r for r in mine}, delays))
+    if png:
+        plot(rows, Path(png), f"inference delay in lock-step, {runs[0]['episodes']} episodes a cell")
+        print(f"plot: {png}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default=None, help="task (default: each checkpoint's)")
-    ap.add_argument("--models", required=True, help="NAME=CKPT[:SAMPLER],... (module docstring)")
+    ap.add_argument("--models", help="NAME=CKPT[:SAMPLER],... (module docstring)")
+    ap.add_argument("--render", metavar="JSON[,JSON]", help="no runs: print (and --png) the cells of earlier --json files")
     ap.add_argument("--delays", default="0,1,2,3,4", help="delays d in control steps, comma-separated")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1000)
@@ -145,14 +181,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the cells here")
     ap.add_argument("--png", default=None, help="plot success against d here")
     args = ap.parse_args(argv)
+    if args.render:
+        return render(args.render.split(","), args.png)
+    if not args.models:
+        raise SystemExit("simulated_delay: give --models NAME=CKPT[:SAMPLER],... (or --render JSON files)")
     torch.set_num_threads(1)
     delays = [int(x) for x in args.delays.split(",")]
     if any(d < 0 for d in delays):
         raise SystemExit(f"--delays must be >= 0, got {args.delays!r}")
     seeds = list(range(args.seed, args.seed + args.episodes))
-    print(f"inference delay in lock-step: {args.episodes} episodes from seed {args.seed}; an action computed "
-          "from step t's observation acts at t + d")
-    print(f"{'model':12s} {'served as':9s} " + " ".join(f"{'d = ' + str(d):>14s}" for d in delays))
+    print(header(args.episodes, args.seed, delays))
     rows = []
     for item in args.models.split(","):
         name, spec_s = item.split("=", 1)
@@ -160,18 +198,16 @@ def main(argv=None) -> int:
         ck = load_checkpoint(path)
         how = how_served(ck.config.kind, sampler)
         spec = resolve_env(args.env or ck.config.env_id, max_episode_steps=args.max_steps or ck.config.max_episode_steps)
-        cells = []
+        mine = {}
         for d in delays:
             if how in ("async", "rtc") and d > max_delay(ck.config.pred_horizon, ck.config.obs_horizon,
                                                          ck.config.action_horizon):
-                cells.append("d > its max")  # the skipped actions and the next T_a no longer fit a chunk
                 continue
             k = cell(ck, sampler, how, spec, seeds, d)
-            lo, hi = wilson_interval(k, len(seeds))
-            rows.append({"model": name, "checkpoint": spec_s, "served_as": how, "delay_steps": d, "successes": k,
-                         "episodes": len(seeds), "success_rate": k / len(seeds), "ci95": [lo, hi]})
-            cells.append(f"{100 * k / len(seeds):.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]")
-        print(f"{name:12s} {how:9s} " + " ".join(f"{c:>14s}" for c in cells), flush=True)
+            mine[d] = {"model": name, "checkpoint": spec_s, "served_as": how, "delay_steps": d, "successes": k,
+                       "episodes": len(seeds), "success_rate": k / len(seeds), "ci95": list(wilson_interval(k, len(seeds)))}
+        rows += mine.values()
+        print(row_line(name, how, mine, delays), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"episodes": args.episodes, "seed": args.seed, "rows": rows}, indent=1))
     if args.png:
