@@ -164,7 +164,7 @@ def render(paths: list[str], png: str | None) -> int:
         mine = [r for r in rows if r["model"] == name]
         print(row_line(name, mine[0]["served_as"], {r["delay_steps"]: r for r in mine}, delays))
     if png:
-        plot(rows, Path(png), f"inference delay in lock-step, {runs[0]['episodes']} episodes a cell")
+        plot(rows, Path(png), title(rows, runs[0]["episodes"]))
         print(f"plot: {png}")
     return 0
 
@@ -204,16 +204,22 @@ def main(argv=None) -> int:
                                                          ck.config.action_horizon):
                 continue
             k = cell(ck, sampler, how, spec, seeds, d)
-            mine[d] = {"model": name, "checkpoint": spec_s, "served_as": how, "delay_steps": d, "successes": k,
+            mine[d] = {"model": name, "checkpoint": spec_s, "env": spec.name, "served_as": how, "delay_steps": d,
+                       "successes": k,
                        "episodes": len(seeds), "success_rate": k / len(seeds), "ci95": list(wilson_interval(k, len(seeds)))}
         rows += mine.values()
         print(row_line(name, how, mine, delays), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"episodes": args.episodes, "seed": args.seed, "rows": rows}, indent=1))
     if args.png:
-        plot(rows, Path(args.png), f"inference delay in lock-step, {args.episodes} episodes a cell")
+        plot(rows, Path(args.png), title(rows, args.episodes))
         print(f"plot: {args.png}")
     return 0
+
+
+def title(rows: list[dict], episodes: int) -> str:
+    envs = ", ".join(dict.fromkeys(r.get("env", "?") for r in rows))
+    return f"{envs}: inference delay in lock-step, {episodes} episodes a cell"
 
 
 if __name__ == "__main__":
