@@ -152,7 +152,7 @@ def header(episodes: int, seed: int, delays: list[int]) -> str:
             f"observation acts at t + d\n{'model':12s} {'served as':9s} " + " ".join(f"{'d = ' + str(d):>14s}" for d in delays))
 
 
-def render(paths: list[str], png: str | None) -> int:
+def render(paths: list[str], png: str | None, env: str | None = None) -> int:
     """``--render``: the table (and plot) of earlier runs' JSON files, their rows in order."""
     runs = [json.loads(Path(p).read_text()) for p in paths]
     rows = [r for run in runs for r in run["rows"]]
@@ -164,14 +164,14 @@ def render(paths: list[str], png: str | None) -> int:
         mine = [r for r in rows if r["model"] == name]
         print(row_line(name, mine[0]["served_as"], {r["delay_steps"]: r for r in mine}, delays))
     if png:
-        plot(rows, Path(png), title(rows, runs[0]["episodes"]))
+        plot(rows, Path(png), title(rows, runs[0]["episodes"], env))
         print(f"plot: {png}")
     return 0
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default=None, help="task (default: each checkpoint's)")
+    ap.add_argument("--env", default=None, help="task (default: each checkpoint's; with --render, the plot's title)")
     ap.add_argument("--models", help="NAME=CKPT[:SAMPLER],... (module docstring)")
     ap.add_argument("--render", metavar="JSON[,JSON]", help="no runs: print (and --png) the cells of earlier --json files")
     ap.add_argument("--delays", default="0,1,2,3,4", help="delays d in control steps, comma-separated")
@@ -182,7 +182,7 @@ def main(argv=None) -> int:
     ap.add_argument("--png", default=None, help="plot success against d here")
     args = ap.parse_args(argv)
     if args.render:
-        return render(args.render.split(","), args.png)
+        return render(args.render.split(","), args.png, args.env)
     if not args.models:
         raise SystemExit("simulated_delay: give --models NAME=CKPT[:SAMPLER],... (or --render JSON files)")
     torch.set_num_threads(1)
@@ -217,9 +217,9 @@ def main(argv=None) -> int:
     return 0
 
 
-def title(rows: list[dict], episodes: int) -> str:
-    envs = ", ".join(dict.fromkeys(r.get("env", "?") for r in rows))
-    return f"{envs}: inference delay in lock-step, {episodes} episodes a cell"
+def title(rows: list[dict], episodes: int, env: str | None = None) -> str:
+    envs = env or ", ".join(dict.fromkeys(r["env"] for r in rows if r.get("env")))
+    return f"{envs + ': ' if envs else ''}inference delay in lock-step, {episodes} episodes a cell"
 
 
 if __name__ == "__main__":
