@@ -80,11 +80,12 @@ fi
 if [ "$LANE" = relocate-baselines ]; then  # not part of "all": the paper's other baselines on Relocate
   # Streaming Diffusion Policy at the recipe; DP-EDM at UNet 64-128-256, since at 32-64-128
   # it cannot fit EDM's target (docs/results/2026-12-24-edm.md); Consistency Policy distilled
-  # from the shipped relocate-dp for 4000 iterations at lr 1e-4 (docs/results/2026-12-24-baselines.md)
+  # from that DP-EDM, as the papers' CPs are, for 4000 iterations at lr 1e-4 (38 min on a
+  # shared core; docs/results/2026-12-24-edm.md)
   ( train relocate-sdp "$RELOCATE" Relocate sdp ) &
   ( train relocate-edm "$RELOCATE" Relocate edm --down-dims 64,128,256 ) &
   wait
-  train relocate-cp "$RELOCATE" Relocate cp --teacher "$OUTDIR/relocate-dp" --iters 4000 --lr 1e-4
+  train relocate-cp "$RELOCATE" Relocate cp --teacher "$OUTDIR/relocate-edm" --iters 4000 --lr 1e-4
 fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
   # --p-ladder 0.3: 30% of samples on the laddering's level patterns, so a fresh session's

@@ -125,7 +125,7 @@ def test_short_episode_through_the_server(tmp_path, task, env):
 
 def test_relocate_baselines_recipe_and_teacher_are_recorded():
     """SDP and DP-EDM train with the Adroit recipe at the same budget as the pair; CP is distilled from
-    the shipped relocate-dp (the digest of its weights is the teacher's) and keeps its
+    the shipped relocate-edm (the digest of its weights is the teacher's) and keeps its
     network, windows and normalisers."""
     import torch
 
@@ -140,12 +140,14 @@ def test_relocate_baselines_recipe_and_teacher_are_recorded():
     # target (EDM's preconditioning fixes the target: prediction_type unused)
     assert edm.config == dp.config.replace(kind="edm", prediction_type="epsilon", down_dims=(64, 128, 256))
     assert edm.provenance["iterations"] == 12000
-    assert cp.config == dp.config.replace(kind="cp") and cp.provenance["iterations"] == 4000
-    teacher = build_model(dp.config)
-    teacher.load_state_dict(dp.weights)
-    assert cp.provenance["teacher"] == {"checkpoint": "checkpoints/relocate-dp", "iterations": 12000,
+    # Consistency Policy: distilled from the shipped DP-EDM, as the papers' CPs are (its network,
+    # windows and normalisers; an EDM-parametrised student)
+    assert cp.config == edm.config.replace(kind="cp", cp_teacher="edm") and cp.provenance["iterations"] == 4000
+    teacher = build_model(edm.config)
+    teacher.load_state_dict(edm.weights)
+    assert cp.provenance["teacher"] == {"checkpoint": "checkpoints/relocate-edm", "iterations": 12000,
                                         "weights_sha256": weights_digest(teacher)}
-    for a, b in ((cp.obs_normalizer, dp.obs_normalizer), (cp.action_normalizer, dp.action_normalizer)):
+    for a, b in ((cp.obs_normalizer, edm.obs_normalizer), (cp.action_normalizer, edm.action_normalizer)):
         assert torch.equal(a.scale, b.scale) and torch.equal(a.offset, b.offset)
 
 
