@@ -152,10 +152,16 @@ def header(episodes: int, seed: int, delays: list[int]) -> str:
             f"observation acts at t + d\n{'model':12s} {'served as':9s} " + " ".join(f"{'d = ' + str(d):>14s}" for d in delays))
 
 
-def render(paths: list[str], png: str | None, env: str | None = None) -> int:
-    """``--render``: the table (and plot) of earlier runs' JSON files, their rows in order."""
+def render(paths: list[str], png: str | None, env: str | None = None, names: list[str] | None = None) -> int:
+    """``--render``: the table (and plot) of earlier runs' JSON files, their rows in order
+    (only the models ``names``, in that order, when given)."""
     runs = [json.loads(Path(p).read_text()) for p in paths]
     rows = [r for run in runs for r in run["rows"]]
+    if names:
+        missing = [n for n in names if not any(r["model"] == n for r in rows)]
+        if missing:
+            raise SystemExit(f"--render: no model {', '.join(missing)} in {', '.join(paths)}")
+        rows = [r for n in names for r in rows if r["model"] == n]
     if len({(run["episodes"], run["seed"]) for run in runs}) != 1:
         raise SystemExit("--render: the files were run on different episodes or seeds; their cells do not compare")
     delays = sorted({r["delay_steps"] for r in rows})
@@ -172,7 +178,7 @@ def render(paths: list[str], png: str | None, env: str | None = None) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default=None, help="task (default: each checkpoint's; with --render, the plot's title)")
-    ap.add_argument("--models", help="NAME=CKPT[:SAMPLER],... (module docstring)")
+    ap.add_argument("--models", help="NAME=CKPT[:SAMPLER],... (module docstring); with --render: NAME,... to show")
     ap.add_argument("--render", metavar="JSON[,JSON]", help="no runs: print (and --png) the cells of earlier --json files")
     ap.add_argument("--delays", default="0,1,2,3,4", help="delays d in control steps, comma-separated")
     ap.add_argument("--episodes", type=int, default=100)
@@ -182,7 +188,7 @@ def main(argv=None) -> int:
     ap.add_argument("--png", default=None, help="plot success against d here")
     args = ap.parse_args(argv)
     if args.render:
-        return render(args.render.split(","), args.png, args.env)
+        return render(args.render.split(","), args.png, args.env, args.models.split(",") if args.models else None)
     if not args.models:
         raise SystemExit("simulated_delay: give --models NAME=CKPT[:SAMPLER],... (or --render JSON files)")
     torch.set_num_threads(1)

@@ -72,11 +72,15 @@ def test_the_command_prints_every_cell_and_writes_json_and_a_plot(tmp_path, benc
     assert [(r["model"], r["delay_steps"]) for r in rows] == [(m, d) for m in ("relay", "sync", "async") for d in (0, 2)]
     assert all(r["episodes"] == 2 and 0 <= r["successes"] <= 2 for r in rows)
     assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # --render prints the same lines again from the file, without running anything
+    # --render prints the same lines again from the file, without running anything; --models picks and orders
     bench.main(["--render", str(out_json)])
     again = capsys.readouterr().out
     assert [ln for ln in again.splitlines() if ln.split()[:1] in (["relay"], ["sync"], ["async"])] == \
         [ln for ln in said.splitlines() if ln.split()[:1] in (["relay"], ["sync"], ["async"])]
+    bench.main(["--render", str(out_json), "--models", "async,relay"])
+    assert [ln.split()[0] for ln in capsys.readouterr().out.splitlines()[2:]] == ["async", "relay"]
+    with pytest.raises(SystemExit, match="no model rtc in"):
+        bench.main(["--render", str(out_json), "--models", "rtc"])
 
 
 def test_a_delay_past_the_chunks_room_has_no_async_cell(tmp_path, bench_script, capsys):
