@@ -26,10 +26,12 @@ from rnrdp_sim.metrics import wilson_interval
 from rnrdp_server.config import parse_sampler
 
 
-def run(policy, spec, make, seeds: list[int], hold: int, late_nfe: int) -> tuple[int, int]:
+def run(policy, spec, make, seeds: list[int], hold: int, late_nfe: int, envs: list | None = None) -> tuple[int, int]:
     """``(successes, acts)`` over ``seeds`` (one lock-step group) with every plan ``hold``
-    steps late; ``acts`` counts the observations the policy answered (a held step has none)."""
-    envs = [make(spec) for _ in seeds]
+    steps late; ``acts`` counts the observations the policy answered (a held step has none).
+    ``envs``: one env per seed to reuse (reset by its seed here, left open), else made and closed."""
+    own = envs is None
+    envs = [make(spec) for _ in seeds] if own else envs
     try:
         obs = [e.reset(s) for e, s in zip(envs, seeds)]
         state = policy.new_state(seeds)
@@ -53,7 +55,7 @@ def run(policy, spec, make, seeds: list[int], hold: int, late_nfe: int) -> tuple
                 last[i] = actions[i]
         return int(ok.sum()), acts
     finally:
-        for e in envs:
+        for e in envs if own else ():
             e.close()
 
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -49,10 +50,11 @@ from rnrdp_sim.inprocess import _env_factory, batch_obs, parse_ckpt_arg  # noqa:
 from rnrdp_sim.metrics import wilson_interval  # noqa: E402
 
 
-def run_stale(policy, spec, make, seeds: list[int], d: int) -> int:
+def run_stale(policy, spec, make, seeds: list[int], d: int, envs: list | None = None) -> int:
     """Successes over ``seeds`` (one lock-step group) when every act after the first sees the
-    observation of ``d`` steps before."""
-    envs = [make(spec) for _ in seeds]
+    observation of ``d`` steps before.  ``envs`` as :func:`late_replan.run`'s."""
+    own = envs is None
+    envs = [make(spec) for _ in seeds] if own else envs
     try:
         seen = [[e.reset(s)] for e, s in zip(envs, seeds)]  # every observation of each episode so far
         state = policy.new_state(seeds)
@@ -70,7 +72,7 @@ def run_stale(policy, spec, make, seeds: list[int], d: int) -> int:
                 done[i] = out.terminated or out.truncated
         return int(ok.sum())
     finally:
-        for e in envs:
+        for e in envs if own else ():
             e.close()
 
 
@@ -98,13 +100,38 @@ def cell_policy(ck, sampler: str | None, how: str, d: int):
     return build_policy(ck, device="cpu", compile=True, **kw)
 
 
-def cell(ck, sampler: str | None, how: str, spec, seeds: list[int], d: int) -> int:
+class EnvPool:
+    """One env per episode, per task, made once and reset by its seed in every cell: a
+    ManiSkill3 env takes about 0.7 s to make here, 70 s a cell of 100 episodes otherwise.
+    Env ``i`` is always reset with the run's seed ``i``: that reproduces a fresh env's
+    episode whatever ran before (checked on Relocate, RollBall and PushT), where a PushT env
+    reset with one seed after another seed's episode does not."""
+
+    def __init__(self):
+        self._envs: dict[str, list] = {}
+
+    def get(self, spec, make, n: int, key: str = "state") -> list:
+        """``n`` envs of ``spec`` giving ``key`` observations (``make`` builds more)."""
+        envs = self._envs.setdefault(f"{spec.env_id}/{key}", [])
+        while len(envs) < n:
+            envs.append(make(spec))
+        return envs[:n]
+
+    def close(self) -> None:
+        for envs in self._envs.values():
+            for e in envs:
+                e.close()
+        self._envs.clear()
+
+
+def cell(ck, sampler: str | None, how: str, spec, seeds: list[int], d: int, pool: EnvPool | None = None) -> int:
     """Successes of one (model, delay) cell."""
     policy = cell_policy(ck, sampler, how, d)
     make = _env_factory(policy, spec, None, None, None)
+    envs = pool.get(spec, make, len(seeds), ck.config.obs_mode) if pool is not None else None
     if how in ("stale", "ahead"):
-        return run_stale(policy, spec, make, seeds, d)
-    return run_held(policy, spec, make, seeds, d if how == "held" else 0, late_nfe=2)[0]
+        return run_stale(policy, spec, make, seeds, d, envs)
+    return run_held(policy, spec, make, seeds, d if how == "held" else 0, late_nfe=2, envs=envs)[0]
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
@@ -197,6 +224,22 @@ def main(argv=None) -> int:
         raise SystemExit(f"--delays must be >= 0, got {args.delays!r}")
     seeds = list(range(args.seed, args.seed + args.episodes))
     print(header(args.episodes, args.seed, delays))
+    logging.getLogger("mani_skill").setLevel(logging.ERROR)  # a render-device warning per env made, otherwise
+    rows, pool = [], EnvPool()
+    try:
+        rows = run_models(args, delays, seeds, pool)
+    finally:
+        pool.close()
+    if args.json:
+        Path(args.json).write_text(json.dumps({"episodes": args.episodes, "seed": args.seed, "rows": rows}, indent=1))
+    if args.png:
+        plot(rows, Path(args.png), title(rows, args.episodes))
+        print(f"plot: {args.png}")
+    return 0
+
+
+def run_models(args, delays: list[int], seeds: list[int], pool: EnvPool) -> list[dict]:
+    """Every model's cells, each model's line printed once its cells are done."""
     rows = []
     for item in args.models.split(","):
         name, spec_s = item.split("=", 1)
@@ -209,18 +252,13 @@ def main(argv=None) -> int:
             if how in ("async", "rtc") and d > max_delay(ck.config.pred_horizon, ck.config.obs_horizon,
                                                          ck.config.action_horizon):
                 continue
-            k = cell(ck, sampler, how, spec, seeds, d)
+            k = cell(ck, sampler, how, spec, seeds, d, pool)
             mine[d] = {"model": name, "checkpoint": spec_s, "env": spec.name, "served_as": how, "delay_steps": d,
                        "successes": k,
                        "episodes": len(seeds), "success_rate": k / len(seeds), "ci95": list(wilson_interval(k, len(seeds)))}
         rows += mine.values()
         print(row_line(name, how, mine, delays), flush=True)
-    if args.json:
-        Path(args.json).write_text(json.dumps({"episodes": args.episodes, "seed": args.seed, "rows": rows}, indent=1))
-    if args.png:
-        plot(rows, Path(args.png), title(rows, args.episodes))
-        print(f"plot: {args.png}")
-    return 0
+    return rows
 
 
 def title(rows: list[dict], episodes: int, env: str | None = None) -> str:

@@ -44,6 +44,25 @@ def test_an_act_sees_the_observation_of_d_steps_before(bench_script):
     assert not np.array_equal(now.shown[5], now.shown[2])  # the observations do change
 
 
+def test_envs_reused_across_cells_give_what_fresh_ones_give(bench_script):
+    from rnrdp_sim.envs import make_env, resolve_env
+
+    bench = bench_script("simulated_delay")
+    spec = resolve_env("Relocate", max_episode_steps=8)
+    fresh, first, again = StillPolicy(), StillPolicy(), StillPolicy()
+    bench.run_stale(fresh, spec, make_env, [4, 5], 1)
+    pool = bench.EnvPool()
+    try:
+        envs = pool.get(spec, make_env, 2)
+        bench.run_stale(first, spec, make_env, [7, 8], 0, envs)  # other seeds first: the envs have moved on
+        assert pool.get(spec, make_env, 2) == envs  # the same envs, not new ones
+        bench.run_stale(again, spec, make_env, [4, 5], 1, envs)
+    finally:
+        pool.close()
+    for a, b in zip(fresh.shown, again.shown):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_each_execution_gets_the_delay_its_own_way(tmp_path, bench_script):
     bench = bench_script("simulated_delay")
     dp = load_checkpoint(make_checkpoint(tmp_path / "dp.pt", "dp", obs_dim=39, action_dim=30))
