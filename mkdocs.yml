@@ -94,6 +94,7 @@ nav:
       - "2026-12-24 ManiSkill3 PushT": results/2026-12-24-pusht.md
       - "2026-12-24 Ablations at 4000 iterations": results/2026-12-24-ablations.md
       - "2026-12-24 DP-EDM's start and clip": results/2026-12-24-edm.md
+      - "2026-12-24 Inference delay in lock-step": results/2026-12-24-simulated-delay.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md
