@@ -221,10 +221,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rate", type=float, default=None, metavar="HZ", help="control rate (default: the task's)")
     ap.add_argument("--max-steps", type=int, default=None, help="cut episodes short (quick runs)")
     ap.add_argument("--serve-arg", action="append", default=[], metavar="=FLAG[=VALUE]",
-                    help="one more rnrdp-serve argument, e.g. --serve-arg=--dp-delay-steps=3 (repeatable)")
+                    help="one more rnrdp-serve argument, e.g. --serve-arg=--delay-steps=3 (repeatable)")
     ap.add_argument("--serve-args", default="", metavar='"FLAGS"', help="more rnrdp-serve arguments, shell-quoted")
     ap.add_argument("--tell-server", "--expected-latency", dest="tell_server", action="store_true",
-                    help="give each delay's server --expected-latency-ms D (the async DP modes' delay budget)")
+                    help="give each delay's server --expected-latency-ms D (the async DP modes' and lookahead's delay budget)")
     ap.add_argument("--out", default=None, metavar="DIR",
                     help="keep every run's report.json under DIR/<model>-<delay>ms (default: a temporary folder, removed)")
     ap.add_argument("--png", default=None)
