@@ -72,7 +72,16 @@ if [ "$LANE" = pusht ]; then  # not part of "all": the ManiSkill3 PushT pair (DP
   ( train pusht-dp "$PUSHT" PushT dp ) &
   wait
 fi
-if [ "$LANE" = stackcube ]; then  # not part of "all": ManiSkill3 StackCube-v1 at this recipe (issue 27)
+if [ "$LANE" = stackcube ]; then  # not part of "all": the shipped ManiSkill3 StackCube-v1 pair (2026-12-13)
+  # its own recipe, older than the Adroit one: epsilon prediction, no full-resolution skip, no
+  # normaliser floor, fp32, 6000 iterations, RNR-DP f = 32 (65% / DP 74%; the Adroit recipe at
+  # 6000 ties it, 64% / 79%: docs/results/2026-12-15-rnrdp-settings.md)
+  OLD=(--prediction-type epsilon --no-full-res-skip --norm-min-range 0 --precision fp32 --iters 6000)
+  ( train stackcube-rnrdp "$STACKCUBE" StackCube rnrdp --buffer-size 32 "${OLD[@]}" ) &
+  ( train stackcube-dp "$STACKCUBE" StackCube dp "${OLD[@]}" ) &
+  wait
+fi
+if [ "$LANE" = stackcube-adroit ]; then  # not part of "all": StackCube-v1 at the Adroit recipe (OUTDIR=runs/cand)
   ( train stackcube-rnrdp "$STACKCUBE" StackCube rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train stackcube-dp "$STACKCUBE" StackCube dp ) &
   wait

@@ -91,6 +91,22 @@ def test_adroit_recipe_is_recorded(name):
         assert bu["obs_change"] > 5 * bu["buffer_change"] > 0
 
 
+@pytest.mark.parametrize("name", ["stackcube-rnrdp", "stackcube-dp"])
+def test_stackcube_recipe_is_the_lanes(name):
+    """The StackCube-v1 pair predates the Adroit recipe; ``LANE=stackcube`` in
+    scripts/train-shipped.sh trains its own: epsilon prediction, no full-resolution skip, no
+    normaliser floor, 6000 iterations, RNR-DP f = 32."""
+    ck = load_checkpoint(ROOT / "checkpoints" / name)
+    c = ck.config
+    assert (c.prediction_type, c.full_res_skip, c.down_dims) == ("epsilon", False, (32, 64, 128))
+    assert ck.provenance["iterations"] == 6000 and ck.obs_normalizer.min_range is None
+    assert c.kind == "dp" or c.buffer_size == 32
+    lane = (ROOT / "scripts" / "train-shipped.sh").read_text().split('if [ "$LANE" = stackcube ]')[1].split("fi\n")[0]
+    for flag in ("--prediction-type epsilon", "--no-full-res-skip", "--norm-min-range 0", "--iters 6000"):
+        assert flag in lane, flag
+    assert "stackcube-rnrdp \"$STACKCUBE\" StackCube rnrdp --buffer-size 32" in lane
+
+
 @pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("hammer", "Hammer"),
                                       ("stackcube", "StackCube"),
                                       ("rollball", "RollBall"), ("pusht", "PushT"),
