@@ -103,9 +103,12 @@ def cell_policy(ck, sampler: str | None, how: str, d: int):
 class EnvPool:
     """One env per episode, per task, made once and reset by its seed in every cell: a
     ManiSkill3 env takes about 0.7 s to make here, 70 s a cell of 100 episodes otherwise.
-    Env ``i`` is always reset with the run's seed ``i``: that reproduces a fresh env's
-    episode whatever ran before (checked on Relocate, RollBall and PushT), where a PushT env
-    reset with one seed after another seed's episode does not."""
+    Env ``i`` is always reset with the run's seed ``i`` (a PushT env reset with one seed after
+    another seed's episode does not replay a fresh one).  On Adroit that replays a fresh env
+    exactly.  On the ManiSkill3 tasks a reused env drifts over a run: the same policy's
+    ``d = 0`` cell, run as two models, scored 59% and 60% on RollBall and 29% and 32% on PushT
+    (100 episodes, after 8-12 cells); fresh envs replayed 40 PushT episodes exactly twice.  ``--fresh-envs`` makes
+    every cell's envs anew."""
 
     def __init__(self):
         self._envs: dict[str, list] = {}
@@ -211,6 +214,9 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--max-steps", type=int, default=None, help="override the episode length (quick runs)")
+    ap.add_argument("--fresh-envs", action="store_true",
+                    help="make every cell's envs anew: exact replays on ManiSkill3 (reused ones drift by a few "
+                         "episodes in 100), about 0.7 s an env there")
     ap.add_argument("--json", default=None, help="write the cells here")
     ap.add_argument("--png", default=None, help="plot success against d here")
     args = ap.parse_args(argv)
@@ -227,7 +233,7 @@ def main(argv=None) -> int:
     logging.getLogger("mani_skill").setLevel(logging.ERROR)  # a render-device warning per env made, otherwise
     rows, pool = [], EnvPool()
     try:
-        rows = run_models(args, delays, seeds, pool)
+        rows = run_models(args, delays, seeds, None if args.fresh_envs else pool)
     finally:
         pool.close()
     if args.json:
@@ -238,7 +244,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def run_models(args, delays: list[int], seeds: list[int], pool: EnvPool) -> list[dict]:
+def run_models(args, delays: list[int], seeds: list[int], pool: EnvPool | None) -> list[dict]:
     """Every model's cells, each model's line printed once its cells are done."""
     rows = []
     for item in args.models.split(","):
