@@ -150,7 +150,8 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
         pts = sorted((r["delay_steps"], r) for r in rows if r["model"] == name)
         x = [d + (i - (len(names) - 1) / 2) * 0.06 for d, _ in pts]
         s = [100 * r["success_rate"] for _, r in pts]
-        err = [[v - 100 * r["ci95"][0] for v, (_, r) in zip(s, pts)], [100 * r["ci95"][1] - v for v, (_, r) in zip(s, pts)]]
+        err = [[max(0.0, v - 100 * r["ci95"][0]) for v, (_, r) in zip(s, pts)],  # max: rounding at 0% and 100%
+               [max(0.0, 100 * r["ci95"][1] - v) for v, (_, r) in zip(s, pts)]]
         ax.errorbar(x, s, yerr=err, marker="o", capsize=4, label=name)
     ax.set_xticks(sorted({r["delay_steps"] for r in rows}))
     ax.set_xlabel("inference delay d (control steps)")

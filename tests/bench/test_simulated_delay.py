@@ -102,6 +102,16 @@ def test_the_command_prints_every_cell_and_writes_json_and_a_plot(tmp_path, benc
         bench.main(["--render", str(out_json), "--models", "rtc"])
 
 
+def test_a_plot_of_cells_at_0_and_100_percent(tmp_path, bench_script):
+    bench = bench_script("simulated_delay")
+    from rnrdp_sim.metrics import wilson_interval
+
+    rows = [{"model": "m", "delay_steps": d, "success_rate": k / 100, "ci95": list(wilson_interval(k, 100))}
+            for d, k in ((0, 100), (1, 0))]
+    bench.plot(rows, tmp_path / "p.png", "t")
+    assert (tmp_path / "p.png").stat().st_size > 1000
+
+
 def test_a_delay_past_the_chunks_room_has_no_async_cell(tmp_path, bench_script, capsys):
     bench = bench_script("simulated_delay")
     dp = make_checkpoint(tmp_path / "dp.pt", "dp", obs_dim=39, action_dim=30, task="Relocate", action_horizon=2)
