@@ -95,6 +95,7 @@ nav:
       - "2026-12-24 Ablations at 4000 iterations": results/2026-12-24-ablations.md
       - "2026-12-24 DP-EDM's start and clip": results/2026-12-24-edm.md
       - "2026-12-24 Inference delay in lock-step": results/2026-12-24-simulated-delay.md
+      - "2026-12-24 Camera Door reads its camera": results/2026-12-24-camera-door.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

@@ -100,8 +100,10 @@ if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
   # --p-ladder 0.3: 30% of samples on the laddering's level patterns, so a fresh session's
   # plan comes from the observation: 25% with --init ladder-matched, 8% without
   # (docs/results/2026-12-22-laddering.md)
+  # --state-dropout 0.3: the state window blanked on 30% of samples, so the network reads its
+  # camera (camera use 0.09 -> 1.29): 45% against 25% (docs/results/2026-12-24-camera-door.md)
   ( train door-rgb-rnrdp "$DOOR_RGB" Door rnrdp --buffer-size 24 --loss-weight min-snr --image-encoder small \
-      --crop none --p-ladder 0.3 --iters "$VISUAL_ITERS" ) &
+      --crop none --p-ladder 0.3 --state-dropout 0.3 --iters "$VISUAL_ITERS" ) &
   ( train door-rgb-dp "$DOOR_RGB" Door dp --image-encoder small --crop none --iters "$VISUAL_ITERS" ) &
   wait
 fi

@@ -201,8 +201,11 @@ def test_visual_pair_recipe_and_cameras_are_recorded(name):
     if c.kind == "rnrdp":
         assert c.buffer_size == 24 and prov["train_config"]["loss_weight"] == "min-snr"
         # trained on the laddering's patterns too: 25% with --init ladder-matched, 14% with
-        # ladder, against 8% without (docs/results/2026-12-22-laddering.md)
-        assert prov["train_config"]["p_ladder"] == 0.3
+        # ladder, against 8% without (docs/results/2026-12-22-laddering.md); and with the
+        # state window blanked on 30% of samples, so it reads its camera (camera use 0.09 ->
+        # 1.29): 45% with --init ladder-matched (docs/results/2026-12-24-camera-door.md)
+        assert prov["train_config"]["p_ladder"] == 0.3 and prov["train_config"]["state_dropout"] == 0.3
+        assert not prov["camera_use"]["ignores_camera"] and prov["camera_use"]["ratio"] > 1
     other = load_checkpoint(ROOT / "checkpoints" / (VISUAL[0] if name == VISUAL[1] else VISUAL[1]))
     assert other.provenance["iterations"] == prov["iterations"]  # same budget for both
 
