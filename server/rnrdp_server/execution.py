@@ -94,15 +94,23 @@ def argv_of(m) -> list[str]:
 def auto_delay(chunk_ms: float, nfe: int, forward_delay_ms: float, latency_ms: float, control_hz: float,
                dmax: int) -> tuple[int, str]:
     """``(d, why)``: the control steps a chunk's computation and the client's latency span."""
+    return _periods(chunk_ms + nfe * forward_delay_ms + latency_ms, control_hz, dmax, whole=False,
+                    parts=f"chunk {chunk_ms:.1f} ms + {nfe} x {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency",
+                    cap=f"{dmax} (switches wait for the rest)")
+
+
+def _periods(total_ms: float, control_hz: float, dmax: int, whole: bool, parts: str, cap: str) -> tuple[int, str]:
+    """``(d, why)``: ``total_ms`` in control periods, capped at ``dmax``: the whole periods it
+    spans (``whole``; 0 when inside one) or the periods it touches (at least 1)."""
     period_ms = 1000.0 / control_hz
-    total = chunk_ms + nfe * forward_delay_ms + latency_ms
-    want = max(1, math.ceil(total / period_ms - 1e-9))
-    d = min(want, dmax)
-    why = (f"auto: chunk {chunk_ms:.1f} ms + {nfe} x {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency = "
-           f"{total:.1f} ms over a {period_ms:.1f} ms period")
+    if whole:
+        want = int(math.floor(total_ms / period_ms + 1e-9))
+    else:
+        want = max(1, math.ceil(total_ms / period_ms - 1e-9))
+    why = f"auto: {parts} = {total_ms:.1f} ms over a {period_ms:.1f} ms period"
     if want > dmax:
-        why += f" wants {want}, capped at {dmax} (switches wait for the rest)"
-    return d, why
+        why += f" wants {want}, capped at {cap}"
+    return min(want, dmax), why
 
 
 def chunk_ms(policy, reps: int = 4) -> float:
@@ -132,15 +140,9 @@ def lookahead_delay(step_ms: float, forward_delay_ms: float, latency_ms: float, 
                     dmax: int) -> tuple[int, str]:
     """``(d, why)`` for RNR-DP ``lookahead``: the whole control periods between an
     observation and its action's arrival (a reply within the period is on time: ``d = 0``)."""
-    period_ms = 1000.0 / control_hz
-    total = step_ms + forward_delay_ms + latency_ms
-    want = int(math.floor(total / period_ms + 1e-9))
-    d = min(want, dmax)
-    why = (f"auto: relay step {step_ms:.1f} ms + {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency = "
-           f"{total:.1f} ms over a {period_ms:.1f} ms period")
-    if want > dmax:
-        why += f" wants {want}, capped at the buffer's last slot {dmax}"
-    return d, why
+    return _periods(step_ms + forward_delay_ms + latency_ms, control_hz, dmax, whole=True,
+                    parts=f"relay step {step_ms:.1f} ms + {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency",
+                    cap=f"the buffer's last slot {dmax}")
 
 
 def relay_step_ms(policy, reps: int = 8) -> float:

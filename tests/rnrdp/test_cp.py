@@ -60,7 +60,11 @@ def test_one_step_executes_the_networks_clean_estimate_from_the_first_draw():
 
 
 def test_sessions_batched_mid_chain_act_as_alone():
-    p = make_cp(num_inference_steps=4)
+    assert_batched_mid_chain_acts_as_alone(make_cp(num_inference_steps=4))
+
+
+def assert_batched_mid_chain_acts_as_alone(p):
+    """A session joined mid-chain by another gets what it gets alone (``p``: obs_dim 5)."""
     obs = torch.randn(10, 5)
     alone_st = p.new_state(3)
     alone = torch.cat([p.act(alone_st, o[None])[0] for o in obs])

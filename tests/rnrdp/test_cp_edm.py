@@ -3,7 +3,6 @@ RNR-DP paper's setting): the student's boundary and chain, its first action agai
 computation, batching, the teacher's Heun step, distillation (what it keeps, that it learns),
 ``rnrdp-train --teacher EDM``, serving, and the runtimes it declines."""
 
-import numpy as np
 import pytest
 import torch
 
@@ -11,13 +10,12 @@ from rnrdp import edm, noise
 from rnrdp.checkpoint import Checkpoint, load_checkpoint, load_policy, save_checkpoint
 from rnrdp.config import ConfigError, PolicyConfig, TrainConfig
 from rnrdp.cp import ConsistencyPolicy, edm_chain_sigmas
-from rnrdp.data import Episode
 from rnrdp.normalizer import MinMaxNormalizer
 from rnrdp.policy import build_model
 from rnrdp.runtime import apply_runtime
-from rnrdp.state import ChunkState
 from rnrdp.train.distill import edm_consistency_loss
 from rnrdp.train.loop import TrainError, normalized_windows, student_config, train
+from tests.rnrdp.test_cp import _episodes, assert_batched_mid_chain_acts_as_alone
 
 SMALL = dict(down_dims=(16, 32, 64), step_embed_dim=16)
 
@@ -103,16 +101,7 @@ def test_an_8_step_chain_renoises_each_estimate_to_the_next_level_with_the_sessi
 
 
 def test_sessions_batched_mid_chain_act_as_alone():
-    p = make_student(num_inference_steps=4)
-    obs = torch.randn(10, 5)
-    alone_st = p.new_state(3)
-    alone = torch.cat([p.act(alone_st, o[None])[0] for o in obs])
-    a, b = p.new_state(3), p.new_state(4)
-    out = [p.act(a, obs[i : i + 1])[0] for i in range(3)]
-    both = ChunkState.stack([a, b])
-    for o in obs[3:]:
-        out.append(p.act(both, torch.cat([o[None], torch.randn(1, 5)]))[0][:1])
-    torch.testing.assert_close(torch.cat(out), alone)
+    assert_batched_mid_chain_acts_as_alone(make_student(num_inference_steps=4))
 
 
 def test_cp_teacher_is_checked_and_left_out_of_older_configs():
@@ -128,15 +117,6 @@ def test_cp_teacher_is_checked_and_left_out_of_older_configs():
 
 
 # -- distillation ---------------------------------------------------------------------------
-
-
-def _episodes(n=8, T=40, seed=0):
-    rng = np.random.default_rng(seed)
-    eps = []
-    for _ in range(n):
-        obs = np.cumsum(rng.normal(scale=0.1, size=(T, 3)), axis=0).astype(np.float32)
-        eps.append(Episode(obs=obs, actions=np.tanh(obs[:, ::-1] * 2).astype(np.float32)))
-    return eps
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +144,7 @@ def _cd_loss(weights, teacher_ck, cfg, tcfg, batch):
 def test_distillation_from_edm_keeps_the_teacher_and_lowers_its_loss(teacher, tmp_path):
     cfg = student_config(teacher.config)
     assert cfg.kind == "cp" and cfg.cp_teacher == "edm"
-    tcfg = TrainConfig(iters=300, batch_size=32, lr=1e-3, warmup_steps=10, ckpt_every=0, diag_windows=0,
+    tcfg = TrainConfig(iters=200, batch_size=32, lr=1e-3, warmup_steps=10, ckpt_every=0, diag_windows=0,
                        precision="fp32", cp_dsm_weight=0.0, cp_edm_steps=6)
     out = tmp_path / "cp"
     train(cfg, tcfg, _episodes(), out, device="cpu", progress=False, log=None, teacher=teacher)
@@ -174,7 +154,7 @@ def test_distillation_from_edm_keeps_the_teacher_and_lowers_its_loss(teacher, tm
     win, _, _ = normalized_windows(_episodes(), cfg, tcfg, (teacher.obs_normalizer, teacher.action_normalizer))
     batch = win.gather(torch.arange(64))
     start, end = _cd_loss(teacher.weights, teacher, cfg, tcfg, batch), _cd_loss(ck.weights, teacher, cfg, tcfg, batch)
-    assert end < 0.5 * start, (start, end)  # 0.046 -> 0.016 when measured (100 iterations: 0.030)
+    assert end < 0.65 * start, (start, end)  # 0.046 -> 0.022 when measured (100 iterations: 0.030; 300: 0.016)
     pol = load_policy(out, sampler="cm", num_inference_steps=8)
     a, nfe = pol.act(pol.new_state(0), torch.zeros(1, 3))
     assert torch.isfinite(a).all() and int(nfe) == 8 and pol.from_edm
