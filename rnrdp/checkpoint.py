@@ -325,8 +325,9 @@ def build_policy(ckpt: Checkpoint, device: str | torch.device = "cpu", compile: 
     (and for SDP, whose ``num_inference_steps`` are per plan, CP, whose sampler is ``cm``, and
     DP-EDM, whose sampler is ``heun`` with ``num_inference_steps`` Heun steps).
     ``execution``: ``"sync"`` (default); ``"pipelined"`` (:mod:`rnrdp.relay_pipelined`) or
-    ``"lookahead"`` (:mod:`rnrdp.relay_lookahead`, with ``lookahead``) for RNR-DP; ``"async"`` or ``"rtc"`` for DP (:mod:`rnrdp.dp_async`,
-    with ``delay_steps``, ``overlap``, ``beta``).
+    ``"lookahead"`` (:mod:`rnrdp.relay_lookahead`, with ``lookahead``) or ``"pipelined-lookahead"``
+    (both) for RNR-DP; ``"async"`` or ``"rtc"`` for DP (:mod:`rnrdp.dp_async`, with ``delay_steps``,
+    ``overlap``, ``beta``).
     """
     from rnrdp.policy import build_model
 
@@ -365,7 +366,7 @@ def weights_misfit(want: dict[str, Tensor], have: dict[str, Tensor]) -> str | No
     return "; ".join(parts) or None
 
 
-EXECUTIONS = {"rnrdp": ("sync", "pipelined", "lookahead"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",), "cp": ("sync",),
+EXECUTIONS = {"rnrdp": ("sync", "pipelined", "lookahead", "pipelined-lookahead"), "dp": ("sync", "async", "rtc"), "sdp": ("sync",), "cp": ("sync",),
               "edm": ("sync",)}
 
 
@@ -378,9 +379,10 @@ def policy_class(kind: str, execution: str = "sync") -> type:
     if kind == "rnrdp":
         from rnrdp.relay import RelayPolicy
         from rnrdp.relay_lookahead import LookaheadRelayPolicy
-        from rnrdp.relay_pipelined import PipelinedRelayPolicy
+        from rnrdp.relay_pipelined import PipelinedLookaheadRelayPolicy, PipelinedRelayPolicy
 
-        return {"pipelined": PipelinedRelayPolicy, "lookahead": LookaheadRelayPolicy}.get(execution, RelayPolicy)
+        return {"pipelined": PipelinedRelayPolicy, "lookahead": LookaheadRelayPolicy,
+                "pipelined-lookahead": PipelinedLookaheadRelayPolicy}.get(execution, RelayPolicy)
     if kind == "sdp":
         from rnrdp.sdp import StreamingPolicy
 

@@ -140,7 +140,7 @@ def attach(policy, max_batch: int) -> bool:
     it did (not for DP, nor off CUDA)."""
     if policy.kind != "rnrdp" or policy.device.type != "cuda" or not torch.cuda.is_available():
         return False
-    if policy.execution == "lookahead":  # it emits a slot's estimate, which the graphs do not return
+    if hasattr(policy, "lookahead"):  # it emits a slot's estimate, which the graphs do not return
         return False
     policy.graphs = BucketedRelayStep(policy, max_batch, capture=True)
     policy.graphs.warm()

@@ -15,6 +15,9 @@ If the next act comes before that step has run, it waits for it (the step still 
 window it was owed on), so a session's actions remain a pure function of its seed and
 observations.  Still one NFE per action; laddering is unchanged (the first act waits for
 its ``f`` NFEs).
+
+:class:`PipelinedLookaheadRelayPolicy` executes the plan for the step the action arrives
+at (slot 1 of the owed step's buffer) instead of that step's head.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import torch
 from torch import Tensor
 
 from rnrdp.relay import RelayPolicy
+from rnrdp.relay_lookahead import LookaheadRelayPolicy
 from rnrdp.state import RelayState
 
 
@@ -67,3 +71,22 @@ class PipelinedRelayPolicy(RelayPolicy):
 
     def wants_background(self, state: PipelinedRelayState) -> Tensor:
         return state.owed & ~state.has_head
+
+
+class PipelinedLookaheadRelayPolicy(PipelinedRelayPolicy, LookaheadRelayPolicy):
+    """Pipelined, executing slot ``d``'s clean estimate instead of the head (default ``d = 1``).
+
+    A pipelined act's action comes from the relay step owed on the previous act's window,
+    so it reaches the robot one control step after the observation it was computed from:
+    the pipeline's own delay.  Slot 1 of that step's buffer plans exactly that step, so at
+    ``d = 1`` every action is the plan for the step it executes at, with no forward between
+    an act and its reply (:mod:`rnrdp.relay_lookahead`); ``d > 1`` also covers whole periods
+    of network latency.  The same relay, draws and NFE as :class:`PipelinedRelayPolicy`:
+    its actions are those of a :class:`~rnrdp.relay_lookahead.LookaheadRelayPolicy` fed each
+    observation one act late.
+    """
+
+    execution = "pipelined-lookahead"
+
+    def __init__(self, *args, lookahead: int = 1, **kwargs):
+        super().__init__(*args, lookahead=lookahead, **kwargs)

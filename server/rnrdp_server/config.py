@@ -59,7 +59,8 @@ KIND_SAMPLERS_TEXT = {"dp": "ddpm or ddimN", "sdp": "ddpm or ddimN", "cp": "cmN 
                       "edm": "heunN (heun80, heun8)"}
 _SAMPLER_WORDS = {"ddim": "DDIM", "cm": "a consistency chain", "heun": "a Heun chain"}
 DP_EXECUTIONS = ("sync", "async", "rtc")  # rnrdp.dp_async
-RNRDP_EXECUTIONS = ("relay", "pipelined", "lookahead")  # rnrdp.relay_pipelined, rnrdp.relay_lookahead ("relay": plain)
+RNRDP_EXECUTIONS = ("relay", "pipelined", "lookahead", "pipelined-lookahead")  # rnrdp.relay_pipelined, rnrdp.relay_lookahead ("relay": plain)
+RNRDP_MODES_TEXT = "relay, pipelined, lookahead and/or pipelined-lookahead"
 
 
 class SpecError(ValueError):
@@ -114,11 +115,11 @@ def sampler_misfit(kind: str, sampler: Sampler) -> str | None:
 
 
 def parse_rnrdp_modes(s: str) -> list[str]:
-    """``--rnrdp-modes``: ``relay``, ``pipelined`` and / or ``lookahead``, comma-separated."""
+    """``--rnrdp-modes``: any of :data:`RNRDP_EXECUTIONS`, comma-separated."""
     out = [x.strip().lower() for x in s.split(",") if x.strip()]
     bad = [x for x in out if x not in RNRDP_EXECUTIONS]
     if not out or bad:
-        raise SpecError(f"--rnrdp-modes expects relay, pipelined and/or lookahead separated by commas, got {s!r}")
+        raise SpecError(f"--rnrdp-modes expects {RNRDP_MODES_TEXT} separated by commas, got {s!r}")
     if len(set(out)) != len(out):
         raise SpecError(f"--rnrdp-modes {s!r} lists a mode twice")
     return out
@@ -152,7 +153,7 @@ class CkptSpec:
     path: str
     name: str | None = None
     sampler: Sampler | None = None
-    rnrdp_mode: str | None = None  # RNR-DP checkpoints: "relay" | "pipelined" | "lookahead" (None: --rnrdp-modes)
+    rnrdp_mode: str | None = None  # RNR-DP checkpoints: one of RNRDP_EXECUTIONS (None: --rnrdp-modes)
 
 
 def parse_ckpt_spec(spec: str) -> CkptSpec:
@@ -409,7 +410,7 @@ class ModelsConfig:
         if isinstance(self.rnrdp_modes, str):
             object.__setattr__(self, "rnrdp_modes", tuple(parse_rnrdp_modes(self.rnrdp_modes)))
         if not self.rnrdp_modes or any(m not in RNRDP_EXECUTIONS for m in self.rnrdp_modes):
-            problems.append(f"--rnrdp-modes expects relay, pipelined and/or lookahead, got {self.rnrdp_modes!r}")
+            problems.append(f"--rnrdp-modes expects {RNRDP_MODES_TEXT}, got {self.rnrdp_modes!r}")
         if self.delay_steps is not None and (not isinstance(self.delay_steps, int) or self.delay_steps < 1):
             problems.append(f"--delay-steps expects an int >= 1 or auto, got {self.delay_steps!r}")
         if not (self.expected_latency_ms >= 0 and self.expected_latency_ms < 1e6):

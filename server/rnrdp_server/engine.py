@@ -89,7 +89,7 @@ class ServedModel:
         m["runtime_detail"] = self.runtime.as_dict() if self.runtime is not None else None
         m["cuda_graphs"] = p.uses_cuda_graphs
         m["checkpoint"] = self.checkpoint
-        if p.background or p.execution == "lookahead":
+        if p.background or hasattr(p, "lookahead"):
             m["delay_source"] = self.delay_source
         return m
 

@@ -10,7 +10,9 @@ count the delay ``d`` in acts.  Here it is set once per served model at start:
   control period: ``d = ceil((chunk + NFE * forward_delay + latency) / period)``, clamped to
   the chunk's bounds (the RTC paper counts ``d`` the same way); for RNR-DP ``lookahead``,
   from one relay step's measured time instead, ``d = floor((step + forward_delay + latency) /
-  period)`` (a reply inside the period is on time), at most the buffer's last slot ``f - 1``.
+  period)`` (a reply inside the period is on time), at most the buffer's last slot ``f - 1``;
+  for ``pipelined-lookahead``, ``d = floor((max(period, step + forward_delay) + latency) /
+  period)`` (its actions come from the previous act's observation: 1 when the step fits).
 
 ``/models`` reports each model's ``execution``, ``delay_steps`` with how it was chosen
 (``delay_source``), and RTC's ``overlap`` and ``rtc_beta``.
@@ -45,18 +47,19 @@ def add_arguments(parser) -> None:
     x.add_argument(
         "--rnrdp-modes", default="relay", metavar="MODE[,MODE]",
         help="RNR-DP checkpoints given without a mode: relay (a relay step before each reply), pipelined (the head "
-             "at once, the next step after the reply: <task>-rnrdp-pipelined) and/or lookahead (the buffer's plan for "
-             "the step the action arrives at, d steps ahead: <task>-rnrdp-lookahead) (default relay)",
+             "at once, the next step after the reply: <task>-rnrdp-pipelined), lookahead (the buffer's plan for "
+             "the step the action arrives at, d steps ahead: <task>-rnrdp-lookahead) and/or pipelined-lookahead "
+             "(both: <task>-rnrdp-pipelined-lookahead) (default relay)",
     )
     x.add_argument(
         "--delay-steps", "--dp-delay-steps", dest="dp_delay_steps", default="auto", metavar="N|auto",
         help="DP -async / -rtc samplers (ddim8-rtc): control steps d between a chunk's start and its switch; RNR-DP "
-             "lookahead: the slot executed (default auto: from the measured chunk or relay-step time, "
+             "lookahead and pipelined-lookahead: the slot executed (default auto: from the measured chunk or relay-step time, "
              "--forward-delay-ms and --expected-latency-ms over the control period)",
     )
     x.add_argument(
         "--expected-latency-ms", type=float, default=0.0, metavar="MS",
-        help="DP -async / -rtc, RNR-DP lookahead: the client's round-trip latency, counted into the automatic d "
+        help="DP -async / -rtc, RNR-DP (pipelined-)lookahead: the client's round-trip latency, counted into the automatic d "
              "(default 0)",
     )
     x.add_argument(
@@ -145,6 +148,18 @@ def lookahead_delay(step_ms: float, forward_delay_ms: float, latency_ms: float, 
                     cap=f"the buffer's last slot {dmax}")
 
 
+def pipelined_lookahead_delay(step_ms: float, forward_delay_ms: float, latency_ms: float, control_hz: float,
+                              dmax: int) -> tuple[int, str]:
+    """``(d, why)`` for RNR-DP ``pipelined-lookahead``: an action is computed from the previous
+    act's observation, one period before its own, and its act waits only for the part of
+    the owed step that overruns that period; so ``d = floor((max(period, step + knob) +
+    latency) / period)``, 1 when the step fits and nothing else delays the reply."""
+    period_ms = 1000.0 / control_hz
+    return _periods(max(period_ms, step_ms + forward_delay_ms) + latency_ms, control_hz, dmax, whole=True,
+                    parts=(f"max(period, relay step {step_ms:.1f} ms + {forward_delay_ms:g} ms knob) + "
+                           f"{latency_ms:g} ms latency"), cap=f"the buffer's last slot {dmax}")
+
+
 def relay_step_ms(policy, reps: int = 8) -> float:
     """Median wall time of one relay step (act) of a laddered ``B = 1`` session."""
     import torch
@@ -198,11 +213,12 @@ def _resolve_lookahead(m, settings: ExecutionSettings) -> None:
     if settings.delay_steps is not None:
         d, why = settings.delay_steps, "given (--delay-steps)"
     else:
-        d, why = lookahead_delay(relay_step_ms(pol), settings.forward_delay_ms, settings.expected_latency_ms,
-                                 float(c.control_hz or 20.0), c.buffer_size - 1)
+        rule = pipelined_lookahead_delay if pol.background else lookahead_delay
+        d, why = rule(relay_step_ms(pol), settings.forward_delay_ms, settings.expected_latency_ms,
+                      float(c.control_hz or 20.0), c.buffer_size - 1)
     try:
         pol.set_lookahead(d)
     except ValueError as e:
         raise ValueError(f"model {m.name}: {e}") from None
     m.delay_source = why
-    log.info("model %s: lookahead execution, d = %d control steps (%s)", m.name, d, why)
+    log.info("model %s: %s execution, d = %d control steps (%s)", m.name, pol.execution, d, why)

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING
 from rnrdp_server.config import (
     CP_SAMPLERS,
     EDM_SAMPLERS,
+    RNRDP_MODES_TEXT,
     CkptSpec,
     Sampler,
     SpecError,
@@ -92,11 +93,9 @@ class _Checkpoints:
         return ckpt
 
     def relay_policy(self, path: str, init: str, mode: str = "relay"):
-        """``mode`` ``pipelined`` or ``lookahead`` shares the ``relay`` policy's network (built
-        first); a look-ahead's ``d`` is provisional until :func:`resolve_delays`."""
-        from rnrdp.checkpoint import build_policy
-        from rnrdp.relay_lookahead import LookaheadRelayPolicy
-        from rnrdp.relay_pipelined import PipelinedRelayPolicy
+        """A ``mode`` other than ``relay`` shares the ``relay`` policy's network (built first);
+        a look-ahead's ``d`` is provisional until :func:`resolve_delays`."""
+        from rnrdp.checkpoint import build_policy, policy_class
 
         key = (path, init)
         first = self._first_relay.get(key)
@@ -105,7 +104,7 @@ class _Checkpoints:
         if mode == "relay":
             return first
         ckpt = self.get(path)
-        cls, kw = (LookaheadRelayPolicy, {"lookahead": 0}) if mode == "lookahead" else (PipelinedRelayPolicy, {})
+        cls, kw = policy_class("rnrdp", mode), {"lookahead": 0} if mode == "lookahead" else {}
         pol = cls(ckpt.config, first.model, ckpt.obs_normalizer, ckpt.action_normalizer, device=self.device, init=init,
                   **kw)
         pol.share_weights(first)
@@ -196,7 +195,7 @@ def build_served(
         cfg = files.get(spec.path).config
         if cfg.kind == "rnrdp":
             if spec.sampler is not None:
-                why = ("async and rtc are Diffusion Policy executions; RNR-DP is served relay, pipelined or lookahead"
+                why = ("async and rtc are Diffusion Policy executions; RNR-DP is served " + RNRDP_MODES_TEXT.replace(" and/or", " or")
                        if spec.sampler.execution != "sync" else "an RNR-DP checkpoint takes no sampler")
                 raise SpecError(f"{spec.path}: {why} (got :{spec.sampler.suffix})")
             modes = [spec.rnrdp_mode] if spec.rnrdp_mode is not None else list(ex.rnrdp_modes)

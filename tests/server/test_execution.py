@@ -25,7 +25,7 @@ D = 3
 def modes(ckpts):
     srv = ServerProcess([
         "--ckpt", ckpts["dp"], "--dp-samplers", "ddim8,ddim8-async,ddim8-rtc", "--dp-delay-steps", str(D),
-        "--ckpt", ckpts["rnrdp"], "--rnrdp-modes", "relay,pipelined,lookahead",
+        "--ckpt", ckpts["rnrdp"], "--rnrdp-modes", "relay,pipelined,lookahead,pipelined-lookahead",
         "--http", "127.0.0.1:0", "--precision", "fp32", "--torch-threads", "1",
     ]).start()
     yield srv
@@ -53,9 +53,10 @@ def test_models_report_execution_and_delay(modes):
     ms = {m["name"]: m for m in _get(modes.http + "/models")["models"]}
     assert {n: ms[n]["execution"] for n in ms} == {
         "tinydp-dp-ddim8": "sync", "tinydp-dp-ddim8-async": "async", "tinydp-dp-ddim8-rtc": "rtc",
-        "tiny-rnrdp": "relay", "tiny-rnrdp-pipelined": "pipelined", "tiny-rnrdp-lookahead": "lookahead"}
-    ahead = ms["tiny-rnrdp-lookahead"]
-    assert (ahead["delay_steps"], ahead["delay_source"]) == (D, "given (--delay-steps)")
+        "tiny-rnrdp": "relay", "tiny-rnrdp-pipelined": "pipelined", "tiny-rnrdp-lookahead": "lookahead",
+        "tiny-rnrdp-pipelined-lookahead": "pipelined-lookahead"}
+    for name in ("tiny-rnrdp-lookahead", "tiny-rnrdp-pipelined-lookahead"):
+        assert (ms[name]["delay_steps"], ms[name]["delay_source"]) == (D, "given (--delay-steps)")
     rtc = ms["tinydp-dp-ddim8-rtc"]
     assert (rtc["delay_steps"], rtc["overlap"], rtc["rtc_beta"]) == (D, 7, 5.0)
     assert rtc["delay_source"] == "given (--delay-steps)"
@@ -67,6 +68,7 @@ def test_models_report_execution_and_delay(modes):
     ("tinydp-dp-ddim8-rtc", dict(sampler="ddim", num_inference_steps=8, execution="rtc", delay_steps=D)),
     ("tiny-rnrdp-pipelined", dict(execution="pipelined")),
     ("tiny-rnrdp-lookahead", dict(execution="lookahead", lookahead=D)),
+    ("tiny-rnrdp-pipelined-lookahead", dict(execution="pipelined-lookahead", lookahead=D)),
 ])
 def test_served_actions_equal_in_process_with_company(modes, ckpts, obs_seq, model, kw):
     """Three sessions act at once (their forwards and background jobs share batches); each
@@ -94,7 +96,8 @@ def test_served_actions_equal_in_process_with_company(modes, ckpts, obs_seq, mod
         assert max(waits[s][1:]) < 8, waits  # every later chunk was (at least partly) computed in the background
 
 
-@pytest.mark.parametrize("model", ["tinydp-dp-ddim8-async", "tinydp-dp-ddim8-rtc", "tiny-rnrdp-pipelined"])
+@pytest.mark.parametrize("model", ["tinydp-dp-ddim8-async", "tinydp-dp-ddim8-rtc", "tiny-rnrdp-pipelined",
+                                   "tiny-rnrdp-pipelined-lookahead"])
 def test_given_time_the_background_work_is_never_waited_for(modes, obs_seq, model):
     with PolicyClient(modes.http, model=model, seed=3) as pc:
         nfe = []
@@ -166,7 +169,7 @@ def test_ttl_expiry_cancels_background_work(slow):
     (["--ckpt", "{dp}:ddim8-rtc", "--rtc-overlap", "16"], "overlap=16 must be in [delay_steps="),
     (["--ckpt", "{dp}:ddim8-async", "--dp-delay-steps", "9"], "delay_steps=9 must be in [1, 7]"),
     (["--ckpt", "{dp}:ddim8-async", "--dp-delay-steps", "soon"], "--delay-steps expects auto or an int"),
-    (["--ckpt", "{rnrdp}", "--rnrdp-modes", "relay,async"], "--rnrdp-modes expects relay, pipelined and/or lookahead"),
+    (["--ckpt", "{rnrdp}", "--rnrdp-modes", "relay,async"], "--rnrdp-modes expects relay, pipelined, lookahead and/or pipelined-lookahead"),
 ])
 def test_bad_settings_are_one_line_at_start(ckpts, capsys, argv, msg):
     argv = [a.format(**ckpts) for a in argv] + ["--http", "127.0.0.1:0", "--precision", "fp32"]

@@ -35,17 +35,27 @@ def test_auto_lookahead_counts_whole_periods_up_to_the_buffers_last_slot():
     assert d == 23 and "wants 40, capped at the buffer's last slot 23" in why
 
 
+def test_auto_pipelined_lookahead_counts_the_pipelines_own_step_and_any_overrun():
+    from rnrdp_server.execution import pipelined_lookahead_delay
+
+    assert pipelined_lookahead_delay(4.0, 0, 0, 100, dmax=23)[0] == 1  # the step fits: one period late
+    assert pipelined_lookahead_delay(4.0, 0, 25.0, 100, dmax=23)[0] == 3  # 10 + 25 ms
+    d, why = pipelined_lookahead_delay(4.0, 18.0, 0, 100, dmax=23)  # the owed step overruns: 22 ms
+    assert d == 2 and why.startswith("auto: max(period, relay step 4.0 ms + 18 ms knob) + 0 ms latency = 22.0 ms")
+
+
 def test_specs_name_executions():
     assert parse_sampler("ddim8-rtc").suffix == "ddim8-rtc" and parse_sampler("DDPM-async").execution == "async"
     assert parse_sampler("ddim8").execution == "sync"
     spec = parse_ckpt_spec("fast=relocate.pt:pipelined")
     assert (spec.path, spec.name, spec.rnrdp_mode, spec.sampler) == ("relocate.pt", "fast", "pipelined", None)
     assert parse_ckpt_spec("relocate.pt:lookahead").rnrdp_mode == "lookahead"
+    assert parse_ckpt_spec("relocate.pt:pipelined-lookahead").rnrdp_mode == "pipelined-lookahead"
     with pytest.raises(SpecError, match="unknown sampler 'ddim8-later'"):
         parse_sampler("ddim8-later")
     with pytest.raises(SpecError, match="--delay-steps expects an int >= 1 or auto, got 0"):
         ModelsConfig(["x.pt"], delay_steps=0)
-    with pytest.raises(SpecError, match="--rnrdp-modes expects relay, pipelined and/or lookahead"):
+    with pytest.raises(SpecError, match="--rnrdp-modes expects relay, pipelined, lookahead and/or pipelined-lookahead"):
         ModelsConfig(["x.pt"], rnrdp_modes="relay,rtc")
     with pytest.raises(SpecError, match="--rtc-beta expects a number > 0"):
         ModelsConfig(["x.pt"], rtc_beta=float("nan"))
