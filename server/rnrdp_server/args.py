@@ -109,6 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
              "bf16; a network whose bf16 actions fail the check against fp32 stays fp32 (default: auto)",
     )
     b.add_argument("--max-sessions", type=int, default=d.max_sessions, help=f"default {d.max_sessions}")
+    b.add_argument(
+        "--acts-in-flight", type=int, default=d.acts_in_flight, metavar="N",
+        help="acts one session may have at the server at once: an act that comes while its session is busy waits "
+             "its turn and is answered in arrival order, up to N - 1 waiting (a client that sends each control "
+             "step's observation without waiting for the last reply, across a network round trip longer than the "
+             f"period); beyond that, 409 session_busy (default {d.acts_in_flight}: one at a time)",
+    )
     b.add_argument("--session-ttl-s", type=float, default=d.session_ttl_s, help=f"evict sessions idle this long (default {d.session_ttl_s:g})")
     b.add_argument(
         "--max-body-bytes", type=int, default=d.max_body_bytes,
@@ -202,6 +209,7 @@ def server_config(args, device: str | None = None) -> ServerConfig:
         replica_id=check_replica_id(args.replica_id) if args.replica_id is not None else default_replica_id(),
         state_dir=args.state_dir,
         drain_timeout_s=args.drain_timeout_s,
+        acts_in_flight=args.acts_in_flight,
     )
     return ServerConfig(
         models=ModelsConfig(
@@ -277,7 +285,7 @@ def argv_of(cfg: ServerConfig) -> list[str]:
         "--max-sessions", str(e.max_sessions), "--session-ttl-s", repr(e.session_ttl_s),
         "--max-body-bytes", str(e.max_body_bytes), "--body-timeout-s", repr(e.body_timeout_s),
         "--forward-delay-ms", repr(e.forward_delay_ms), "--cpu-shards", str(e.shards),
-        "--min-shard", str(e.min_shard),
+        "--min-shard", str(e.min_shard), "--acts-in-flight", str(e.acts_in_flight),
     ]
     out += ["--max-sessions-per-key", str(e.max_sessions_per_key)] if e.max_sessions_per_key is not None else []
     out += ["--no-inline"] if not e.inline else []

@@ -194,6 +194,9 @@ def default_name(
     return name[:64]
 
 
+MAX_ACTS_IN_FLIGHT = 64  # --acts-in-flight: a session's waiting acts are held in memory
+
+
 @dataclass(frozen=True)
 class ServeConfig:
     """Limits and batching knobs (the CLI flags of the same names)."""
@@ -215,6 +218,7 @@ class ServeConfig:
     replica_id: str = ""  # this server among replicas (rnrdp_server.replica); "" = a unique default
     state_dir: str | None = None  # sessions are written here on SIGTERM and restored at start (rnrdp_server.state_store)
     drain_timeout_s: float = 10.0  # on SIGTERM, how long the acts in flight may take to finish
+    acts_in_flight: int = 1  # acts one session may have at the server at once (more wait their turn, in order)
 
     def __post_init__(self) -> None:
         problems = []
@@ -242,6 +246,8 @@ class ServeConfig:
             problems.append(f"replica_id={self.replica_id!r} ([A-Za-z0-9_-], at most 64 chars)")
         if self.forward_delay_ms < 0:
             problems.append(f"forward_delay_ms={self.forward_delay_ms} (>= 0)")
+        if not (type(self.acts_in_flight) is int and 1 <= self.acts_in_flight <= MAX_ACTS_IN_FLIGHT):
+            problems.append(f"acts_in_flight={self.acts_in_flight!r} (an int in [1, {MAX_ACTS_IN_FLIGHT}])")
         if not self.drain_timeout_s > 0:
             problems.append(f"drain_timeout_s={self.drain_timeout_s} (> 0)")
         if self.state_dir is not None and not str(self.state_dir).strip():

@@ -286,8 +286,9 @@ class Engine:
                 self._refuse_if_draining(s)
                 self._check_same(s, req.model, req.seed)
                 obs = runner_obs(s.runner, req.obs)
-                if s.busy:
-                    raise ApiError("session_busy", f"session {sid!r} already has a request in flight; acts are not interleaved")
+                if s.busy and self._wait_behind(s, Job("act", s, obs, done)):
+                    s.last_used = time.monotonic()
+                    return
             s.busy = True
             s.last_used = time.monotonic()
         self._submit(s, Job("act", s, obs, done), inline)
@@ -411,6 +412,17 @@ class Engine:
             raise ApiError("session_conflict", f"session {s.id!r} belongs to model {s.runner.name!r}, not {model!r}")
         if seed is not None and seed != s.seed:
             raise ApiError("session_conflict", f"session {s.id!r} has seed {s.seed}, not {seed}; reset it to change the seed")
+
+    def _wait_behind(self, s: Session, job: Job) -> bool:
+        """Caller holds the lock.  ``job`` queued behind busy ``s``'s act in flight (True), or
+        False if ``s`` was answered meanwhile; 409 when ``--acts-in-flight`` are already in."""
+        limit = self.cfg.acts_in_flight
+        if limit > 1 and s.runner.wait_behind(job, limit):
+            return True
+        if not s.busy:
+            return False
+        more = f" ({limit} in flight, --acts-in-flight {limit})" if limit > 1 else ""
+        raise ApiError("session_busy", f"session {s.id!r} already has a request in flight{more}; acts are not interleaved")
 
     def _submit(self, s: Session, job: Job, inline: bool = False) -> None:
         try:

@@ -58,6 +58,7 @@ class Job:
     epoch: int = 0  # background jobs: the session's epoch when made (a reset ends them)
     cancelled: bool = False  # background jobs: dropped before their next forward
     counted: bool = False  # background jobs: counted in the worker's background_jobs
+    then: "Job | None" = None  # the act that waited behind this one, submitted once this one is answered
 
 
 class Scheduler:

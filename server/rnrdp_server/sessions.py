@@ -55,6 +55,7 @@ class Session:
         "closed",
         "bg",
         "epoch",
+        "waiting",
     )
 
     def __init__(self, sid: str, runner: "ModelRunner", seed: int, owner: str | None = None):
@@ -75,6 +76,7 @@ class Session:
         self.closed = False  # dropped from the table (deleted, evicted, drained): its background work stops
         self.bg = None  # the worker's background job on this session (rnrdp_server.worker), if any
         self.epoch = 0  # bumped when the state is replaced from outside the worker (reset)
+        self.waiting: collections.deque = collections.deque()  # acts behind the one in flight (--acts-in-flight)
 
     def summary(self) -> dict:
         return session_summary(self)

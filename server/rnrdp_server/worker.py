@@ -142,6 +142,38 @@ class ModelRunner:
         if here is not None:
             self._run_inline(job, here)
 
+    def wait_behind(self, job: Job, limit: int) -> bool:
+        """Queue act ``job`` behind its busy session's act in flight (answered in arrival
+        order once those before it are); False if the session is free after all, or if
+        ``limit`` acts are in flight already (the caller decides which it was)."""
+        s = job.session
+        with self._lock:
+            if not s.busy or len(s.waiting) + 1 >= limit:
+                return False
+            s.waiting.append(job)
+            return True
+
+    def _next_of(self, j: Job) -> None:
+        """Caller holds the lock; ``j``'s session is answered: the act waiting behind it
+        becomes the one in flight (``j.then``, submitted after ``j``'s reply), or the
+        session is free."""
+        s = j.session
+        if s.waiting:
+            j.then = s.waiting.popleft()
+        else:
+            s.busy = False
+
+    def _advance(self, j: Job) -> None:
+        """After ``j``'s reply: submit the act that waited behind it (refused in turn, with
+        those behind it, if the server is stopping)."""
+        nxt = j.then
+        if nxt is None:
+            return
+        try:
+            self.submit(nxt)
+        except ApiError as e:
+            self._refuse(nxt, e)
+
     def _inline_forwards(self, job: Job) -> int | None:
         """The forwards (0 or 1) an act needs if it may run inline, else ``None``."""
         s = job.session
@@ -175,7 +207,8 @@ class ModelRunner:
                     return
                 self._complete([job])
                 s = job.session
-                if s.state is st:  # off the critical path: what the session's next act will need
+                if s.state is st and job.then is None:  # off the critical path: what the next act will need
+                    # (not with an act that waited behind this one: the worker has it already)
                     s.next_forwards = ex.forwards_before_action(st)
                 if forwards:
                     self._count_forward(1, fwd_s)
@@ -418,6 +451,7 @@ class ModelRunner:
             for j, body in zip(jobs, bodies):
                 self._release(j, now_mono)
                 self._reply(j, 200, body)
+                self._advance(j)
             answered = list(zip(jobs, bodies))
         else:
             for j in jobs:
@@ -436,6 +470,7 @@ class ModelRunner:
                     self._release(j, time.monotonic())
                     body = primed_reply(j.session, j.nfe, j.t_start - j.t_submit, t - j.t_start, j.batch)
                 self._reply(j, 200, body)
+                self._advance(j)
         if self.background:
             self._spawn_bg(jobs)
         for _, body in answered:
@@ -457,7 +492,7 @@ class ModelRunner:
         t_done = time.perf_counter()
         with self._lock:  # an inline run and the worker both get here
             self.scheduler.answered(j, t_done)
-        s.busy = False  # before replying: the client may send its next act at once
+            self._next_of(j)  # before replying: the client may send its next act at once
 
     def _fail(self, jobs: list[Job], what: str, e: Exception) -> None:
         """``jobs`` broke in ``what``: their sessions start over (their states may be
@@ -470,12 +505,13 @@ class ModelRunner:
             self._refuse(j, ApiError("internal_error", f"{what}: {type(e).__name__}: {e}"))
 
     def _refuse(self, j: Job, err: ApiError) -> None:
-        with self._lock:
-            self.scheduler.answered(j, None)
         s = j.session
         s.last_used = time.monotonic()
-        s.busy = False
+        with self._lock:
+            self.scheduler.answered(j, None)
+            self._next_of(j)
         self._reply(j, err.status, err.body())
+        self._advance(j)
 
     def _reply(self, j: Job, status: int, body: dict) -> None:
         try:
