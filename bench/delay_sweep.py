@@ -105,6 +105,8 @@ def run_point(server: str, model: str, args, delay: float, out: Path) -> dict:
         cmd += ["--max-steps", str(args.max_steps)]
     if args.axis == "latency" and delay > 0:
         cmd += ["--added-latency-ms", f"{delay:g}"]
+    if args.acts_in_flight > 1:
+        cmd += ["--acts-in-flight", str(args.acts_in_flight)]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=out.parent)
     if r.returncode != 0:
         raise SystemExit(f"delay_sweep: rnrdp-client ({model}, {delay:g} ms) exited {r.returncode}: "
@@ -225,6 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--serve-args", default="", metavar='"FLAGS"', help="more rnrdp-serve arguments, shell-quoted")
     ap.add_argument("--tell-server", "--expected-latency", dest="tell_server", action="store_true",
                     help="give each delay's server --expected-latency-ms D (the async DP modes' and lookahead's delay budget)")
+    ap.add_argument("--acts-in-flight", type=int, default=1, metavar="K",
+                    help="each session sends every tick's observation while fewer than K of its requests are in "
+                         "flight, without waiting for the replies before it (client and server --acts-in-flight K; "
+                         "default 1: one request at a time)")
     ap.add_argument("--out", default=None, metavar="DIR",
                     help="keep every run's report.json under DIR/<model>-<delay>ms (default: a temporary folder, removed)")
     ap.add_argument("--png", default=None)
@@ -239,6 +245,10 @@ def check(ap: argparse.ArgumentParser, args) -> tuple[dict[str, str], list[float
         extra = list(args.serve_arg) + shlex.split(args.serve_args)
     except ValueError as e:
         ap.error(str(e))
+    if not 1 <= args.acts_in_flight <= 64:
+        ap.error(f"--acts-in-flight must be in [1, 64], got {args.acts_in_flight}")
+    if args.acts_in_flight > 1:
+        extra = ["--acts-in-flight", str(args.acts_in_flight), *extra]
     for opt, v in (("--episodes", args.episodes), ("--sessions", args.sessions), ("--max-steps", args.max_steps or 1)):
         if v < 1:
             ap.error(f"{opt} must be >= 1, got {v}")
@@ -273,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
                 if not rows:
                     hz = control_hz(srv.http, models, args.rate)
                     bar.write(f"# {args.env}, {args.axis} axis, {args.episodes} episodes per point, {args.sessions} "
-                              f"sessions, seeds {args.seed}+, {'the env' if hz is None else f'{hz:g} Hz'}; "
+                              f"sessions, seeds {args.seed}+, {'the env' if hz is None else f'{hz:g} Hz'}, "
+                              f"{args.acts_in_flight} act(s) in flight per session; "
                               f"server {srv.ready_line}")
                 for name in models:
                     bar.set_postfix(model=name, delay=f"{delay:g}ms", refresh=True)

@@ -73,6 +73,7 @@ class EpisodeResult:
     requests: int = 0
     late_replies: int = 0  # real-time: replies that arrived after their tick
     tick_overruns: int = 0  # real-time: ticks the client itself could not keep (env step too slow)
+    superseded: int = 0  # real-time, several acts in flight: replies a newer one delivered in the same tick replaced
     session_id: str | None = None
     error: str | None = None
 

@@ -20,6 +20,7 @@ trip includes it.  The warm-up reset is not delayed (the clock is not running ye
 
 from __future__ import annotations
 
+import collections
 import math
 import queue
 import threading
@@ -168,30 +169,44 @@ def check_added_latency(ms: float) -> float:
 
 
 class _InFlight:
-    """One background thread holding at most one request in flight to the server.
+    """Background threads holding requests in flight to the server: one per client, each
+    with at most one request.
 
     ``delay_s``: each reply is handed to the control loop that long after it arrived.  The
-    thread itself waits: with one request in flight, nothing else is sent meanwhile, so a
-    held-back reply is exactly a slower downlink.
+    thread itself waits: nothing else is sent on its client meanwhile, so a held-back reply
+    is exactly a slower downlink.  With one client, one request is in flight at a time; with
+    ``k`` clients of the same session, up to ``k`` (the server queues them in order:
+    ``rnrdp-serve --acts-in-flight``).
     """
 
-    def __init__(self, client: Client, delay_s: float = 0.0):
-        self.client = client
+    def __init__(self, clients: Sequence[Client], delay_s: float = 0.0):
+        self.clients = list(clients)
         self.delay_s = delay_s
-        self._req: queue.Queue = queue.Queue(maxsize=1)
-        self._rep: queue.Queue = queue.Queue(maxsize=1)
-        self.busy = False
-        self._thread = threading.Thread(target=self._loop, name="rnrdp-inflight", daemon=True)
-        self._thread.start()
+        k = len(self.clients)
+        self._req: queue.Queue = queue.Queue(maxsize=k)
+        self._rep: queue.Queue = queue.Queue(maxsize=k)
+        self.inflight = 0
+        self._threads = [threading.Thread(target=self._loop, args=(c,), name="rnrdp-inflight", daemon=True)
+                         for c in self.clients]
+        for th in self._threads:
+            th.start()
 
-    def _loop(self) -> None:
+    @property
+    def busy(self) -> bool:
+        return self.inflight > 0
+
+    @property
+    def full(self) -> bool:
+        return self.inflight >= len(self.clients)
+
+    def _loop(self, client: Client) -> None:
         while True:
             item = self._req.get()
             if item is None:
                 return
             tick, obs = item
             try:
-                a, rtt, tm = _timed_act(self.client, obs)
+                a, rtt, tm = _timed_act(client, obs)
                 err = None
             except BaseException as e:  # noqa: BLE001 - handed to the control loop
                 a, rtt, tm, err = None, 0.0, {}, e
@@ -204,25 +219,35 @@ class _InFlight:
             self._rep.put(_Reply(tick, a, rtt, tm, arrived, err))
 
     def submit(self, tick: int, obs: np.ndarray) -> None:
-        assert not self.busy
-        self.busy = True
+        assert not self.full
+        self.inflight += 1
         self._req.put((tick, obs))
 
-    def poll(self, timeout: float | None = 0.0) -> _Reply | None:
-        if not self.busy:
-            return None
-        try:
-            r = self._rep.get(timeout=timeout) if timeout else self._rep.get_nowait()
-        except queue.Empty:
-            return None
-        self.busy = False
-        return r
+    def poll(self, timeout: float | None = 0.0) -> tuple[_Reply | None, int]:
+        """The newest reply delivered (waiting up to ``timeout`` for one) and how many older
+        ones it supersedes (delivered in the same tick, never applied)."""
+        got: list[_Reply] = []
+        if self.busy:
+            try:
+                got.append(self._rep.get(timeout=timeout) if timeout else self._rep.get_nowait())
+                while True:
+                    got.append(self._rep.get_nowait())
+            except queue.Empty:
+                pass
+        self.inflight -= len(got)
+        if not got:
+            return None, 0
+        err = next((r for r in got if r.error is not None), None)
+        return (err or max(got, key=lambda r: r.tick)), len(got) - 1
 
     def close(self, wait_s: float) -> None:
-        if self.busy:  # let the last reply land so the client is idle before it is closed
-            self.poll(timeout=wait_s)
-        self._req.put(None)
-        self._thread.join(timeout=wait_s)
+        deadline = time.perf_counter() + wait_s
+        while self.busy and time.perf_counter() < deadline:  # let the last replies land: clients idle
+            self.poll(timeout=max(0.01, deadline - time.perf_counter()))
+        for _ in self._threads:
+            self._req.put(None)
+        for th in self._threads:
+            th.join(timeout=wait_s)
 
 
 def _sleep_until(deadline: float) -> None:
@@ -249,6 +274,7 @@ def run_episode_realtime(
     timeout_s: float = 10.0,
     stop: threading.Event | None = None,
     added_latency_ms: float = 0.0,
+    companions: Sequence[Client] = (),
 ) -> EpisodeResult:
     """The world does not wait: the env is stepped every ``1/rate_hz`` s of wall clock.
 
@@ -257,6 +283,13 @@ def run_episode_realtime(
     tick counts as a deadline miss.  One request is in flight at a time, always carrying
     the newest observation.  ``added_latency_ms``: every reply arrives that much later
     (see the module docstring); the wait for a reply is extended by as much.
+
+    ``companions``: more clients, each its own connection, which act on ``client``'s
+    session (their ``session_id`` and ``seed`` are set here): every tick then sends its
+    observation while fewer than ``1 + len(companions)`` requests are in flight, without
+    waiting for the replies before it, and applies the newest reply delivered (a server
+    with ``--acts-in-flight`` at least as many answers them in order).  A round trip longer
+    than the period then costs each action its age, not the control rate.
     """
     delay_s = check_added_latency(added_latency_ms) / 1e3
     timeout_s = timeout_s + delay_s
@@ -265,11 +298,14 @@ def run_episode_realtime(
     res = EpisodeResult(index=index, seed=seed, session=session, success=False, ret=0.0, length=0, terminated=False)
     _warm_up(client, res, obs)
     res.session_id = getattr(client, "session_id", None)
-    fl = _InFlight(client, delay_s)
+    for c in companions:
+        c.session_id, c.seed = res.session_id, seed
+    fl = _InFlight([client, *companions], delay_s)
+    sent: collections.deque = collections.deque()  # when each request in flight was sent, oldest first
     try:
         # The robot waits for its first action before the clock starts.
         fl.submit(0, obs)
-        first = fl.poll(timeout=timeout_s)
+        first, _ = fl.poll(timeout=timeout_s)
         if first is None:
             raise RunAborted(f"no first action within {timeout_s:g} s")
         if first.error is not None:
@@ -279,7 +315,6 @@ def run_episode_realtime(
         res.first_action_ms = first.rtt_ms
         pending: _Reply | None = first
         next_tick = time.perf_counter()
-        last_sent = time.perf_counter()
         for t in range(max_steps):
             if stop is not None and stop.is_set():
                 break
@@ -291,8 +326,11 @@ def run_episode_realtime(
                     next_tick = now
                 else:
                     _sleep_until(next_tick)
-                pending = fl.poll()
-                if pending is None and fl.busy and time.perf_counter() - last_sent > timeout_s:
+                pending, superseded = fl.poll()
+                for _ in range(superseded + (pending is not None)):
+                    sent.popleft()
+                res.superseded += superseded
+                if pending is None and sent and time.perf_counter() - sent[0] > timeout_s:
                     raise RunAborted(f"no reply from the server within {timeout_s:g} s")
             held = pending is None
             stale = 0
@@ -328,10 +366,10 @@ def run_episode_realtime(
             if out.terminated or out.truncated:
                 res.terminated = out.terminated
                 break
-            if not fl.busy:
+            if not fl.full:
                 fl.submit(t + 1, obs)  # answers the obs the next tick's action should act on
                 res.requests += 1
-                last_sent = time.perf_counter()
+                sent.append(time.perf_counter())
     finally:
         fl.close(wait_s=min(timeout_s, 5.0))
     return res
@@ -351,6 +389,7 @@ class RunSpec:
     deadline_ms: float = 10.0
     timeout_s: float = 10.0
     added_latency_ms: float = 0.0  # real-time: every reply delivered this much later
+    acts_in_flight: int = 1  # real-time: requests a session may have in flight (rnrdp-serve --acts-in-flight)
 
 
 def run_episodes(
@@ -384,6 +423,7 @@ def run_episodes(
     def worker(w: int) -> None:
         env = pool[w]
         client = None
+        companions: list = []
         try:
             while not stop.is_set():
                 try:
@@ -396,11 +436,15 @@ def run_episodes(
                     client = None
                 if client is None:
                     client = make_client(w, seed)
+                while spec.realtime and len(companions) < spec.acts_in_flight - 1:
+                    companions.append(make_client(w, seed))  # more connections to the same session
+                    if hasattr(companions[-1], "delete_on_close"):
+                        companions[-1].delete_on_close = False  # the session is the first client's
                 if spec.realtime:
                     r = run_episode_realtime(
                         env, client, index=i, seed=seed, session=w, max_steps=spec.max_steps,
                         rate_hz=spec.rate_hz, timeout_s=spec.timeout_s, stop=stop,
-                        added_latency_ms=spec.added_latency_ms,
+                        added_latency_ms=spec.added_latency_ms, companions=companions,
                     )
                 else:
                     r = run_episode_sync(
@@ -416,11 +460,12 @@ def run_episodes(
                 errors.append(e)
             stop.set()
         finally:
-            if client is not None:
-                try:
-                    client.close()
-                except Exception:  # noqa: BLE001
-                    pass
+            for c in [*companions, client]:
+                if c is not None:
+                    try:
+                        c.close()
+                    except Exception:  # noqa: BLE001
+                        pass
 
     try:
         if n_workers == 1:

@@ -46,6 +46,11 @@ def add_own_options(p: argparse.ArgumentParser) -> None:
                    default=0.0, metavar="D",
                    help="with --realtime: deliver every reply D ms after it arrived, as a network hop would (the "
                         "round trips recorded include it; default 0)")
+    p.add_argument("--acts-in-flight", type=number(int, "--acts-in-flight", ge=1, le=64, show=True), default=1,
+                   metavar="K",
+                   help="with --realtime: send each tick's observation while fewer than K requests of the session are "
+                        "in flight, each on its own connection, and apply the newest reply (the server needs "
+                        "rnrdp-serve --acts-in-flight K or more; default 1: wait for each reply)")
     p.add_argument("--control-mode", default=None, help="override the env's control mode (ManiSkill)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for one reply")
     p.add_argument("--wait", choices=("auto", "spin", "block"), default="auto",
@@ -70,6 +75,8 @@ def check(p: argparse.ArgumentParser, args) -> None:
         p.error("--rate needs --realtime (lock-step runs judge replies against the env's own control rate)")
     if args.added_latency_ms and not args.realtime:
         p.error(f"--added-latency-ms {args.added_latency_ms:g} needs --realtime (in lock-step the sim waits anyway)")
+    if args.acts_in_flight > 1 and not args.realtime:
+        p.error(f"--acts-in-flight {args.acts_in_flight} needs --realtime (in lock-step each act waits for its reply)")
     if args.obs == "state" and (args.camera or args.size is not None):
         p.error("--camera and --size go with --obs rgb|rgbd")
 
@@ -284,7 +291,8 @@ def _episodes(args, spec, meta: dict[str, Any], envs: list, PolicyClient) -> int
         # a real-time loop waits for a reply as long as the client may spend retrying
         rs = RunSpec(episodes=args.episodes, seed=args.seed, max_steps=max_steps, sessions=args.sessions,
                      realtime=args.realtime, rate_hz=rate, deadline_ms=deadline_ms,
-                     timeout_s=args.timeout + args.retry_s, added_latency_ms=args.added_latency_ms)
+                     timeout_s=args.timeout + args.retry_s, added_latency_ms=args.added_latency_ms,
+                     acts_in_flight=args.acts_in_flight)
         mode = f"real-time {rate:g} Hz" if args.realtime else "lock-step"
         bar = _progress(args.episodes, f"{spec.name} {mode}", args.no_progress)
         lock = threading.Lock()
@@ -343,7 +351,7 @@ def _report(args, spec, model_name: str | None, model_info: dict[str, Any], env0
     mode = "realtime" if args.realtime else "sync"  # report.json's value (older reports too); shown as mode_label()
     settings = {"episodes": args.episodes, "seed": args.seed, "sessions": args.sessions, "max_steps": max_steps,
                 "rates_hz": rates, "timeout_s": args.timeout, "retry_s": args.retry_s, "realtime": args.realtime,
-                "added_latency_ms": args.added_latency_ms}
+                "added_latency_ms": args.added_latency_ms, "acts_in_flight": args.acts_in_flight}
     report = build_report(env=env_info, model=model_info, server=args.server, mode=mode, runs=runs,
                           settings=settings, argv=redact_argv(list(args.argv), args.api_key))
     mark_added_latency(report, args.added_latency_ms)
