@@ -61,6 +61,18 @@ class DiffusionPolicy(ActionQueue, Policy[ChunkState]):
         self.sampler = sampler
         self.timesteps = self.timesteps.to(self.device)
         self.num_inference_steps = int(self.timesteps.shape[0])
+        self.latency_steps = 0
+
+    def set_latency(self, latency_steps: int) -> None:
+        """``L``: each act executes the plan for ``L`` steps after its observation's, the step
+        its action reaches the robot behind ``L`` periods of round trip (every chunk is cut
+        ``L`` slots later); ValueError naming the bound where the queue would not fit."""
+        c = self.cfg
+        most = c.pred_horizon - (c.obs_horizon - 1) - c.action_horizon
+        if not (isinstance(latency_steps, int) and 0 <= latency_steps <= most):
+            raise ValueError(f"latency_steps={latency_steps!r} must be an int in [0, {most}] for T_p={c.pred_horizon}, "
+                             f"T_o={c.obs_horizon}, T_a={c.action_horizon} (the queue of T_a must fit in the chunk)")
+        self.latency_steps = latency_steps
 
     def _kind_fields(self, batch: int, seed: Tensor, counter: Tensor) -> dict[str, Tensor]:
         c = self.cfg
@@ -101,7 +113,7 @@ class DiffusionPolicy(ActionQueue, Policy[ChunkState]):
     def forward(self, state: ChunkState) -> None:
         c = self.cfg
         done = self._denoise_step(state)
-        start = c.obs_horizon - 1
+        start = c.obs_horizon - 1 + self.latency_steps
         chunk = state.chunk
         state.queue = torch.where(done[:, None, None], chunk[:, start : start + c.action_horizon], state.queue)
         state.queue_left = torch.where(done, torch.full_like(state.queue_left, c.action_horizon), state.queue_left)
@@ -141,4 +153,6 @@ class DiffusionPolicy(ActionQueue, Policy[ChunkState]):
     def metadata(self) -> dict:
         m = super().metadata()
         m.update(sampler=self.sampler, num_inference_steps=self.num_inference_steps)
+        if self.cfg.kind == "dp":
+            m.update(latency_steps=self.latency_steps)
         return m

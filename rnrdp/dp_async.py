@@ -51,9 +51,10 @@ class AsyncChunkState(ChunkState):
     weights: Tensor  # (B, T_p) RTC: the soft mask (0 where nothing is planned)
 
 
-def max_delay(pred_horizon: int, obs_horizon: int, action_horizon: int) -> int:
-    """The largest ``d`` whose skipped actions and queue still fit in a chunk."""
-    return min(action_horizon, pred_horizon - (obs_horizon - 1) - action_horizon)
+def max_delay(pred_horizon: int, obs_horizon: int, action_horizon: int, latency_steps: int = 0) -> int:
+    """The largest ``d`` whose skipped actions and queue still fit in a chunk (cut
+    ``latency_steps`` later, :meth:`rnrdp.dp.DiffusionPolicy.set_latency`)."""
+    return min(action_horizon, pred_horizon - (obs_horizon - 1) - latency_steps - action_horizon)
 
 
 class AsyncDiffusionPolicy(DiffusionPolicy):
@@ -67,9 +68,6 @@ class AsyncDiffusionPolicy(DiffusionPolicy):
             raise ValueError(f"mode must be 'async' or 'rtc' here (sync is DiffusionPolicy), got {mode!r}")
         if not beta > 0:
             raise ValueError(f"beta={beta} must be > 0 (RTC's guidance-weight clip)")
-        c = self.cfg
-        self._start = c.obs_horizon - 1
-        self._horizon = c.pred_horizon - self._start  # actions from the current step on
         self.execution = self.mode = mode
         self.beta = float(beta)
         self.set_delay(delay_steps, overlap)
@@ -78,11 +76,12 @@ class AsyncDiffusionPolicy(DiffusionPolicy):
         """``d`` and RTC's overlap (default ``max(d, T_p - T_o + 1 - T_a)``, RTC's ``H - s``);
         ValueError naming the bounds for values that do not fit the chunk."""
         c = self.cfg
-        dmax = max_delay(c.pred_horizon, c.obs_horizon, c.action_horizon)
+        dmax = max_delay(c.pred_horizon, c.obs_horizon, c.action_horizon, self.latency_steps)
         if not 1 <= delay_steps <= dmax:
+            shift = f", latency_steps={self.latency_steps}" if self.latency_steps else ""
             raise ValueError(
                 f"delay_steps={delay_steps} must be in [1, {dmax}] for T_p={c.pred_horizon}, T_o={c.obs_horizon}, "
-                f"T_a={c.action_horizon} (the skipped actions and the next T_a must fit in the chunk)"
+                f"T_a={c.action_horizon}{shift} (the skipped actions and the next T_a must fit in the chunk)"
             )
         if overlap is None:
             overlap = max(delay_steps, self._horizon - c.action_horizon)
@@ -92,6 +91,27 @@ class AsyncDiffusionPolicy(DiffusionPolicy):
                 f"{self._horizon} actions from the current step (T_p={c.pred_horizon} - (T_o - 1))"
             )
         self.delay_steps, self.overlap = int(delay_steps), int(overlap)
+
+    @property
+    def _start(self) -> int:
+        """The chunk slot of the step this act's action executes at (the observation's, plus
+        the latency shift)."""
+        return self.cfg.obs_horizon - 1 + self.latency_steps
+
+    @property
+    def _horizon(self) -> int:
+        return self.cfg.pred_horizon - self._start  # actions from the current step on
+
+    def set_latency(self, latency_steps: int) -> None:
+        """:meth:`DiffusionPolicy.set_latency`, keeping ``d`` and the overlap inside the
+        chunk (ValueError otherwise; nothing changes then)."""
+        old = self.latency_steps
+        super().set_latency(latency_steps)
+        try:
+            self.set_delay(self.delay_steps, None if self.mode != "rtc" else min(self.overlap, self._horizon))
+        except ValueError:
+            self.latency_steps = old
+            raise
 
     # -- state ------------------------------------------------------------------------------
     def _kind_fields(self, batch: int, seed: Tensor, counter: Tensor) -> dict[str, Tensor]:

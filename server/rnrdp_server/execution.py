@@ -39,6 +39,7 @@ class ExecutionSettings:
     rtc_overlap: int | None = None
     rtc_beta: float = 5.0
     forward_delay_ms: float = 0.0  # the engine's --forward-delay-ms (counted into auto d)
+    dp_latency_steps: int = 0  # DP: L, the plan executed L steps after the observation's (latency it covers)
 
 
 def add_arguments(parser) -> None:
@@ -67,6 +68,12 @@ def add_arguments(parser) -> None:
         help="RTC: actions from the current step guided towards the previous chunk (default T_p - T_o + 1 - T_a)",
     )
     x.add_argument("--rtc-beta", type=float, default=5.0, metavar="B", help="RTC: guidance-weight clip (default 5)")
+    x.add_argument(
+        "--dp-latency-steps", type=int, default=0, metavar="L",
+        help="DP (sync, -async, -rtc): each act executes its chunk's plan for L steps after its observation's, the "
+             "step the action reaches a robot L control periods of round trip away (every chunk cut L slots later; "
+             "the automatic d then counts only the latency beyond L periods) (default 0)",
+    )
 
 
 def parse_delay_steps(value: str) -> int | None:
@@ -84,13 +91,15 @@ def parse_delay_steps(value: str) -> int | None:
 def models_fields(args) -> dict:
     """The :class:`~rnrdp_server.config.ModelsConfig` fields of parsed execution flags."""
     return dict(rnrdp_modes=args.rnrdp_modes, delay_steps=parse_delay_steps(args.dp_delay_steps),
-                expected_latency_ms=args.expected_latency_ms, rtc_overlap=args.rtc_overlap, rtc_beta=args.rtc_beta)
+                expected_latency_ms=args.expected_latency_ms, rtc_overlap=args.rtc_overlap, rtc_beta=args.rtc_beta,
+                dp_latency_steps=args.dp_latency_steps)
 
 
 def argv_of(m) -> list[str]:
     """The execution flags of a :class:`~rnrdp_server.config.ModelsConfig` ``m``."""
     out = ["--rnrdp-modes", ",".join(m.rnrdp_modes), "--delay-steps", str(m.delay_steps or "auto"),
-           "--expected-latency-ms", repr(m.expected_latency_ms), "--rtc-beta", repr(m.rtc_beta)]
+           "--expected-latency-ms", repr(m.expected_latency_ms), "--rtc-beta", repr(m.rtc_beta),
+           "--dp-latency-steps", str(m.dp_latency_steps)]
     return out + (["--rtc-overlap", str(m.rtc_overlap)] if m.rtc_overlap is not None else [])
 
 
@@ -180,24 +189,32 @@ def resolve_delays(models, settings: ExecutionSettings) -> None:
     """Set ``d`` on every served DP ``async`` / ``rtc`` and RNR-DP ``lookahead`` model (module
     docstring); ValueError (one line) for a given ``d`` or overlap that does not fit a chunk
     (or the buffer)."""
+    from rnrdp.dp import DiffusionPolicy
     from rnrdp.dp_async import AsyncDiffusionPolicy, max_delay
     from rnrdp.relay_lookahead import LookaheadRelayPolicy
 
+    L = settings.dp_latency_steps
     for m in models:
         pol = m.policy
         if isinstance(pol, LookaheadRelayPolicy):
             _resolve_lookahead(m, settings)
             continue
+        if L and isinstance(pol, DiffusionPolicy) and pol.cfg.kind == "dp":
+            try:
+                pol.set_latency(L)
+            except ValueError as e:
+                raise ValueError(f"model {m.name}: --dp-latency-steps {L}: {e}") from None
         if not isinstance(pol, AsyncDiffusionPolicy):
             continue
         pol.prepare()
         c = pol.cfg
-        dmax = max_delay(c.pred_horizon, c.obs_horizon, c.action_horizon)
+        hz = float(c.control_hz or 20.0)
+        dmax = max_delay(c.pred_horizon, c.obs_horizon, c.action_horizon, L)
         if settings.delay_steps is not None:
             d, why = settings.delay_steps, "given (--delay-steps)"
-        else:
+        else:  # the latency the L-step shift covers is not counted twice
             d, why = auto_delay(chunk_ms(pol), pol.num_inference_steps, settings.forward_delay_ms,
-                                settings.expected_latency_ms, float(c.control_hz or 20.0), dmax)
+                                max(0.0, settings.expected_latency_ms - L * 1000.0 / hz), hz, dmax)
         try:
             pol.set_delay(d, settings.rtc_overlap)
         except ValueError as e:

@@ -66,6 +66,40 @@ def test_each_act_executes_the_chunk_of_d_acts_earlier_skipping_d(d):
         assert not torch.allclose(got, other[start + d:start + d + T_A], atol=1e-4)
 
 
+@pytest.mark.parametrize("mode", ["async", "rtc"])
+def test_a_latency_shift_cuts_every_chunk_l_slots_later(mode):
+    """With latency_steps L the same chunks are denoised from the same windows, and each act
+    executes the slot L later: the plan for the step its action reaches the robot."""
+    L, d = 2, 3
+    sync, asy = _pair(mode=mode, d=d)
+    asy.set_latency(L)
+    acts, windows = _drive(asy, 3 * T_A)
+    start = T_O - 1 + L
+    first = _chunk(sync, windows[0], 0)
+    assert torch.allclose(acts[:T_A], first[start:start + T_A], atol=1e-6)
+    if mode == "rtc":
+        return  # its later chunks are guided: the unguided reference does not apply
+    for k in range(1, 3):
+        chunk = _chunk(sync, windows[k * T_A - d], k)
+        assert torch.allclose(acts[k * T_A:(k + 1) * T_A], chunk[start + d:start + d + T_A], atol=1e-6), k
+
+
+def test_a_latency_shift_on_synchronous_dp_and_its_bounds():
+    sync, asy = _pair(d=3)
+    shifted = DiffusionPolicy(sync.cfg, sync.model, sync.obs_normalizer, sync.action_normalizer, sampler="ddim",
+                              num_inference_steps=4)
+    shifted.set_latency(3)
+    got, windows = _drive(shifted, T_A)
+    assert torch.allclose(got, _chunk(sync, windows[0], 0)[T_O - 1 + 3:T_O - 1 + 3 + T_A], atol=1e-6)
+    assert shifted.metadata()["latency_steps"] == 3 and sync.metadata()["latency_steps"] == 0
+    with pytest.raises(ValueError, match=r"latency_steps=8 must be an int in \[0, 7\]"):
+        shifted.set_latency(8)
+    assert max_delay(T_P, T_O, T_A, 5) == 2
+    with pytest.raises(ValueError, match=r"delay_steps=3 must be in \[1, 2\] .*latency_steps=5"):
+        asy.set_latency(5)  # d = 3 would no longer fit
+    assert asy.latency_steps == 0 and asy.delay_steps == 3  # refused: nothing changed
+
+
 def test_a_late_chunk_is_waited_for_and_gives_the_same_actions():
     """Without background forwards every switch waits for the chunk's NFEs; the actions are
     the same (a pure function of seed and observations)."""

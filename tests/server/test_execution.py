@@ -170,12 +170,43 @@ def test_ttl_expiry_cancels_background_work(slow):
     (["--ckpt", "{dp}:ddim8-async", "--dp-delay-steps", "9"], "delay_steps=9 must be in [1, 7]"),
     (["--ckpt", "{dp}:ddim8-async", "--dp-delay-steps", "soon"], "--delay-steps expects auto or an int"),
     (["--ckpt", "{rnrdp}", "--rnrdp-modes", "relay,async"], "--rnrdp-modes expects relay, pipelined, lookahead and/or pipelined-lookahead"),
+    (["--ckpt", "{dp}:ddim8", "--dp-latency-steps", "8"], "--dp-latency-steps 8: latency_steps=8 must be an int in [0, 7]"),
+    (["--ckpt", "{dp}:ddim8-async", "--dp-latency-steps", "5", "--dp-delay-steps", "3"],
+     "delay_steps=3 must be in [1, 2] for T_p=16, T_o=2, T_a=8, latency_steps=5"),
+    (["--ckpt", "{dp}", "--dp-latency-steps", "-1"], "--dp-latency-steps expects an int >= 0, got -1"),
 ])
 def test_bad_settings_are_one_line_at_start(ckpts, capsys, argv, msg):
     argv = [a.format(**ckpts) for a in argv] + ["--http", "127.0.0.1:0", "--precision", "fp32"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and msg in err, err
+
+
+def test_a_dp_latency_shift_is_served_and_reported(ckpts, obs_seq):
+    """--dp-latency-steps 2: every DP execution serves the plan two steps after each act's
+    observation, exactly as in process; RNR-DP is not touched."""
+    srv = ServerProcess(["--ckpt", ckpts["dp"], "--dp-samplers", "ddim8,ddim8-async", "--dp-delay-steps", "3",
+                         "--dp-latency-steps", "2", "--ckpt", ckpts["rnrdp"], "--http", "127.0.0.1:0",
+                         "--precision", "fp32", "--torch-threads", "1"]).start()
+    try:
+        ms = {m["name"]: m for m in _get(srv.http + "/models")["models"]}
+        assert ms["tinydp-dp-ddim8"]["latency_steps"] == ms["tinydp-dp-ddim8-async"]["latency_steps"] == 2
+        assert "latency_steps" not in ms["tiny-rnrdp"]
+        obs = obs_seq(20, seed=21)
+        for name, kw in (("tinydp-dp-ddim8", {}), ("tinydp-dp-ddim8-async", dict(execution="async", delay_steps=3))):
+            pol = build_policy(load_checkpoint(ckpts["dp"]), compile=False, sampler="ddim", num_inference_steps=8, **kw)
+            pol.set_latency(2)
+            st, want = pol.new_state(4), []
+            with torch.inference_mode():
+                for o in obs:
+                    want.append(pol.act(st, torch.from_numpy(o)[None])[0][0].numpy())
+                    while bool(pol.wants_background(st).any()):
+                        pol.forward(st)
+            with PolicyClient(srv.http, model=name, seed=4) as pc:
+                got = np.stack([pc.act(o) for o in obs])
+            np.testing.assert_allclose(got, np.stack(want), rtol=1e-5, atol=1e-5)
+    finally:
+        assert srv.stop() == 0, srv.log_tail()
 
 
 @pytest.mark.parametrize("spec,kw", [

@@ -35,6 +35,26 @@ def test_auto_lookahead_counts_whole_periods_up_to_the_buffers_last_slot():
     assert d == 23 and "wants 40, capped at the buffer's last slot 23" in why
 
 
+def test_auto_dp_delay_counts_only_the_latency_beyond_the_shift(tmp_path):
+    """100 ms of latency at the tiny DP's 20 Hz: d = 3 periods unshifted; with the plan shifted
+    by 2 steps those two periods are covered, and d counts the chunk alone (1)."""
+    from types import SimpleNamespace
+
+    from rnrdp.checkpoint import load_policy
+    from rnrdp_server.execution import ExecutionSettings, resolve_delays
+    from rnrdp_server.testing import make_checkpoint
+
+    path = make_checkpoint(tmp_path / "dp.pt", "dp", seed=1)
+    got = {}
+    for L in (0, 2):
+        pol = load_policy(path, sampler="ddim", num_inference_steps=8, execution="async")
+        m = SimpleNamespace(name="m", policy=pol, delay_source=None)
+        resolve_delays([m], ExecutionSettings(expected_latency_ms=100.0, dp_latency_steps=L))
+        got[L] = (pol.delay_steps, pol.latency_steps, m.delay_source)
+    assert got[0][:2] == (3, 0) and "+ 100 ms latency" in got[0][2]
+    assert got[2][:2] == (1, 2) and "+ 0 ms latency" in got[2][2]
+
+
 def test_auto_pipelined_lookahead_counts_the_pipelines_own_step_and_any_overrun():
     from rnrdp_server.execution import pipelined_lookahead_delay
 
