@@ -40,6 +40,7 @@ class ActionQueue:
 
 class DiffusionPolicy(ActionQueue, Policy[ChunkState]):
     state_cls = ChunkState
+    latency_steps = 0  # set_latency: the plan executed this many steps after the observation's
 
     def __init__(self, *args, sampler: str = "ddpm", num_inference_steps: int | None = None, **kwargs):
         super().__init__(*args, **kwargs)
@@ -61,7 +62,6 @@ class DiffusionPolicy(ActionQueue, Policy[ChunkState]):
         self.sampler = sampler
         self.timesteps = self.timesteps.to(self.device)
         self.num_inference_steps = int(self.timesteps.shape[0])
-        self.latency_steps = 0
 
     def set_latency(self, latency_steps: int) -> None:
         """``L``: each act executes the plan for ``L`` steps after its observation's, the step

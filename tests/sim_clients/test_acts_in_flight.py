@@ -65,13 +65,15 @@ def _summary(out: Path) -> dict:
 
 
 @pytest.mark.sim
-def test_acts_in_flight_through_a_real_server(tmp_path):
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_acts_in_flight_through_a_real_server(tmp_path, transport):
     """The shipped Relocate RNR-DP served with --acts-in-flight 5, 40 ms added to every
     reply at 100 Hz: five in flight miss far fewer deadlines than one, and every act is
     answered (none refused as busy)."""
-    srv = start_server({"relocate": SHIPPED}, extra=["--acts-in-flight", "5"])
+    srv = start_server({"relocate": SHIPPED}, zenoh=transport == "zenoh", extra=["--acts-in-flight", "5"])
     try:
-        base = ["--env", "Relocate", "--server", srv.http, "--realtime", "--episodes", "1", "--max-steps", "40",
+        url = srv.zenoh if transport == "zenoh" else srv.http
+        base = ["--env", "Relocate", "--server", url, "--realtime", "--episodes", "1", "--max-steps", "40",
                 "--seed", "3", "--no-progress", "--no-plots", "--added-latency-ms", "40"]
         r1 = run_cli([*base, "--out", str(tmp_path / "k1")])
         r5 = run_cli([*base, "--acts-in-flight", "5", "--out", str(tmp_path / "k5")])
