@@ -88,6 +88,16 @@ def server(ckpt_dir, tmp_path_factory):
     srv.stop()
 
 
+@pytest.fixture(scope="module")
+def relocate():
+    """The real Adroit Relocate env (MuJoCo), one per test module."""
+    from rnrdp_sim.envs import make_env, resolve_env
+
+    env = make_env(resolve_env("Relocate"))
+    yield env
+    env.close()
+
+
 def run_cli(args: list[str], *, timeout: float = 120.0, env: dict | None = None) -> subprocess.CompletedProcess:
     """``rnrdp-client ARGS`` in a subprocess (keeps ManiSkill's torch out of the test process)."""
     return subprocess.run(

@@ -32,15 +32,6 @@ def test_acts_in_flight_needs_realtime_and_a_count(capsys):
     assert len(lines) == 1 and "--acts-in-flight must be in [1, 64]" in lines[0], lines
 
 
-@pytest.fixture(scope="module")
-def relocate():
-    from rnrdp_sim.envs import make_env, resolve_env
-
-    env = make_env(resolve_env("Relocate"))
-    yield env
-    env.close()
-
-
 @pytest.mark.sim
 def test_several_in_flight_deliver_a_reply_nearly_every_tick_each_as_old_as_the_latency(relocate):
     """An instant policy at 100 Hz with 35 ms added to every reply: one in flight gets a fresh

@@ -48,15 +48,6 @@ def test_the_loop_refuses_a_bad_added_latency(value):
                              added_latency_ms=value)
 
 
-@pytest.fixture(scope="module")
-def relocate():
-    from rnrdp_sim.envs import make_env, resolve_env
-
-    env = make_env(resolve_env("Relocate"))
-    yield env
-    env.close()
-
-
 @pytest.mark.sim
 def test_the_loop_sees_every_reply_d_ms_late(relocate):
     """An instant policy at 100 Hz: with 35 ms added, a fresh action lands at most every 4th

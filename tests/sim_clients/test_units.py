@@ -108,13 +108,6 @@ def test_model_choice_and_mismatch():
     assert any("action_dim" in p and "28" in p and "30" in p for p in probs)
 
 
-@pytest.fixture(scope="module")
-def relocate():
-    env = make_env(resolve_env("Relocate"))
-    yield env
-    env.close()
-
-
 def test_sync_loop_records_every_step(relocate):
     c = FakeClient(relocate.action_dim)
     r = run_episode_sync(relocate, c, index=0, seed=1, session=0, max_steps=12, deadline_ms=10.0)
