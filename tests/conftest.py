@@ -68,7 +68,7 @@ SIM_FIXTURES = {
     "tests/rnrdp/data/test_data_minari.py::dataset",
     "tests/server/test_visual.py::door_frames",
     "tests/sim_clients/test_cameras.py::door",
-    "tests/sim_clients/test_units.py::relocate",
+    "tests/sim_clients::relocate",
     "tests/sim_clients/test_visual_client.py::door_rgbd",
     "tests/sim_clients/demos/test_adroit_door_obs.py::env",
     "tests/sim_clients/demos/test_adroit_visual.py::written",
