@@ -388,7 +388,8 @@ class ModelsConfig:
     expected_latency_ms: float = 0.0  # DP async / rtc: the client's own latency, counted into the automatic d
     rtc_overlap: int | None = None  # RTC: guided actions from the current step (None: T_p - T_o + 1 - T_a)
     rtc_beta: float = 5.0  # RTC: guidance-weight clip
-    dp_latency_steps: int = 0  # DP: each act executes the plan for this many steps after its observation's
+    dp_latency_steps: int | None = 0  # DP: each act executes the plan this many steps after its observation's; None: auto
+    expected_sessions: int = 1  # DP async / rtc: the batch a chunk is timed at for the automatic d
 
     def __post_init__(self) -> None:
         ckpts = _str_tuple(self.ckpts)
@@ -426,8 +427,10 @@ class ModelsConfig:
             problems.append(f"--rtc-overlap expects an int >= 1, got {self.rtc_overlap!r}")
         if not (self.rtc_beta > 0 and self.rtc_beta < 1e6):
             problems.append(f"--rtc-beta expects a number > 0, got {self.rtc_beta!r}")
-        if not (type(self.dp_latency_steps) is int and self.dp_latency_steps >= 0):
-            problems.append(f"--dp-latency-steps expects an int >= 0, got {self.dp_latency_steps!r}")
+        if self.dp_latency_steps is not None and not (type(self.dp_latency_steps) is int and self.dp_latency_steps >= 0):
+            problems.append(f"--dp-latency-steps expects an int >= 0 or auto, got {self.dp_latency_steps!r}")
+        if not (type(self.expected_sessions) is int and 1 <= self.expected_sessions <= 4096):
+            problems.append(f"--expected-sessions expects an int in [1, 4096], got {self.expected_sessions!r}")
         _fail(problems)
 
 

@@ -71,6 +71,7 @@ class ServedModel:
     precision: Any = None  # rnrdp.precision.PrecisionInfo (None: fp32, never checked)
     runtime: Any = None  # rnrdp.runtime.RuntimeInfo (None: torch)
     delay_source: str | None = None  # DP async / rtc, RNR-DP lookahead: how d was chosen (rnrdp_server.execution)
+    latency_source: str | None = None  # DP: how its latency_steps L was chosen
 
     def metadata(self) -> dict:
         m = dict(self.policy.metadata())
@@ -91,6 +92,8 @@ class ServedModel:
         m["checkpoint"] = self.checkpoint
         if p.background or hasattr(p, "lookahead"):
             m["delay_source"] = self.delay_source
+        if "latency_steps" in m:
+            m["latency_source"] = self.latency_source
         return m
 
 

@@ -5,7 +5,8 @@ The policies (:mod:`rnrdp.dp_async`, :mod:`rnrdp.relay_lookahead`, :mod:`rnrdp.r
 count the delay ``d`` in acts.  Here it is set once per served model at start:
 
 * ``--delay-steps N`` (or its old name ``--dp-delay-steps``): as given;
-* otherwise (``auto``) from a chunk's measured time at batch 1, the ``--forward-delay-ms``
+* otherwise (``auto``) from a chunk's measured time at batch ``--expected-sessions`` (the
+  sessions whose chunks start together and share a batch), the ``--forward-delay-ms``
   knob for each of its NFEs, and the client's ``--expected-latency-ms``, over the task's
   control period: ``d = ceil((chunk + NFE * forward_delay + latency) / period)``, clamped to
   the chunk's bounds (the RTC paper counts ``d`` the same way); for RNR-DP ``lookahead``,
@@ -14,8 +15,16 @@ count the delay ``d`` in acts.  Here it is set once per served model at start:
   for ``pipelined-lookahead``, ``d = floor((max(period, step + forward_delay) + latency) /
   period)`` (its actions come from the previous act's observation: 1 when the step fits).
 
+DP's latency shift ``L`` (``--dp-latency-steps``) is given, or ``auto``: the whole control
+periods of ``--expected-latency-ms``, ``L = floor(latency / period)``, per model (each has its
+own control rate), capped where the chunk still holds the queue (and, for async / rtc, a
+switch at least one step ahead).  It suits clients that keep several acts in flight
+(``rnrdp-client --acts-in-flight``), whose actions all land ``L`` periods after their
+observations; the automatic ``d`` then counts only the latency beyond ``L`` periods.
+
 ``/models`` reports each model's ``execution``, ``delay_steps`` with how it was chosen
-(``delay_source``), and RTC's ``overlap`` and ``rtc_beta``.
+(``delay_source``), RTC's ``overlap`` and ``rtc_beta``, and DP's ``latency_steps`` with
+``latency_source``.
 """
 
 from __future__ import annotations
@@ -39,7 +48,8 @@ class ExecutionSettings:
     rtc_overlap: int | None = None
     rtc_beta: float = 5.0
     forward_delay_ms: float = 0.0  # the engine's --forward-delay-ms (counted into auto d)
-    dp_latency_steps: int = 0  # DP: L, the plan executed L steps after the observation's (latency it covers)
+    dp_latency_steps: int | None = 0  # DP: L, the plan executed L steps after the observation's; None: auto
+    expected_sessions: int = 1  # the batch a chunk is timed at for the automatic d
 
 
 def add_arguments(parser) -> None:
@@ -69,10 +79,16 @@ def add_arguments(parser) -> None:
     )
     x.add_argument("--rtc-beta", type=float, default=5.0, metavar="B", help="RTC: guidance-weight clip (default 5)")
     x.add_argument(
-        "--dp-latency-steps", type=int, default=0, metavar="L",
+        "--dp-latency-steps", default="0", metavar="L|auto",
         help="DP (sync, -async, -rtc): each act executes its chunk's plan for L steps after its observation's, the "
              "step the action reaches a robot L control periods of round trip away (every chunk cut L slots later; "
-             "the automatic d then counts only the latency beyond L periods) (default 0)",
+             "the automatic d then counts only the latency beyond L periods); auto: the whole periods of "
+             "--expected-latency-ms, for clients with several acts in flight (default 0)",
+    )
+    x.add_argument(
+        "--expected-sessions", type=int, default=1, metavar="N",
+        help="DP -async / -rtc: the automatic d times a chunk at this batch, the sessions whose chunks start together "
+             "(at most --max-batch) (default 1)",
     )
 
 
@@ -88,18 +104,33 @@ def parse_delay_steps(value: str) -> int | None:
     return int(v)
 
 
+def parse_latency_steps(value) -> int | None:
+    """``--dp-latency-steps``: ``auto`` -> ``None``, else an int >= 0 (SpecError otherwise)."""
+    from rnrdp_server.config import SpecError
+
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    v = str(value).strip().lower()
+    if v == "auto":
+        return None
+    if not v.isdigit():
+        raise SpecError(f"--dp-latency-steps expects auto or an int >= 0, got {value!r}")
+    return int(v)
+
+
 def models_fields(args) -> dict:
     """The :class:`~rnrdp_server.config.ModelsConfig` fields of parsed execution flags."""
     return dict(rnrdp_modes=args.rnrdp_modes, delay_steps=parse_delay_steps(args.dp_delay_steps),
                 expected_latency_ms=args.expected_latency_ms, rtc_overlap=args.rtc_overlap, rtc_beta=args.rtc_beta,
-                dp_latency_steps=args.dp_latency_steps)
+                dp_latency_steps=parse_latency_steps(args.dp_latency_steps), expected_sessions=args.expected_sessions)
 
 
 def argv_of(m) -> list[str]:
     """The execution flags of a :class:`~rnrdp_server.config.ModelsConfig` ``m``."""
     out = ["--rnrdp-modes", ",".join(m.rnrdp_modes), "--delay-steps", str(m.delay_steps or "auto"),
            "--expected-latency-ms", repr(m.expected_latency_ms), "--rtc-beta", repr(m.rtc_beta),
-           "--dp-latency-steps", str(m.dp_latency_steps)]
+           "--dp-latency-steps", "auto" if m.dp_latency_steps is None else str(m.dp_latency_steps),
+           "--expected-sessions", str(m.expected_sessions)]
     return out + (["--rtc-overlap", str(m.rtc_overlap)] if m.rtc_overlap is not None else [])
 
 
@@ -125,15 +156,15 @@ def _periods(total_ms: float, control_hz: float, dmax: int, whole: bool, parts: 
     return min(want, dmax), why
 
 
-def chunk_ms(policy, reps: int = 4) -> float:
-    """Median wall time of one whole background chunk of a ``B = 1`` session (every NFE,
-    RTC's guidance included; no knob)."""
+def chunk_ms(policy, reps: int = 4, batch: int = 1) -> float:
+    """Median wall time of one whole background chunk of ``batch`` sessions that start
+    their chunks together (every NFE, RTC's guidance included; no knob)."""
     import torch
 
     times = []
     with torch.inference_mode():
-        st = policy.new_state(0)
-        obs = policy.zero_obs(1)
+        st = policy.new_state(list(range(batch)))
+        obs = policy.zero_obs(batch)
         for _ in range(reps + 1):
             while True:  # acts until one starts the next chunk in the background (or must wait for it)
                 policy.observe(st, obs)
@@ -146,6 +177,13 @@ def chunk_ms(policy, reps: int = 4) -> float:
             times.append((time.perf_counter() - t0) * 1e3)
             policy.pop_action(st)
     return statistics.median(times[1:])  # the first chunk warms up (and has no plan to guide towards)
+
+
+def latency_steps(latency_ms: float, control_hz: float, most: int) -> tuple[int, str]:
+    """``(L, why)`` for ``--dp-latency-steps auto``: the whole control periods of the
+    client's round trip (one inside a period is on time), at most ``most``."""
+    return _periods(latency_ms, control_hz, most, whole=True, parts=f"{latency_ms:g} ms latency",
+                    cap=f"{most} (the most the chunk holds)")
 
 
 def lookahead_delay(step_ms: float, forward_delay_ms: float, latency_ms: float, control_hz: float,
@@ -193,17 +231,14 @@ def resolve_delays(models, settings: ExecutionSettings) -> None:
     from rnrdp.dp_async import AsyncDiffusionPolicy, max_delay
     from rnrdp.relay_lookahead import LookaheadRelayPolicy
 
-    L = settings.dp_latency_steps
     for m in models:
         pol = m.policy
         if isinstance(pol, LookaheadRelayPolicy):
             _resolve_lookahead(m, settings)
             continue
-        if L and isinstance(pol, DiffusionPolicy) and pol.cfg.kind == "dp":
-            try:
-                pol.set_latency(L)
-            except ValueError as e:
-                raise ValueError(f"model {m.name}: --dp-latency-steps {L}: {e}") from None
+        L = 0
+        if isinstance(pol, DiffusionPolicy) and pol.cfg.kind == "dp":
+            L = _resolve_latency(m, settings)
         if not isinstance(pol, AsyncDiffusionPolicy):
             continue
         pol.prepare()
@@ -213,8 +248,11 @@ def resolve_delays(models, settings: ExecutionSettings) -> None:
         if settings.delay_steps is not None:
             d, why = settings.delay_steps, "given (--delay-steps)"
         else:  # the latency the L-step shift covers is not counted twice
-            d, why = auto_delay(chunk_ms(pol), pol.num_inference_steps, settings.forward_delay_ms,
+            n = max(1, settings.expected_sessions)
+            d, why = auto_delay(chunk_ms(pol, batch=n), pol.num_inference_steps, settings.forward_delay_ms,
                                 max(0.0, settings.expected_latency_ms - L * 1000.0 / hz), hz, dmax)
+            if n > 1:
+                why = why.replace("chunk ", f"chunk at batch {n} ", 1)
         try:
             pol.set_delay(d, settings.rtc_overlap)
         except ValueError as e:
@@ -222,6 +260,27 @@ def resolve_delays(models, settings: ExecutionSettings) -> None:
         m.delay_source = why
         log.info("model %s: %s execution, d = %d control steps (%s)%s", m.name, pol.execution, d, why,
                  f", RTC overlap {pol.overlap}, beta {pol.beta:g}" if pol.execution == "rtc" else "")
+
+
+def _resolve_latency(m, settings: ExecutionSettings) -> int:
+    """Set and return a DP model's ``L`` (given, or ``auto`` from the expected latency)."""
+    from rnrdp.dp_async import AsyncDiffusionPolicy
+
+    pol = m.policy
+    c = pol.cfg
+    L = settings.dp_latency_steps
+    if L is None:
+        # async / rtc keep room for a switch at least one step ahead of the shifted queue
+        most = c.pred_horizon - (c.obs_horizon - 1) - c.action_horizon - isinstance(pol, AsyncDiffusionPolicy)
+        L, m.latency_source = latency_steps(settings.expected_latency_ms, float(c.control_hz or 20.0), max(0, most))
+    else:
+        m.latency_source = "given (--dp-latency-steps)"
+    if L:
+        try:
+            pol.set_latency(L)
+        except ValueError as e:
+            raise ValueError(f"model {m.name}: --dp-latency-steps {L}: {e}") from None
+    return L
 
 
 def _resolve_lookahead(m, settings: ExecutionSettings) -> None:

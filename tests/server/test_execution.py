@@ -173,7 +173,9 @@ def test_ttl_expiry_cancels_background_work(slow):
     (["--ckpt", "{dp}:ddim8", "--dp-latency-steps", "8"], "--dp-latency-steps 8: latency_steps=8 must be an int in [0, 7]"),
     (["--ckpt", "{dp}:ddim8-async", "--dp-latency-steps", "5", "--dp-delay-steps", "3"],
      "delay_steps=3 must be in [1, 2] for T_p=16, T_o=2, T_a=8, latency_steps=5"),
-    (["--ckpt", "{dp}", "--dp-latency-steps", "-1"], "--dp-latency-steps expects an int >= 0, got -1"),
+    (["--ckpt", "{dp}", "--dp-latency-steps", "-1"], "--dp-latency-steps expects auto or an int >= 0, got '-1'"),
+    (["--ckpt", "{dp}", "--dp-latency-steps", "soon"], "--dp-latency-steps expects auto or an int >= 0, got 'soon'"),
+    (["--ckpt", "{dp}:ddim8-async", "--expected-sessions", "0"], "--expected-sessions expects an int in [1, 4096], got 0"),
 ])
 def test_bad_settings_are_one_line_at_start(ckpts, capsys, argv, msg):
     argv = [a.format(**ckpts) for a in argv] + ["--http", "127.0.0.1:0", "--precision", "fp32"]
@@ -191,6 +193,7 @@ def test_a_dp_latency_shift_is_served_and_reported(ckpts, obs_seq):
     try:
         ms = {m["name"]: m for m in _get(srv.http + "/models")["models"]}
         assert ms["tinydp-dp-ddim8"]["latency_steps"] == ms["tinydp-dp-ddim8-async"]["latency_steps"] == 2
+        assert ms["tinydp-dp-ddim8"]["latency_source"] == "given (--dp-latency-steps)"
         assert "latency_steps" not in ms["tiny-rnrdp"]
         obs = obs_seq(20, seed=21)
         for name, kw in (("tinydp-dp-ddim8", {}), ("tinydp-dp-ddim8-async", dict(execution="async", delay_steps=3))):

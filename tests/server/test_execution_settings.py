@@ -55,6 +55,67 @@ def test_auto_dp_delay_counts_only_the_latency_beyond_the_shift(tmp_path):
     assert got[2][:2] == (1, 2) and "+ 0 ms latency" in got[2][2]
 
 
+def _tiny_dp(tmp_path, execution="async"):
+    from types import SimpleNamespace
+
+    from rnrdp.checkpoint import load_policy
+    from rnrdp_server.testing import make_checkpoint
+
+    path = tmp_path / "dp.pt"
+    if not path.exists():
+        make_checkpoint(path, "dp", seed=1)
+    pol = load_policy(path, sampler="ddim", num_inference_steps=8, execution=execution)
+    return SimpleNamespace(name="m", policy=pol, delay_source=None, latency_source=None)
+
+
+@pytest.mark.parametrize("latency,execution,want", [
+    (0.0, "async", 0),
+    (49.0, "async", 0),     # inside the tiny DP's 50 ms period: on time
+    (100.0, "async", 2),    # two whole periods
+    (149.0, "sync", 2),
+    (2000.0, "sync", 7),    # capped where T_p=16, T_o=2, T_a=8 still holds the queue
+    (2000.0, "async", 6),   # ... and async still has a switch one step ahead
+])
+def test_auto_latency_steps_are_the_whole_periods_of_the_expected_latency(tmp_path, latency, execution, want):
+    from rnrdp_server.execution import ExecutionSettings, resolve_delays
+
+    m = _tiny_dp(tmp_path, execution)
+    resolve_delays([m], ExecutionSettings(expected_latency_ms=latency, dp_latency_steps=None))
+    assert m.policy.latency_steps == want
+    assert m.latency_source.startswith(f"auto: {latency:g} ms latency = {latency:.1f} ms over a 50.0 ms period")
+    assert ("capped" in m.latency_source) == (latency == 2000.0)
+    if execution == "async":  # the automatic d counts only what the shift leaves over
+        assert m.policy.delay_steps >= 1 and f"+ {max(0.0, latency - 50.0 * want):g} ms latency" in m.delay_source
+
+
+def test_auto_delay_times_the_chunk_at_the_expected_batch(tmp_path):
+    """--expected-sessions N: the chunk is timed with N sessions in one batch, and says so."""
+    from rnrdp_server.execution import ExecutionSettings, chunk_ms, resolve_delays
+
+    m = _tiny_dp(tmp_path)
+    resolve_delays([m], ExecutionSettings(expected_sessions=16))
+    assert "auto: chunk at batch 16 " in m.delay_source and m.policy.delay_steps >= 1
+    one, many = chunk_ms(m.policy, reps=2, batch=1), chunk_ms(m.policy, reps=2, batch=128)
+    assert many > one  # 128 sessions' chunk is measurably longer than one session's, even for the tiny net
+
+
+def test_the_flags_reach_the_served_metadata(tmp_path):
+    """``--dp-latency-steps auto --expected-latency-ms 100 --expected-sessions 4`` as
+    ``rnrdp-serve`` parses them: /models says L = 2 and how, and that d was timed at batch 4
+    (at most --max-batch)."""
+    from rnrdp_server.cli import build_parser, server_config
+    from rnrdp_server.loading import load_served
+
+    _tiny_dp(tmp_path)
+    argv = ["--ckpt", f"{tmp_path / 'dp.pt'}:ddim8-async", "--dp-latency-steps", "auto", "--expected-latency-ms", "100",
+            "--expected-sessions", "4", "--precision", "fp32", "--no-compile"]
+    for extra, batch in (([], 4), (["--max-batch", "2"], 2)):
+        (m,) = load_served(server_config(build_parser().parse_args(argv + extra)), "cpu")
+        md = m.metadata()
+        assert md["latency_steps"] == 2 and md["latency_source"].startswith("auto: 100 ms latency = 100.0 ms")
+        assert f"auto: chunk at batch {batch} " in md["delay_source"] and "+ 0 ms latency" in md["delay_source"]
+
+
 def test_auto_pipelined_lookahead_counts_the_pipelines_own_step_and_any_overrun():
     from rnrdp_server.execution import pipelined_lookahead_delay
 
