@@ -390,6 +390,7 @@ class ModelsConfig:
     rtc_beta: float = 5.0  # RTC: guidance-weight clip
     dp_latency_steps: int | None = 0  # DP: each act executes the plan this many steps after its observation's; None: auto
     expected_sessions: int = 1  # DP async / rtc: the batch a chunk is timed at for the automatic d
+    delay_slack_steps: int = 1  # DP async / rtc: control periods of slack the automatic d adds
 
     def __post_init__(self) -> None:
         ckpts = _str_tuple(self.ckpts)
@@ -429,6 +430,8 @@ class ModelsConfig:
             problems.append(f"--rtc-beta expects a number > 0, got {self.rtc_beta!r}")
         if self.dp_latency_steps is not None and not (type(self.dp_latency_steps) is int and self.dp_latency_steps >= 0):
             problems.append(f"--dp-latency-steps expects an int >= 0 or auto, got {self.dp_latency_steps!r}")
+        if not (type(self.delay_slack_steps) is int and 0 <= self.delay_slack_steps <= 64):
+            problems.append(f"--delay-slack-steps expects an int in [0, 64], got {self.delay_slack_steps!r}")
         if not (type(self.expected_sessions) is int and 1 <= self.expected_sessions <= 4096):
             problems.append(f"--expected-sessions expects an int in [1, 4096], got {self.expected_sessions!r}")
         _fail(problems)

@@ -8,8 +8,11 @@ count the delay ``d`` in acts.  Here it is set once per served model at start:
 * otherwise (``auto``) from a chunk's measured time at batch ``--expected-sessions`` (the
   sessions whose chunks start together and share a batch), the ``--forward-delay-ms``
   knob for each of its NFEs, and the client's ``--expected-latency-ms``, over the task's
-  control period: ``d = ceil((chunk + NFE * forward_delay + latency) / period)``, clamped to
-  the chunk's bounds (the RTC paper counts ``d`` the same way); for RNR-DP ``lookahead``,
+  control period, plus ``--delay-slack-steps S`` periods of slack: ``d = ceil((chunk + NFE *
+  forward_delay + latency) / period) + S``, clamped to the chunk's bounds (the RTC paper counts
+  ``d`` the same way, without the slack: served, a chunk's forwards share each engine cycle
+  with other sessions' acts, and on RollBall a switch with no slack waited in one act of
+  five); for RNR-DP ``lookahead``,
   from one relay step's measured time instead, ``d = floor((step + forward_delay + latency) /
   period)`` (a reply inside the period is on time), at most the buffer's last slot ``f - 1``;
   for ``pipelined-lookahead``, ``d = floor((max(period, step + forward_delay) + latency) /
@@ -50,6 +53,7 @@ class ExecutionSettings:
     forward_delay_ms: float = 0.0  # the engine's --forward-delay-ms (counted into auto d)
     dp_latency_steps: int | None = 0  # DP: L, the plan executed L steps after the observation's; None: auto
     expected_sessions: int = 1  # the batch a chunk is timed at for the automatic d
+    delay_slack_steps: int = 1  # control periods the automatic d adds beyond the measured ones
 
 
 def add_arguments(parser) -> None:
@@ -84,6 +88,11 @@ def add_arguments(parser) -> None:
              "step the action reaches a robot L control periods of round trip away (every chunk cut L slots later; "
              "the automatic d then counts only the latency beyond L periods); auto: the whole periods of "
              "--expected-latency-ms, for clients with several acts in flight (default 0)",
+    )
+    x.add_argument(
+        "--delay-slack-steps", type=int, default=1, metavar="S",
+        help="DP -async / -rtc: control periods of slack the automatic d adds to those the chunk and the latency span "
+             "(default 1)",
     )
     x.add_argument(
         "--expected-sessions", type=int, default=1, metavar="N",
@@ -122,7 +131,8 @@ def models_fields(args) -> dict:
     """The :class:`~rnrdp_server.config.ModelsConfig` fields of parsed execution flags."""
     return dict(rnrdp_modes=args.rnrdp_modes, delay_steps=parse_delay_steps(args.dp_delay_steps),
                 expected_latency_ms=args.expected_latency_ms, rtc_overlap=args.rtc_overlap, rtc_beta=args.rtc_beta,
-                dp_latency_steps=parse_latency_steps(args.dp_latency_steps), expected_sessions=args.expected_sessions)
+                dp_latency_steps=parse_latency_steps(args.dp_latency_steps), expected_sessions=args.expected_sessions,
+                delay_slack_steps=args.delay_slack_steps)
 
 
 def argv_of(m) -> list[str]:
@@ -130,27 +140,32 @@ def argv_of(m) -> list[str]:
     out = ["--rnrdp-modes", ",".join(m.rnrdp_modes), "--delay-steps", str(m.delay_steps or "auto"),
            "--expected-latency-ms", repr(m.expected_latency_ms), "--rtc-beta", repr(m.rtc_beta),
            "--dp-latency-steps", "auto" if m.dp_latency_steps is None else str(m.dp_latency_steps),
-           "--expected-sessions", str(m.expected_sessions)]
+           "--expected-sessions", str(m.expected_sessions), "--delay-slack-steps", str(m.delay_slack_steps)]
     return out + (["--rtc-overlap", str(m.rtc_overlap)] if m.rtc_overlap is not None else [])
 
 
 def auto_delay(chunk_ms: float, nfe: int, forward_delay_ms: float, latency_ms: float, control_hz: float,
-               dmax: int) -> tuple[int, str]:
-    """``(d, why)``: the control steps a chunk's computation and the client's latency span."""
+               dmax: int, slack: int = 0) -> tuple[int, str]:
+    """``(d, why)``: the control steps a chunk's computation and the client's latency span,
+    plus ``slack`` steps."""
     return _periods(chunk_ms + nfe * forward_delay_ms + latency_ms, control_hz, dmax, whole=False,
                     parts=f"chunk {chunk_ms:.1f} ms + {nfe} x {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency",
-                    cap=f"{dmax} (switches wait for the rest)")
+                    cap=f"{dmax} (switches wait for the rest)", slack=slack)
 
 
-def _periods(total_ms: float, control_hz: float, dmax: int, whole: bool, parts: str, cap: str) -> tuple[int, str]:
+def _periods(total_ms: float, control_hz: float, dmax: int, whole: bool, parts: str, cap: str,
+             slack: int = 0) -> tuple[int, str]:
     """``(d, why)``: ``total_ms`` in control periods, capped at ``dmax``: the whole periods it
-    spans (``whole``; 0 when inside one) or the periods it touches (at least 1)."""
+    spans (``whole``; 0 when inside one) or the periods it touches (at least 1); plus ``slack``."""
     period_ms = 1000.0 / control_hz
     if whole:
         want = int(math.floor(total_ms / period_ms + 1e-9))
     else:
         want = max(1, math.ceil(total_ms / period_ms - 1e-9))
     why = f"auto: {parts} = {total_ms:.1f} ms over a {period_ms:.1f} ms period"
+    if slack:
+        want += slack
+        why += f", + {slack} step{'s' if slack > 1 else ''} of slack"
     if want > dmax:
         why += f" wants {want}, capped at {cap}"
     return min(want, dmax), why
@@ -250,7 +265,8 @@ def resolve_delays(models, settings: ExecutionSettings) -> None:
         else:  # the latency the L-step shift covers is not counted twice
             n = max(1, settings.expected_sessions)
             d, why = auto_delay(chunk_ms(pol, batch=n), pol.num_inference_steps, settings.forward_delay_ms,
-                                max(0.0, settings.expected_latency_ms - L * 1000.0 / hz), hz, dmax)
+                                max(0.0, settings.expected_latency_ms - L * 1000.0 / hz), hz, dmax,
+                                slack=settings.delay_slack_steps)
             if n > 1:
                 why = why.replace("chunk ", f"chunk at batch {n} ", 1)
         try:

@@ -352,7 +352,7 @@ def load_served(cfg: ServerConfig, device: str | None = None) -> list[ServedMode
             action_horizons=m.dp_action_horizons, precision=cfg.precision, max_batch=cfg.engine.max_batch,
             runtime=cfg.runtime, execution=ExecutionSettings(m.rnrdp_modes, m.delay_steps, m.expected_latency_ms, m.rtc_overlap, m.rtc_beta,
                                         cfg.engine.forward_delay_ms, m.dp_latency_steps,
-                                        min(m.expected_sessions, cfg.engine.max_batch)),
+                                        min(m.expected_sessions, cfg.engine.max_batch), m.delay_slack_steps),
         )
     except CheckpointError as e:
         raise SpecError(str(e)) from None

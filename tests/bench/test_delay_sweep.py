@@ -95,7 +95,8 @@ def test_tell_server_gives_each_delay_its_own_server_and_latency(tmp_path):
     out = tmp_path / "runs"
     r = sweep(tmp_path, "--models", f"a={ROOT}/checkpoints/relocate-dp:ddim8-async", "--delays", "0,20",
               "--tell-server", "--episodes", "1", "--sessions", "1", "--max-steps", "10",
-              "--serve-arg=--precision=fp32", "--out", str(out), "--json", str(tmp_path / "t.json"))
+              "--serve-arg=--precision=fp32", "--serve-arg=--delay-slack-steps=0", "--out", str(out),
+              "--json", str(tmp_path / "t.json"))
     assert r.returncode == 0, r.stderr[-3000:]
     steps = {d: json.loads((out / f"a-{d}ms" / "report.json").read_text())["model"]["delay_steps"] for d in (0, 20)}
     assert steps[20] > steps[0] >= 1, steps

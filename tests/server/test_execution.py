@@ -176,6 +176,7 @@ def test_ttl_expiry_cancels_background_work(slow):
     (["--ckpt", "{dp}", "--dp-latency-steps", "-1"], "--dp-latency-steps expects auto or an int >= 0, got '-1'"),
     (["--ckpt", "{dp}", "--dp-latency-steps", "soon"], "--dp-latency-steps expects auto or an int >= 0, got 'soon'"),
     (["--ckpt", "{dp}:ddim8-async", "--expected-sessions", "0"], "--expected-sessions expects an int in [1, 4096], got 0"),
+    (["--ckpt", "{dp}:ddim8-async", "--delay-slack-steps", "-1"], "--delay-slack-steps expects an int in [0, 64], got -1"),
 ])
 def test_bad_settings_are_one_line_at_start(ckpts, capsys, argv, msg):
     argv = [a.format(**ckpts) for a in argv] + ["--http", "127.0.0.1:0", "--precision", "fp32"]

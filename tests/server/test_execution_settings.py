@@ -25,6 +25,15 @@ def test_auto_delay_past_the_chunk_is_capped_and_says_so():
     assert d == 7 and "wants 17, capped at 7" in why
 
 
+def test_the_slack_adds_whole_steps_up_to_the_cap_and_says_so():
+    assert auto_delay(12.0, 8, 0, 0, 20, dmax=7, slack=1) == (2, "auto: chunk 12.0 ms + 8 x 0 ms knob + 0 ms latency "
+                                                               "= 12.0 ms over a 50.0 ms period, + 1 step of slack")
+    d, why = auto_delay(38.6, 8, 0, 0, 100, dmax=7, slack=2)
+    assert d == 6 and why.endswith("+ 2 steps of slack")
+    d, why = auto_delay(60.0, 8, 0, 0, 100, dmax=7, slack=2)
+    assert d == 7 and "+ 2 steps of slack wants 8, capped at 7" in why
+
+
 def test_auto_lookahead_counts_whole_periods_up_to_the_buffers_last_slot():
     from rnrdp_server.execution import lookahead_delay
 
@@ -49,7 +58,7 @@ def test_auto_dp_delay_counts_only_the_latency_beyond_the_shift(tmp_path):
     for L in (0, 2):
         pol = load_policy(path, sampler="ddim", num_inference_steps=8, execution="async")
         m = SimpleNamespace(name="m", policy=pol, delay_source=None)
-        resolve_delays([m], ExecutionSettings(expected_latency_ms=100.0, dp_latency_steps=L))
+        resolve_delays([m], ExecutionSettings(expected_latency_ms=100.0, dp_latency_steps=L, delay_slack_steps=0))
         got[L] = (pol.delay_steps, pol.latency_steps, m.delay_source)
     assert got[0][:2] == (3, 0) and "+ 100 ms latency" in got[0][2]
     assert got[2][:2] == (1, 2) and "+ 0 ms latency" in got[2][2]

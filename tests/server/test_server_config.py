@@ -98,7 +98,7 @@ def test_flags_and_config_map_onto_each_other(monkeypatch):
     cfg = ServerConfig(
         models=ModelsConfig(["a.pt", "fast=dp.pt:ddim4", "/weird:path/x.pt"], dp_samplers="ddpm,ddim8",
                             dp_action_horizons=(1, 8), init="noise", compile=False, expected_latency_ms=100.0,
-                            dp_latency_steps=None, expected_sessions=4),
+                            dp_latency_steps=None, expected_sessions=4, delay_slack_steps=2),
         engine=ServeConfig(max_batch=7, max_wait_ms=0.5, max_wait_frac=0.0, max_sessions=9, max_sessions_per_key=3,
                            session_ttl_s=12.5, max_body_bytes=4096, body_timeout_s=3.0, forward_delay_ms=1.5,
                            fast_path=False, shards=3, min_shard=2, inline=False, replica_id="rep-1",
