@@ -97,6 +97,7 @@ nav:
       - "2026-12-24 Inference delay in lock-step": results/2026-12-24-simulated-delay.md
       - "2026-12-24 Camera Door reads its camera": results/2026-12-24-camera-door.md
       - "2026-12-24 Acts in flight, look-ahead in real time": results/2026-12-24-acts-in-flight.md
+      - "2026-12-24 DP async needs a period of slack": results/2026-12-24-async-slack.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

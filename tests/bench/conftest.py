@@ -1,4 +1,5 @@
 import importlib.util
+import struct
 from pathlib import Path
 
 import pytest
@@ -17,3 +18,16 @@ def bench_script():
         return mod
 
     return load
+
+
+@pytest.fixture
+def png_size():
+    """``png_size(path)``: width and height from a PNG's IHDR chunk, after checking the
+    signature and chunk type."""
+
+    def size(path: Path) -> tuple[int, int]:
+        b = Path(path).read_bytes()
+        assert b[:8] == b"\x89PNG\r\n\x1a\n" and b[12:16] == b"IHDR", path
+        return struct.unpack(">II", b[16:24])
+
+    return size

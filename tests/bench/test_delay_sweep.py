@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -23,14 +22,7 @@ def sweep(tmp_path: Path, *args: str, timeout: float = 120) -> subprocess.Comple
                           text=True, timeout=timeout, env={**os.environ, "OMP_NUM_THREADS": "1"})
 
 
-def png_size(path: Path) -> tuple[int, int]:
-    """Width and height from a PNG's IHDR chunk, after checking the signature and chunk type."""
-    b = path.read_bytes()
-    assert b[:8] == b"\x89PNG\r\n\x1a\n" and b[12:16] == b"IHDR", path
-    return struct.unpack(">II", b[16:24])
-
-
-def test_latency_axis_two_models_json_and_png(tmp_path):
+def test_latency_axis_two_models_json_and_png(tmp_path, png_size):
     out, png = tmp_path / "sweep.json", tmp_path / "sweep.png"
     r = sweep(tmp_path, "--delays", "0,30", "--episodes", "1", "--sessions", "1", "--max-steps", "30",
               "--json", str(out), "--png", str(png))
