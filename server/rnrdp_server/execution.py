@@ -145,11 +145,12 @@ def argv_of(m) -> list[str]:
 
 
 def auto_delay(chunk_ms: float, nfe: int, forward_delay_ms: float, latency_ms: float, control_hz: float,
-               dmax: int, slack: int = 0) -> tuple[int, str]:
-    """``(d, why)``: the control steps a chunk's computation and the client's latency span,
-    plus ``slack`` steps."""
+               dmax: int, slack: int = 0, batch: int = 1) -> tuple[int, str]:
+    """``(d, why)``: the control steps a chunk's computation (timed at ``batch``) and the
+    client's latency span, plus ``slack`` steps."""
+    chunk = "chunk" if batch == 1 else f"chunk at batch {batch}"
     return _periods(chunk_ms + nfe * forward_delay_ms + latency_ms, control_hz, dmax, whole=False,
-                    parts=f"chunk {chunk_ms:.1f} ms + {nfe} x {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency",
+                    parts=f"{chunk} {chunk_ms:.1f} ms + {nfe} x {forward_delay_ms:g} ms knob + {latency_ms:g} ms latency",
                     cap=f"{dmax} (switches wait for the rest)", slack=slack)
 
 
@@ -266,9 +267,7 @@ def resolve_delays(models, settings: ExecutionSettings) -> None:
             n = max(1, settings.expected_sessions)
             d, why = auto_delay(chunk_ms(pol, batch=n), pol.num_inference_steps, settings.forward_delay_ms,
                                 max(0.0, settings.expected_latency_ms - L * 1000.0 / hz), hz, dmax,
-                                slack=settings.delay_slack_steps)
-            if n > 1:
-                why = why.replace("chunk ", f"chunk at batch {n} ", 1)
+                                slack=settings.delay_slack_steps, batch=n)
         try:
             pol.set_delay(d, settings.rtc_overlap)
         except ValueError as e:
