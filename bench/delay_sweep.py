@@ -153,17 +153,25 @@ def flat(rows: dict[tuple[str, float], dict[str, Any]]) -> dict[str, float]:
 def plot(rows: dict[tuple[str, float], dict[str, Any]], path: Path, *, title: str, axis: str, rate_hz: float) -> None:
     """Two panels against the delay (ms below, control steps above): success with its
     Wilson 95% CI as error bars, and the deadline-miss share; one curve per model."""
+    what = "added reply latency" if axis == "latency" else "added forward time"
+    plot_curves(rows, path, title=title, xlabel=f"{what} (ms)", rate_hz=rate_hz)
+
+
+def plot_curves(rows: dict[tuple[str, float], dict[str, Any]], path: Path, *, title: str, xlabel: str,
+                rate_hz: float | None = None) -> None:
+    """Success (Wilson 95% CI error bars) and the deadline-miss share against the x of each
+    ``(model, x)`` row, one curve per model; with ``rate_hz``, x is in ms and a top axis
+    counts it in control periods (``bench/switch_sweep.py`` plots against ``d`` itself)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
-    period_ms = 1000.0 / rate_hz
     fig, (ax_s, ax_m) = plt.subplots(1, 2, figsize=(10, 4.2), dpi=110)
     names = list(dict.fromkeys(n for n, _ in rows))
-    delays = sorted({d for _, d in rows})
-    nudge = 0.012 * ((delays[-1] - delays[0]) or 1.0)  # side by side, so equal points' error bars both show
+    xs = sorted({d for _, d in rows})
+    nudge = 0.012 * ((xs[-1] - xs[0]) or 1.0)  # side by side, so equal points' error bars both show
     for i, name in enumerate(names):
         pts = sorted((d, f) for (n, d), f in rows.items() if n == name)
         x = [d + (i - (len(names) - 1) / 2) * nudge for d, _ in pts]
@@ -172,18 +180,19 @@ def plot(rows: dict[tuple[str, float], dict[str, Any]], path: Path, *, title: st
                [max(0.0, 100 * f["success_ci95_hi"] - s) for s, (_, f) in zip(sr, pts)]]
         ax_s.errorbar(x, sr, yerr=err, marker="o", capsize=4, label=name)
         ax_m.plot(x, [100 * f["deadline_miss_rate"] for _, f in pts], marker="s", label=name)
-    what = "added reply latency" if axis == "latency" else "added forward time"
     for ax, ylabel in ((ax_s, "success (%), 95% Wilson CI"), (ax_m, "deadline misses (% of ticks)")):
-        ax.set_xticks(delays)
-        ax.set_xticklabels([f"{d:g}" for d in delays])
-        ax.set_xlabel(f"{what} (ms)")
+        ax.set_xticks(xs)
+        ax.set_xticklabels([f"{d:g}" for d in xs])
+        ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
         ax.set_ylim(-2, 102)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-        top = ax.secondary_xaxis("top", functions=(lambda ms: ms / period_ms, lambda d: d * period_ms))
-        top.set_xlabel(f"control steps at {rate_hz:g} Hz ({period_ms:g} ms each)", fontsize=8)
-        top.xaxis.set_major_locator(MaxNLocator(integer=True))
+        if rate_hz:
+            period_ms = 1000.0 / rate_hz
+            top = ax.secondary_xaxis("top", functions=(lambda ms: ms / period_ms, lambda d: d * period_ms))
+            top.set_xlabel(f"control steps at {rate_hz:g} Hz ({period_ms:g} ms each)", fontsize=8)
+            top.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, format="png")

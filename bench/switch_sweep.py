@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from delay_sweep import FIGURES, _Parser, figures, parse_models, run_point, serve  # noqa: E402
+from delay_sweep import FIGURES, _Parser, figures, parse_models, plot_curves, run_point, serve  # noqa: E402
 
 
 def parse_steps(text: str) -> list[int]:
@@ -62,33 +62,7 @@ def unflat(data: dict[str, float]) -> dict[tuple[str, int], dict[str, Any]]:
 
 def plot(rows: dict[tuple[str, int], dict[str, Any]], path: Path, *, title: str) -> None:
     """Success (95% CI error bars) and the deadline-miss share against ``d``, one curve per model."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    fig, (ax_s, ax_m) = plt.subplots(1, 2, figsize=(10, 4.2), dpi=110)
-    names = list(dict.fromkeys(n for n, _ in rows))
-    for i, name in enumerate(names):
-        pts = sorted((d, f) for (n, d), f in rows.items() if n == name)
-        x = [d + (i - (len(names) - 1) / 2) * 0.04 for d, _ in pts]
-        sr = [100 * f["success_rate"] for _, f in pts]
-        err = [[max(0.0, s - 100 * f["success_ci95_lo"]) for s, (_, f) in zip(sr, pts)],
-               [max(0.0, 100 * f["success_ci95_hi"] - s) for s, (_, f) in zip(sr, pts)]]
-        ax_s.errorbar(x, sr, yerr=err, marker="o", capsize=4, label=name)
-        ax_m.plot(x, [100 * f["deadline_miss_rate"] for _, f in pts], marker="s", label=name)
-    steps = sorted({d for _, d in rows})
-    for ax, ylabel in ((ax_s, "success (%), 95% Wilson CI"), (ax_m, "deadline misses (% of ticks)")):
-        ax.set_xticks(steps)
-        ax.set_xlabel("switch step d (control periods from a chunk's start to its switch)")
-        ax.set_ylabel(ylabel)
-        ax.set_ylim(-2, 102)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, format="png")
-    plt.close(fig)
+    plot_curves(rows, path, title=title, xlabel="switch step d (control periods from a chunk's start to its switch)")
 
 
 def build_parser() -> argparse.ArgumentParser:
