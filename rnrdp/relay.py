@@ -76,7 +76,7 @@ class RelayPolicy(Policy[RelayState]):
     def step_status(self, state: RelayState) -> StepStatus:
         # needs_forward == ~has_head; a laddering row's next head is discarded, and the
         # session needs its remaining warm-up steps plus the one that emits
-        nf = (~state.has_head).tolist()
+        nf = [not h for h in state.has_head.tolist()]  # one tensor op fewer: this runs on every act
         wl = state.warmup.tolist()
         return StepStatus(nf, [w > 0 and f for w, f in zip(wl, nf)], [w + 1 for w in wl])
 

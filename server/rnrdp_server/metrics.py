@@ -55,11 +55,14 @@ class HistogramChild:
         self.created = time.time()
 
     def observe(self, amount: float) -> None:
-        # the first bucket whose bound is >= amount (prometheus's "le"); NaN goes to +Inf, as there
-        i = bisect.bisect_left(self._bounds, amount) if amount == amount else len(self._bounds) - 1
         with self._lock:
-            self.counts[i] += 1
-            self.sum += amount
+            self.add(amount)
+
+    def add(self, amount: float) -> None:
+        """``observe`` for a caller that holds this child's lock already (:class:`ActTally`)."""
+        # the first bucket whose bound is >= amount (prometheus's "le"); NaN goes to +Inf, as there
+        self.counts[bisect.bisect_left(self._bounds, amount) if amount == amount else -1] += 1
+        self.sum += amount
 
     def samples(self, name: str, labels: dict) -> list[Sample]:
         with self._lock:
@@ -132,6 +135,8 @@ class Metrics:
         self.evicted = Counter("rnrdp_evicted_sessions", "Sessions evicted after the idle TTL", ["model"], registry=r)
         self._children: dict[tuple, object] = {}
         self._requests: dict[tuple, tuple] = {}  # (transport, op, status) -> (count child, latency child)
+        self._tallies: dict[str, ActTally] = {}
+        self._request_lock = threading.Lock()  # every request child's: one lock per request counted
 
     def child(self, metric, *labels):
         """Cached labelled child (``.labels()`` is slow on the hot path)."""
@@ -144,10 +149,73 @@ class Metrics:
     def observe_request(self, transport: str, op: str, status: int, seconds: float) -> None:
         pair = self._requests.get((transport, op, status))
         if pair is None:
-            pair = self._requests[(transport, op, status)] = (self.requests.labels(transport, op, status),
-                                                              self.latency.labels(transport, op))
-        pair[0].inc()
-        pair[1].observe(seconds)
+            pair = self._request_pair(transport, op, status)
+        with self._request_lock:
+            pair[0].value += 1.0
+            pair[1].add(seconds)
+
+    def _request_pair(self, transport: str, op: str, status: int) -> tuple:
+        """The (count, latency) children of a request kind, sharing one lock, so that a
+        request is counted under one lock taken once."""
+        pair = (self.requests.labels(transport, op, status), self.latency.labels(transport, op))
+        for c in pair:
+            c._lock = self._request_lock
+        self._requests[(transport, op, status)] = pair
+        return pair
+
+    def tally(self, model: str) -> "ActTally":
+        """The per-act samples of ``model`` under one lock (:class:`ActTally`; one per model,
+        since its children are shared)."""
+        t = self._tallies.get(model)
+        if t is None:
+            t = self._tallies[model] = ActTally(self, model)
+        return t
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
+
+
+class ActTally:
+    """One model's per-act samples (queue, compute; per forward: batch, forward time, NFEs;
+    inline acts), each act's or forward's taken under one lock held once.
+
+    The samples land in the :class:`Metrics` families' children, which share this lock,
+    so the exposition is exactly as before.  What an act records after its reply has gone
+    out runs while the client's next request is on its way; eight locked updates there
+    cost a single-session loop measurably on a small machine, one costs little."""
+
+    def __init__(self, metrics: Metrics, model: str):
+        self._lock = threading.Lock()
+        self.queue = metrics.child(metrics.queue, model)
+        self.compute = metrics.child(metrics.compute, model)
+        self.batch = metrics.child(metrics.batch, model)
+        self.forward = metrics.child(metrics.forward, model)
+        self.nfe = metrics.child(metrics.nfe, model)
+        self.inline = metrics.child(metrics.inline, model)
+        for c in (self.queue, self.compute, self.batch, self.forward, self.nfe, self.inline):
+            c._lock = self._lock
+
+    def acts(self, timings: list[tuple[float, float]]) -> None:
+        """Answered acts' ``(queue_s, compute_s)``."""
+        with self._lock:
+            for q, c in timings:
+                self.queue.add(q)
+                self.compute.add(c)
+
+    def forwarded(self, n: int, seconds: float) -> None:
+        """One forward over ``n`` sessions that took ``seconds``."""
+        with self._lock:
+            self.batch.add(n)
+            self.forward.add(seconds)
+            self.nfe.value += n
+
+    def inline_act(self, queue_s: float, compute_s: float, forward_s: float | None) -> None:
+        """An act run inline: its queue and compute, and its forward (``None``: it needed none)."""
+        with self._lock:
+            self.queue.add(queue_s)
+            self.compute.add(compute_s)
+            if forward_s is not None:
+                self.batch.add(1)
+                self.forward.add(forward_s)
+                self.nfe.value += 1
+            self.inline.value += 1.0

@@ -84,12 +84,7 @@ class ModelRunner:
         self.executor = executor_for(model.policy, cfg.shards, cfg.min_shard, delay_s, self.name)
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name=f"rnrdp-worker-{self.name}", daemon=True)
-        self._m_batch = metrics.child(metrics.batch, self.name)
-        self._m_forward = metrics.child(metrics.forward, self.name)
-        self._m_queue = metrics.child(metrics.queue, self.name)
-        self._m_compute = metrics.child(metrics.compute, self.name)
-        self._m_nfe = metrics.child(metrics.nfe, self.name)
-        self._m_inline = metrics.child(metrics.inline, self.name)
+        self._tally = metrics.tally(self.name)
         self.forwards = 0
         self.background = bool(getattr(model.policy, "background", False))
         self.background_jobs = 0  # background jobs in flight (the worker's own count)
@@ -189,6 +184,7 @@ class ModelRunner:
         ``forwards`` comes from the session's status, so after it the action is ready (if
         not, ``pop_action`` refuses and the act fails cleanly)."""
         ex = self.executor
+        counted = False
         try:
             with torch.inference_mode():
                 st = job.session.state
@@ -205,15 +201,21 @@ class ModelRunner:
                     log.exception("inline act failed on model %s", self.name)
                     self._fail([job], "forward failed", e)
                     return
-                self._complete([job])
+                timing = self._complete([job], tally=False)
                 s = job.session
                 if s.state is st and job.then is None:  # off the critical path: what the next act will need
                     # (not with an act that waited behind this one: the worker has it already)
                     s.next_forwards = ex.forwards_before_action(st)
                 if forwards:
-                    self._count_forward(1, fwd_s)
+                    self.forwards += 1
+                if timing:  # one locked update for the act, its forward and the inline count
+                    self._tally.inline_act(timing[0][0], timing[0][1], fwd_s if forwards else None)
+                    counted = True
+                elif forwards:
+                    self._tally.forwarded(1, fwd_s)
         finally:
-            self._m_inline.inc()
+            if not counted:
+                self._tally.inline.inc()
             with self._lock:
                 self.scheduler.inline_done()
                 if self.scheduler.pending:
@@ -422,18 +424,18 @@ class ModelRunner:
 
     def _count_forward(self, n: int, seconds: float) -> None:
         self.forwards += 1
-        self._m_batch.observe(n)
-        self._m_forward.observe(seconds)
-        self._m_nfe.inc(n)
+        self._tally.forwarded(n, seconds)
 
     # -- the one completion path ----------------------------------------------------------------
-    def _complete(self, jobs: list[Job], batch=None) -> None:
+    def _complete(self, jobs: list[Job], batch=None, tally: bool = True) -> list[tuple[float, float]]:
         """Answer ``jobs``, whose sessions need no forward now: an act pops its action, a
         prime reports its session.  ``batch``, when given, stacks every job's state in
         order (all acts): their actions are popped in one go and the sessions get their
         states back before any is released (a reset or GET may come in as soon as one
         is).  Without it each job's session holds its own state and is answered in turn.
-        The metrics wait until the replies are out."""
+        The metrics wait until the replies are out; the answered acts' ``(queue_s,
+        compute_s)`` are returned, and recorded here unless ``tally`` is False (the inline
+        path records them with its forward, under the same lock)."""
         answered: list[tuple[Job, dict]] = []
         if batch is not None:
             try:
@@ -441,7 +443,7 @@ class ModelRunner:
             except Exception as e:  # noqa: BLE001
                 log.exception("pop_action failed on model %s", self.name)
                 self._fail(jobs, "pop_action failed", e)
-                return
+                return []
             t = time.perf_counter()
             bodies = [self._act_body(j, actions[i], t) for i, j in enumerate(jobs)]
             if len(jobs) > 1:
@@ -473,9 +475,10 @@ class ModelRunner:
                 self._advance(j)
         if self.background:
             self._spawn_bg(jobs)
-        for _, body in answered:
-            self._m_queue.observe(body["timing"]["queue_ms"] / 1e3)
-            self._m_compute.observe(body["timing"]["compute_ms"] / 1e3)
+        timings = [(body["timing"]["queue_ms"] / 1e3, body["timing"]["compute_ms"] / 1e3) for _, body in answered]
+        if tally and timings:
+            self._tally.acts(timings)
+        return timings
 
     def _act_body(self, j: Job, action: np.ndarray, t: float) -> dict:
         s = j.session

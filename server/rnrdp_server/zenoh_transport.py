@@ -123,6 +123,9 @@ class ZenohFrontend:
             self._replies.put((query, op, t0, status, body))
         else:
             self._answer_now(query, op, t0, status, body)
+            # The reply is queued for Zenoh's sender thread: give it the core before this
+            # thread goes on with its bookkeeping (on a small machine they share one).
+            os.sched_yield()
 
     def _answer_now(self, query, op: str, t0: float, status: int, body: dict) -> None:
         t1 = time.perf_counter()

@@ -63,3 +63,50 @@ def test_a_counter_refuses_to_go_down_and_labels_must_fit():
     with pytest.raises(ValueError, match="takes labels"):
         f.labels("a", "b")
     assert f.labels("a") is f.labels("a")
+
+
+def test_a_tally_records_what_the_separate_samples_would():
+    """An act's samples under one lock (:class:`ActTally`) render exactly as the same
+    samples taken child by child."""
+    one, many = Metrics(), Metrics()
+    t = one.tally("r")
+    assert one.tally("r") is t  # one per model: its children share its lock
+    acts = [(0.0001, 0.004), (0.002, 0.0081), (float("nan"), 9.0)]
+    t.acts(acts)
+    t.forwarded(3, 0.01)
+    t.inline_act(0.0002, 0.003, 0.0029)
+    t.inline_act(0.0003, 0.0001, None)  # an act that needed no forward
+    c = {name: many.child(getattr(many, name), "r") for name in ("queue", "compute", "batch", "forward", "nfe", "inline")}
+    for q, s in acts + [(0.0002, 0.003), (0.0003, 0.0001)]:
+        c["queue"].observe(q)
+        c["compute"].observe(s)
+    for n, s in ((3, 0.01), (1, 0.0029)):
+        c["batch"].observe(n)
+        c["forward"].observe(s)
+        c["nfe"].inc(n)
+    c["inline"].inc()
+    c["inline"].inc()
+    assert _text(one.registry) == _text(many.registry)
+    assert 'rnrdp_nfe_total{model="r"} 4.0' in _text(one.registry)
+
+
+def test_a_tally_counts_every_act_from_many_threads():
+    m = Metrics()
+    t = m.tally("r")
+    n, per = 6, 1500
+
+    def work():
+        for k in range(per):
+            t.inline_act(0.001, 0.002, 0.003 if k % 2 else None)
+            m.observe_request("zenoh", "act", 200, 0.001)
+
+    ts = [threading.Thread(target=work) for _ in range(n)]
+    for th in ts:
+        th.start()
+    for th in ts:
+        th.join()
+    text = m.render().decode()
+    assert f'rnrdp_inline_acts_total{{model="r"}} {float(n * per)}' in text
+    assert f'rnrdp_queue_seconds_count{{model="r"}} {float(n * per)}' in text
+    assert f'rnrdp_nfe_total{{model="r"}} {float(n * per // 2)}' in text
+    assert f'rnrdp_requests_total{{op="act",status="200",transport="zenoh"}} {float(n * per)}' in text
