@@ -186,18 +186,22 @@ def test_relocate_baselines_short_episode_through_the_server(tmp_path):
 
 
 VISUAL = ("door-rgb-rnrdp", "door-rgb-dp")
+VISUAL_ITERS = {"rnrdp": 8000, "dp": 4000}  # scripts/train-shipped.sh's VISUAL_RNRDP_ITERS, VISUAL_ITERS
 
 
 @pytest.mark.parametrize("name", VISUAL)
 def test_visual_pair_recipe_and_cameras_are_recorded(name):
     """The visual pair: the Door camera at 84x84 with the hand's 27 joint positions, the
-    small-CNN encoder (ResNet-18 would not fit 25 MB), the Adroit recipe at one budget."""
+    small-CNN encoder (ResNet-18 would not fit 25 MB), the Adroit recipe at the budgets
+    scripts/train-shipped.sh names."""
     ck = load_checkpoint(ROOT / "checkpoints" / name)
     c, prov = ck.config, ck.provenance
     assert c.image_keys == ("vil_camera_rgb",) and c.image_shapes == ((84, 84, 3),)
     assert c.image_encoder == "small" and c.image_crop is None  # whole frames: the fixed camera's door moves little
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
-    assert prov["train_config"]["batch_size"] == 64 and prov["iterations"] == 4000
+    # RNR-DP at 8000 (73% against 45% at 4000, docs/results/2026-12-25-camera-door-8k.md); its
+    # DP twin is still the 4000-iteration one until its 8000 run is measured
+    assert prov["train_config"]["batch_size"] == 64 and prov["iterations"] == VISUAL_ITERS[c.kind]
     if c.kind == "rnrdp":
         assert c.buffer_size == 24 and prov["train_config"]["loss_weight"] == "min-snr"
         # trained on the laddering's patterns too: 25% with --init ladder-matched, 14% with
@@ -206,8 +210,6 @@ def test_visual_pair_recipe_and_cameras_are_recorded(name):
         # 1.29): 45% with --init ladder-matched (docs/results/2026-12-24-camera-door.md)
         assert prov["train_config"]["p_ladder"] == 0.3 and prov["train_config"]["state_dropout"] == 0.3
         assert not prov["camera_use"]["ignores_camera"] and prov["camera_use"]["ratio"] > 1
-    other = load_checkpoint(ROOT / "checkpoints" / (VISUAL[0] if name == VISUAL[1] else VISUAL[1]))
-    assert other.provenance["iterations"] == prov["iterations"]  # same budget for both
 
 
 def test_visual_pair_short_episode_through_the_server(tmp_path):
