@@ -35,6 +35,15 @@ def test_families_render_as_prometheus_client_does(buckets):
     assert 'x_seconds_bucket{le="+Inf",op="act",transport="zenoh"}' in _text(ours)
 
 
+def _in_threads(n: int, work) -> None:
+    """``work(i)`` on ``n`` threads at once, joined."""
+    ts = [threading.Thread(target=work, args=(i,)) for i in range(n)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+
+
 def test_samples_from_many_threads_are_all_counted():
     m = Metrics()
     n, per = 8, 2000
@@ -44,11 +53,7 @@ def test_samples_from_many_threads_are_all_counted():
             m.observe_request("zenoh", "act", 200, 0.001 * (k % 7))
             m.child(m.batch, "r").observe(1 + i % 3)
 
-    ts = [threading.Thread(target=work, args=(i,)) for i in range(n)]
-    for t in ts:
-        t.start()
-    for t in ts:
-        t.join()
+    _in_threads(n, work)
     text = m.render().decode()
     assert f'rnrdp_requests_total{{op="act",status="200",transport="zenoh"}} {float(n * per)}' in text
     assert f'rnrdp_request_latency_seconds_count{{op="act",transport="zenoh"}} {float(n * per)}' in text
@@ -95,16 +100,12 @@ def test_a_tally_counts_every_act_from_many_threads():
     t = m.tally("r")
     n, per = 6, 1500
 
-    def work():
+    def work(i):
         for k in range(per):
             t.inline_act(0.001, 0.002, 0.003 if k % 2 else None)
             m.observe_request("zenoh", "act", 200, 0.001)
 
-    ts = [threading.Thread(target=work) for _ in range(n)]
-    for th in ts:
-        th.start()
-    for th in ts:
-        th.join()
+    _in_threads(n, work)
     text = m.render().decode()
     assert f'rnrdp_inline_acts_total{{model="r"}} {float(n * per)}' in text
     assert f'rnrdp_queue_seconds_count{{model="r"}} {float(n * per)}' in text
