@@ -206,13 +206,12 @@ class ModelRunner:
                 if s.state is st and job.then is None:  # off the critical path: what the next act will need
                     # (not with an act that waited behind this one: the worker has it already)
                     s.next_forwards = ex.forwards_before_action(st)
-                if forwards:
-                    self.forwards += 1
                 if timing:  # one locked update for the act, its forward and the inline count
+                    self.forwards += forwards
                     self._tally.inline_act(timing[0][0], timing[0][1], fwd_s if forwards else None)
                     counted = True
                 elif forwards:
-                    self._tally.forwarded(1, fwd_s)
+                    self._count_forward(1, fwd_s)
         finally:
             if not counted:
                 self._tally.inline.inc()
