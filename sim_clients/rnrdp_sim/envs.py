@@ -27,7 +27,7 @@ import importlib.util
 import os
 import re
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -156,6 +156,7 @@ class StepOut:
     terminated: bool
     truncated: bool
     success: bool
+    flags: dict[str, bool] = field(default_factory=dict)  # the step's other yes/no facts (:func:`phase_flags`)
 
 
 def _to_numpy(x: Any) -> np.ndarray:
@@ -173,6 +174,23 @@ def _scalar(x: Any) -> float:
 
 def _flag(x: Any) -> bool:
     return bool(_to_numpy(x).reshape(-1)[0])
+
+
+def phase_flags(info: dict) -> dict[str, bool]:
+    """The single yes/no entries of a step's ``info`` other than ``success``: ManiSkill's
+    task stages (StackCube's ``is_cubeA_grasped``, ``is_cubeA_on_cubeB``, ...), which say
+    how far a failed episode got.  Numbers and arrays of several values are left out."""
+    out: dict[str, bool] = {}
+    for k, v in info.items():
+        if k == "success":
+            continue
+        if isinstance(v, (bool, np.bool_)):
+            out[k] = bool(v)
+        elif str(getattr(v, "dtype", "")) in ("bool", "torch.bool"):
+            a = _to_numpy(v)
+            if a.size == 1:
+                out[k] = bool(a.reshape(-1)[0])
+    return out
 
 
 class SimEnv:
@@ -258,7 +276,8 @@ class AdroitEnv(SimEnv):
     def step(self, action: np.ndarray) -> StepOut:
         obs, r, term, trunc, info = self._env.step(self.clip(action).astype(np.float64))
         return StepOut(
-            np.asarray(obs, np.float32).reshape(-1), float(r), bool(term), bool(trunc), bool(info.get("success", False))
+            np.asarray(obs, np.float32).reshape(-1), float(r), bool(term), bool(trunc), bool(info.get("success", False)),
+            phase_flags(info),
         )
 
     def close(self) -> None:
@@ -336,7 +355,7 @@ class ManiSkill3Env(SimEnv):
     def step(self, action: np.ndarray) -> StepOut:
         obs, r, term, trunc, info = self._env.step(self.clip(action).reshape(1, -1))
         succ = info.get("success", False)
-        return StepOut(self._observe(obs), _scalar(r), _flag(term), _flag(trunc), _flag(succ))
+        return StepOut(self._observe(obs), _scalar(r), _flag(term), _flag(trunc), _flag(succ), phase_flags(info))
 
     def close(self) -> None:
         self._env.close()
@@ -487,7 +506,8 @@ class ManiSkill2Env(SimEnv):
     def step(self, action: np.ndarray) -> StepOut:
         obs, r, term, trunc, info = self._env.step(self.clip(action))
         return StepOut(
-            _to_numpy(obs).astype(np.float32).reshape(-1), _scalar(r), _flag(term), _flag(trunc), bool(info.get("success", False))
+            _to_numpy(obs).astype(np.float32).reshape(-1), _scalar(r), _flag(term), _flag(trunc), bool(info.get("success", False)),
+            phase_flags(info),
         )
 
     def describe(self) -> dict[str, Any]:

@@ -14,7 +14,7 @@ seed, as ``rnrdp-client --server`` does.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
@@ -30,6 +30,9 @@ class EvalResult:
     first_success: list[int | None]
     nfe_per_action: float
     seconds: float
+    # episodes in which each of the env's stage flags (:func:`rnrdp_sim.envs.phase_flags`)
+    # was ever true: how far the failures got
+    phases: dict[str, int] = field(default_factory=dict)
 
     @property
     def success_rate(self) -> float:
@@ -51,6 +54,7 @@ class EvalResult:
             "first_success": self.first_success,
             "nfe_per_action": self.nfe_per_action,
             "seconds": self.seconds,
+            "phases": dict(self.phases),
         }
 
     def line(self) -> str:
@@ -58,7 +62,8 @@ class EvalResult:
         lo, hi = d["success_ci95"]
         return (f"{self.model} on {self.env_id}: success {self.successes}/{self.episodes} "
                 f"({self.success_rate:.0%}, 95% CI {lo:.0%}-{hi:.0%}), return {d['return_mean']:.1f}, "
-                f"{self.nfe_per_action:g} NFE/action, {self.seconds:.0f} s in process")
+                f"{self.nfe_per_action:g} NFE/action, {self.seconds:.0f} s in process"
+                + (f"; episodes that ever had {', '.join(f'{k} {n}' for k, n in self.phases.items())}" if self.phases else ""))
 
 
 def parse_ckpt_arg(spec: str) -> tuple[str, str | None]:
@@ -137,6 +142,7 @@ def evaluate_checkpoint(
     name = default_name(ck.config.task, ck.config.kind, smp, obs_mode=ck.config.obs_mode)
     batch = batch or episodes
     successes, returns, firsts = 0, [], []
+    phases: dict[str, int] = {}
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -146,7 +152,18 @@ def evaluate_checkpoint(
     try:
         for start in range(0, episodes, batch):
             seeds = list(range(seed + start, seed + min(episodes, start + batch)))
-            res = run_group(policy, spec, make, seeds, torch)
+            ever: list[set[str]] = [set() for _ in seeds]
+
+            def on_step(i: int, t: int, out, ever=ever) -> None:
+                for k, v in out.flags.items():
+                    phases.setdefault(k, 0)
+                    if v:
+                        ever[i].add(k)
+
+            res = run_group(policy, spec, make, seeds, torch, on_step=on_step)
+            for e in ever:
+                for k in e:
+                    phases[k] += 1
             for ok, ret, first in res:
                 successes += ok
                 returns.append(ret)
@@ -158,7 +175,7 @@ def evaluate_checkpoint(
         if bar is not None:
             bar.close()
     return EvalResult(name, spec.env_id, episodes, successes, returns, firsts,
-                      float(policy.nfe_per_action()), time.perf_counter() - t0)
+                      float(policy.nfe_per_action()), time.perf_counter() - t0, phases)
 
 
 def _env_factory(policy, spec, obs: str | None, camera: str | None, size: int | None):

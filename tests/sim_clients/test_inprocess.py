@@ -68,3 +68,22 @@ def test_runtime_openvino_gives_the_torch_episodes(ckpt_dir, tmp_path, monkeypat
     # float32 on other kernels: the same episodes up to rounding, not bit for bit
     assert ov_r.returns == pytest.approx(torch_r.returns, rel=1e-3) and ov_r.successes == torch_r.successes
     assert list((ckpt_dir / "relocate.pt.runtime").glob("*.onnx")) or list((tmp_path / "cache").glob("*.onnx"))
+
+
+def test_stage_flags_of_a_maniskill3_task_are_counted(ckpt_dir, tmp_path):
+    """StackCube-v1's own stages (info's yes/no entries) come back as the episodes that ever
+    reached each; a cube at rest at the start counts as static in every episode."""
+    out = tmp_path / "sc.json"
+    r = run_cli(["eval", "--ckpt", str(ckpt_dir / "stackcube.pt"), "--env", "StackCube", "--episodes", "2",
+                 "--max-steps", "8", "--no-progress", "--json", str(out)], timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    phases = json.loads(out.read_text())["phases"]
+    assert {"is_cubeA_grasped", "is_cubeA_on_cubeB", "is_cubeA_static"} <= set(phases), phases
+    assert "success" not in phases and all(0 <= n <= 2 for n in phases.values())
+    assert phases["is_cubeA_static"] == 2
+    assert f"is_cubeA_static {phases['is_cubeA_static']}" in r.stdout
+
+
+def test_adroit_has_no_stage_flags(ckpt_dir):
+    res = evaluate_checkpoint(str(ckpt_dir / "relocate.pt"), "Relocate", episodes=1, seed=40, max_steps=5, progress=False)
+    assert res.phases == {} and "ever had" not in res.line()

@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from fakes import FakeClient, ResetlessClient  # noqa: E402
 
 from rnrdp_sim.check import ModelMismatch, choose_model, env_problems  # noqa: E402
-from rnrdp_sim.envs import EnvUnavailable, check_available, make_env, resolve_env  # noqa: E402
+from rnrdp_sim.envs import EnvUnavailable, check_available, make_env, phase_flags, resolve_env  # noqa: E402
 from rnrdp_sim.metrics import latency_stats, wilson_interval  # noqa: E402
 from rnrdp_sim.plots import plot_success_bars  # noqa: E402
 from rnrdp_sim.report import (  # noqa: E402
@@ -64,6 +64,14 @@ def test_adroit_env_real_dims_and_lengths():
         assert np.array_equal(o, env.reset(3))
     finally:
         env.close()
+
+
+def test_phase_flags_keep_single_yes_no_entries():
+    info = {"success": True, "grasped": np.array([True]), "on_b": np.bool_(False), "static": True,
+            "elapsed_steps": np.array([3]), "dist": 0.2, "many": np.array([True, False])}
+    assert phase_flags(info) == {"grasped": True, "on_b": False, "static": True}
+    torch = pytest.importorskip("torch")
+    assert phase_flags({"grasped": torch.tensor([True]), "n": torch.tensor([1])}) == {"grasped": True}
 
 
 def test_wilson_and_stats():
