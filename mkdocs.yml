@@ -99,6 +99,7 @@ nav:
       - "2026-12-24 Acts in flight, look-ahead in real time": results/2026-12-24-acts-in-flight.md
       - "2026-12-24 DP async needs a period of slack": results/2026-12-24-async-slack.md
       - "2026-12-25 Camera Door at 8000 iterations": results/2026-12-25-camera-door-8k.md
+      - "2026-12-25 StackCube-v1 at 12000 iterations": results/2026-12-25-stackcube-12k.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

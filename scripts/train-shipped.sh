@@ -84,6 +84,8 @@ if [ "$LANE" = stackcube ]; then  # not part of "all": the shipped ManiSkill3 St
   wait
 fi
 if [ "$LANE" = stackcube-adroit ]; then  # not part of "all": StackCube-v1 at the Adroit recipe (OUTDIR=runs/cand)
+  # at ITERS=12000: RNR-DP 50%, DP 72% (DDIM-8 73%), so the shipped pair keeps its recipe
+  # (docs/results/2026-12-25-stackcube-12k.md)
   ( train stackcube-rnrdp "$STACKCUBE" StackCube rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train stackcube-dp "$STACKCUBE" StackCube dp ) &
   wait
