@@ -35,6 +35,9 @@ DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
 HAMMER=${HAMMER:-data/adroit/rnrdp/hammer/observed-v0}
 ROLLBALL=${ROLLBALL:-data/rollball/trajectory.h5}  # rnrdp-demos ms3 --env RollBall --n 500 --out data/rollball
 PUSHT=${PUSHT:-data/pusht/trajectory.h5}  # rnrdp-demos ms3 --env PushT --n 500 --out data/pusht
+# MS2_ASSET_DIR=data .venv-ms2/bin/rnrdp-demos ms2 --env PushChair --n 100 --out data/pushchair
+#   (after .venv-ms2/bin/rnrdp-demos ms2-assets --out data: the stand-in chairs)
+PUSHCHAIR=${PUSHCHAIR:-data/pushchair/trajectory.h5}
 # rnrdp-demos maniskill --env StackCube --n 300 --out data/stackcube (the motion planner)
 STACKCUBE=${STACKCUBE:-data/stackcube/trajectory.state.pd_ee_delta_pos.physx_cpu.h5}
 OUTDIR=${OUTDIR:-checkpoints}  # a candidate pair elsewhere (OUTDIR=runs/cand) before it replaces a shipped one
@@ -72,6 +75,13 @@ fi
 if [ "$LANE" = pusht ]; then  # not part of "all": the ManiSkill3 PushT pair (DP: the paper's T_a = 1)
   ( train pusht-rnrdp "$PUSHT" PushT rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train pusht-dp "$PUSHT" PushT dp ) &
+  wait
+fi
+if [ "$LANE" = pushchair ]; then  # not part of "all": the ManiSkill2 PushChair pair (stand-in assets)
+  # RNR-DP at f = 56 (as shipped since 2026-12-15) with min-SNR, at 12000 iterations: RNR-DP
+  # 16%, DP 37% (the 1500-iteration pair, uniform loss: 7% / 24%; docs/results/2026-12-25-pushchair-12k.md)
+  ( train pushchair-rnrdp "$PUSHCHAIR" PushChair rnrdp --buffer-size 56 --loss-weight min-snr ) &
+  ( train pushchair-dp "$PUSHCHAIR" PushChair dp ) &
   wait
 fi
 if [ "$LANE" = stackcube ]; then  # not part of "all": the shipped ManiSkill3 StackCube-v1 pair (2026-12-13)

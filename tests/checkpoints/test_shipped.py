@@ -107,6 +107,21 @@ def test_stackcube_recipe_is_the_lanes(name):
     assert "stackcube-rnrdp \"$STACKCUBE\" StackCube rnrdp --buffer-size 32" in lane
 
 
+@pytest.mark.parametrize("name", ["pushchair-rnrdp", "pushchair-dp"])
+def test_pushchair_recipe_is_the_lanes(name):
+    """``LANE=pushchair`` in scripts/train-shipped.sh trains the ManiSkill2 PushChair pair at
+    the state recipe's 12000 iterations, RNR-DP at f = 56 with the min-SNR loss."""
+    ck = load_checkpoint(ROOT / "checkpoints" / name)
+    c, t = ck.config, ck.provenance["train_config"]
+    assert (c.prediction_type, c.full_res_skip, c.down_dims) == ("sample", True, (32, 64, 128))
+    assert ck.provenance["iterations"] == 12000 and t["batch_size"] == 64
+    assert c.kind == "dp" or (c.buffer_size == 56 and t["loss_weight"] == "min-snr")
+    lane = (ROOT / "scripts" / "train-shipped.sh").read_text().split('if [ "$LANE" = pushchair ]')[1].split("fi\n")[0]
+    assert 'pushchair-rnrdp "$PUSHCHAIR" PushChair rnrdp --buffer-size 56 --loss-weight min-snr' in lane
+    assert 'pushchair-dp "$PUSHCHAIR" PushChair dp' in lane
+    assert "--iters" not in lane  # the default ITERS=12000
+
+
 @pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("hammer", "Hammer"),
                                       ("stackcube", "StackCube"),
                                       ("rollball", "RollBall"), ("pusht", "PushT"),
