@@ -50,8 +50,9 @@ def trace(policy, spec, seeds, torch) -> list[dict]:
         r["held"] = g
         r["grasped"] |= g
         r["on_b"] |= bool(f.get("is_cubeA_on_cubeB", False))
-        u = envs[i]._env.unwrapped  # the ManiSkill3 env under the adapter
-        r["end"] = [float(x) for x in (u.cubeA.pose.p - u.cubeB.pose.p).reshape(-1)[:3]]
+        if out.terminated or out.truncated:  # the episode's last step: where A ended
+            u = envs[i]._env.unwrapped  # the ManiSkill3 env under the adapter
+            r["end"] = [float(x) for x in (u.cubeA.pose.p - u.cubeB.pose.p).reshape(-1)[:3]]
 
     res = run_group(policy, spec, make, seeds, torch, on_step=on_step)
     for r, (ok, _, _) in zip(recs, res):
