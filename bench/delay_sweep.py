@@ -212,6 +212,25 @@ def control_hz(server: str, models: dict[str, str], rate: float | None) -> float
     return float(hz) if hz else None
 
 
+def execution_lines(server: str, models: dict[str, str]) -> list[str]:
+    """One ``# NAME: ...`` line per served model: its execution and, where it has them, the
+    switch step ``d`` and DP's plan shift ``L`` with ``/models``' own words on how each was
+    chosen, so a sweep's table keeps the settings that its automatic values took."""
+    from rnrdp_client import list_models
+
+    out = []
+    for m in list_models(server):
+        if m.get("name") not in models:
+            continue
+        parts = [f"execution {m.get('execution') or '-'}"]
+        if m.get("delay_steps") is not None:
+            parts.append(f"d = {m['delay_steps']} ({m.get('delay_source') or 'given'})")
+        if m.get("latency_steps") is not None:
+            parts.append(f"L = {m['latency_steps']} ({m.get('latency_source') or 'given'})")
+        out.append(f"# {m['name']}: " + "; ".join(parts))
+    return out
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, exit 2
         print(f"delay_sweep: {message}", file=sys.stderr, flush=True)
@@ -295,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
                               f"sessions, seeds {args.seed}+, {'the env' if hz is None else f'{hz:g} Hz'}, "
                               f"{args.acts_in_flight} act(s) in flight per session; "
                               f"server {srv.ready_line}")
+                if per_delay or not rows:
+                    for line in execution_lines(srv.http, models):
+                        bar.write(f"{line} (at {delay:g} ms)" if per_delay else line)
                 for name in models:
                     bar.set_postfix(model=name, delay=f"{delay:g}ms", refresh=True)
                     rep = run_point(srv.http, name, args, delay, tmp / f"{name}-{delay:g}ms")

@@ -92,4 +92,9 @@ def test_tell_server_gives_each_delay_its_own_server_and_latency(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     steps = {d: json.loads((out / f"a-{d}ms" / "report.json").read_text())["model"]["delay_steps"] for d in (0, 20)}
     assert steps[20] > steps[0] >= 1, steps
+    # each delay's server says how it chose d, in the sweep's own output
+    said = [ln for ln in r.stdout.splitlines() if ln.startswith("# a: ")]
+    assert len(said) == 2, r.stdout
+    for d, line in zip((0, 20), said):
+        assert line.startswith(f"# a: execution async; d = {steps[d]} (auto: ") and line.endswith(f"(at {d} ms)"), line
     assert json.loads((tmp_path / "t.json").read_text())["a.20ms.latency_p50_ms"] >= 20.0
