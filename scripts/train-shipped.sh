@@ -110,6 +110,10 @@ if [ "$LANE" = relocate-baselines ]; then  # not part of "all": the paper's othe
   wait
   train relocate-cp "$RELOCATE" Relocate cp --teacher "$OUTDIR/relocate-edm" --iters 4000 --lr 1e-4
 fi
+if [ "$LANE" = door-baselines ]; then  # not part of "all": Streaming Diffusion Policy on Door, as relocate-sdp
+  # (lock-step DDIM-8 96%, DDPM 94%: docs/results/2026-12-25-door-sdp.md)
+  train door-sdp "$DOOR" Door sdp
+fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
   # --p-ladder 0.3: 30% of samples on the laddering's level patterns, so a fresh session's
   # plan comes from the observation: 25% with --init ladder-matched, 8% without

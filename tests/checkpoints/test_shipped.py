@@ -34,6 +34,8 @@ SHIPPED = {
     # target: docs/results/2026-12-24-edm.md): the paper's last baseline
     "relocate-edm": ("AdroitHandRelocate-v1", None, "edm", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
+    # Streaming Diffusion Policy on Door too (LANE=door-baselines), the Relocate SDP's recipe
+    "door-sdp": ("AdroitHandDoor-v1", None, "sdp", 39, 28),
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
     "hammer-rnrdp": ("AdroitHandHammer-v1", None, "rnrdp", 46, 26),
     "hammer-dp": ("AdroitHandHammer-v1", None, "dp", 46, 26),
@@ -180,6 +182,23 @@ def test_relocate_baselines_recipe_and_teacher_are_recorded():
                                         "weights_sha256": weights_digest(teacher)}
     for a, b in ((cp.obs_normalizer, edm.obs_normalizer), (cp.action_normalizer, edm.action_normalizer)):
         assert torch.equal(a.scale, b.scale) and torch.equal(a.offset, b.offset)
+
+
+def test_door_sdp_recipe_is_the_lanes_and_the_relocate_sdps():
+    """``LANE=door-baselines`` trains the Door SDP with the recipe of the Relocate one (the
+    lane's COMMON flags, 12000 iterations), and its windows are the Door DP's."""
+    sdp, rsdp, dp = (load_checkpoint(ROOT / "checkpoints" / n) for n in ("door-sdp", "relocate-sdp", "door-dp"))
+    c = sdp.config
+    assert c.kind == "sdp" and c.env_id == "AdroitHandDoor-v1" and c.num_chunks == rsdp.config.num_chunks == 2
+    for k in ("down_dims", "full_res_skip", "prediction_type", "obs_horizon", "pred_horizon", "action_horizon"):
+        assert getattr(c, k) == getattr(rsdp.config, k) == getattr(dp.config, k), k
+    assert sdp.provenance["iterations"] == 12000
+    # the options both record (the newer trainer records more: the CP ones, unused by SDP)
+    a, b = sdp.provenance["train_config"], rsdp.provenance["train_config"]
+    assert {k: a[k] for k in b} == b
+    assert sdp.provenance["data_file"] == dp.provenance["data_file"] and sdp.obs_normalizer.min_range == pytest.approx(0.02)
+    lane = (ROOT / "scripts" / "train-shipped.sh").read_text().split('if [ "$LANE" = door-baselines ]')[1].split("fi\n")[0]
+    assert 'train door-sdp "$DOOR" Door sdp' in lane and "--iters" not in lane
 
 
 def test_relocate_baselines_short_episode_through_the_server(tmp_path):
