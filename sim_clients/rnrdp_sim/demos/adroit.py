@@ -55,6 +55,7 @@ TASKS = {
         experts={
             "observed": "rnrdp_sim.demos.adroit_door:DoorObsExpert",
             "timed": "rnrdp_sim.demos.adroit_door:DoorTimedExpert",
+            "multimodal": "rnrdp_sim.demos.adroit_door:DoorMultimodalExpert",
         },
     ),
     "Hammer": dict(
@@ -295,8 +296,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--expert", choices=EXPERTS, default=DEFAULT_EXPERT,
                         help="observed (default): actions a pure function of the observation, learnable; "
                              "timed: the first expert (step-counter phases, hidden integrators), a hard-to-clone baseline; "
-                             "multimodal (Relocate): observed, with the approach and the carry each bending left or right "
-                             "at random, two modes for the same observation")
+                             "multimodal (Relocate, Door): observed, with the approach (and Relocate's carry) bending to a "
+                             "side drawn at random, two modes for the same observation")
     parser.add_argument("--dataset-id", default=None,
                         help="Minari dataset id (default rnrdp/<task>/<expert>-v0)")
     parser.add_argument("--overwrite", action="store_true",

@@ -466,3 +466,63 @@ class DoorObsExpert:
         ctrl[:6] = (self.arm.k * q_des + self._bias[:6] + kp * (q_des - q[:6])) / self.arm.gain
         ctrl[6:] = (self.hand.k * hand_des + self._bias[6:28]) / self.hand.gain
         return ctrl_to_action(self.m, ctrl), phase
+
+
+# ----------------------------------------------------------------------------
+# A multimodal expert: the same observation, one of two approaches
+# ----------------------------------------------------------------------------
+MULTIMODAL_PARAMS = dict(
+    reach_arc=0.08,   # sideways offset (along the lever) of the approach at reach_span or more from its waypoint, m
+    reach_span=0.16,
+)
+
+
+class DoorMultimodalExpert(DoorObsExpert):
+    """:class:`DoorObsExpert` with a hidden strategy per approach: the way to the lever
+    bends to one side or the other along the lever, the side drawn when the approach
+    starts (the episode's first, and again after a grip that slipped).  The bend is
+    ``reach_arc`` while the palm is ``reach_span`` or more from the approach's waypoint and
+    shrinks to nothing on arrival, so both strategies grip, turn and pull the same way.
+
+    The demos then hold two modes for one observation, as Relocate's multimodal expert's
+    do (the paper's Table 1 setting).  ``seed`` fixes the draws (``rnrdp-demos`` passes the
+    episode's seed); ``sides`` records each approach's side."""
+
+    def __init__(self, env, params: dict | None = None, seed: int | None = None):
+        params = dict(params or {})
+        mm = {k: params.pop(k) for k in list(params) if k in MULTIMODAL_PARAMS}
+        super().__init__(env, params)
+        self.mm = {**MULTIMODAL_PARAMS, **mm}
+        self.rng = np.random.default_rng(seed)
+        self.sides: list[int] = []
+        self._side = 0
+        self._approaching = False
+
+    def reset(self, obs):
+        self.sides, self._approaching = [], False
+
+    def _plan(self, obs):
+        out = super()._plan(obs)
+        approaching = out[1] in ("reach", "slide", "lower")
+        if approaching and not self._approaching:
+            self._side = 1 if self.rng.random() < 0.5 else -1
+            self.sides.append(self._side)
+        self._approaching = approaching
+        if not approaching:
+            return out
+        return self._bent(obs), out[1]
+
+    def _bent(self, obs):
+        """The approach's action with its waypoint moved sideways: :meth:`DoorObsExpert._plan`
+        once more, its grip point shifted along the lever by the bend (which shrinks with the
+        palm's distance to the unbent waypoint)."""
+        obs = np.asarray(obs, dtype=float)
+        _, frame = self._observe(obs)
+        R_L = self.d.xmat[self.latch_bid].reshape(3, 3)
+        goal0 = self._grip_point(frame, float(obs[27]), float(obs[28])) + R_L @ np.array(
+            [0.0, -self.p["back"], self.p["above"]])
+        d = float(np.linalg.norm(goal0 - obs[29:32]))
+        shift = self._side * self.mm["reach_arc"] * min(1.0, d / self.mm["reach_span"]) * R_L[:, 0]
+        bent = np.array(obs, dtype=float)
+        bent[32:35] = obs[32:35] + shift  # the handle as seen, moved: the route follows it
+        return super()._plan(bent)[0]

@@ -210,6 +210,32 @@ def test_relocate_multimodal_expert_holds_two_modes_for_one_observation():
     np.testing.assert_array_equal(one.act(obs0), RelocateObsExpert(env).act(obs0))
 
 
+def test_door_multimodal_expert_holds_two_modes_for_one_observation():
+    """Door: two draws of the approach's side from one start give that first observation two
+    actions, palm paths several cm apart, and both open the door; the seed fixes the draws,
+    and each approach records its side."""
+    from rnrdp_sim.demos.adroit_door import DoorMultimodalExpert
+
+    env = adroit.make_task_env("Door")
+    obs0, _ = env.reset(seed=3)
+    by_side: dict[int, int] = {}
+    for s in range(40):
+        e = DoorMultimodalExpert(env, seed=s)
+        e.reset(obs0)
+        e.act(obs0)
+        by_side.setdefault(e.sides[0], s)
+    assert set(by_side) == {-1, 1}
+    eps = {side: adroit.rollout(env, DoorMultimodalExpert(env, seed=s), seed=3) for side, s in by_side.items()}
+    assert all(ep.success for ep in eps.values())
+    (o1, a1), (o2, a2) = ((np.stack(eps[k].observations), np.stack(eps[k].actions)) for k in (1, -1))
+    np.testing.assert_array_equal(o1[0], o2[0])
+    assert np.abs(a1[0] - a2[0]).max() > 0.01  # one observation, two actions
+    apart = np.abs(o1[:60, 29:32] - o2[:60, 29:32]).max()  # the palm positions part on the way in
+    assert apart > 0.03, apart
+    again = DoorMultimodalExpert(env, seed=by_side[1])
+    assert np.array_equal(np.stack(adroit.rollout(env, again, seed=3).actions), a1)
+
+
 def test_multimodal_runs_from_the_cli_and_is_refused_for_a_task_without_one(capsys):
     p = argparse.ArgumentParser()
     adroit.add_arguments(p)
@@ -217,6 +243,6 @@ def test_multimodal_runs_from_the_cli_and_is_refused_for_a_task_without_one(caps
                          "--no-progress"])
     assert adroit.run(args) == 0
     assert "(multimodal expert): success rate 100.0% (1/1" in capsys.readouterr().out
-    args.env = "Door"
-    with pytest.raises(SystemExit, match="Door has no multimodal expert"):
+    args.env = "Hammer"
+    with pytest.raises(SystemExit, match="Hammer has no multimodal expert"):
         adroit.run(args)
