@@ -103,6 +103,7 @@ nav:
       - "2026-12-25 PushChair at 12000 iterations": results/2026-12-25-pushchair-12k.md
       - "2026-12-25 RTC with a core to itself": results/2026-12-25-rtc-one-session.md
       - "2026-12-25 Streaming Diffusion Policy on Door": results/2026-12-25-door-sdp.md
+      - "2026-12-25 Multimodal Door demos": results/2026-12-25-multimodal-door.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md
