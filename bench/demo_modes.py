@@ -36,8 +36,7 @@ def first_side(cls, env, obs, seed: int) -> int:
     e = cls(env, seed=seed)
     e.reset(obs)
     e.act(obs)
-    side = e.sides[0]
-    return side[1] if isinstance(side, tuple) else side  # Relocate records (phase, side)
+    return e.sides[0][1]  # (segment, side)
 
 
 def pair(env, task: str, start: int, expert: str) -> tuple[float, float, int]:

@@ -486,7 +486,8 @@ class DoorMultimodalExpert(DoorObsExpert):
 
     The demos then hold two modes for one observation, as Relocate's multimodal expert's
     do (the paper's Table 1 setting).  ``seed`` fixes the draws (``rnrdp-demos`` passes the
-    episode's seed); ``sides`` records each approach's side."""
+    episode's seed); ``sides`` records each approach's ``("approach", side)``, as Relocate's
+    multimodal expert records its segments."""
 
     def __init__(self, env, params: dict | None = None, seed: int | None = None):
         params = dict(params or {})
@@ -494,8 +495,7 @@ class DoorMultimodalExpert(DoorObsExpert):
         super().__init__(env, params)
         self.mm = {**MULTIMODAL_PARAMS, **mm}
         self.rng = np.random.default_rng(seed)
-        self.sides: list[int] = []
-        self._side = 0
+        self.sides: list[tuple[str, int]] = []
         self._approaching = False
 
     def reset(self, obs):
@@ -505,8 +505,7 @@ class DoorMultimodalExpert(DoorObsExpert):
         out = super()._plan(obs)
         approaching = out[1] in ("reach", "slide", "lower")
         if approaching and not self._approaching:
-            self._side = 1 if self.rng.random() < 0.5 else -1
-            self.sides.append(self._side)
+            self.sides.append(("approach", 1 if self.rng.random() < 0.5 else -1))
         self._approaching = approaching
         if not approaching:
             return out
@@ -522,7 +521,7 @@ class DoorMultimodalExpert(DoorObsExpert):
         goal0 = self._grip_point(frame, float(obs[27]), float(obs[28])) + R_L @ np.array(
             [0.0, -self.p["back"], self.p["above"]])
         d = float(np.linalg.norm(goal0 - obs[29:32]))
-        shift = self._side * self.mm["reach_arc"] * min(1.0, d / self.mm["reach_span"]) * R_L[:, 0]
+        shift = self.sides[-1][1] * self.mm["reach_arc"] * min(1.0, d / self.mm["reach_span"]) * R_L[:, 0]
         bent = np.array(obs, dtype=float)
         bent[32:35] = obs[32:35] + shift  # the handle as seen, moved: the route follows it
         return super()._plan(bent)[0]

@@ -223,7 +223,7 @@ def test_door_multimodal_expert_holds_two_modes_for_one_observation():
         e = DoorMultimodalExpert(env, seed=s)
         e.reset(obs0)
         e.act(obs0)
-        by_side.setdefault(e.sides[0], s)
+        by_side.setdefault(e.sides[0][1], s)
     assert set(by_side) == {-1, 1}
     eps = {side: adroit.rollout(env, DoorMultimodalExpert(env, seed=s), seed=3) for side, s in by_side.items()}
     assert all(ep.success for ep in eps.values())
