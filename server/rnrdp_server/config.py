@@ -179,16 +179,21 @@ def parse_ckpt_spec(spec: str) -> CkptSpec:
 
 
 def default_name(
-    task: str, kind: str, sampler: Sampler | None, action_horizon: int | None = None, obs_mode: str = "state"
+    task: str, kind: str, sampler: Sampler | None, action_horizon: int | None = None, obs_mode: str = "state",
+    stem: str | None = None,
 ) -> str:
     """``<task>[-<obs mode>]-<kind>[-<sampler>][-ta<T_a>]``; the obs mode (``rgb``, ``rgbd``,
     ``depth``) only for a visual checkpoint, so a camera policy and its task's state policy
     get different names, as the shipped files do (``door-rgb-rnrdp``); ``action_horizon``
-    only when it is not the checkpoint's own."""
-    base = re.sub(r"[^a-z0-9_.\-]+", "-", (task or "custom").lower()).strip("-") or "custom"
-    if obs_mode != "state":
-        base = f"{base}-{obs_mode}"
-    name = f"{base}-{kind}" if sampler is None else f"{base}-{kind}-{sampler.suffix}"
+    only when it is not the checkpoint's own.  ``stem`` (``NAME`` of a ``NAME=PATH`` that
+    is served as several models) stands in for ``<task>[-<obs mode>]-<kind>``, so two files
+    of one task can each be served with several samplers or ``T_a``."""
+    if stem is None:
+        base = re.sub(r"[^a-z0-9_.\-]+", "-", (task or "custom").lower()).strip("-") or "custom"
+        if obs_mode != "state":
+            base = f"{base}-{obs_mode}"
+        stem = f"{base}-{kind}"
+    name = stem if sampler is None else f"{stem}-{sampler.suffix}"
     if action_horizon is not None:
         name += f"-ta{action_horizon}"
     return name[:64]

@@ -199,12 +199,11 @@ def build_served(
                        if spec.sampler.execution != "sync" else "an RNR-DP checkpoint takes no sampler")
                 raise SpecError(f"{spec.path}: {why} (got :{spec.sampler.suffix})")
             modes = [spec.rnrdp_mode] if spec.rnrdp_mode is not None else list(ex.rnrdp_modes)
-            if spec.name is not None and len(modes) > 1:
-                raise SpecError(f"--ckpt {spec.name}={spec.path} names one model but --rnrdp-modes makes {len(modes)}; "
-                                "write one --ckpt NAME=PATH:MODE per mode")
+            one = len(modes) == 1  # NAME= names the one model, else it is the stem of each
             for mode in modes:
-                name = spec.name or default_name(cfg.task, "rnrdp", None, obs_mode=cfg.obs_mode)
-                if mode != "relay" and spec.name is None:
+                name = spec.name if one and spec.name else default_name(cfg.task, "rnrdp", None, obs_mode=cfg.obs_mode,
+                                                                        stem=spec.name)
+                if mode != "relay" and not (one and spec.name):
                     name = f"{name}-{mode}"
                 out.append(ServedModel(name, files.relay_policy(spec.path, init, mode), checkpoint=spec.path, init=init))
             continue
@@ -218,12 +217,11 @@ def build_served(
             # SDP's chunk is its T_a; CP and DP-EDM execute any T_a of their plan, as DP (--dp-action-horizon)
             horizons = [None] if cfg.kind == "sdp" else [None if ta == cfg.action_horizon else ta
                                                         for ta in (action_horizons or [cfg.action_horizon])]
-            if spec.name is not None and len(chosen) * len(horizons) > 1:
-                raise SpecError(f"--ckpt {spec.name}={spec.path} names one model but it would be served as "
-                                f"{len(chosen) * len(horizons)}; write one --ckpt NAME=PATH:SAMPLER per sampler and T_a")
+            one = len(chosen) * len(horizons) == 1
             for ta in horizons:
                 for smp in chosen:
-                    name = spec.name or default_name(cfg.task, cfg.kind, smp, ta, obs_mode=cfg.obs_mode)
+                    name = spec.name if one and spec.name else default_name(cfg.task, cfg.kind, smp, ta,
+                                                                            obs_mode=cfg.obs_mode, stem=spec.name)
                     out.append(ServedModel(name, files.twin_policy(spec.path, smp, ta), checkpoint=spec.path))
             continue
         if any(smp.kind == "cm" for smp in chosen):
@@ -234,16 +232,12 @@ def build_served(
             raise SpecError(f"{spec.path}: :{heun.suffix} is DP-EDM's Heun sampler; a DP checkpoint takes ddpm or ddimN "
                             "(train one with rnrdp-train --policy edm)")
         horizons = list(action_horizons or [cfg.action_horizon])
-        if spec.name is not None and len(chosen) * len(horizons) > 1:
-            raise SpecError(
-                f"--ckpt {spec.name}={spec.path} names one model but --dp-samplers and --dp-action-horizon make "
-                f"{len(chosen) * len(horizons)}; write one --ckpt NAME=PATH:SAMPLER per sampler and one T_a"
-            )
+        one = len(chosen) * len(horizons) == 1
         for ta in horizons:
             for smp in chosen:
                 pol = files.dp_policy(spec.path, ta, smp)
-                name = spec.name or default_name(
-                    cfg.task, "dp", smp, None if ta == cfg.action_horizon else ta, obs_mode=cfg.obs_mode
+                name = spec.name if one and spec.name else default_name(
+                    cfg.task, "dp", smp, None if ta == cfg.action_horizon else ta, obs_mode=cfg.obs_mode, stem=spec.name
                 )
                 out.append(ServedModel(name, pol, checkpoint=spec.path))
     names = [m.name for m in out]

@@ -13,6 +13,7 @@ seed, as ``rnrdp-client --server`` does.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -89,6 +90,7 @@ def evaluate_checkpoint(
     camera: str | None = None,
     size: int | None = None,
     runtime: str = "torch",
+    action_horizon: int | None = None,
 ) -> EvalResult:
     """Run ``episodes`` closed-loop episodes of the checkpoint's policy in its env.
 
@@ -98,7 +100,9 @@ def evaluate_checkpoint(
     A visual checkpoint's env renders the cameras its obs spec names; ``obs`` / ``camera``
     / ``size`` (``rnrdp-client --obs --camera --size``) must then agree with it.
     ``runtime``: what runs the forward, as ``rnrdp-serve --runtime`` (:mod:`rnrdp.runtime`);
-    ValueError when it cannot run or fails its check against torch."""
+    ValueError when it cannot run or fails its check against torch.  ``action_horizon``
+    (DP, CP, DP-EDM): the ``T_a`` actions executed per plan, as ``rnrdp-serve
+    --dp-action-horizon`` (default: the checkpoint's)."""
     import torch
 
     from rnrdp.checkpoint import build_policy, load_checkpoint
@@ -122,6 +126,17 @@ def evaluate_checkpoint(
             raise ValueError(f"{ckpt} is {'an' if kind == 'edm' else 'a'} {kind} checkpoint: it takes {want}, "
                              f"not {sampler!r}")
         kwargs.update(smp.policy_kwargs())
+    ta = None
+    if action_horizon is not None:
+        if ck.config.kind in ("rnrdp", "sdp"):
+            raise ValueError(f"{ckpt} is {'an RNR-DP' if ck.config.kind == 'rnrdp' else 'a Streaming Diffusion Policy'} "
+                             "checkpoint: --action-horizon applies to DP, CP and DP-EDM only")
+        own = ck.config.action_horizon
+        try:  # the network does not depend on T_a: only how much of each plan is executed
+            ck = dataclasses.replace(ck, config=dataclasses.replace(ck.config, action_horizon=action_horizon))
+        except ValueError as e:
+            raise ValueError(f"{ckpt}: --action-horizon {action_horizon}: {e}") from None
+        ta = action_horizon if action_horizon != own else None
     if init is not None:
         if ck.config.kind != "rnrdp":
             raise ValueError(f"{ckpt} is a DP checkpoint: --init applies to RNR-DP only")
@@ -139,7 +154,7 @@ def evaluate_checkpoint(
     spec = resolve_env(env_name or ck.config.env_id, max_episode_steps=max_steps or ck.config.max_episode_steps)
     make = _env_factory(policy, spec, obs, camera, size)
     # the name rnrdp-serve would give it (door-rgb-rnrdp, relocate-dp-ddim8)
-    name = default_name(ck.config.task, ck.config.kind, smp, obs_mode=ck.config.obs_mode)
+    name = default_name(ck.config.task, ck.config.kind, smp, ta, obs_mode=ck.config.obs_mode)
     batch = batch or episodes
     successes, returns, firsts = 0, [], []
     phases: dict[str, int] = {}

@@ -68,8 +68,9 @@ def test_load_models_names_and_shared_network(ckpts):
     assert ms[0].metadata()["first_act_nfe"] == 1 and ms[0].metadata()["init"] == "noise"
     with pytest.raises(SpecError, match="no sampler"):
         load_models([parse_ckpt_spec(f"{ckpts['rnrdp']}:ddim8")], "ddpm", "cpu", "ladder")
-    with pytest.raises(SpecError, match="one model"):
-        load_models([parse_ckpt_spec(f"x={ckpts['dp']}")], "ddpm,ddim8", "cpu", "ladder")
+    # NAME= of a file served as several models is their stem
+    assert [m.name for m in load_models([parse_ckpt_spec(f"x={ckpts['dp']}")], "ddpm,ddim8", "cpu", "ladder")] == [
+        "x-ddpm", "x-ddim8"]
     with pytest.raises(SpecError, match="named"):
         load_models([parse_ckpt_spec(ckpts["rnrdp"]), parse_ckpt_spec(ckpts["rnrdp"])], "ddpm", "cpu", "ladder")
     # --dp-action-horizon: one network, each (sampler, T_a); the checkpoint's own T_a keeps the plain name
@@ -82,8 +83,8 @@ def test_load_models_names_and_shared_network(ckpts):
     assert by["tinydp-dp-ddim8-ta1"].metadata()["nfe_per_action"] == 8.0
     with pytest.raises(SpecError, match=r"--dp-action-horizon 16: .*action_horizon = 17 > pred_horizon=16"):
         load_models([parse_ckpt_spec(ckpts["dp"])], "ddim8", "cpu", "ladder", action_horizons=[15, 16])
-    with pytest.raises(SpecError, match="one T_a"):
-        load_models([parse_ckpt_spec(f"x={ckpts['dp']}:ddim8")], "ddpm", "cpu", "ladder", action_horizons=[1, 8])
+    ms = load_models([parse_ckpt_spec(f"x={ckpts['dp']}:ddim8")], "ddpm", "cpu", "ladder", action_horizons=[1, 8])
+    assert [(m.name, m.policy.cfg.action_horizon) for m in ms] == [("x-ddim8-ta1", 1), ("x-ddim8", 8)]
     for bad in ("0", "a", "", "1,,x", "2,2"):
         with pytest.raises(SpecError, match="--dp-action-horizon"):
             parse_action_horizons(bad)

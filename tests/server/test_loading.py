@@ -53,6 +53,19 @@ def test_served_models_act_like_the_checkpoint_loaded_directly(ckpts):
     assert not np.allclose(_actions(dp8.policy, obs), _actions(dp2.policy, obs))  # the samplers do differ
 
 
+def test_a_name_is_the_stem_of_a_file_served_as_several_models(ckpts, tmp_path):
+    """Two DP files of one task, each at two T_a (the multimodal study's servers), side by side."""
+    mm = make_checkpoint(tmp_path / "mm.pt", "dp", obs_dim=5, action_dim=3, seed=3, task="tinydp")
+    ms = load_served(_cfg(ckpts["dp"], f"mm={mm}", f"mm8={mm}:ddim8", dp_action_horizons="8,1"))
+    assert [m.name for m in ms] == [
+        "tinydp-dp-ddim8", "tinydp-dp-ddim8-ta1", "mm-ddim8", "mm-ddim8-ta1", "mm8-ddim8", "mm8-ddim8-ta1",
+    ]
+    assert ms[2].policy.model is not ms[0].policy.model and ms[3].policy.cfg.action_horizon == 1
+    assert ms[2].checkpoint == str(mm)
+    relays = load_served(_cfg(ckpts["rnrdp"], f"r={ckpts['rnrdp']}", rnrdp_modes="relay,lookahead"))
+    assert [m.name for m in relays] == ["tiny-rnrdp", "tiny-rnrdp-lookahead", "r", "r-lookahead"]
+
+
 def test_a_spec_that_cannot_be_served_is_one_spec_error(ckpts, tmp_path):
     with pytest.raises(SpecError, match="no such checkpoint"):
         load_served(_cfg(str(tmp_path / "missing.pt")))
@@ -60,8 +73,8 @@ def test_a_spec_that_cannot_be_served_is_one_spec_error(ckpts, tmp_path):
         load_served(_cfg(f"{ckpts['rnrdp']}:ddim8"))
     with pytest.raises(SpecError, match=r"several models would be named \['tiny-rnrdp'\]"):
         load_served(_cfg(ckpts["rnrdp"], ckpts["rnrdp"]))
-    with pytest.raises(SpecError, match="names one model but"):
-        load_served(_cfg(f"x={ckpts['dp']}", dp_samplers="ddpm,ddim8"))
+    with pytest.raises(SpecError, match=r"several models would be named \['x-ddim8', 'x-ddpm'\]"):
+        load_served(_cfg(f"x={ckpts['dp']}", f"x={ckpts['dp']}", dp_samplers="ddpm,ddim8"))
     # a second file of the same task gets its own name, so both can be served
     other = make_checkpoint(tmp_path / "other.pt", "rnrdp", obs_dim=5, action_dim=3, seed=7)
     assert [m.name for m in load_served(_cfg(ckpts["rnrdp"], f"other={other}"))] == ["tiny-rnrdp", "other"]

@@ -15,7 +15,7 @@ pytest.importorskip("torch")
 
 from rnrdp_sim.inprocess import evaluate_checkpoint, parse_ckpt_arg  # noqa: E402
 
-from .conftest import run_cli  # noqa: E402
+from .conftest import run_cli, start_server  # noqa: E402
 
 
 def test_parse_ckpt_arg():
@@ -58,6 +58,31 @@ def test_cli_errors_are_one_line(ckpt_dir, tmp_path):
         assert r.returncode != 0
         lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "Dense" not in ln]
         assert len(lines) == 1 and lines[0].startswith("rnrdp-client: "), r.stderr
+
+
+def test_action_horizon_is_the_servers_dp_action_horizon(ckpt_dir, tmp_path):
+    """``--action-horizon 1`` in process gives the episodes of ``rnrdp-serve --dp-action-horizon 1``."""
+    ckpt = str(ckpt_dir / "relocate_dp.pt")
+    kw = dict(episodes=2, seed=40, max_steps=25, progress=False, sampler="ddim8")
+    own = evaluate_checkpoint(ckpt, "Relocate", **kw)
+    one = evaluate_checkpoint(ckpt, "Relocate", action_horizon=1, **kw)
+    assert (own.model, one.model) == ("relocate-dp-ddim8", "relocate-dp-ddim8-ta1")
+    assert one.returns != pytest.approx(own.returns, rel=1e-3)  # re-planning every step changes the episodes
+    assert one.nfe_per_action == pytest.approx(8.0) and own.nfe_per_action < 8.0
+    srv = start_server({"dp": ckpt_dir / "relocate_dp.pt"}, extra=["--dp-action-horizon", "1"])
+    try:
+        r = run_cli(["--env", "Relocate", "--server", srv.http, "--model", "dp", "--episodes", "2", "--seed", "40",
+                     "--max-steps", "25", "--no-plots", "--no-progress", "--out", str(tmp_path / "srv")])
+    finally:
+        srv.stop()
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((tmp_path / "srv" / "report.json").read_text())
+    assert [e["return"] for e in rep["runs"][0]["episodes"]] == pytest.approx(one.returns, rel=1e-5)
+    for args, why in (([f"{ckpt_dir / 'relocate.pt'}", "--action-horizon", "2"], "applies to DP, CP and DP-EDM only"),
+                      ([ckpt, "--action-horizon", "99"], "--action-horizon 99: ")):
+        r = run_cli(["--ckpt", *args, "--episodes", "1", "--max-steps", "2", "--no-progress"])
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "Dense" not in ln]
+        assert r.returncode != 0 and len(lines) == 1 and why in lines[0], r.stderr
 
 
 def test_runtime_openvino_gives_the_torch_episodes(ckpt_dir, tmp_path, monkeypatch):

@@ -23,6 +23,9 @@ def add_own_options(p: argparse.ArgumentParser, *, required: bool = True) -> Non
     p.add_argument("--init", choices=("ladder", "ladder-matched", "noise"), default=None,
                    help="RNR-DP: laddering with the release's labels (default), with labels matching the "
                         "slots' levels, or a pure-noise start")
+    p.add_argument("--action-horizon", type=int, default=None, metavar="T_A",
+                   help="DP, CP, DP-EDM: actions executed per plan, as rnrdp-serve --dp-action-horizon "
+                        "(default: the checkpoint's)")
     p.add_argument("--runtime", choices=("torch", "openvino", "onnxruntime"), default="torch",
                    help="what runs the forward, as rnrdp-serve --runtime (default: torch)")
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
@@ -51,7 +54,8 @@ def run(args) -> int:
         r = evaluate_checkpoint(path, args.env, episodes=args.episodes, seed=args.seed, sampler=sampler,
                                 init=args.init, max_steps=args.max_steps, progress=not args.no_progress,
                                 obs=None if args.obs == "state" else args.obs, camera=args.camera, size=args.size,
-                                runtime=getattr(args, "runtime", "torch"))
+                                runtime=getattr(args, "runtime", "torch"),
+                                action_horizon=getattr(args, "action_horizon", None))
     except (CheckpointError, ValueError, OSError) as e:
         err(str(e).splitlines()[0] if str(e) else type(e).__name__)
         return EXIT_USAGE
