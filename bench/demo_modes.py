@@ -1,13 +1,13 @@
 """Two modes for one observation: an Adroit task's multimodal expert against the observed
 one, on the same seeds::
 
-    .venv/bin/python bench/demo_modes.py [--env Relocate|Door] [--starts 20] [--seed 1000]
+    .venv/bin/python bench/demo_modes.py [--env Relocate|Door|Hammer] [--starts 20] [--seed 1000]
 
 For every start (``env.reset(seed)``) the multimodal expert runs twice, with expert seeds
 whose first draw sends the approach to opposite sides; the observed expert runs twice too.
 Printed, per expert: the action gap at the shared first observation (RMS over the joints),
 how far the two episodes part (the largest gap, over the first steps, of the observation's
-palm-ball vector on Relocate or palm position on Door, m), and the successes.  A function
+palm-ball vector on Relocate or palm position on Door and Hammer, m), and the successes.  A function
 of the observation gives one action and one path per start; two strategies give two.
 """
 
@@ -23,6 +23,7 @@ import numpy as np
 TASKS = {
     "Relocate": ("adroit_relocate:RelocateObsExpert", "adroit_relocate:RelocateMultimodalExpert", slice(30, 33), 150),
     "Door": ("adroit_door:DoorObsExpert", "adroit_door:DoorMultimodalExpert", slice(29, 32), 100),
+    "Hammer": ("adroit_hammer:HammerObsExpert", "adroit_hammer:HammerMultimodalExpert", slice(33, 36), 80),
 }
 
 

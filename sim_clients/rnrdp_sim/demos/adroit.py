@@ -61,7 +61,10 @@ TASKS = {
     "Hammer": dict(
         env_id="AdroitHandHammer-v1",
         max_steps=400,
-        experts={"observed": "rnrdp_sim.demos.adroit_hammer:HammerObsExpert"},
+        experts={
+            "observed": "rnrdp_sim.demos.adroit_hammer:HammerObsExpert",
+            "multimodal": "rnrdp_sim.demos.adroit_hammer:HammerMultimodalExpert",
+        },
     ),
 }
 # ``observed``: actions are a pure function of the current observation (learnable);
@@ -296,7 +299,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--expert", choices=EXPERTS, default=DEFAULT_EXPERT,
                         help="observed (default): actions a pure function of the observation, learnable; "
                              "timed: the first expert (step-counter phases, hidden integrators), a hard-to-clone baseline; "
-                             "multimodal (Relocate, Door): observed, with the approach (and Relocate's carry) bending to a "
+                             "multimodal (Relocate, Door, Hammer): observed, with the approach (and Relocate's carry) bending to a "
                              "side drawn at random, two modes for the same observation")
     parser.add_argument("--dataset-id", default=None,
                         help="Minari dataset id (default rnrdp/<task>/<expert>-v0)")

@@ -267,3 +267,56 @@ class HammerObsExpert:
         ctrl[ARM] = (self.arm.k * q_des + self._bias[ARM] + kp * (q_des - q[ARM])) / self.arm.gain
         ctrl[HAND] = (self.hand.k * hand_des + self._bias[HAND]) / self.hand.gain
         return ctrl_to_action(self.m, ctrl), phase
+
+
+MULTIMODAL_PARAMS = dict(
+    reach_arc=0.10,   # sideways offset (along the handle) of the reach at reach_span or more from its waypoint, m
+    # (0.10: 20/20 on seeds 1000-1009, both sides, paths 7.5 cm apart; 0.12: 19/20; 0.15: 0/20)
+    reach_span=0.16,
+)
+
+
+class HammerMultimodalExpert(HammerObsExpert):
+    """:class:`HammerObsExpert` with a hidden strategy per reach: the way to the handle bends
+    toward the head or toward the handle's end, the side drawn when the reach starts (the
+    episode's first, and again for a hammer that was lost).  The bend is ``reach_arc`` while
+    the palm is ``reach_span`` or more from the reach's waypoint and shrinks to nothing on
+    arrival, so both strategies grasp, lift and press the same way.
+
+    One observation then gets two actions in the demos, as with Door's and Relocate's
+    multimodal experts.  ``seed`` fixes the draws; ``sides`` records ``("reach", side)`` per
+    reach."""
+
+    def __init__(self, env, params: dict | None = None, seed: int | None = None):
+        params = dict(params or {})
+        mm = {k: params.pop(k) for k in list(params) if k in MULTIMODAL_PARAMS}
+        super().__init__(env, params)
+        self.mm = {**MULTIMODAL_PARAMS, **mm}
+        self.rng = np.random.default_rng(seed)
+        self.sides: list[tuple[str, int]] = []
+        self._reaching = False
+
+    def reset(self, obs):
+        self.sides, self._reaching = [], False
+
+    def _plan(self, obs):
+        out = super()._plan(obs)
+        reaching = out[1] == "reach"
+        if reaching and not self._reaching:
+            self.sides.append(("reach", 1 if self.rng.random() < 0.5 else -1))
+        self._reaching = reaching
+        if not reaching:
+            return out
+        return self._bent(obs), out[1]
+
+    def _bent(self, obs):
+        """The reach's action with its waypoint moved along the handle: the hammer as seen,
+        shifted by the bend (which shrinks with the palm's distance to the unbent waypoint)."""
+        obs = np.asarray(obs, dtype=float)
+        hp = obs[36:39]
+        waypoint = hp + np.array([0.0, self.p["gy"], self.p["gz"] + self.p["hover"]])
+        d = float(np.linalg.norm(waypoint - obs[33:36]))
+        along = _horizontal_unit(euler2mat(obs[39:42])[:, 0])
+        bent = obs.copy()
+        bent[36:39] = hp + self.sides[-1][1] * self.mm["reach_arc"] * min(1.0, d / self.mm["reach_span"]) * along
+        return HammerObsExpert._plan(self, bent)[0]

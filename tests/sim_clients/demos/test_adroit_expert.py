@@ -210,39 +210,45 @@ def test_relocate_multimodal_expert_holds_two_modes_for_one_observation():
     np.testing.assert_array_equal(one.act(obs0), RelocateObsExpert(env).act(obs0))
 
 
-def test_door_multimodal_expert_holds_two_modes_for_one_observation():
-    """Door: two draws of the approach's side from one start give that first observation two
-    actions, palm paths several cm apart, and both open the door; the seed fixes the draws,
-    and each approach records its side."""
-    from rnrdp_sim.demos.adroit_door import DoorMultimodalExpert
+@pytest.mark.parametrize("task, cls, start, cut, steps, min_apart", [
+    ("Door", "adroit_door:DoorMultimodalExpert", 3, slice(29, 32), 60, 0.03),  # the palm on the way in
+    ("Hammer", "adroit_hammer:HammerMultimodalExpert", 3, slice(33, 36), 80, 0.03),  # the palm on the reach
+])
+def test_door_and_hammer_multimodal_experts_hold_two_modes_for_one_observation(task, cls, start, cut, steps, min_apart):
+    """Two draws of the approach's side from one start give that first observation two
+    actions, palm paths several cm apart, and both succeed; the seed fixes the draws, and
+    each approach records its side."""
+    import importlib
 
-    env = adroit.make_task_env("Door")
-    obs0, _ = env.reset(seed=3)
+    mod, name = cls.split(":")
+    Expert = getattr(importlib.import_module(f"rnrdp_sim.demos.{mod}"), name)
+    env = adroit.make_task_env(task)
+    obs0, _ = env.reset(seed=start)
     by_side: dict[int, int] = {}
     for s in range(40):
-        e = DoorMultimodalExpert(env, seed=s)
+        e = Expert(env, seed=s)
         e.reset(obs0)
         e.act(obs0)
         by_side.setdefault(e.sides[0][1], s)
     assert set(by_side) == {-1, 1}
-    eps = {side: adroit.rollout(env, DoorMultimodalExpert(env, seed=s), seed=3) for side, s in by_side.items()}
+    eps = {side: adroit.rollout(env, Expert(env, seed=s), seed=start) for side, s in by_side.items()}
     assert all(ep.success for ep in eps.values())
     (o1, a1), (o2, a2) = ((np.stack(eps[k].observations), np.stack(eps[k].actions)) for k in (1, -1))
     np.testing.assert_array_equal(o1[0], o2[0])
     assert np.abs(a1[0] - a2[0]).max() > 0.01  # one observation, two actions
-    apart = np.abs(o1[:60, 29:32] - o2[:60, 29:32]).max()  # the palm positions part on the way in
-    assert apart > 0.03, apart
-    again = DoorMultimodalExpert(env, seed=by_side[1])
-    assert np.array_equal(np.stack(adroit.rollout(env, again, seed=3).actions), a1)
+    apart = np.abs(o1[:steps, cut] - o2[:steps, cut]).max()
+    assert apart > min_apart, apart
+    again = Expert(env, seed=by_side[1])
+    assert np.array_equal(np.stack(adroit.rollout(env, again, seed=start).actions), a1)
 
 
-def test_multimodal_runs_from_the_cli_and_is_refused_for_a_task_without_one(capsys):
+def test_multimodal_runs_from_the_cli_and_an_expert_a_task_lacks_is_refused(capsys):
     p = argparse.ArgumentParser()
     adroit.add_arguments(p)
     args = p.parse_args(["--env", "Relocate", "--expert", "multimodal", "--n", "1", "--seed", "5", "--eval-only",
                          "--no-progress"])
     assert adroit.run(args) == 0
     assert "(multimodal expert): success rate 100.0% (1/1" in capsys.readouterr().out
-    args.env = "Hammer"
-    with pytest.raises(SystemExit, match="Hammer has no multimodal expert"):
+    args.env, args.expert = "Hammer", "timed"
+    with pytest.raises(SystemExit, match="Hammer has no timed expert"):
         adroit.run(args)
