@@ -104,6 +104,7 @@ nav:
       - "2026-12-25 RTC with a core to itself": results/2026-12-25-rtc-one-session.md
       - "2026-12-25 Streaming Diffusion Policy on Door": results/2026-12-25-door-sdp.md
       - "2026-12-25 Multimodal Door demos": results/2026-12-25-multimodal-door.md
+      - "2026-12-25 Multimodal Hammer demos": results/2026-12-25-multimodal-hammer.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md
