@@ -110,9 +110,13 @@ if [ "$LANE" = relocate-baselines ]; then  # not part of "all": the paper's othe
   wait
   train relocate-cp "$RELOCATE" Relocate cp --teacher "$OUTDIR/relocate-edm" --iters 4000 --lr 1e-4
 fi
-if [ "$LANE" = door-baselines ]; then  # not part of "all": Streaming Diffusion Policy on Door, as relocate-sdp
-  # (lock-step DDIM-8 96%, DDPM 94%: docs/results/2026-12-25-door-sdp.md)
-  train door-sdp "$DOOR" Door sdp
+if [ "$LANE" = door-baselines ]; then  # not part of "all": the Relocate baselines' recipes on Door
+  # SDP (lock-step DDIM-8 96%, DDPM 94%: docs/results/2026-12-25-door-sdp.md); DP-EDM and CP
+  # distilled from it (Heun-8 100%, CP-1 91%, CP-8 100%: docs/results/2026-12-25-door-cp.md)
+  ( train door-sdp "$DOOR" Door sdp ) &
+  ( train door-edm "$DOOR" Door edm --down-dims 64,128,256 ) &
+  wait
+  train door-cp "$DOOR" Door cp --teacher "$OUTDIR/door-edm" --iters 4000 --lr 1e-4
 fi
 if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
   # --p-ladder 0.3: 30% of samples on the laddering's level patterns, so a fresh session's

@@ -34,8 +34,10 @@ SHIPPED = {
     # target: docs/results/2026-12-24-edm.md): the paper's last baseline
     "relocate-edm": ("AdroitHandRelocate-v1", None, "edm", 39, 30),
     "door-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 39, 28),
-    # Streaming Diffusion Policy on Door too (LANE=door-baselines), the Relocate SDP's recipe
+    # the Relocate baselines on Door too (LANE=door-baselines), with their recipes
     "door-sdp": ("AdroitHandDoor-v1", None, "sdp", 39, 28),
+    "door-edm": ("AdroitHandDoor-v1", None, "edm", 39, 28),
+    "door-cp": ("AdroitHandDoor-v1", None, "cp", 39, 28),
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
     "hammer-rnrdp": ("AdroitHandHammer-v1", None, "rnrdp", 46, 26),
     "hammer-dp": ("AdroitHandHammer-v1", None, "dp", 46, 26),
@@ -156,16 +158,17 @@ def test_short_episode_through_the_server(tmp_path, task, env):
             assert rep["model"]["name"] == model and rep["latency_ms"]["n"] == 12
 
 
-def test_relocate_baselines_recipe_and_teacher_are_recorded():
+@pytest.mark.parametrize("task", ["relocate", "door"])
+def test_baselines_recipe_and_teacher_are_recorded(task):
     """SDP and DP-EDM train with the Adroit recipe at the same budget as the pair; CP is distilled from
-    the shipped relocate-edm (the digest of its weights is the teacher's) and keeps its
+    the shipped <task>-edm (the digest of its weights is the teacher's) and keeps its
     network, windows and normalisers."""
     import torch
 
     from rnrdp.policy import build_model
     from rnrdp.train.loop import weights_digest
 
-    sdp, cp, dp, edm = (load_checkpoint(ROOT / "checkpoints" / f"relocate-{k}") for k in ("sdp", "cp", "dp", "edm"))
+    sdp, cp, dp, edm = (load_checkpoint(ROOT / "checkpoints" / f"{task}-{k}") for k in ("sdp", "cp", "dp", "edm"))
     c = sdp.config
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
     assert sdp.provenance["iterations"] == 12000 and c.num_chunks == 2
@@ -178,15 +181,18 @@ def test_relocate_baselines_recipe_and_teacher_are_recorded():
     assert cp.config == edm.config.replace(kind="cp", cp_teacher="edm") and cp.provenance["iterations"] == 4000
     teacher = build_model(edm.config)
     teacher.load_state_dict(edm.weights)
-    assert cp.provenance["teacher"] == {"checkpoint": "checkpoints/relocate-edm", "iterations": 12000,
-                                        "weights_sha256": weights_digest(teacher)}
+    # the teacher as trained (Door's CP was distilled before its teacher was copied into checkpoints/)
+    t = cp.provenance["teacher"]
+    assert Path(t["checkpoint"]).name == f"{task}-edm" and t["iterations"] == 12000
+    assert t["weights_sha256"] == weights_digest(teacher)
     for a, b in ((cp.obs_normalizer, edm.obs_normalizer), (cp.action_normalizer, edm.action_normalizer)):
         assert torch.equal(a.scale, b.scale) and torch.equal(a.offset, b.offset)
 
 
 def test_door_sdp_recipe_is_the_lanes_and_the_relocate_sdps():
     """``LANE=door-baselines`` trains the Door SDP with the recipe of the Relocate one (the
-    lane's COMMON flags, 12000 iterations), and its windows are the Door DP's."""
+    lane's COMMON flags, 12000 iterations), and its windows are the Door DP's; the lane is
+    Relocate's for DP-EDM and CP too."""
     sdp, rsdp, dp = (load_checkpoint(ROOT / "checkpoints" / n) for n in ("door-sdp", "relocate-sdp", "door-dp"))
     c = sdp.config
     assert c.kind == "sdp" and c.env_id == "AdroitHandDoor-v1" and c.num_chunks == rsdp.config.num_chunks == 2
@@ -197,8 +203,12 @@ def test_door_sdp_recipe_is_the_lanes_and_the_relocate_sdps():
     a, b = sdp.provenance["train_config"], rsdp.provenance["train_config"]
     assert {k: a[k] for k in b} == b
     assert sdp.provenance["data_file"] == dp.provenance["data_file"] and sdp.obs_normalizer.min_range == pytest.approx(0.02)
-    lane = (ROOT / "scripts" / "train-shipped.sh").read_text().split('if [ "$LANE" = door-baselines ]')[1].split("fi\n")[0]
-    assert 'train door-sdp "$DOOR" Door sdp' in lane and "--iters" not in lane
+    script = (ROOT / "scripts" / "train-shipped.sh").read_text()
+    lanes = {k: [ln.strip() for ln in script.split(f'if [ "$LANE" = {k}-baselines ]')[1].split("fi\n")[0].splitlines()
+                 if "train " in ln] for k in ("door", "relocate")}
+    # Door's lane is Relocate's, word for word but for the task
+    assert lanes["door"] == [ln.replace("relocate", "door").replace("RELOCATE", "DOOR").replace("Relocate", "Door")
+                             for ln in lanes["relocate"]] and len(lanes["door"]) == 3
 
 
 def test_relocate_baselines_short_episode_through_the_server(tmp_path):
