@@ -24,11 +24,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # The state pairs: Relocate DP 98% / RNR-DP 95%, Door 97% / 99.8% over 400 seeds at 12000
-# (80% / 70% and 48% / 61% at 4000).  The visual pair: RNR-DP 8000 (73%, against 45% at 4000:
-# docs/results/2026-12-25-camera-door-8k.md), DP 4000 (53%; its 8000 run is not measured yet).
+# (80% / 70% and 48% / 61% at 4000).  The visual pair at 8000: RNR-DP 73%, DP-DDIM-8 88%
+# (45% and 53% at 4000: docs/results/2026-12-25-camera-door-8k.md).
 ITERS=${ITERS:-12000}
-VISUAL_ITERS=${VISUAL_ITERS:-4000}
-VISUAL_RNRDP_ITERS=${VISUAL_RNRDP_ITERS:-8000}
+VISUAL_ITERS=${VISUAL_ITERS:-8000}
 RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
@@ -125,7 +124,7 @@ if [ "$LANE" = door-rgb ]; then  # not part of "all": the visual pair
   # --state-dropout 0.3: the state window blanked on 30% of samples, so the network reads its
   # camera (camera use 0.09 -> 1.29): 45% against 25% (docs/results/2026-12-24-camera-door.md)
   ( train door-rgb-rnrdp "$DOOR_RGB" Door rnrdp --buffer-size 24 --loss-weight min-snr --image-encoder small \
-      --crop none --p-ladder 0.3 --state-dropout 0.3 --iters "$VISUAL_RNRDP_ITERS" ) &
+      --crop none --p-ladder 0.3 --state-dropout 0.3 --iters "$VISUAL_ITERS" ) &
   ( train door-rgb-dp "$DOOR_RGB" Door dp --image-encoder small --crop none --iters "$VISUAL_ITERS" ) &
   wait
 fi

@@ -230,7 +230,7 @@ def test_relocate_baselines_short_episode_through_the_server(tmp_path):
 
 
 VISUAL = ("door-rgb-rnrdp", "door-rgb-dp")
-VISUAL_ITERS = {"rnrdp": 8000, "dp": 4000}  # scripts/train-shipped.sh's VISUAL_RNRDP_ITERS, VISUAL_ITERS
+VISUAL_ITERS = 8000  # scripts/train-shipped.sh's VISUAL_ITERS, one budget for the pair
 
 
 @pytest.mark.parametrize("name", VISUAL)
@@ -243,9 +243,9 @@ def test_visual_pair_recipe_and_cameras_are_recorded(name):
     assert c.image_keys == ("vil_camera_rgb",) and c.image_shapes == ((84, 84, 3),)
     assert c.image_encoder == "small" and c.image_crop is None  # whole frames: the fixed camera's door moves little
     assert c.down_dims == (32, 64, 128) and c.full_res_skip and c.prediction_type == "sample"
-    # RNR-DP at 8000 (73% against 45% at 4000, docs/results/2026-12-25-camera-door-8k.md); its
-    # DP twin is still the 4000-iteration one until its 8000 run is measured
-    assert prov["train_config"]["batch_size"] == 64 and prov["iterations"] == VISUAL_ITERS[c.kind]
+    # both at 8000: RNR-DP 73% (45% at 4000), DP-DDIM-8 88% (53%; docs/results/2026-12-25-camera-door-8k.md)
+    assert prov["train_config"]["batch_size"] == 64 and prov["iterations"] == VISUAL_ITERS
+    assert f"VISUAL_ITERS=${{VISUAL_ITERS:-{VISUAL_ITERS}}}" in (ROOT / "scripts" / "train-shipped.sh").read_text()
     if c.kind == "rnrdp":
         assert c.buffer_size == 24 and prov["train_config"]["loss_weight"] == "min-snr"
         # trained on the laddering's patterns too: 25% with --init ladder-matched, 14% with
