@@ -192,3 +192,36 @@ def hand_shape(fingers, thumb) -> np.ndarray:
     h[_HAND_LF[2]], h[_HAND_LF[3]], h[_HAND_LF[4]] = mcp, pip, dip
     h[_HAND_TH[0]:_HAND_TH[4] + 1] = thumb
     return h
+
+
+class BentApproach:
+    """Mixin before an observed expert: a side (+1 / -1) drawn from ``seed`` each time a
+    phase in ``PHASES`` starts, recorded in ``sides`` as ``(SEGMENT, side)``; while in those
+    phases the action is the subclass's ``_bent(obs)``.  ``MM_PARAMS`` are the bend's own
+    params, split from the expert's."""
+
+    MM_PARAMS: dict = {}
+    SEGMENT = "approach"
+    PHASES: tuple = ()
+
+    def __init__(self, env, params: dict | None = None, seed: int | None = None):
+        params = dict(params or {})
+        mm = {k: params.pop(k) for k in list(params) if k in self.MM_PARAMS}
+        super().__init__(env, params)
+        self.mm = {**self.MM_PARAMS, **mm}
+        self.rng = np.random.default_rng(seed)
+        self.sides: list[tuple[str, int]] = []
+        self._approaching = False
+
+    def reset(self, obs):
+        self.sides, self._approaching = [], False
+
+    def _plan(self, obs):
+        out = super()._plan(obs)
+        approaching = out[1] in self.PHASES
+        if approaching and not self._approaching:
+            self.sides.append((self.SEGMENT, 1 if self.rng.random() < 0.5 else -1))
+        self._approaching = approaching
+        if not approaching:
+            return out
+        return self._bent(obs), out[1]

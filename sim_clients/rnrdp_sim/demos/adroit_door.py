@@ -51,7 +51,7 @@ import copy
 import mujoco
 import numpy as np
 
-from .adroit_common import KinematicIK, ServoMap, cap, ctrl_to_action, hand_shape, ramp, rot_y, rot_z, smooth_toward
+from .adroit_common import BentApproach, KinematicIK, ServoMap, cap, ctrl_to_action, hand_shape, ramp, rot_y, rot_z, smooth_toward
 
 ENV_ID = "AdroitHandDoor-v1"
 MAX_STEPS = 300
@@ -477,7 +477,7 @@ MULTIMODAL_PARAMS = dict(
 )
 
 
-class DoorMultimodalExpert(DoorObsExpert):
+class DoorMultimodalExpert(BentApproach, DoorObsExpert):
     """:class:`DoorObsExpert` with a hidden strategy per approach: the way to the lever
     bends to one side or the other along the lever, the side drawn when the approach
     starts (the episode's first, and again after a grip that slipped).  The bend is
@@ -489,27 +489,9 @@ class DoorMultimodalExpert(DoorObsExpert):
     episode's seed); ``sides`` records each approach's ``("approach", side)``, as Relocate's
     multimodal expert records its segments."""
 
-    def __init__(self, env, params: dict | None = None, seed: int | None = None):
-        params = dict(params or {})
-        mm = {k: params.pop(k) for k in list(params) if k in MULTIMODAL_PARAMS}
-        super().__init__(env, params)
-        self.mm = {**MULTIMODAL_PARAMS, **mm}
-        self.rng = np.random.default_rng(seed)
-        self.sides: list[tuple[str, int]] = []
-        self._approaching = False
-
-    def reset(self, obs):
-        self.sides, self._approaching = [], False
-
-    def _plan(self, obs):
-        out = super()._plan(obs)
-        approaching = out[1] in ("reach", "slide", "lower")
-        if approaching and not self._approaching:
-            self.sides.append(("approach", 1 if self.rng.random() < 0.5 else -1))
-        self._approaching = approaching
-        if not approaching:
-            return out
-        return self._bent(obs), out[1]
+    MM_PARAMS = MULTIMODAL_PARAMS
+    SEGMENT = "approach"
+    PHASES = ("reach", "slide", "lower")
 
     def _bent(self, obs):
         """The approach's action with its waypoint moved sideways: :meth:`DoorObsExpert._plan`
@@ -524,4 +506,4 @@ class DoorMultimodalExpert(DoorObsExpert):
         shift = self.sides[-1][1] * self.mm["reach_arc"] * min(1.0, d / self.mm["reach_span"]) * R_L[:, 0]
         bent = np.array(obs, dtype=float)
         bent[32:35] = obs[32:35] + shift  # the handle as seen, moved: the route follows it
-        return super()._plan(bent)[0]
+        return DoorObsExpert._plan(self, bent)[0]

@@ -55,7 +55,7 @@ import mujoco
 import numpy as np
 from gymnasium_robotics.utils.rotations import euler2mat
 
-from .adroit_common import ServoMap, cap, ctrl_to_action, hand_shape, ramp, rot_err
+from .adroit_common import BentApproach, ServoMap, cap, ctrl_to_action, hand_shape, ramp, rot_err
 
 ENV_ID = "AdroitHandHammer-v1"
 MAX_STEPS = 400
@@ -276,7 +276,7 @@ MULTIMODAL_PARAMS = dict(
 )
 
 
-class HammerMultimodalExpert(HammerObsExpert):
+class HammerMultimodalExpert(BentApproach, HammerObsExpert):
     """:class:`HammerObsExpert` with a hidden strategy per reach: the way to the handle bends
     toward the head or toward the handle's end, the side drawn when the reach starts (the
     episode's first, and again for a hammer that was lost).  The bend is ``reach_arc`` while
@@ -287,27 +287,9 @@ class HammerMultimodalExpert(HammerObsExpert):
     multimodal experts.  ``seed`` fixes the draws; ``sides`` records ``("reach", side)`` per
     reach."""
 
-    def __init__(self, env, params: dict | None = None, seed: int | None = None):
-        params = dict(params or {})
-        mm = {k: params.pop(k) for k in list(params) if k in MULTIMODAL_PARAMS}
-        super().__init__(env, params)
-        self.mm = {**MULTIMODAL_PARAMS, **mm}
-        self.rng = np.random.default_rng(seed)
-        self.sides: list[tuple[str, int]] = []
-        self._reaching = False
-
-    def reset(self, obs):
-        self.sides, self._reaching = [], False
-
-    def _plan(self, obs):
-        out = super()._plan(obs)
-        reaching = out[1] == "reach"
-        if reaching and not self._reaching:
-            self.sides.append(("reach", 1 if self.rng.random() < 0.5 else -1))
-        self._reaching = reaching
-        if not reaching:
-            return out
-        return self._bent(obs), out[1]
+    MM_PARAMS = MULTIMODAL_PARAMS
+    SEGMENT = "reach"
+    PHASES = ("reach",)
 
     def _bent(self, obs):
         """The reach's action with its waypoint moved along the handle: the hammer as seen,
