@@ -32,6 +32,7 @@ RELOCATE=${RELOCATE:-data/adroit/rnrdp/relocate/observed-v0}
 DOOR=${DOOR:-data/adroit/rnrdp/door/observed-v0}
 DOOR_RGB=${DOOR_RGB:-data/adroit/rnrdp/door/observed-rgb-84-v0}
 HAMMER=${HAMMER:-data/adroit/rnrdp/hammer/observed-v0}
+PEN=${PEN:-data/adroit/rnrdp/pen/planner-v0}
 ROLLBALL=${ROLLBALL:-data/rollball/trajectory.h5}  # rnrdp-demos ms3 --env RollBall --n 500 --out data/rollball
 PUSHT=${PUSHT:-data/pusht/trajectory.h5}  # rnrdp-demos ms3 --env PushT --n 500 --out data/pusht
 # MS2_ASSET_DIR=data .venv-ms2/bin/rnrdp-demos ms2 --env PushChair --n 100 --out data/pushchair
@@ -64,6 +65,12 @@ fi
 if [ "$LANE" = hammer ]; then  # not part of "all": the Adroit Hammer pair (rnrdp-demos adroit --env Hammer --n 100)
   ( train hammer-rnrdp "$HAMMER" Hammer rnrdp --buffer-size 24 --loss-weight min-snr ) &
   ( train hammer-dp "$HAMMER" Hammer dp ) &
+  wait
+fi
+if [ "$LANE" = pen ]; then  # not part of "all": the Adroit Pen pair (rnrdp-demos adroit --env Pen --n 100 --workers 2:
+  # the MPPI planner expert, rnrdp_sim.demos.adroit_pen)
+  ( train pen-rnrdp "$PEN" Pen rnrdp --buffer-size 24 --loss-weight min-snr ) &
+  ( train pen-dp "$PEN" Pen dp ) &
   wait
 fi
 if [ "$LANE" = rollball ]; then  # not part of "all": the ManiSkill3 RollBall pair (DP: the preset's T_a = 4)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import inspect
 import os
 import shutil
@@ -66,19 +67,40 @@ TASKS = {
             "multimodal": "rnrdp_sim.demos.adroit_hammer:HammerMultimodalExpert",
         },
     ),
+    "Pen": dict(
+        env_id="AdroitHandPen-v1",
+        max_steps=200,
+        experts={"planner": "rnrdp_sim.demos.adroit_pen:PenPlannerExpert"},
+        default_expert="planner",
+    ),
 }
 # ``observed``: actions are a pure function of the current observation (learnable);
 # ``timed``: the first experts, phases on step counters and hidden command integrators
-# (kept as the hard-to-clone baseline of the learnability check).
-EXPERTS = ("observed", "timed", "multimodal")
+# (kept as the hard-to-clone baseline of the learnability check); ``planner`` (Pen, where
+# no scripted controller keeps a steep pen in the hand): MPPI on the simulator's state.
+EXPERTS = ("observed", "timed", "multimodal", "planner")
 DEFAULT_EXPERT = "observed"
 for _name, _cfg in TASKS.items():
-    _cfg["expert"] = _cfg["experts"][DEFAULT_EXPERT]
+    _cfg.setdefault("default_expert", DEFAULT_EXPERT)
+    _cfg["expert"] = _cfg["experts"][_cfg["default_expert"]]
 
 
-def dataset_id_for(task: str, expert: str = DEFAULT_EXPERT) -> str:
-    """``rnrdp/<task>/<expert>-v0``: the two experts' demos never share a dataset id."""
-    return f"rnrdp/{task.lower()}/{expert}-v0"
+def default_expert(task: str) -> str:
+    """The expert a task's demos come from unless ``--expert`` names another."""
+    return TASKS[task]["default_expert"]
+
+
+def dataset_id_for(task: str, expert: Optional[str] = None) -> str:
+    """``rnrdp/<task>/<expert>-v0``: two experts' demos never share a dataset id."""
+    return f"rnrdp/{task.lower()}/{expert or default_expert(task)}-v0"
+
+
+def expert_factory_for(cls) -> Callable:
+    """``(env, seed) -> expert``: an expert that draws (multimodal, planner) draws from the
+    episode's seed."""
+    if "seed" in inspect.signature(cls).parameters:
+        return lambda env, s: cls(env, seed=s)
+    return lambda env, s: cls(env)
 
 
 def _load_expert_class(spec: str):
@@ -195,12 +217,13 @@ def _datasets_path(out: Optional[str]):
 
 def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
                   overwrite: bool = False, description: Optional[str] = None,
-                  expert: str = DEFAULT_EXPERT) -> Path:
+                  expert: Optional[str] = None) -> Path:
     """Write successful ``episodes`` as a Minari dataset; return its directory."""
     import minari
     from minari.storage import get_dataset_path
 
     assert all(ep.success for ep in episodes), "only successful episodes are written"
+    expert = expert or default_expert(task)
     with _datasets_path(out):
         path = Path(get_dataset_path(dataset_id))
         if path.exists():
@@ -234,8 +257,8 @@ def write_dataset(episodes, env, dataset_id: str, out: Optional[str], task: str,
 # ----------------------------------------------------------------------------
 def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = False,
             expert_factory: Optional[Callable] = None, progress: bool = True, perturb: float = 0.0,
-            expert: str = DEFAULT_EXPERT, camera_factory: Optional[Callable] = None,
-            on_success: Optional[Callable] = None, env=None):
+            expert: Optional[str] = None, camera_factory: Optional[Callable] = None,
+            on_success: Optional[Callable] = None, env=None, workers: int = 1):
     """Run seeds ``seed, seed+1, ...``.
 
     ``eval_only``: exactly ``n`` seeds, nothing recorded.  Otherwise: until
@@ -243,26 +266,38 @@ def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = F
     ``camera_factory(env)``: a camera whose frames the episodes record; ``on_success(ep)``
     takes each successful episode as it ends, and the kept one drops its frames (they are
     written by then, and would otherwise pile up in memory).  ``env``: run on this one
-    (default: a fresh ``make_task_env(task)``).
+    (default: a fresh ``make_task_env(task)``).  ``workers`` > 1 runs the seeds in that many
+    processes, each with its own env, and takes their episodes in seed order: the same
+    episodes as one process (each seed's expert and env are seeded by it), sooner.
     """
     from tqdm import tqdm
 
     env = make_task_env(task) if env is None else env
+    custom_factory = expert_factory is not None
     if expert_factory is None:
-        cls = _load_expert_class(TASKS[task]["experts"][expert])
-        # an expert that draws strategies (multimodal) draws them from the episode's seed
-        seeded = "seed" in inspect.signature(cls).parameters
-        expert_factory = (lambda env, s: cls(env, seed=s)) if seeded else (lambda env, s: cls(env))  # noqa: E731
+        expert_factory = expert_factory_for(_load_expert_class(TASKS[task]["experts"][expert or default_expert(task)]))
     camera = camera_factory(env) if camera_factory is not None and not eval_only else None
     limit = n if eval_only else max_attempts
     kept, attempts, succ = [], 0, 0
     t0 = time.perf_counter()
     bar = tqdm(total=n, desc=f"{task} {'eval' if eval_only else 'demos'}", unit="ep",
                disable=not progress, file=sys.stderr)
+    pool = None
+    if workers > 1:
+        if camera is not None or custom_factory:
+            raise ValueError("workers > 1 runs the task's registered experts on state observations only")
+        import multiprocessing
+
+        pool = multiprocessing.get_context("spawn").Pool(
+            workers, initializer=_worker_init, initargs=(task, expert or default_expert(task)))
+        episodes = pool.imap(functools.partial(_worker_rollout, record=not eval_only, perturb=perturb),
+                             range(seed, seed + limit))
+    else:
+        episodes = (rollout(env, expert_factory(env, s), s, record=not eval_only, perturb=perturb, camera=camera)
+                    for s in range(seed, seed + limit))
     try:
         while attempts < limit and (eval_only or len(kept) < n):
-            s = seed + attempts
-            ep = rollout(env, expert_factory(env, s), s, record=not eval_only, perturb=perturb, camera=camera)
+            ep = next(episodes)
             attempts += 1
             if ep.success:
                 succ += 1
@@ -276,12 +311,27 @@ def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = F
             bar.update(1 if (eval_only or ep.success) else 0)
     finally:
         bar.close()
+        if pool is not None:
+            pool.terminate()
         if camera is not None:
             camera.close()
     dt = time.perf_counter() - t0
     stats = dict(successes=succ, attempts=attempts, seconds=dt,
                  sec_per_episode=dt / max(attempts, 1), env=env)
     return kept, stats
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(task: str, expert: str) -> None:
+    _WORKER.update(env=make_task_env(task),
+                   factory=expert_factory_for(_load_expert_class(TASKS[task]["experts"][expert])))
+
+
+def _worker_rollout(s: int, record: bool, perturb: float) -> Episode:
+    env = _WORKER["env"]
+    return rollout(env, _WORKER["factory"](env, s), s, record=record, perturb=perturb)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -296,16 +346,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="give up after this many seeds (default 3*n + 10)")
     parser.add_argument("--eval-only", action="store_true",
                         help="only measure the success rate over n seeds; write nothing")
-    parser.add_argument("--expert", choices=EXPERTS, default=DEFAULT_EXPERT,
-                        help="observed (default): actions a pure function of the observation, learnable; "
+    parser.add_argument("--expert", choices=EXPERTS, default=None,
+                        help="observed (default; Pen: planner): actions a pure function of the observation, learnable; "
                              "timed: the first expert (step-counter phases, hidden integrators), a hard-to-clone baseline; "
                              "multimodal (Relocate, Door, Hammer): observed, with the approach (and Relocate's carry) bending to a "
-                             "side drawn at random, two modes for the same observation")
+                             "side drawn at random, two modes for the same observation; planner (Pen): sampling-based MPC (MPPI) on the "
+                             "simulator's state (rnrdp_sim.demos.adroit_pen)")
     parser.add_argument("--dataset-id", default=None,
                         help="Minari dataset id (default rnrdp/<task>/<expert>-v0)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing dataset with the same id")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="run the seeds in this many processes (state obs only; the same episodes, in seed order)")
     parser.add_argument("--perturb", type=float, default=0.0,
                         help="DART-style: execute the expert's action plus N(0, PERTURB^2) noise, record the clean "
                              "action (default 0: none)")
@@ -328,6 +381,7 @@ def run(args) -> int:
     perturb = float(getattr(args, "perturb", 0.0))
     if not 0.0 <= perturb <= 1.0:
         raise SystemExit(f"--perturb must be in [0, 1] (a noise std in action units), got {perturb}")
+    args.expert = args.expert or default_expert(task)
     if args.expert not in TASKS[task]["experts"]:
         raise SystemExit(f"{task} has no {args.expert} expert (it has: {', '.join(TASKS[task]['experts'])})")
     if getattr(args, "obs", "state") != "state":
@@ -335,7 +389,8 @@ def run(args) -> int:
 
         return run_visual(args, n, max_attempts, perturb)
     kept, st = collect(task, n, int(args.seed), int(max_attempts), eval_only=args.eval_only,
-                       progress=not getattr(args, "no_progress", False), perturb=perturb, expert=args.expert)
+                       progress=not getattr(args, "no_progress", False), perturb=perturb, expert=args.expert,
+                       workers=max(1, int(getattr(args, "workers", 1))))
     rate = st["successes"] / max(st["attempts"], 1)
     print(f"{TASKS[task]['env_id']} ({args.expert} expert): success rate {rate:.1%} "
           f"({st['successes']}/{st['attempts']} attempts, seeds {args.seed}.."

@@ -194,7 +194,7 @@ def run_policy(env, act: Callable[[np.ndarray], np.ndarray], seed: int) -> bool:
 def _expert_factory(expert: ExpertArg, task: str, dataset: Optional[Path]) -> tuple[Callable, str]:
     """``(env, seed) -> expert`` and its name, from a factory, a ``module:Class`` spec, the
     dataset's recorded expert, or the task's default."""
-    from .adroit import _load_expert_class
+    from .adroit import _load_expert_class, expert_factory_for
 
     TASKS = known_tasks()
     if callable(expert):
@@ -210,7 +210,7 @@ def _expert_factory(expert: ExpertArg, task: str, dataset: Optional[Path]) -> tu
     else:
         spec = TASKS[task]["expert"]
         cls = _load_expert_class(spec)
-    return (lambda env, s: cls(env)), spec
+    return expert_factory_for(cls), spec
 
 
 def expert_successes(task: str, seeds: Iterable[int], expert_factory: Callable) -> list[bool]:
