@@ -106,6 +106,7 @@ nav:
       - "2026-12-25 Multimodal Door demos": results/2026-12-25-multimodal-door.md
       - "2026-12-25 Multimodal Hammer demos": results/2026-12-25-multimodal-hammer.md
       - "2026-12-25 DP-EDM and CP on Door": results/2026-12-25-door-cp.md
+      - "2026-12-25 Adroit Pen": results/2026-12-25-pen.md
   - Reference:
       - reference/index.md
       - rnrdp (core): reference/rnrdp.md

@@ -75,7 +75,6 @@ METHODS = [  # (key, name, NFEs per action at the paper's T_a = 8)
     ("sdp-ddim8", "SDP-DDIM-8", "1"), ("rnrdp", "RNR-DP", "1"),
 ]
 WHY_EMPTY = {  # why a whole column has no measurement
-    "pen": "no Pen expert passes the bar (28% at best: no joint turns the hand about the forearm)",
     "rollball-rgb": "no camera RollBall pair",
     "pusht-rgb": "no camera PushT pair",
     "edm": "DP-EDM ships for Relocate only (`checkpoints/relocate-edm`)",

@@ -5,7 +5,7 @@
 # in lock-step and in --realtime mode, then prints the table docs/results/2026-12-15-shipped-checkpoints.md shows.
 #   TASKS="stackcube relocate door" EPISODES=100 SESSIONS=4 MODES="sync realtime" bash scripts/eval-shipped.sh
 #   CKPTS=runs/door12k TASKS=door MODES=realtime OUT=runs/eval-door12k bash scripts/eval-shipped.sh   (a candidate pair)
-# TASKS may also name hammer (Adroit), rollball and pusht (ManiSkill3 RollBall-v1, PushT-v1) and the ManiSkill2 tasks stackcube-v0, turnfaucet, pushchair (client from .venv-ms2).
+# TASKS may also name hammer and pen (Adroit), rollball and pusht (ManiSkill3 RollBall-v1, PushT-v1) and the ManiSkill2 tasks stackcube-v0, turnfaucet, pushchair (client from .venv-ms2).
 # (lock-step outcomes equal the in-process ones: rnrdp-client --ckpt, much faster for DP-DDPM)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,6 +27,7 @@ for task in $TASKS; do
     relocate) ENV_NAME=Relocate ;;
     door) ENV_NAME=Door ;;
     hammer) ENV_NAME=Hammer ;;
+    pen) ENV_NAME=Pen ;;
     rollball) ENV_NAME=RollBall ;;
     pusht) ENV_NAME=PushT ;;
     # ManiSkill2 tasks: the client from .venv-ms2 (scripts/setup-ms2.sh); the server stays in .venv.

@@ -14,7 +14,7 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} MUJOCO_GL=${MUJOCO_GL:-egl}
 EPISODES=${EPISODES:-100}
 OUT=${OUT:-runs/results}
 CKPTS=${CKPTS:-checkpoints}
-TASKS=${TASKS-"relocate door hammer rollball pusht stackcube door-rgb"}  # in process (.venv)
+TASKS=${TASKS-"relocate door hammer pen rollball pusht stackcube door-rgb"}  # in process (.venv)
 MS2_TASKS=${MS2_TASKS-"stackcube-v0 turnfaucet pushchair"}       # served, client in .venv-ms2
 ABLATIONS=${ABLATIONS-"Relocate"}                                # scripts/study-ablations.sh, TASK=each
 ABLATION_ITERS=${ABLATION_ITERS:-4000}

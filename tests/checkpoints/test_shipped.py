@@ -41,6 +41,9 @@ SHIPPED = {
     "door-dp": ("AdroitHandDoor-v1", None, "dp", 39, 28),
     "hammer-rnrdp": ("AdroitHandHammer-v1", None, "rnrdp", 46, 26),
     "hammer-dp": ("AdroitHandHammer-v1", None, "dp", 46, 26),
+    # demos from the MPPI planner expert (rnrdp_sim.demos.adroit_pen)
+    "pen-rnrdp": ("AdroitHandPen-v1", None, "rnrdp", 45, 24),
+    "pen-dp": ("AdroitHandPen-v1", None, "dp", 45, 24),
     # the visual pair: 27 hand joint positions beside the camera frame
     "door-rgb-rnrdp": ("AdroitHandDoor-v1", None, "rnrdp", 27, 28),
     "door-rgb-dp": ("AdroitHandDoor-v1", None, "dp", 27, 28),
@@ -53,7 +56,7 @@ SHIPPED = {
     "pushchair-dp": ("PushChair-v1", "base_pd_joint_vel_arm_pd_joint_vel", "dp", 131, 20),
 }
 MS2_CLIENT = ROOT / ".venv-ms2" / "bin" / "rnrdp-client"
-ADROIT = ("relocate-rnrdp", "relocate-dp", "door-rnrdp", "door-dp", "hammer-rnrdp", "hammer-dp")
+ADROIT = ("relocate-rnrdp", "relocate-dp", "door-rnrdp", "door-dp", "hammer-rnrdp", "hammer-dp", "pen-rnrdp", "pen-dp")
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
@@ -91,8 +94,13 @@ def test_adroit_recipe_is_recorded(name):
         assert c.buffer_size == 24
         assert prov["train_config"]["loss_weight"] == "min-snr"
         bu = prov["buffer_use"]
-        # sample prediction: the action follows the observations far more than the buffer
-        assert bu["obs_change"] > 5 * bu["buffer_change"] > 0
+        if name.startswith("pen"):
+            # the planner's demos follow its warm-started plan more than the observation, and
+            # the policy follows its buffer (ratio 4.9: docs/results/2026-12-25-pen.md)
+            assert bu["buffer_change"] > bu["obs_change"] > 0
+        else:
+            # sample prediction: the action follows the observations far more than the buffer
+            assert bu["obs_change"] > 5 * bu["buffer_change"] > 0
 
 
 @pytest.mark.parametrize("name", ["stackcube-rnrdp", "stackcube-dp"])
@@ -126,7 +134,7 @@ def test_pushchair_recipe_is_the_lanes(name):
     assert "--iters" not in lane  # the default ITERS=12000
 
 
-@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("hammer", "Hammer"),
+@pytest.mark.parametrize("task,env", [("relocate", "Relocate"), ("door", "Door"), ("hammer", "Hammer"), ("pen", "Pen"),
                                       ("stackcube", "StackCube"),
                                       ("rollball", "RollBall"), ("pusht", "PushT"),
                                       ("stackcube-v0", "StackCube-v0"), ("turnfaucet", "TurnFaucet"),
