@@ -77,8 +77,8 @@ METHODS = [  # (key, name, NFEs per action at the paper's T_a = 8)
 WHY_EMPTY = {  # why a whole column has no measurement
     "rollball-rgb": "no camera RollBall pair",
     "pusht-rgb": "no camera PushT pair",
-    "edm": "DP-EDM ships for Relocate only (`checkpoints/relocate-edm`)",
-    "ddpm": "the DP-DDPM cells (100 NFEs a chunk) were run for Relocate only at this date",
+    "edm": "DP-EDM ships for Relocate and Door only (`checkpoints/relocate-edm`, `door-edm`)",
+    "ddpm": "the DP-DDPM cells (100 NFEs a chunk) were not run for PushT and the ManiSkill2 tasks at this date",
 }
 ABLATE_ROWS = [  # (row, what it changes, paper's name)
     ("base", "the recipe: 60/40 mixture, f = 24, sample prediction, min-SNR, laddering", "Mixture / Laddering"),
