@@ -385,6 +385,8 @@ def run(args) -> int:
     if args.expert not in TASKS[task]["experts"]:
         raise SystemExit(f"{task} has no {args.expert} expert (it has: {', '.join(TASKS[task]['experts'])})")
     if getattr(args, "obs", "state") != "state":
+        if int(getattr(args, "workers", 1)) > 1:
+            raise SystemExit(f"--workers runs state demos only (--obs {args.obs} renders in one process)")
         from .adroit_visual import run_visual
 
         return run_visual(args, n, max_attempts, perturb)

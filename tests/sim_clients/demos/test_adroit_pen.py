@@ -92,3 +92,8 @@ def test_workers_give_the_episodes_of_one_process():
     with pytest.raises(ValueError, match="registered experts"):
         adroit.collect("Door", 1, 0, 1, progress=False, workers=2,
                        expert_factory=lambda env, s: PenPlannerExpert(env))
+    p = argparse.ArgumentParser()
+    adroit.add_arguments(p)
+    args = p.parse_args(["--env", "Door", "--obs", "rgb", "--workers", "2", "--n", "1", "--no-progress"])
+    with pytest.raises(SystemExit, match="--workers runs state demos only"):
+        adroit.run(args)
