@@ -272,8 +272,9 @@ def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = F
     """
     from tqdm import tqdm
 
+    if workers > 1 and (expert_factory is not None or (camera_factory is not None and not eval_only)):
+        raise ValueError("workers > 1 runs the task's registered experts on state observations only")
     env = make_task_env(task) if env is None else env
-    custom_factory = expert_factory is not None
     if expert_factory is None:
         expert_factory = expert_factory_for(_load_expert_class(TASKS[task]["experts"][expert or default_expert(task)]))
     camera = camera_factory(env) if camera_factory is not None and not eval_only else None
@@ -284,8 +285,6 @@ def collect(task: str, n: int, seed: int, max_attempts: int, eval_only: bool = F
                disable=not progress, file=sys.stderr)
     pool = None
     if workers > 1:
-        if camera is not None or custom_factory:
-            raise ValueError("workers > 1 runs the task's registered experts on state observations only")
         import multiprocessing
 
         pool = multiprocessing.get_context("spawn").Pool(
